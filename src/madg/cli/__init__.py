@@ -1,0 +1,1 @@
+"""The ``madg`` command line, built from settings dataclasses with tyro."""

@@ -1,0 +1,135 @@
+"""The in-memory data set of multi-agent trajectories.
+
+Shapes (E episodes, T steps, N agents, n state and m control size per agent):
+states (E, T+1, N, n), controls (E, T, N, m) or None (state-only demonstrations),
+private parameters ``params[name]`` (E, N, k), agent identities (E, N) or None,
+and the split of each episode (E,) with values :data:`TRAIN`, :data:`VAL`, :data:`TEST`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from madg.errors import DataError
+
+TRAIN, VAL, TEST = 0, 1, 2
+SPLIT_NAMES = {"train": TRAIN, "val": VAL, "test": TEST}
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Trajectories of N agents, validated on construction.
+
+    Attributes:
+        states: (E, T+1, N, n) float64 agent states.
+        controls: (E, T, N, m) float64 controls, or None when not recorded.
+        params: private parameters per agent, name -> (E, N, k) float64 (the ground
+            truth the learned embeddings are probed against), e.g. ``goal`` (k=2) and
+            ``weights`` (k=K, named by ``weight_names``).
+        split: (E,) int64 episode split: 0 train, 1 val, 2 test.
+        dt: time step in seconds.
+        dynamics: name of the agents' dynamics ("double_integrator", "unicycle", or
+            "unknown" for imported data).
+        scenario: scenario name ("crossing", "maxent-madg", "circle", "imported", ...).
+        settings: the generating settings (JSON-serialisable).
+        agent_ids: (E, N) int64 identities from a finite population, or None.
+        weight_names: the names of the entries of ``params["weights"]``.
+        seed: the seed the data was generated with (or None).
+        stats: quality statistics (JSON-serialisable), see :mod:`madg.data.stats`.
+    """
+
+    states: Tensor
+    controls: Tensor | None
+    params: Mapping[str, Tensor]
+    split: Tensor
+    dt: float
+    dynamics: str = "unknown"
+    scenario: str = "unknown"
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    agent_ids: Tensor | None = None
+    weight_names: tuple[str, ...] = ()
+    seed: int | None = None
+    stats: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        s = self.states
+        if not isinstance(s, Tensor) or s.ndim != 4:
+            raise DataError(f"states must be a (E, T+1, N, n) tensor, got {_shape(s)}")
+        E, T1, N, _ = s.shape
+        if T1 < 2:
+            raise DataError(f"states need at least 2 time steps, got T+1={T1}")
+        if not torch.isfinite(s).all():
+            raise DataError("states contain NaN or inf")
+        if self.controls is not None:
+            c = self.controls
+            if c.ndim != 4 or tuple(c.shape[:3]) != (E, T1 - 1, N):
+                raise DataError(
+                    f"controls must be (E={E}, T={T1 - 1}, N={N}, m), got {tuple(c.shape)}"
+                )
+            if not torch.isfinite(c).all():
+                raise DataError("controls contain NaN or inf")
+        for k, v in self.params.items():
+            if v.ndim != 3 or tuple(v.shape[:2]) != (E, N):
+                raise DataError(f"params[{k!r}] must be (E={E}, N={N}, k), got {tuple(v.shape)}")
+        if tuple(self.split.shape) != (E,):
+            raise DataError(f"split must be (E={E},), got {tuple(self.split.shape)}")
+        if self.split.numel() and (self.split.min() < 0 or self.split.max() > 2):
+            raise DataError("split values must be 0 (train), 1 (val) or 2 (test)")
+        if self.agent_ids is not None and tuple(self.agent_ids.shape) != (E, N):
+            raise DataError(f"agent_ids must be (E={E}, N={N}), got {tuple(self.agent_ids.shape)}")
+        if not self.dt > 0:
+            raise DataError(f"dt must be > 0, got {self.dt}")
+        if "weights" in self.params and self.weight_names:
+            k = self.params["weights"].shape[-1]
+            if len(self.weight_names) != k:
+                raise DataError(f"{len(self.weight_names)} weight names for {k} weights")
+        json.dumps(dict(self.settings))  # must be serialisable
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.states.shape[1]) - 1
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.states.shape[2])
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.states.shape[3])
+
+    @property
+    def control_dim(self) -> int | None:
+        return None if self.controls is None else int(self.controls.shape[3])
+
+    def subset(self, index: Tensor) -> Dataset:
+        """The episodes ``index`` (1-D long tensor or boolean mask)."""
+        if index.dtype == torch.bool:
+            index = torch.nonzero(index).flatten()
+        return replace(
+            self,
+            states=self.states[index],
+            controls=None if self.controls is None else self.controls[index],
+            params={k: v[index] for k, v in self.params.items()},
+            split=self.split[index],
+            agent_ids=None if self.agent_ids is None else self.agent_ids[index],
+        )
+
+    def split_subset(self, name: str) -> Dataset:
+        """The episodes of split ``name`` ("train", "val" or "test")."""
+        if name not in SPLIT_NAMES:
+            raise DataError(f"unknown split {name!r}; choose from {sorted(SPLIT_NAMES)}")
+        return self.subset(self.split == SPLIT_NAMES[name])
+
+
+def _shape(x: object) -> str:
+    return str(tuple(x.shape)) if isinstance(x, Tensor) else type(x).__name__

@@ -1,0 +1,39 @@
+"""Game model: agents, dynamics, costs and their private parameters."""
+
+from madg.game.costs import (
+    AccelerationNorm,
+    Collision,
+    ControlEffort,
+    Cost,
+    Feature,
+    FeatureCost,
+    GoalDistance,
+    GoalQuadratic,
+    InverseDistance,
+    QuadraticCost,
+    ReferenceTracking,
+    Speed,
+)
+from madg.game.dynamics import DoubleIntegrator, Dynamics, LinearDynamics, Unicycle
+from madg.game.game import Agent, Game
+
+__all__ = [
+    "AccelerationNorm",
+    "Agent",
+    "Collision",
+    "ControlEffort",
+    "Cost",
+    "DoubleIntegrator",
+    "Dynamics",
+    "Feature",
+    "FeatureCost",
+    "Game",
+    "GoalDistance",
+    "GoalQuadratic",
+    "InverseDistance",
+    "LinearDynamics",
+    "QuadraticCost",
+    "ReferenceTracking",
+    "Speed",
+    "Unicycle",
+]

@@ -1,0 +1,265 @@
+"""Agent costs: batch-first torch callables of (joint state, joint control, time, params).
+
+A cost maps the joint state ``x`` (S, n), the joint control ``u`` (S, M) or ``None`` at
+the terminal step, the step index ``t`` (S,) and the agent's private parameters (each
+(S, ...)) to one cost per sample (S,). Any callable of that form satisfies :class:`Cost`,
+so a learned cost network drops into the solver unchanged.
+
+Built-in costs are weighted sums of feature functions, ``c_i = sum_k w_k phi_k`` with the
+weights ``params["weights"]`` (S, K) private to the agent:
+
+* the paper's features (Sec. IV-B): goal distance ``sqrt(||p - g||^2 + 1e-3)``, inverse
+  distance ``1 / (||p_i - p_j|| + 1e-6)`` and acceleration norm ``sqrt(sum a^2 + 1e-6)``
+  (zero without a control);
+* MaxEnt-MADG's: reference tracking ``||s_i - ref_i(t)||^2``, control effort ``||u_i||^2``
+  and collision ``(0.2 d + 1)^-10`` with ``d = ||p_i - p_j|| - 2r``;
+* a goal-quadratic ``||p - g||^2`` and velocity ``||v||^2`` for convenience, and the
+  general :class:`QuadraticCost`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import torch
+from torch import Tensor
+
+Params = Mapping[str, Tensor]
+
+
+@runtime_checkable
+class Cost(Protocol):
+    """Cost of one agent: (x (S, n), u (S, M) | None, t (S,), params) -> (S,)."""
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor: ...
+
+
+@runtime_checkable
+class Feature(Protocol):
+    """One cost feature phi(x, u, t, params) -> (S,). ``name`` labels its weight."""
+
+    name: str
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor: ...
+
+
+def _idx(indices: Sequence[int]) -> list[int]:
+    return list(indices)
+
+
+def _zeros(x: Tensor) -> Tensor:
+    return x.new_zeros(x.shape[:-1])
+
+
+@dataclass(frozen=True)
+class GoalDistance:
+    """Smoothed distance to the goal, ``sqrt(||p - g||^2 + eps)``; param ``goal`` (S, 2)."""
+
+    position: tuple[int, int]
+    eps: float = 1e-3
+    name: str = "goal_distance"
+
+    def inputs(self, n: int) -> tuple[int, ...]:
+        """Indices into z = (x, u) (u offset by n) the feature depends on."""
+        return self.position
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        d = x[..., _idx(self.position)] - params["goal"]
+        return torch.sqrt((d * d).sum(-1) + self.eps)
+
+
+@dataclass(frozen=True)
+class GoalQuadratic:
+    """Squared distance to the goal, ``||p - g||^2``; param ``goal`` (S, 2)."""
+
+    position: tuple[int, int]
+    name: str = "goal_quadratic"
+
+    def inputs(self, n: int) -> tuple[int, ...]:
+        return self.position
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        d = x[..., _idx(self.position)] - params["goal"]
+        return (d * d).sum(-1)
+
+
+def _relative(x: Tensor, position: tuple[int, int], others: tuple[tuple[int, int], ...]) -> Tensor:
+    """Relative positions p_i - p_j (S, J, 2) to each other agent j."""
+    p = x[..., _idx(position)]
+    q = torch.stack([x[..., _idx(o)] for o in others], dim=-2)  # (S, J, 2)
+    return p.unsqueeze(-2) - q
+
+
+def _norm(delta: Tensor) -> Tensor:
+    # sqrt with a tiny floor keeps the derivative finite at exact coincidence.
+    return torch.sqrt((delta * delta).sum(-1) + 1e-12)
+
+
+@dataclass(frozen=True)
+class InverseDistance:
+    """Sum over the other agents of ``1 / (||p_i - p_j|| + eps)``."""
+
+    position: tuple[int, int]
+    others: tuple[tuple[int, int], ...]
+    eps: float = 1e-6
+    name: str = "inverse_distance"
+
+    def pair(self, delta: Tensor, params: Params) -> Tensor:
+        """Per-pair values (S, J) from relative positions delta (S, J, 2)."""
+        return 1.0 / (_norm(delta) + self.eps)
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        return self.pair(_relative(x, self.position, self.others), params).sum(-1)
+
+
+@dataclass(frozen=True)
+class Collision:
+    """MaxEnt-MADG's collision cost, sum over others of ``(scale d + 1)^-power``,
+    ``d = ||p_i - p_j|| - 2 r``; param ``radius`` (S,)."""
+
+    position: tuple[int, int]
+    others: tuple[tuple[int, int], ...]
+    scale: float = 0.2
+    power: float = 10.0
+    name: str = "collision"
+
+    def pair(self, delta: Tensor, params: Params) -> Tensor:
+        """Per-pair values (S, J) from relative positions delta (S, J, 2)."""
+        d = _norm(delta) - 2.0 * params["radius"].unsqueeze(-1)
+        # The base stays positive for d > -1/scale; clamp so a deep overlap cannot flip it.
+        base = torch.clamp(self.scale * d + 1.0, min=1e-3)
+        return base.pow(-self.power)
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        return self.pair(_relative(x, self.position, self.others), params).sum(-1)
+
+
+@dataclass(frozen=True)
+class AccelerationNorm:
+    """Smoothed norm of the agent's control, ``sqrt(||u_i||^2 + eps)``; 0 without control."""
+
+    control: tuple[int, ...]
+    eps: float = 1e-6
+    name: str = "acceleration_norm"
+
+    def inputs(self, n: int) -> tuple[int, ...]:
+        return tuple(n + c for c in self.control)
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        if u is None:
+            return _zeros(x)
+        a = u[..., _idx(self.control)]
+        return torch.sqrt((a * a).sum(-1) + self.eps)
+
+
+@dataclass(frozen=True)
+class ControlEffort:
+    """Squared norm of the agent's control, ``||u_i||^2``; 0 without control."""
+
+    control: tuple[int, ...]
+    name: str = "control_effort"
+
+    def inputs(self, n: int) -> tuple[int, ...]:
+        return tuple(n + c for c in self.control)
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        if u is None:
+            return _zeros(x)
+        a = u[..., _idx(self.control)]
+        return (a * a).sum(-1)
+
+
+@dataclass(frozen=True)
+class ReferenceTracking:
+    """Squared distance of the agent's state to its reference, ``||s_i - ref_i(t)||^2``;
+    param ``reference`` (S, n_i), time-varying (the solver slices it at step t)."""
+
+    state: tuple[int, ...]
+    name: str = "reference_tracking"
+
+    def inputs(self, n: int) -> tuple[int, ...]:
+        return self.state
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        d = x[..., _idx(self.state)] - params["reference"]
+        return (d * d).sum(-1)
+
+
+@dataclass(frozen=True)
+class Speed:
+    """Squared planar speed ``||v||^2`` from explicit velocity indices."""
+
+    velocity: tuple[int, int]
+    name: str = "speed"
+
+    def inputs(self, n: int) -> tuple[int, ...]:
+        return self.velocity
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        v = x[..., _idx(self.velocity)]
+        return (v * v).sum(-1)
+
+
+@dataclass(frozen=True)
+class FeatureCost:
+    """``c_i(x, u, t) = sum_k w_k phi_k(x, u, t)`` with ``w = params["weights"]`` (S, K).
+
+    ``terminal`` says whether the state features also count at the final step (control
+    features are zero there, as the paper's acceleration cost "returns 0 if no action is
+    provided").
+    """
+
+    features: tuple[Feature, ...]
+    terminal: bool = True
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.features)
+
+    def feature_values(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        """Feature values (S, K)."""
+        return torch.stack([f(x, u, t, params) for f in self.features], dim=-1)
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        phi = self.feature_values(x, u, t, params)
+        c = (params["weights"] * phi).sum(-1)
+        if u is None and not self.terminal:
+            return c * 0.0
+        return c
+
+
+@dataclass(frozen=True)
+class QuadraticCost:
+    """General quadratic cost (1/2 convention), time-invariant:
+
+    running  ``1/2 x'Qx + q'x + 1/2 u'Ru + u'Hx + r'u``,
+    terminal ``1/2 x'Q_T x + q_T'x``.
+
+    Shapes: Q (n, n), q (n,), R (M, M), H (M, n), r (M,); unset terms are zero and
+    Q_T, q_T default to Q, q.
+    """
+
+    Q: Tensor
+    R: Tensor
+    q: Tensor | None = None
+    H: Tensor | None = None
+    r: Tensor | None = None
+    Q_T: Tensor | None = None
+    q_T: Tensor | None = None
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        terminal = u is None
+        Q = self.Q_T if terminal and self.Q_T is not None else self.Q
+        q = self.q_T if terminal and self.q_T is not None else self.q
+        c = 0.5 * torch.einsum("...i,ij,...j->...", x, Q.to(x), x)
+        if q is not None:
+            c = c + x @ q.to(x)
+        if u is not None:
+            c = c + 0.5 * torch.einsum("...i,ij,...j->...", u, self.R.to(x), u)
+            if self.H is not None:
+                c = c + torch.einsum("...i,ij,...j->...", u, self.H.to(x), x)
+            if self.r is not None:
+                c = c + u @ self.r.to(x)
+        return c

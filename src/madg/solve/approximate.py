@@ -1,0 +1,341 @@
+"""Linearize dynamics and quadratize costs along a trajectory with torch autodiff.
+
+Each sample (game b, step t) is independent, so Jacobians and Hessians of the batched
+callables come from forward-mode products with the d basis vectors, vectorized with
+``torch.func.vmap``: d Jacobian-vector products give the Jacobian, and forward-over-
+reverse on the gradient gives the Hessian. The control gradient and the state-control
+cross terms are kept (the prior work dropped them, so its fixed point was not a
+stationary point of each agent's cost).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from madg.game.game import Game
+from madg.solve.lq import LQGame
+
+
+def batched_jacobian(f: Callable[[Tensor], Tensor], z: Tensor) -> tuple[Tensor, Tensor]:
+    """Value (S, k) and Jacobian (S, k, d) of a sample-wise map f: (S, d) -> (S, k).
+
+    Samples are independent, so d(sum_s f_j(z_s))/dz gives row j of every sample's
+    Jacobian at once: k reverse passes through autograd's C++ engine (cheaper on the CPU
+    than ``torch.func.vmap`` over tangents, whose batching rules run per op in Python)."""
+    with torch.enable_grad():
+        zz = z.detach().requires_grad_(True)
+        val = f(zz)
+        rows = [
+            torch.autograd.grad(val[:, j].sum(), zz, retain_graph=j < val.shape[1] - 1,
+                                allow_unused=True)[0]
+            for j in range(val.shape[1])
+        ]
+    rows = [torch.zeros_like(z) if r is None else r for r in rows]
+    return val.detach(), torch.stack(rows, dim=1)
+
+
+def batched_gradient_hessian(
+    f: Callable[[Tensor], Tensor], z: Tensor, coords: Sequence[int] | None = None
+) -> tuple[Tensor, Tensor]:
+    """Gradient (S, d) and Hessian (S, d, d) of a sample-wise scalar map f: (S, d) -> (S,).
+
+    Reverse-over-reverse, one pass per coordinate; with ``coords`` only those columns
+    are computed (f must not depend on the others; their block is returned zero)."""
+    S, d = z.shape
+    cols_idx = list(range(d)) if coords is None else list(coords)
+    with torch.enable_grad():
+        zz = z.detach().requires_grad_(True)
+        (g,) = torch.autograd.grad(f(zz).sum(), zz, create_graph=True)
+        cols = []
+        for k, c in enumerate(cols_idx):
+            if not g.requires_grad:  # f is affine: zero Hessian
+                cols.append(torch.zeros_like(z))
+                continue
+            (col,) = torch.autograd.grad(
+                g[:, c].sum(), zz, retain_graph=k < len(cols_idx) - 1, allow_unused=True
+            )
+            cols.append(torch.zeros_like(z) if col is None else col)
+    hess = z.new_zeros(S, d, d)
+    hess[:, :, cols_idx] = torch.stack(cols, dim=-1)
+    if coords is None:
+        hess = 0.5 * (hess + hess.transpose(-1, -2))
+    return g.detach(), hess
+
+
+def _flat_params(game: Game, i: int, b: int, steps: int, offset: int = 0) -> dict[str, Tensor]:
+    """Agent i's parameters for ``steps`` consecutive steps, flattened to (b * steps, ...)."""
+    out = {}
+    for k, v in game.params[i].items():
+        if k in game.time_varying:
+            v = v[:, offset : offset + steps]
+            v = v.expand(b, *v.shape[1:])
+        else:
+            v = v.unsqueeze(1).expand(b, steps, *v.shape[1:])
+        out[k] = v.reshape(b * steps, *v.shape[2:])
+    return out
+
+
+def linearize_dynamics(game: Game, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+    """A (B, T, n, n) and B (B, T, n, M) of the joint dynamics at states x (B, T, n)
+    and controls u (B, T, M); agents' dynamics are independent, so A and B are
+    block-structured (agents sharing one model are differentiated in one call)."""
+    b, T, n = x.shape
+    M = u.shape[-1]
+    S = b * T
+    A = x.new_zeros(S, n, n)
+    Bm = x.new_zeros(S, n, M)
+    xf, uf = x.reshape(S, n), u.reshape(S, M)
+    shared = game._shared_dynamics
+    if shared is not None:
+        N, ni = game.num_agents, game.state_dims[0]
+        z = torch.cat([xf.reshape(S, N, ni), uf.reshape(S, N, -1)], dim=-1).reshape(S * N, -1)
+        _, J = batched_jacobian(lambda w: shared(w[:, :ni], w[:, ni:]), z)
+        J = J.reshape(S, N, ni, -1)
+        for i, (xs, us) in enumerate(zip(game.state_slices, game.control_slices, strict=True)):
+            A[:, xs, xs] = J[:, i, :, :ni]
+            Bm[:, xs, us] = J[:, i, :, ni:]
+        return A.reshape(b, T, n, n), Bm.reshape(b, T, n, M)
+    for agent, xs, us in zip(game.agents, game.state_slices, game.control_slices, strict=True):
+        ni = xs.stop - xs.start
+        z = torch.cat([xf[:, xs], uf[:, us]], dim=-1)
+        dyn = agent.dynamics
+        _, J = batched_jacobian(lambda w, dyn=dyn, ni=ni: dyn(w[:, :ni], w[:, ni:]), z)
+        A[:, xs, xs] = J[:, :, :ni]
+        Bm[:, xs, us] = J[:, :, ni:]
+    return A.reshape(b, T, n, n), Bm.reshape(b, T, n, M)
+
+
+def _psd2(h: Tensor) -> Tensor:
+    """Closed-form projection of symmetric 2x2 matrices (..., 2, 2) onto the PSD cone."""
+    a, b, c = h[..., 0, 0], h[..., 0, 1], h[..., 1, 1]
+    m = 0.5 * (a + c)
+    rad = torch.sqrt((0.5 * (a - c)) ** 2 + b * b)
+    lo, hi = m - rad, m + rad
+    eye = torch.eye(2, dtype=h.dtype, device=h.device)
+    # h+ = lambda_+ (h - lambda_- I) / (lambda_+ - lambda_-) when the signs differ.
+    top = (hi / torch.clamp(2 * rad, min=1e-300))[..., None, None] * (h - lo[..., None, None] * eye)
+    out = torch.where((hi <= 0)[..., None, None], torch.zeros_like(h), top)
+    return torch.where((lo >= 0)[..., None, None], h, out)
+
+
+def _is_structured(cost: object) -> bool:
+    """A FeatureCost whose features all declare their inputs (local) or are pairwise."""
+    from madg.game.costs import FeatureCost
+
+    return isinstance(cost, FeatureCost) and all(
+        hasattr(f, "inputs") or (hasattr(f, "pair") and hasattr(f, "others"))
+        for f in cost.features
+    )
+
+
+def _structured_expansion(
+    cost: object, x: Tensor, u: Tensor | None, t: Tensor, params: dict[str, Tensor],
+    convexify: bool,
+) -> tuple[Tensor, Tensor]:
+    """Gradient (S, d) and Hessian (S, d, d) over z = (x, u) of a structured FeatureCost,
+    by autodiff on each feature's own inputs: local features on the union of their input
+    coordinates, pairwise features on the relative positions delta_j = p_i - p_j (their
+    Hessian in (p_i, p_j) is [[h, -h], [-h, h]]). With ``convexify``, the local block is
+    projected onto the PSD cone and each pair's 2x2 h in closed form, so the sum is PSD
+    with no eigendecomposition of the full Hessian (a batched eigh costs ~6 us a matrix)."""
+    from madg.game.costs import FeatureCost
+
+    assert isinstance(cost, FeatureCost)
+    n = x.shape[-1]
+    z = x if u is None else torch.cat([x, u], dim=-1)
+    S, d = z.shape
+    w = params["weights"]
+    grad_z = z.new_zeros(S, d)
+    hess_z = z.new_zeros(S, d, d)
+    local = [(k, f) for k, f in enumerate(cost.features) if hasattr(f, "inputs")]
+    pairs = [(k, f) for k, f in enumerate(cost.features) if not hasattr(f, "inputs")]
+    if u is None:  # control features vanish at the terminal step
+        local = [(k, f) for k, f in local if all(c < n for c in f.inputs(n))]
+    if u is None and not cost.terminal:
+        return grad_z, hess_z
+    if local:
+        coords = sorted({c for _, f in local for c in f.inputs(n)})
+
+        def f_loc(zz: Tensor) -> Tensor:
+            xx, uu = zz[:, :n], (None if u is None else zz[:, n:])
+            return sum(w[:, k] * f(xx, uu, t, params) for k, f in local)  # type: ignore[return-value]
+
+        gval, h = batched_gradient_hessian(f_loc, z, coords)
+        idx = torch.tensor(coords, device=z.device)
+        block = h[:, idx.unsqueeze(-1), idx]
+        block = 0.5 * (block + block.transpose(-1, -2))
+        if convexify:
+            block = _project_psd(block, 0.0)
+        grad_z = grad_z + gval
+        hess_z[:, idx.unsqueeze(-1), idx] = block
+    for k, f in pairs:
+        pos, others = list(f.position), [list(o) for o in f.others]
+        delta = x[:, pos].unsqueeze(1) - x[:, others]  # (S, J, 2)
+        J = delta.shape[1]
+        wk = w[:, k]
+
+        def f_pair(dl: Tensor, f: object = f, wk: Tensor = wk, J: int = J) -> Tensor:
+            return wk * f.pair(dl.reshape(-1, J, 2), params).sum(-1)  # type: ignore[attr-defined]
+
+        # Pairs are independent, so the Hessian in delta is block-diagonal over j and
+        # two passes (one per planar axis, all pairs at once) give every 2x2 block.
+        with torch.enable_grad():
+            dl = delta.detach().requires_grad_(True)
+            (gd,) = torch.autograd.grad(f_pair(dl).sum(), dl, create_graph=True)
+            h0 = torch.autograd.grad(gd[..., 0].sum(), dl, retain_graph=True)[0]
+            h1 = torch.autograd.grad(gd[..., 1].sum(), dl)[0]
+        gd = gd.detach()
+        h = torch.stack([h0, h1], dim=-1)  # (S, J, 2, 2)
+        h = 0.5 * (h + h.transpose(-1, -2))
+        if convexify:
+            h = _psd2(h)
+        grad_z[:, pos] += gd.sum(1)
+        hess_z[:, pos[0] : pos[0] + 2, pos[0] : pos[0] + 2] += h.sum(1)
+        pp = torch.tensor(pos, device=z.device)
+        for j, o in enumerate(others):
+            grad_z[:, o] -= gd[:, j]
+            oo = torch.tensor(o, device=z.device)
+            hess_z[:, pp.unsqueeze(-1), oo] -= h[:, j]
+            hess_z[:, oo.unsqueeze(-1), pp] -= h[:, j]
+            hess_z[:, oo.unsqueeze(-1), oo] += h[:, j]
+    return grad_z, hess_z
+
+
+def quadratize_costs(
+    game: Game, x: Tensor, u: Tensor, convexify: bool = False
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Second-order expansion of every agent's cost along (x (B, T+1, n), u (B, T, M)).
+
+    Returns the stage Hessians C (B, T, N, d, d) and gradients c (B, T, N, d) over
+    z = (x, u), d = n + M, and the terminal Q_T (B, N, n, n), l_T (B, N, n).
+    With ``convexify``, Hessians are made PSD (exact gradients): structured feature
+    costs per feature (:func:`_structured_expansion`), any other cost by an eigenvalue
+    clip of its state block and own-control block.
+    """
+    b, T1, n = x.shape
+    T = T1 - 1
+    M = u.shape[-1]
+    N = game.num_agents
+    d = n + M
+    C = x.new_empty(b, T, N, d, d)
+    c = x.new_empty(b, T, N, d)
+    Q_T = x.new_empty(b, N, n, n)
+    l_T = x.new_empty(b, N, n)
+    z = torch.cat([x[:, :T], u], dim=-1).reshape(b * T, d)
+    t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat(b)
+    xT = x[:, T]
+    t_end = torch.full((b,), float(T), device=x.device, dtype=x.dtype)
+    for i, agent in enumerate(game.agents):
+        cost = agent.cost
+        p_run = _flat_params(game, i, b, T)
+        p_end = _flat_params(game, i, b, 1, offset=T)
+        if _is_structured(cost):
+            g, h = _structured_expansion(cost, z[:, :n], z[:, n:], t_run, p_run, convexify)
+            gT, hT = _structured_expansion(cost, xT, None, t_end, p_end, convexify)
+        else:
+            g, h = batched_gradient_hessian(
+                lambda w, cost=cost, p=p_run: cost(w[:, :n], w[:, n:], t_run, p), z
+            )
+            gT, hT = batched_gradient_hessian(
+                lambda w, cost=cost, p=p_end: cost(w, None, t_end, p), xT
+            )
+            if convexify:
+                us = game.control_slices[i]
+                own = slice(n + us.start, n + us.stop)
+                h[:, :n, :n] = _project_psd(h[:, :n, :n], 0.0)
+                h[:, own, own] = _project_psd(h[:, own, own], 0.0)
+                hT = _project_psd(hT, 0.0)
+        C[:, :, i] = h.reshape(b, T, d, d)
+        c[:, :, i] = g.reshape(b, T, d)
+        Q_T[:, i], l_T[:, i] = hT, gT
+    return C, c, Q_T, l_T
+
+
+def _project_psd(M_: Tensor, floor: float) -> Tensor:
+    """Eigenvalue-clip symmetric matrices (..., d, d) to >= floor, only where needed."""
+    d = M_.shape[-1]
+    flat = M_.reshape(-1, d, d)
+    eye = torch.eye(d, dtype=M_.dtype, device=M_.device)
+    # A shifted Cholesky is a cheap test of lambda_min > floor - tol; the tolerance lets
+    # exactly singular PSD blocks (costs independent of some coordinates) pass.
+    tol = 1e-9 * (1.0 + flat.diagonal(dim1=-2, dim2=-1).abs().amax(-1))
+    _, info = torch.linalg.cholesky_ex(flat - (floor - tol)[:, None, None] * eye)
+    bad = torch.nonzero(info != 0).flatten()
+    if bad.numel() == 0:
+        return M_
+    sub = flat.index_select(0, bad)
+    w, V = torch.linalg.eigh(sub)
+    fixed = (V * w.clamp(min=floor).unsqueeze(-2)) @ V.transpose(-1, -2)
+    out = flat.clone()
+    out.index_copy_(0, bad, fixed)
+    return out.reshape(M_.shape)
+
+
+def _lq_from_stage(
+    A: Tensor, Bm: Tensor, C: Tensor, c: Tensor, Q_T: Tensor, l_T: Tensor,
+    control_dims: tuple[int, ...],
+) -> LQGame:
+    n = A.shape[-1]
+    return LQGame.trusted(
+        A=A, B=Bm, Q=C[..., :n, :n], l=c[..., :n], R=C[..., n:, n:], H=C[..., n:, :n],
+        r=c[..., n:], Q_T=Q_T, l_T=l_T, control_dims=control_dims, stage=(C, c),
+    )
+
+
+def expand_game(
+    game: Game, x: Tensor, u: Tensor, convexify: bool = True, control_floor: float = 0.0
+) -> tuple[LQGame, Tensor]:
+    """The LQ game in deviation coordinates (dx, du) around the trajectory (x, u),
+    with Hessians made PSD per :func:`quadratize_costs` when ``convexify`` and
+    ``control_floor`` added to the diagonal of each agent's own-control Hessian.
+
+    Returns the LQ game and a (B,) mask of games whose expansion was not finite; those
+    games are replaced by a benign placeholder (zero costs, identity control Hessians)
+    so the batch stays finite, and the caller must treat them as failed.
+    """
+    A, Bm = linearize_dynamics(game, x[:, :-1], u)
+    C, c, Q_T, l_T = quadratize_costs(game, x, u, convexify)
+    n, d = x.shape[-1], C.shape[-1]
+    bad = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+    for p in (A, Bm, C, c, Q_T, l_T):
+        bad |= ~torch.isfinite(p).flatten(1).all(1)
+    if bad.any():
+        keep = ~bad
+        A, Bm, C, c, Q_T, l_T = (
+            torch.where(keep.view(-1, *([1] * (p.ndim - 1))), p, torch.zeros_like(p))
+            for p in (A, Bm, C, c, Q_T, l_T)
+        )
+        C[..., n:, n:] += torch.where(keep, 0.0, 1.0).view(-1, 1, 1, 1, 1) * torch.eye(
+            d - n, dtype=C.dtype, device=C.device
+        )
+    if control_floor > 0:
+        ctrl = torch.arange(n, d, device=C.device)
+        for i, us in enumerate(game.control_slices):
+            own = ctrl[us]
+            C[:, :, i, own, own] += control_floor
+    return _lq_from_stage(A, Bm, C, c, Q_T, l_T, game.control_dims), bad
+
+
+def with_stage(lq: LQGame, C: Tensor, c: Tensor) -> LQGame:
+    """Attach the stacked stage expansion (see :func:`madg.solve.lq.stage_expansions`)
+    so the solver does not rebuild it."""
+    lq.__dict__["_stage"] = (C, c)
+    return lq
+
+
+def shift_regularize(lq: LQGame, mu: Tensor) -> LQGame:
+    """Levenberg-Marquardt shift: each agent's state Hessians (stage and terminal) + mu_b I
+    for game b. Gradients are untouched, so a fixed point of the iteration still
+    satisfies every agent's first-order conditions."""
+    from madg.solve.lq import stage_expansions
+
+    C, c = stage_expansions(lq)
+    n = lq.Q.shape[-1]
+    eye_n = torch.eye(n, dtype=C.dtype, device=C.device)
+    C = C.clone()
+    C[..., :n, :n] += mu.view(-1, 1, 1, 1, 1) * eye_n
+    Q_T = lq.Q_T + mu.view(-1, 1, 1, 1) * eye_n
+    return _lq_from_stage(lq.A, lq.B, C, c, Q_T, lq.l_T, lq.control_dims)

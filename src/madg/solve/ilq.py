@@ -1,0 +1,320 @@
+"""Iterative-LQ solver for the entropic cost equilibrium (ECE) of nonlinear games.
+
+Batched over B games (their own initial states and private parameters). Each iteration
+(Fridovich-Keil et al., "Efficient iterative linear-quadratic approximations for
+nonlinear multi-player general-sum differential games", ICRA 2020; MaxEnt-MADG Alg. 1):
+
+1. linearize the dynamics and quadratize every agent's cost around the nominal
+   trajectory (x_bar, u_bar) with autodiff, keeping control gradients and cross terms;
+   project indefinite Hessians onto the PSD cone, plus an adaptive Levenberg-Marquardt
+   shift per game where an agent's own-control problem is still ill-posed;
+2. solve the LQ game in deviation coordinates: du_t = -P_t dx_t - a_t;
+3. line search: u_t = u_bar_t - P_t (x_t - x_bar_t) - alpha a_t rolled out through the
+   true dynamics. The iteration's fixed point is a = 0 (the LQ step proposes no change,
+   so every agent's first-order condition holds), so the merit is the equilibrium
+   residual rho = max_t ||a_t||_inf of the LQ game at the candidate: a step is accepted
+   only if it lowers rho, else alpha halves. The candidate's expansion is the next
+   iteration's, so an accepted full step costs nothing extra.
+
+A game has converged when rho < tolerance. Games stop independently: converged, stalled
+(no step size makes progress) or failed (non-finite rollout, singular coupled system),
+each reported per game; they are never returned as silent NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+from madg.errors import ShapeError
+from madg.game.game import Game
+from madg.solve.approximate import _flat_params, expand_game, shift_regularize
+from madg.solve.lq import LQGame, LQSolution, solve_lq_game
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Settings of :func:`solve_game`."""
+
+    max_iterations: int = 50
+    """Most LQ solves per game (the first, at the initial nominal, included)."""
+    tolerance: float = 1e-4
+    """Converged when the equilibrium residual max_t ||a_t||_inf falls below this."""
+    temperature: float = 1.0
+    """ECE temperature tau: covariance tau (S^ii)^-1; 0 gives the deterministic Nash game."""
+    max_step_halvings: int = 10
+    """Line-search halvings of the step size before a game is declared stalled."""
+    control_regularization: float = 1e-6
+    """Added to the diagonal of each agent's own-control cost Hessian."""
+    state_regularization: float = 0.0
+    """Smallest shift mu of each agent's state Hessian; per game, mu grows tenfold (from
+    1e-3) while an agent's own-control problem is ill-posed and relaxes tenfold after
+    every accepted step (Levenberg-Marquardt)."""
+    convexify: bool = True
+    """Project cost Hessians onto the PSD cone (exact gradients kept): per feature for the
+    built-in feature costs, by an eigenvalue clip for any other cost. Without it the
+    iteration can be drawn to saddle points (agents passing through each other)."""
+    max_regularization_increases: int = 10
+    """Tenfold increases of the shift before a game counts as failed."""
+    divergence_threshold: float = 1e6
+    """A rollout with any |state| above this counts as diverged."""
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+        if not self.tolerance > 0:
+            raise ValueError(f"tolerance must be > 0, got {self.tolerance}")
+        if self.temperature < 0:
+            raise ValueError(f"temperature must be >= 0, got {self.temperature}")
+        if self.control_regularization <= 0:
+            raise ValueError("control_regularization must be > 0")
+        if self.state_regularization < 0:
+            raise ValueError("state_regularization must be >= 0")
+
+
+@dataclass(frozen=True)
+class GameSolution:
+    """ECE of a batch of games: agent controls u_t ~ N(-P_t x_t - offsets_t, Sigma_t).
+
+    Attributes:
+        states: (B, T+1, n) nominal (mean) joint states.
+        controls: (B, T, M) nominal joint controls.
+        gains: (B, T, M, n) feedback gains P_t.
+        offsets: (B, T, M) offsets in absolute coordinates: u_t = -P_t x_t - offsets_t
+            reproduces the nominal, offsets_t = -(controls_t + P_t states_t).
+        covariances: (B, T, M, M) block-diagonal ECE covariances (per-agent blocks).
+        value_matrices: (B, T+1, N, n, n) value Hessians Z^i_t (deviation coordinates).
+        value_vectors: (B, T+1, N, n) value gradients zeta^i_t (deviation coordinates).
+        costs: (B, N) each agent's total cost along the nominal trajectory.
+        converged: (B,) equilibrium residual below the tolerance.
+        iterations: (B,) LQ solves used.
+        residual: (B,) final equilibrium residual max_t ||a_t||_inf.
+        failed: (B,) non-finite rollout or ill-posed LQ game (result is the last good one).
+        temperature: the ECE temperature the covariances were computed with.
+    """
+
+    states: Tensor
+    controls: Tensor
+    gains: Tensor
+    offsets: Tensor
+    covariances: Tensor
+    value_matrices: Tensor
+    value_vectors: Tensor
+    costs: Tensor
+    converged: Tensor
+    iterations: Tensor
+    residual: Tensor
+    failed: Tensor
+    temperature: float
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.controls.shape[1])
+
+    def mean_control(self, t: int, x: Tensor) -> Tensor:
+        """Mean control (B, M) of the feedback policy at step t in joint state x (B, n)."""
+        return self.controls[:, t] - (
+            self.gains[:, t] @ (x - self.states[:, t]).unsqueeze(-1)
+        ).squeeze(-1)
+
+    def select(self, index: Tensor) -> GameSolution:
+        """The sub-batch ``index`` of the solution."""
+        kw = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            kw[f.name] = v.index_select(0, index.to(v.device)) if isinstance(v, Tensor) else v
+        return GameSolution(**kw)
+
+
+def total_costs(game: Game, x: Tensor, u: Tensor) -> Tensor:
+    """Each agent's total cost (B, N) along x (B, T+1, n), u (B, T, M)."""
+    b, T1, n = x.shape
+    T = T1 - 1
+    M = u.shape[-1]
+    t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat(b)
+    t_end = torch.full((b,), float(T), device=x.device, dtype=x.dtype)
+    xf, uf = x[:, :T].reshape(b * T, n), u.reshape(b * T, M)
+    out = []
+    for i, agent in enumerate(game.agents):
+        run = agent.cost(xf, uf, t_run, _flat_params(game, i, b, T)).reshape(b, T).sum(1)
+        end = agent.cost(x[:, T], None, t_end, _flat_params(game, i, b, 1, offset=T))
+        out.append(run + end)
+    return torch.stack(out, dim=-1)
+
+
+def _solve_regularized(
+    lq: LQGame, mu: Tensor, settings: SolverSettings
+) -> tuple[LQSolution, Tensor]:
+    """Solve the LQ game with the smallest shift mu_b * 10^k (k = 0, 1, ...) that makes
+    every agent's problem well-posed; returns the solution and the shifts used."""
+    mu = mu.clone()
+    base = lq if bool((mu == 0).all()) else shift_regularize(lq, mu)
+    sol = solve_lq_game(base, settings.temperature, check=False)
+    for _ in range(settings.max_regularization_increases):
+        bad = torch.nonzero(~sol.ok).flatten()
+        if bad.numel() == 0:
+            break
+        mu[bad] = torch.clamp(mu[bad] * 10.0, min=1e-3)
+        sub = solve_lq_game(
+            shift_regularize(lq.select(bad), mu[bad]),
+            settings.temperature,
+            check=False,
+        )
+        for k in ("P", "a", "Z", "zeta", "covariance", "ok"):
+            getattr(sol, k)[bad] = getattr(sub, k)
+    return sol, mu
+
+
+def _expand_and_solve(
+    game: Game, x: Tensor, u: Tensor, mu: Tensor, settings: SolverSettings
+) -> tuple[LQSolution, Tensor, Tensor]:
+    """LQ expansion at (x, u), its solution, the residual (B,) (inf where the rollout
+    diverged or the game stayed ill-posed) and the regularization shifts used."""
+    bad = ~torch.isfinite(x).flatten(1).all(1)
+    bad |= x.abs().flatten(1).amax(1) > settings.divergence_threshold
+    bad |= ~torch.isfinite(u).flatten(1).all(1)
+    if bad.any():
+        # Keep the arithmetic finite; these games are rejected below.
+        x = torch.where(bad[:, None, None], torch.zeros_like(x), x)
+        u = torch.where(bad[:, None, None], torch.zeros_like(u), u)
+    lq, nonfinite = expand_game(
+        game, x, u, settings.convexify, settings.control_regularization
+    )
+    bad |= nonfinite
+    sol, mu = _solve_regularized(lq, mu, settings)
+    bad |= ~sol.ok
+    residual = sol.a.abs().flatten(1).amax(1)
+    residual = torch.where(bad, torch.full_like(residual, float("inf")), residual)
+    return sol, residual, mu
+
+
+def _rollout(
+    game: Game, x0: Tensor, xbar: Tensor, ubar: Tensor, P: Tensor, a: Tensor, alpha: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Closed-loop rollout of u_t = u_bar_t - P_t (x_t - x_bar_t) - alpha a_t."""
+    T = ubar.shape[1]
+    xs, us = [x0], []
+    al = alpha.unsqueeze(-1)
+    for t in range(T):
+        dx = xs[-1] - xbar[:, t]
+        ut = ubar[:, t] - (P[:, t] @ dx.unsqueeze(-1)).squeeze(-1) - al * a[:, t]
+        us.append(ut)
+        xs.append(game.step(xs[-1], ut))
+    return torch.stack(xs, dim=1), torch.stack(us, dim=1)
+
+
+def _initial_controls(
+    game: Game, x0: Tensor, warm_start: GameSolution | Tensor | None
+) -> tuple[Tensor, Tensor]:
+    b, T, M = x0.shape[0], game.horizon, game.control_dim
+    if warm_start is None:
+        u = x0.new_zeros(b, T, M)
+        return game.rollout(x0, u), u
+    if isinstance(warm_start, GameSolution):
+        ws = warm_start
+        if ws.batch_size != b or ws.horizon != T or ws.gains.shape[-2:] != (M, game.state_dim):
+            raise ShapeError(
+                f"warm start has batch {ws.batch_size}, horizon {ws.horizon}; the game needs "
+                f"batch {b}, horizon {T}, M={M}, n={game.state_dim}"
+            )
+        zeros = x0.new_zeros(b)
+        return _rollout(game, x0, ws.states.to(x0), ws.controls.to(x0), ws.gains.to(x0),
+                        ws.controls.new_zeros(ws.controls.shape).to(x0), zeros)
+    u = warm_start.to(x0)
+    if u.ndim == 2:
+        u = u.unsqueeze(0).expand(b, -1, -1)
+    if tuple(u.shape) != (b, T, M):
+        raise ShapeError(f"warm-start controls must be (B={b}, T={T}, M={M}), got {tuple(u.shape)}")
+    if not torch.isfinite(u).all():
+        raise ShapeError("warm-start controls contain NaN or inf")
+    return game.rollout(x0, u), u
+
+
+def solve_game(
+    game: Game,
+    x0: Tensor,
+    settings: SolverSettings | None = None,
+    warm_start: GameSolution | Tensor | None = None,
+) -> GameSolution:
+    """Solve a batch of games for their entropic cost equilibria.
+
+    Args:
+        game: the game; its params are batch-first with batch B (or 1, shared).
+        x0: (B, n) initial joint states (or (n,) for one game).
+        settings: solver settings (defaults: :class:`SolverSettings`).
+        warm_start: a previous solution (its feedback policy is rolled out from x0) or
+            nominal controls (B, T, M); default zero controls.
+
+    Returns:
+        The per-game :class:`GameSolution` with convergence flags and iteration counts.
+    """
+    settings = settings or SolverSettings()
+    with torch.no_grad():
+        x0 = game.check_state(x0)
+    b = x0.shape[0]
+    xbar, ubar = _initial_controls(game, x0, warm_start)
+    xbar, ubar = xbar.detach(), ubar.detach()
+    mu = x0.new_full((b,), settings.state_regularization)
+    sol, res, mu = _expand_and_solve(game, xbar, ubar, mu, settings)
+    failed = ~torch.isfinite(res)
+    iterations = torch.ones(b, dtype=torch.long, device=x0.device)
+    stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
+    # The current iterate's LQ solution, kept per game.
+    P, a, Z, zeta, cov = sol.P, sol.a, sol.Z, sol.zeta, sol.covariance
+
+    for _ in range(settings.max_iterations - 1):
+        active = (res >= settings.tolerance) & ~failed & ~stalled
+        idx = torch.nonzero(active).flatten()
+        if idx.numel() == 0:
+            break
+        sub = game.select(idx) if game.batch_size > 1 else game
+        alpha = x0.new_ones(idx.numel())
+        pending = torch.ones(idx.numel(), dtype=torch.bool, device=x0.device)
+        for _h in range(settings.max_step_halvings + 1):
+            pidx = torch.nonzero(pending).flatten()
+            gidx = idx[pidx]
+            g_sub = sub.select(pidx) if sub.batch_size > 1 else sub
+            xc, uc = _rollout(
+                g_sub, x0[gidx], xbar[gidx], ubar[gidx], P[gidx], a[gidx], alpha[pidx]
+            )
+            mu_try = torch.clamp(mu[gidx] * 0.1, min=settings.state_regularization)
+            mu_try = torch.where(mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try)
+            csol, cres, cmu = _expand_and_solve(g_sub, xc, uc, mu_try, settings)
+            accept = cres < res[gidx]
+            if accept.any():
+                acc = torch.nonzero(accept).flatten()
+                tgt = gidx[acc]
+                xbar[tgt], ubar[tgt] = xc[acc], uc[acc]
+                P[tgt], a[tgt], Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
+                zeta[tgt], cov[tgt], res[tgt] = csol.zeta[acc], csol.covariance[acc], cres[acc]
+                mu[tgt] = cmu[acc]
+            iterations[gidx] += 1
+            pending[pidx[accept]] = False
+            if not pending.any():
+                break
+            alpha = torch.where(pending, alpha * 0.5, alpha)
+        stalled[idx[pending]] = True
+
+    converged = res < settings.tolerance
+    offsets = -(ubar + (P @ xbar[:, :-1].unsqueeze(-1)).squeeze(-1))
+    return GameSolution(
+        states=xbar,
+        controls=ubar,
+        gains=P,
+        offsets=offsets,
+        covariances=cov,
+        value_matrices=Z,
+        value_vectors=zeta,
+        costs=total_costs(game, xbar, ubar),
+        converged=converged,
+        iterations=iterations,
+        residual=res,
+        failed=failed,
+        temperature=settings.temperature,
+    )

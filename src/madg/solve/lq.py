@@ -1,0 +1,261 @@
+"""Batched, time-varying feedback LQ game with entropic cost equilibrium (ECE) policies.
+
+The kernel every other solver builds on. Joint state x in R^n, joint control
+u = (u^1, ..., u^N) in R^M. Dynamics and agent i's stage cost (1/2 convention):
+
+    x_{t+1} = A_t x_t + B_t u_t,
+    c^i_t   = 1/2 x'Q^i_t x + l^i_t'x + 1/2 u'R^i_t u + u'H^i_t x + r^i_t'u,
+    c^i_T   = 1/2 x'Q^i_T x + l^i_T'x,
+
+where R^i, H^i, r^i span the *joint* control (agent i may pay for others' controls) and
+B_t = [B^1_t ... B^N_t]. With value functions V^i_t(x) = 1/2 x'Z^i_t x + zeta^i_t'x,
+Z^i_T = Q^i_T, zeta^i_T = l^i_T, the feedback-Nash step (Basar & Olsder, *Dynamic
+Noncooperative Game Theory*, 2nd ed., Cor. 6.1; MaxEnt-MADG, Mehr et al. 2023, Sec. IV)
+stacks each agent's first-order condition in its own control rows:
+
+    S [P; a] = [Y, y],
+    S^{i.}  = R^i_{i.} + B^i' Z^i_{t+1} B,        (rows of agent i)
+    Y^{i.}  = H^i_{i.} + B^i' Z^i_{t+1} A,
+    y^{i}   = r^i_{i}  + B^i' zeta^i_{t+1},
+
+giving the strategy u_t = -P_t x_t - a_t. With F = A - B P and beta = -B a:
+
+    Z^i_t    = Q^i + P'R^i P - P'H^i - H^i'P + F'Z^i_{t+1} F,
+    zeta^i_t = l^i + P'R^i a - H^i'a - P'r^i + F'(Z^i_{t+1} beta + zeta^i_{t+1}).
+
+Without cross and linear control terms these are exactly the recursion in the
+MaxEnt-MADG notes. The ECE policy of agent i is Gaussian around the Nash mean,
+u^i_t ~ N(-P^i_t x_t - a^i_t, Sigma^i_t), Sigma^i_t = tau (S^{ii}_t)^{-1}
+= tau (R^{ii} + B^i' Z^i_{t+1} B^i)^{-1}; the entropy only shifts the values by
+constants, so the gains are the Nash gains and tau = 0 is the deterministic Nash game.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from madg.errors import NonFiniteError, ShapeError, SolverError
+
+
+@dataclass(frozen=True)
+class LQGame:
+    """A batched, time-varying LQ game in matrix form (shapes in the module docstring).
+
+    Attributes:
+        A: (B, T, n, n) state matrices.
+        B: (B, T, n, M) joint input matrices.
+        Q: (B, T, N, n, n) state Hessians of the stage costs.
+        l: (B, T, N, n) state gradients of the stage costs.
+        R: (B, T, N, M, M) joint-control Hessians of each agent's cost.
+        Q_T: (B, N, n, n) terminal state Hessians.
+        l_T: (B, N, n) terminal state gradients.
+        control_dims: (m_1, ..., m_N), summing to M.
+        H: (B, T, N, M, n) control-state cross terms, or None (zero).
+        r: (B, T, N, M) control gradients, or None (zero).
+    """
+
+    A: Tensor
+    B: Tensor
+    Q: Tensor
+    l: Tensor
+    R: Tensor
+    Q_T: Tensor
+    l_T: Tensor
+    control_dims: tuple[int, ...]
+    H: Tensor | None = None
+    r: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.A.ndim != 4 or self.A.shape[-1] != self.A.shape[-2]:
+            raise ShapeError(f"A must be (B, T, n, n), got {tuple(self.A.shape)}")
+        b, t, n, _ = self.A.shape
+        N, M = len(self.control_dims), sum(self.control_dims)
+        expected = {
+            "B": (b, t, n, M),
+            "Q": (b, t, N, n, n),
+            "l": (b, t, N, n),
+            "Q_T": (b, N, n, n),
+            "l_T": (b, N, n),
+            "R": (b, t, N, M, M),
+            "H": (b, t, N, M, n),
+            "r": (b, t, N, M),
+        }
+        for name, shape in expected.items():
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if tuple(v.shape) != shape:
+                raise ShapeError(
+                    f"LQGame.{name} must be {shape} (B, T, N={N}, n={n}, M={M}), "
+                    f"got {tuple(v.shape)}"
+                )
+            if not torch.isfinite(v).all():
+                raise NonFiniteError(f"LQGame.{name} contains NaN or inf")
+
+    @classmethod
+    def trusted(cls, **fields: object) -> LQGame:
+        """Build without the shape and finiteness checks (for solver internals whose
+        inputs are already checked; the checks cost a pass over every tensor)."""
+        obj = object.__new__(cls)
+        stage = fields.pop("stage", None)
+        if stage is not None:
+            obj.__dict__["_stage"] = stage
+        for k in ("H", "r"):
+            fields.setdefault(k, None)
+        for k, v in fields.items():
+            object.__setattr__(obj, k, v)
+        return obj
+
+    def select(self, index: Tensor) -> LQGame:
+        """The sub-batch ``index`` of games."""
+        kw: dict[str, object] = {"control_dims": self.control_dims}
+        for k in ("A", "B", "Q", "l", "R", "Q_T", "l_T", "H", "r"):
+            v = getattr(self, k)
+            kw[k] = None if v is None else v.index_select(0, index)
+        out = LQGame.trusted(**kw)
+        stage = self.__dict__.get("_stage")
+        if stage is not None:
+            out.__dict__["_stage"] = (stage[0].index_select(0, index), stage[1].index_select(0, index))
+        return out
+
+    @property
+    def horizon(self) -> int:
+        return int(self.A.shape[1])
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.control_dims)
+
+
+@dataclass(frozen=True)
+class LQSolution:
+    """Feedback-Nash / ECE solution of an :class:`LQGame`: u_t ~ N(-P_t x_t - a_t, Sigma_t).
+
+    Attributes:
+        P: (B, T, M, n) feedback gains.
+        a: (B, T, M) feedforward offsets.
+        Z: (B, T+1, N, n, n) value matrices.
+        zeta: (B, T+1, N, n) value vectors.
+        covariance: (B, T, M, M) block-diagonal ECE covariance, blocks tau (S^{ii})^{-1}.
+        ok: (B,) False where a coupled system was singular or an agent's own-control
+            Hessian S^{ii} was not positive definite (its minimisation is ill-posed).
+    """
+
+    P: Tensor
+    a: Tensor
+    Z: Tensor
+    zeta: Tensor
+    covariance: Tensor
+    ok: Tensor
+
+
+def _block_mask(control_dims: Sequence[int], device: torch.device) -> tuple[Tensor, Tensor]:
+    owner = torch.repeat_interleave(
+        torch.arange(len(control_dims), device=device), torch.tensor(control_dims, device=device)
+    )
+    return owner, owner.unsqueeze(0) == owner.unsqueeze(1)
+
+
+def stage_expansions(game: LQGame) -> tuple[Tensor, Tensor]:
+    """Each agent's stage cost as one Hessian (B, T, N, n+M, n+M) and gradient
+    (B, T, N, n+M) over z = (x, u)."""
+    cached = game.__dict__.get("_stage")
+    if cached is not None:
+        return cached
+    Q, l, R = game.Q, game.l, game.R
+    H = game.H if game.H is not None else R.new_zeros(*R.shape[:-1], Q.shape[-1])
+    r = game.r if game.r is not None else R.new_zeros(R.shape[:-1])
+    C = torch.cat([torch.cat([Q, H.transpose(-1, -2)], -1), torch.cat([H, R], -1)], -2)
+    return C, torch.cat([l, r], -1)
+
+
+def solve_lq_game(
+    game: LQGame, temperature: float = 1.0, *, check: bool = True
+) -> LQSolution:
+    """Solve the batched LQ game backward in time (recursion in the module docstring).
+
+    Implemented through each agent's stage Q-function over z = (x, u),
+    W = [A B], K_t = [I; -P_t], k_t = [0; -a_t]:
+    Qf^i = C^i + W'Z^i_{t+1}W, qf^i = c^i + W'zeta^i_{t+1}, Z^i_t = K'Qf^i K,
+    zeta^i_t = K'(Qf^i k + qf^i), which expands to the recursion above. The agents'
+    products share W and K, so each is one batched matrix product over all agents.
+
+    Args:
+        game: the LQ game.
+        temperature: tau >= 0 scaling the ECE covariance (0: deterministic Nash).
+        check: raise :class:`SolverError` if any game is ill-posed; with False the
+            per-game ``ok`` flag reports it instead (the iterative solver uses this).
+    """
+    if temperature < 0:
+        raise ValueError(f"temperature must be >= 0, got {temperature}")
+    A, Bm = game.A, game.B
+    b, T, n, _ = A.shape
+    M = Bm.shape[-1]
+    N = game.num_agents
+    d = n + M
+    dev, dt = A.device, A.dtype
+    owner, block = _block_mask(game.control_dims, dev)
+    urows = n + torch.arange(M, device=dev)
+    C, c = stage_expansions(game)
+    W = torch.cat([A, Bm], -1)  # (b, T, n, d)
+    WT = W.transpose(-1, -2)
+    eye_n = torch.eye(n, dtype=dt, device=dev).expand(b, n, n)
+    zero_n = A.new_zeros(b, n)
+
+    P_all = A.new_empty(b, T, M, n)
+    a_all = A.new_empty(b, T, M)
+    S_all = A.new_empty(b, T, M, M)
+    info_all = torch.zeros(b, T, dtype=torch.int32, device=dev)
+    Z_all = A.new_empty(b, T + 1, N, n, n)
+    zeta_all = A.new_empty(b, T + 1, N, n)
+
+    Z, zeta = game.Q_T, game.l_T
+    Z_all[:, T], zeta_all[:, T] = Z, zeta
+    for t in range(T - 1, -1, -1):
+        Wt, WtT = W[:, t], WT[:, t]
+        ZW = (Z.reshape(b, N * n, n) @ Wt).reshape(b, N, n, d)
+        WZW = WtT @ ZW.transpose(1, 2).reshape(b, n, N * d)  # (b, d, N*d)
+        Qf = C[:, t] + WZW.reshape(b, d, N, d).transpose(1, 2)  # (b, N, d, d)
+        qf = c[:, t] + (WtT @ zeta.transpose(1, 2)).transpose(1, 2)  # (b, N, d)
+        # Agent i's first-order condition sits in its own control rows.
+        rows = Qf[:, owner, urows]  # (b, M, d): [Y | S]
+        S = rows[..., n:]
+        rhs = torch.cat([rows[..., :n], qf[:, owner, urows].unsqueeze(-1)], dim=-1)
+        sol, info = torch.linalg.solve_ex(S, rhs)
+        Pt, at = sol[..., :n], sol[..., n]
+        K = torch.cat([eye_n, -Pt], dim=-2)  # (b, d, n)
+        k = torch.cat([zero_n, -at], dim=-1)  # (b, d)
+        Qf2 = Qf.reshape(b, N * d, d)
+        QfK = (Qf2 @ K).reshape(b, N, d, n)
+        Z = (K.transpose(-1, -2) @ QfK.transpose(1, 2).reshape(b, d, N * n))
+        Z = Z.reshape(b, n, N, n).transpose(1, 2)
+        Z = 0.5 * (Z + Z.transpose(-1, -2))
+        v = (Qf2 @ k.unsqueeze(-1)).reshape(b, N, d) + qf
+        zeta = (K.transpose(-1, -2) @ v.transpose(1, 2)).transpose(1, 2)
+        P_all[:, t], a_all[:, t], S_all[:, t], info_all[:, t] = Pt, at, S, info
+        Z_all[:, t], zeta_all[:, t] = Z, zeta
+
+    # ECE covariance: tau (S^{ii})^{-1}, block by block via the block-diagonal part.
+    Sd = torch.where(block, S_all, torch.zeros((), dtype=dt, device=dev))
+    Sd = 0.5 * (Sd + Sd.transpose(-1, -2))
+    L, cinfo = torch.linalg.cholesky_ex(Sd)
+    ok = (info_all == 0).all(1) & (cinfo == 0).all(1)
+    ok &= torch.isfinite(P_all).flatten(1).all(1) & torch.isfinite(a_all).flatten(1).all(1)
+    if temperature > 0:
+        eye_m = torch.eye(M, dtype=dt, device=dev)
+        L = torch.where((cinfo == 0)[..., None, None], L, eye_m)
+        cov = temperature * torch.cholesky_inverse(L)
+    else:
+        cov = A.new_zeros(b, T, M, M)
+    if check and not bool(ok.all()):
+        bad = torch.nonzero(~ok).flatten().tolist()
+        raise SolverError(
+            f"LQ game ill-posed in games {bad[:10]}{'...' if len(bad) > 10 else ''}: "
+            "a coupled system S is singular or an agent's own-control Hessian "
+            "R^ii + B^i'Z^iB^i is not positive definite"
+        )
+    return LQSolution(P=P_all, a=a_all, Z=Z_all, zeta=zeta_all, covariance=cov, ok=ok)
