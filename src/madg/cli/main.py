@@ -24,6 +24,7 @@ class Command:
     run: Callable[[Any], Any]
     help: str = ""
 
+
 #: Modules whose ``COMMANDS`` dicts (name -> function) make up the command line.
 MODULES = (
     "madg.cli.solver_commands",
@@ -48,7 +49,11 @@ def commands() -> dict[str, Command]:
 
 
 def _usage(cmds: dict[str, Command]) -> str:
-    lines = ["usage: madg COMMAND [ARGS...]   (madg COMMAND --help for its options)", "", "commands:"]
+    lines = [
+        "usage: madg COMMAND [ARGS...]   (madg COMMAND --help for its options)",
+        "",
+        "commands:",
+    ]
     width = max(len(k) for k in cmds) if cmds else 0
     for name, cmd in sorted(cmds.items()):
         doc = (cmd.help or cmd.run.__doc__ or "").strip().splitlines()
@@ -76,8 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"madg: unknown command {' '.join(argv[:2])!r}\n\n{_usage(cmds)}", file=sys.stderr)
         return 2
     cmd = cmds[name]
-    settings = tyro.cli(cmd.settings, args=rest, prog=f"madg {name}",
-                        description=cmd.help or cmd.run.__doc__)
+    settings: Any = tyro.cli(
+        cmd.settings, args=rest, prog=f"madg {name}", description=cmd.help or cmd.run.__doc__
+    )
     try:
         result = cmd.run(settings)
     except (MadgError, FileExistsError, FileNotFoundError, PermissionError) as e:

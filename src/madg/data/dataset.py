@@ -86,9 +86,9 @@ class Dataset:
         if not self.dt > 0:
             raise DataError(f"dt must be > 0, got {self.dt}")
         if "weights" in self.params and self.weight_names:
-            k = self.params["weights"].shape[-1]
-            if len(self.weight_names) != k:
-                raise DataError(f"{len(self.weight_names)} weight names for {k} weights")
+            nw = int(self.params["weights"].shape[-1])
+            if len(self.weight_names) != nw:
+                raise DataError(f"{len(self.weight_names)} weight names for {nw} weights")
         json.dumps(dict(self.settings))  # must be serialisable
 
     @property

@@ -40,7 +40,8 @@ class Cost(Protocol):
 class Feature(Protocol):
     """One cost feature phi(x, u, t, params) -> (S,). ``name`` labels its weight."""
 
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor: ...
 
@@ -60,6 +61,7 @@ class GoalDistance:
     position: tuple[int, int]
     eps: float = 1e-3
     name: str = "goal_distance"
+    convex: bool = True
 
     def inputs(self, n: int) -> tuple[int, ...]:
         """Indices into z = (x, u) (u offset by n) the feature depends on."""
@@ -76,6 +78,7 @@ class GoalQuadratic:
 
     position: tuple[int, int]
     name: str = "goal_quadratic"
+    convex: bool = True
 
     def inputs(self, n: int) -> tuple[int, ...]:
         return self.position
@@ -143,6 +146,7 @@ class AccelerationNorm:
     control: tuple[int, ...]
     eps: float = 1e-6
     name: str = "acceleration_norm"
+    convex: bool = True
 
     def inputs(self, n: int) -> tuple[int, ...]:
         return tuple(n + c for c in self.control)
@@ -160,6 +164,7 @@ class ControlEffort:
 
     control: tuple[int, ...]
     name: str = "control_effort"
+    convex: bool = True
 
     def inputs(self, n: int) -> tuple[int, ...]:
         return tuple(n + c for c in self.control)
@@ -178,6 +183,7 @@ class ReferenceTracking:
 
     state: tuple[int, ...]
     name: str = "reference_tracking"
+    convex: bool = True
 
     def inputs(self, n: int) -> tuple[int, ...]:
         return self.state
@@ -193,6 +199,7 @@ class Speed:
 
     velocity: tuple[int, int]
     name: str = "speed"
+    convex: bool = True
 
     def inputs(self, n: int) -> tuple[int, ...]:
         return self.velocity

@@ -60,9 +60,7 @@ class Game:
         if not self.params:
             object.__setattr__(self, "params", tuple({} for _ in self.agents))
         if len(self.params) != len(self.agents):
-            raise ShapeError(
-                f"params has {len(self.params)} entries for {len(self.agents)} agents"
-            )
+            raise ShapeError(f"params has {len(self.params)} entries for {len(self.agents)} agents")
         for i, a in enumerate(self.agents):
             dt = getattr(a.dynamics, "dt", None)
             if dt is not None and abs(float(dt) - self.dt) > 1e-12:
@@ -173,7 +171,10 @@ class Game:
     def select(self, index: Tensor) -> Game:
         """The sub-batch of games ``index`` (1-D long tensor); shared params stay shared."""
         params = tuple(
-            {k: (v if v.shape[0] == 1 else v.index_select(0, index.to(v.device))) for k, v in p.items()}
+            {
+                k: (v if v.shape[0] == 1 else v.index_select(0, index.to(v.device)))
+                for k, v in p.items()
+            }
             for p in self.params
         )
         return replace(self, params=params)

@@ -28,9 +28,18 @@ from madg.game.game import Agent, Game
 MAXENT_MADG_X0 = {
     2: (-4.0, 0.0, 1.33, 0.0, 0.0, -4.0, 1.33, math.pi / 2),
     3: (
-        -4.0, 0.0, 1.33, 0.0,
-        2.0, 3.46, 1.33, -2 * math.pi / 3,
-        2.0, -3.46, 1.33, 2 * math.pi / 3,
+        -4.0,
+        0.0,
+        1.33,
+        0.0,
+        2.0,
+        3.46,
+        1.33,
+        -2 * math.pi / 3,
+        2.0,
+        -3.46,
+        1.33,
+        2 * math.pi / 3,
     ),
 }
 #: MaxEnt-MADG's true weights (tracking, control, collision) per agent.

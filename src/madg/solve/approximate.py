@@ -11,6 +11,7 @@ stationary point of each agent's cost).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -29,23 +30,20 @@ def batched_jacobian(f: Callable[[Tensor], Tensor], z: Tensor) -> tuple[Tensor, 
         zz = z.detach().requires_grad_(True)
         val = f(zz)
         rows = [
-            torch.autograd.grad(val[:, j].sum(), zz, retain_graph=j < val.shape[1] - 1,
-                                allow_unused=True)[0]
+            torch.autograd.grad(
+                val[:, j].sum(), zz, retain_graph=j < val.shape[1] - 1, allow_unused=True
+            )[0]
             for j in range(val.shape[1])
         ]
     rows = [torch.zeros_like(z) if r is None else r for r in rows]
     return val.detach(), torch.stack(rows, dim=1)
 
 
-def batched_gradient_hessian(
-    f: Callable[[Tensor], Tensor], z: Tensor, coords: Sequence[int] | None = None
-) -> tuple[Tensor, Tensor]:
-    """Gradient (S, d) and Hessian (S, d, d) of a sample-wise scalar map f: (S, d) -> (S,).
-
-    Reverse-over-reverse, one pass per coordinate; with ``coords`` only those columns
-    are computed (f must not depend on the others; their block is returned zero)."""
-    S, d = z.shape
-    cols_idx = list(range(d)) if coords is None else list(coords)
+def _hessian_columns(
+    f: Callable[[Tensor], Tensor], z: Tensor, cols_idx: Sequence[int]
+) -> tuple[Tensor, list[Tensor]]:
+    """Gradient (S, d) and the Hessian columns (S, d) for ``cols_idx``, reverse-over-reverse
+    (samples are independent, so one pass per coordinate serves the whole batch)."""
     with torch.enable_grad():
         zz = z.detach().requires_grad_(True)
         (g,) = torch.autograd.grad(f(zz).sum(), zz, create_graph=True)
@@ -58,11 +56,24 @@ def batched_gradient_hessian(
                 g[:, c].sum(), zz, retain_graph=k < len(cols_idx) - 1, allow_unused=True
             )
             cols.append(torch.zeros_like(z) if col is None else col)
-    hess = z.new_zeros(S, d, d)
-    hess[:, :, cols_idx] = torch.stack(cols, dim=-1)
-    if coords is None:
-        hess = 0.5 * (hess + hess.transpose(-1, -2))
-    return g.detach(), hess
+    return g.detach(), cols
+
+
+def batched_gradient_hessian(f: Callable[[Tensor], Tensor], z: Tensor) -> tuple[Tensor, Tensor]:
+    """Gradient (S, d) and Hessian (S, d, d) of a sample-wise scalar map f: (S, d) -> (S,)."""
+    g, cols = _hessian_columns(f, z, range(z.shape[1]))
+    hess = torch.stack(cols, dim=-1)
+    return g, 0.5 * (hess + hess.transpose(-1, -2))
+
+
+def _runs(idx: Sequence[int]) -> list[tuple[int, slice]]:
+    """Contiguous runs of sorted indices as (position in idx, slice of values)."""
+    out, start = [], 0
+    for k in range(1, len(idx) + 1):
+        if k == len(idx) or idx[k] != idx[k - 1] + 1:
+            out.append((start, slice(idx[start], idx[k - 1] + 1)))
+            start = k
+    return out
 
 
 def _flat_params(game: Game, i: int, b: int, steps: int, offset: int = 0) -> dict[str, Tensor]:
@@ -102,7 +113,11 @@ def linearize_dynamics(game: Game, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor
         ni = xs.stop - xs.start
         z = torch.cat([xf[:, xs], uf[:, us]], dim=-1)
         dyn = agent.dynamics
-        _, J = batched_jacobian(lambda w, dyn=dyn, ni=ni: dyn(w[:, :ni], w[:, ni:]), z)
+
+        def f(w: Tensor, dyn: Any = dyn, ni: int = ni) -> Tensor:
+            return dyn(w[:, :ni], w[:, ni:])
+
+        _, J = batched_jacobian(f, z)
         A[:, xs, xs] = J[:, :, :ni]
         Bm[:, xs, us] = J[:, :, ni:]
     return A.reshape(b, T, n, n), Bm.reshape(b, T, n, M)
@@ -126,36 +141,46 @@ def _is_structured(cost: object) -> bool:
     from madg.game.costs import FeatureCost
 
     return isinstance(cost, FeatureCost) and all(
-        hasattr(f, "inputs") or (hasattr(f, "pair") and hasattr(f, "others"))
-        for f in cost.features
+        hasattr(f, "inputs") or (hasattr(f, "pair") and hasattr(f, "others")) for f in cost.features
     )
 
 
 def _structured_expansion(
-    cost: object, x: Tensor, u: Tensor | None, t: Tensor, params: dict[str, Tensor],
+    cost: object,
+    x: Tensor,
+    u: Tensor | None,
+    t: Tensor,
+    params: dict[str, Tensor],
     convexify: bool,
-) -> tuple[Tensor, Tensor]:
-    """Gradient (S, d) and Hessian (S, d, d) over z = (x, u) of a structured FeatureCost,
-    by autodiff on each feature's own inputs: local features on the union of their input
-    coordinates, pairwise features on the relative positions delta_j = p_i - p_j (their
-    Hessian in (p_i, p_j) is [[h, -h], [-h, h]]). With ``convexify``, the local block is
-    projected onto the PSD cone and each pair's 2x2 h in closed form, so the sum is PSD
+    grad_out: Tensor,
+    hess_out: Tensor,
+) -> None:
+    """Add the gradient and Hessian over z = (x, u) of a structured FeatureCost into
+    ``grad_out`` (S, d) and ``hess_out`` (S, d, d) (zero-initialised views).
+
+    Autodiff runs on each feature's own inputs: local features on the union of their
+    input coordinates, pairwise features on the relative positions delta_j = p_i - p_j
+    (their Hessian in (p_i, p_j) is [[h, -h], [-h, h]]). With ``convexify`` the local
+    block is projected onto the PSD cone (skipped when every local feature is convex and
+    its weight non-negative) and each pair's 2x2 h in closed form, so the sum is PSD
     with no eigendecomposition of the full Hessian (a batched eigh costs ~6 us a matrix)."""
     from madg.game.costs import FeatureCost
 
     assert isinstance(cost, FeatureCost)
     n = x.shape[-1]
     z = x if u is None else torch.cat([x, u], dim=-1)
-    S, d = z.shape
     w = params["weights"]
-    grad_z = z.new_zeros(S, d)
-    hess_z = z.new_zeros(S, d, d)
+    lead = grad_out.shape[:-1]  # the outputs may be (b, T, ...) views of one (S, ...)
+
+    def shaped(v: Tensor) -> Tensor:
+        return v.reshape(*lead, *v.shape[1:])
+
+    if u is None and not cost.terminal:
+        return
     local = [(k, f) for k, f in enumerate(cost.features) if hasattr(f, "inputs")]
     pairs = [(k, f) for k, f in enumerate(cost.features) if not hasattr(f, "inputs")]
     if u is None:  # control features vanish at the terminal step
         local = [(k, f) for k, f in local if all(c < n for c in f.inputs(n))]
-    if u is None and not cost.terminal:
-        return grad_z, hess_z
     if local:
         coords = sorted({c for _, f in local for c in f.inputs(n)})
 
@@ -163,22 +188,34 @@ def _structured_expansion(
             xx, uu = zz[:, :n], (None if u is None else zz[:, n:])
             return sum(w[:, k] * f(xx, uu, t, params) for k, f in local)  # type: ignore[return-value]
 
-        gval, h = batched_gradient_hessian(f_loc, z, coords)
+        gval, cols = _hessian_columns(f_loc, z, coords)
         idx = torch.tensor(coords, device=z.device)
-        block = h[:, idx.unsqueeze(-1), idx]
+        block = torch.stack(cols, dim=-1).index_select(1, idx)  # (S, k, k)
         block = 0.5 * (block + block.transpose(-1, -2))
-        if convexify:
+        convex = all(getattr(f, "convex", False) for _, f in local) and bool(
+            (w[:, [k for k, _ in local]] >= 0).all()
+        )
+        if convexify and not convex:
             block = _project_psd(block, 0.0)
-        grad_z = grad_z + gval
-        hess_z[:, idx.unsqueeze(-1), idx] = block
+        grad_out += shaped(gval)
+        block = shaped(block)
+        runs = _runs(coords)
+        for ra, sa in runs:
+            for rb, sb in runs:
+                la, lb = sa.stop - sa.start, sb.stop - sb.start
+                hess_out[..., sa, sb] = block[..., ra : ra + la, rb : rb + lb]
     for k, f in pairs:
-        pos, others = list(f.position), [list(o) for o in f.others]
-        delta = x[:, pos].unsqueeze(1) - x[:, others]  # (S, J, 2)
-        J = delta.shape[1]
+        pf: Any = f
+        p0 = pf.position[0]
+        assert pf.position[1] == p0 + 1, "pairwise features need (x, y) adjacent"
+        others = [o[0] for o in pf.others]
+        delta = x[:, p0 : p0 + 2].unsqueeze(1) - torch.stack(
+            [x[:, o : o + 2] for o in others], dim=1
+        )  # (S, J, 2)
         wk = w[:, k]
 
-        def f_pair(dl: Tensor, f: object = f, wk: Tensor = wk, J: int = J) -> Tensor:
-            return wk * f.pair(dl.reshape(-1, J, 2), params).sum(-1)  # type: ignore[attr-defined]
+        def f_pair(dl: Tensor, f: object = f, wk: Tensor = wk) -> Tensor:
+            return wk * f.pair(dl, params).sum(-1)  # type: ignore[attr-defined]
 
         # Pairs are independent, so the Hessian in delta is block-diagonal over j and
         # two passes (one per planar axis, all pairs at once) give every 2x2 block.
@@ -187,21 +224,21 @@ def _structured_expansion(
             (gd,) = torch.autograd.grad(f_pair(dl).sum(), dl, create_graph=True)
             h0 = torch.autograd.grad(gd[..., 0].sum(), dl, retain_graph=True)[0]
             h1 = torch.autograd.grad(gd[..., 1].sum(), dl)[0]
-        gd = gd.detach()
+        gd = shaped(gd.detach())  # (*lead, J, 2)
         h = torch.stack([h0, h1], dim=-1)  # (S, J, 2, 2)
         h = 0.5 * (h + h.transpose(-1, -2))
         if convexify:
             h = _psd2(h)
-        grad_z[:, pos] += gd.sum(1)
-        hess_z[:, pos[0] : pos[0] + 2, pos[0] : pos[0] + 2] += h.sum(1)
-        pp = torch.tensor(pos, device=z.device)
+        h = shaped(h)
+        ps = slice(p0, p0 + 2)
+        grad_out[..., ps] += gd.sum(-2)
+        hess_out[..., ps, ps] += h.sum(-3)
         for j, o in enumerate(others):
-            grad_z[:, o] -= gd[:, j]
-            oo = torch.tensor(o, device=z.device)
-            hess_z[:, pp.unsqueeze(-1), oo] -= h[:, j]
-            hess_z[:, oo.unsqueeze(-1), pp] -= h[:, j]
-            hess_z[:, oo.unsqueeze(-1), oo] += h[:, j]
-    return grad_z, hess_z
+            os_ = slice(o, o + 2)
+            grad_out[..., os_] -= gd[..., j, :]
+            hess_out[..., ps, os_] -= h[..., j, :, :]
+            hess_out[..., os_, ps] -= h[..., j, :, :]
+            hess_out[..., os_, os_] += h[..., j, :, :]
 
 
 def quadratize_costs(
@@ -220,10 +257,10 @@ def quadratize_costs(
     M = u.shape[-1]
     N = game.num_agents
     d = n + M
-    C = x.new_empty(b, T, N, d, d)
-    c = x.new_empty(b, T, N, d)
-    Q_T = x.new_empty(b, N, n, n)
-    l_T = x.new_empty(b, N, n)
+    C = x.new_zeros(b, T, N, d, d)
+    c = x.new_zeros(b, T, N, d)
+    Q_T = x.new_zeros(b, N, n, n)
+    l_T = x.new_zeros(b, N, n)
     z = torch.cat([x[:, :T], u], dim=-1).reshape(b * T, d)
     t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat(b)
     xT = x[:, T]
@@ -233,15 +270,28 @@ def quadratize_costs(
         p_run = _flat_params(game, i, b, T)
         p_end = _flat_params(game, i, b, 1, offset=T)
         if _is_structured(cost):
-            g, h = _structured_expansion(cost, z[:, :n], z[:, n:], t_run, p_run, convexify)
-            gT, hT = _structured_expansion(cost, xT, None, t_end, p_end, convexify)
+            _structured_expansion(
+                cost,
+                z[:, :n],
+                z[:, n:],
+                t_run,
+                p_run,
+                convexify,
+                c[:, :, i],
+                C[:, :, i],
+            )
+            _structured_expansion(cost, xT, None, t_end, p_end, convexify, l_T[:, i], Q_T[:, i])
+            continue
         else:
-            g, h = batched_gradient_hessian(
-                lambda w, cost=cost, p=p_run: cost(w[:, :n], w[:, n:], t_run, p), z
-            )
-            gT, hT = batched_gradient_hessian(
-                lambda w, cost=cost, p=p_end: cost(w, None, t_end, p), xT
-            )
+
+            def run_cost(w: Tensor, cost: Any = cost, p: dict[str, Tensor] = p_run) -> Tensor:
+                return cost(w[:, :n], w[:, n:], t_run, p)
+
+            def end_cost(w: Tensor, cost: Any = cost, p: dict[str, Tensor] = p_end) -> Tensor:
+                return cost(w, None, t_end, p)
+
+            g, h = batched_gradient_hessian(run_cost, z)
+            gT, hT = batched_gradient_hessian(end_cost, xT)
             if convexify:
                 us = game.control_slices[i]
                 own = slice(n + us.start, n + us.stop)
@@ -275,13 +325,27 @@ def _project_psd(M_: Tensor, floor: float) -> Tensor:
 
 
 def _lq_from_stage(
-    A: Tensor, Bm: Tensor, C: Tensor, c: Tensor, Q_T: Tensor, l_T: Tensor,
+    A: Tensor,
+    Bm: Tensor,
+    C: Tensor,
+    c: Tensor,
+    Q_T: Tensor,
+    l_T: Tensor,
     control_dims: tuple[int, ...],
 ) -> LQGame:
     n = A.shape[-1]
     return LQGame.trusted(
-        A=A, B=Bm, Q=C[..., :n, :n], l=c[..., :n], R=C[..., n:, n:], H=C[..., n:, :n],
-        r=c[..., n:], Q_T=Q_T, l_T=l_T, control_dims=control_dims, stage=(C, c),
+        A=A,
+        B=Bm,
+        Q=C[..., :n, :n],
+        l=c[..., :n],
+        R=C[..., n:, n:],
+        H=C[..., n:, :n],
+        r=c[..., n:],
+        Q_T=Q_T,
+        l_T=l_T,
+        control_dims=control_dims,
+        stage=(C, c),
     )
 
 

@@ -24,6 +24,7 @@ each reported per game; they are never returned as silent NaN.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -125,7 +126,7 @@ class GameSolution:
 
     def select(self, index: Tensor) -> GameSolution:
         """The sub-batch ``index`` of the solution."""
-        kw = {}
+        kw: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
             kw[f.name] = v.index_select(0, index.to(v.device)) if isinstance(v, Tensor) else v
@@ -183,9 +184,7 @@ def _expand_and_solve(
         # Keep the arithmetic finite; these games are rejected below.
         x = torch.where(bad[:, None, None], torch.zeros_like(x), x)
         u = torch.where(bad[:, None, None], torch.zeros_like(u), u)
-    lq, nonfinite = expand_game(
-        game, x, u, settings.convexify, settings.control_regularization
-    )
+    lq, nonfinite = expand_game(game, x, u, settings.convexify, settings.control_regularization)
     bad |= nonfinite
     sol, mu = _solve_regularized(lq, mu, settings)
     bad |= ~sol.ok
@@ -224,8 +223,15 @@ def _initial_controls(
                 f"batch {b}, horizon {T}, M={M}, n={game.state_dim}"
             )
         zeros = x0.new_zeros(b)
-        return _rollout(game, x0, ws.states.to(x0), ws.controls.to(x0), ws.gains.to(x0),
-                        ws.controls.new_zeros(ws.controls.shape).to(x0), zeros)
+        return _rollout(
+            game,
+            x0,
+            ws.states.to(x0),
+            ws.controls.to(x0),
+            ws.gains.to(x0),
+            ws.controls.new_zeros(ws.controls.shape).to(x0),
+            zeros,
+        )
     u = warm_start.to(x0)
     if u.ndim == 2:
         u = u.unsqueeze(0).expand(b, -1, -1)
@@ -284,7 +290,9 @@ def solve_game(
                 g_sub, x0[gidx], xbar[gidx], ubar[gidx], P[gidx], a[gidx], alpha[pidx]
             )
             mu_try = torch.clamp(mu[gidx] * 0.1, min=settings.state_regularization)
-            mu_try = torch.where(mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try)
+            mu_try = torch.where(
+                mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
+            )
             csol, cres, cmu = _expand_and_solve(g_sub, xc, uc, mu_try, settings)
             accept = cres < res[gidx]
             if accept.any():

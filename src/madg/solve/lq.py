@@ -119,7 +119,10 @@ class LQGame:
         out = LQGame.trusted(**kw)
         stage = self.__dict__.get("_stage")
         if stage is not None:
-            out.__dict__["_stage"] = (stage[0].index_select(0, index), stage[1].index_select(0, index))
+            out.__dict__["_stage"] = (
+                stage[0].index_select(0, index),
+                stage[1].index_select(0, index),
+            )
         return out
 
     @property
@@ -173,9 +176,7 @@ def stage_expansions(game: LQGame) -> tuple[Tensor, Tensor]:
     return C, torch.cat([l, r], -1)
 
 
-def solve_lq_game(
-    game: LQGame, temperature: float = 1.0, *, check: bool = True
-) -> LQSolution:
+def solve_lq_game(game: LQGame, temperature: float = 1.0, *, check: bool = True) -> LQSolution:
     """Solve the batched LQ game backward in time (recursion in the module docstring).
 
     Implemented through each agent's stage Q-function over z = (x, u),
@@ -231,7 +232,7 @@ def solve_lq_game(
         k = torch.cat([zero_n, -at], dim=-1)  # (b, d)
         Qf2 = Qf.reshape(b, N * d, d)
         QfK = (Qf2 @ K).reshape(b, N, d, n)
-        Z = (K.transpose(-1, -2) @ QfK.transpose(1, 2).reshape(b, d, N * n))
+        Z = K.transpose(-1, -2) @ QfK.transpose(1, 2).reshape(b, d, N * n)
         Z = Z.reshape(b, n, N, n).transpose(1, 2)
         Z = 0.5 * (Z + Z.transpose(-1, -2))
         v = (Qf2 @ k.unsqueeze(-1)).reshape(b, N, d) + qf

@@ -104,7 +104,9 @@ def simulate(
     x = solution.states[:, 0] if x0 is None else game.check_state(x0)
     if x.shape[0] != solution.batch_size:
         raise ShapeError(f"x0 has batch {x.shape[0]}, the solution {solution.batch_size}")
-    scale = None if control_noise is not None else _covariance_scale(solution.temperature, temperature)
+    scale = (
+        None if control_noise is not None else _covariance_scale(solution.temperature, temperature)
+    )
     xs, us = [x], []
     for t in range(solution.horizon):
         mean = solution.mean_control(t, xs[-1])
@@ -163,7 +165,9 @@ def simulate_receding(
     x = game.check_state(x0)
     if steps < 1 or window < 1:
         raise ValueError(f"steps and window must be >= 1, got {steps}, {window}")
-    scale = None if control_noise is not None else _covariance_scale(settings.temperature, temperature)
+    scale = (
+        None if control_noise is not None else _covariance_scale(settings.temperature, temperature)
+    )
     b = x.shape[0]
     xs, us = [x], []
     converged = torch.ones(b, dtype=torch.bool, device=x.device)

@@ -1,0 +1,79 @@
+"""Solver commands: ``madg bench solver``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Literal
+
+from madg.cli.main import Command
+
+
+@dataclass(frozen=True)
+class BenchSolverSettings:
+    """Time batched ECE solves of random unicycle crossing games (MaxEnt-MADG costs)."""
+
+    agents: int = 2
+    """Number of agents (2: the crossing; more: a circle of agents heading for the centre)."""
+    batch: int = 500
+    """Games solved together in one call."""
+    horizon: int = 60
+    """Steps per game (dt = 0.1 s)."""
+    runs: int = 5
+    """Timed repetitions after one warm-up; the median is reported."""
+    seed: int = 0
+    """Seed of the random initial states."""
+    device: str = "cpu"
+    """Torch device, e.g. cpu or cuda."""
+    dtype: Literal["float64", "float32"] = "float64"
+    """Floating-point precision of the solve."""
+    max_iterations: int = 50
+    """Most LQ solves per game."""
+    tolerance: float = 1e-4
+    """Convergence tolerance on the equilibrium residual."""
+    threads: int = 0
+    """Torch CPU threads (0: torch's default)."""
+    json: bool = False
+    """Print one JSON line instead of a table."""
+
+
+def bench_solver(s: BenchSolverSettings) -> int:
+    """Benchmark the batched iterative-LQ ECE solver."""
+    import torch
+
+    from madg.errors import MadgError
+    from madg.solve.benchmark import run_solver_benchmark
+    from madg.solve.ilq import SolverSettings
+
+    if s.agents < 2 or s.batch < 1 or s.horizon < 1 or s.runs < 1:
+        raise MadgError("agents must be >= 2 and batch, horizon, runs >= 1")
+    if s.device.startswith("cuda") and not torch.cuda.is_available():
+        raise MadgError(f"device {s.device!r} requested but CUDA is not available")
+    if s.threads > 0:
+        torch.set_num_threads(s.threads)
+    res = run_solver_benchmark(
+        agents=s.agents,
+        batch=s.batch,
+        horizon=s.horizon,
+        runs=s.runs,
+        seed=s.seed,
+        device=s.device,
+        dtype=getattr(torch, s.dtype),
+        settings=SolverSettings(max_iterations=s.max_iterations, tolerance=s.tolerance),
+    )
+    if s.json:
+        print(json.dumps(res.as_dict()))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title="madg bench solver")
+    t.add_column("quantity")
+    t.add_column("value", justify="right")
+    for k, v in res.as_dict().items():
+        t.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
+    Console().print(t)
+    return 0
+
+
+COMMANDS = {"bench solver": Command(BenchSolverSettings, bench_solver)}

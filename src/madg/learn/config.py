@@ -1,0 +1,248 @@
+"""Settings of the learned model, its losses and its training (frozen dataclasses).
+
+One docstring per field; the command line (``madg train``), JSON config files and the
+Python API are all built from these. Defaults are the ones chosen by experiment and
+recorded in ``docs/model.md``; the loss weights are the paper's (Sec. V).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+from madg.errors import MadgError
+
+Activation = Literal["silu", "softplus", "tanh", "relu"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of the policy, cost and dynamics networks and of the embeddings."""
+
+    policy: Literal["joint", "ego"] = "ego"
+    """PolicyNet variant: "joint" maps the joint state and every embedding to every
+    control (the paper's Fig. 1, fixed N); "ego" is one network shared by all agents
+    (ego state and embedding, the others relative to it pooled), for any N."""
+    policy_hidden: int = 128
+    """Width of the policy's hidden layers."""
+    policy_layers: int = 2
+    """Number of hidden layers of the policy."""
+    pooling: Literal["mean", "max", "attention"] = "mean"
+    """How the ego variants (policy, pooled cost context) combine the other agents."""
+    cost_hidden: int = 64
+    """Width of CostNet's hidden layers."""
+    cost_layers: int = 2
+    """Number of hidden layers of CostNet (>= 1)."""
+    cost_context: Literal["joint", "pooled"] = "joint"
+    """CostNet's view of the others: the whole joint state (the paper, fixed N) or the
+    others relative to the ego agent, pooled (any N)."""
+    dynamics: Literal["learned", "known"] = "learned"
+    """"learned": DynamicsNet; "known": the data's dynamics model from madg.game
+    (double_integrator or unicycle) instead, no parameters."""
+    dynamics_hidden: int = 128
+    """Width of DynamicsNet's hidden layers."""
+    dynamics_layers: int = 2
+    """Number of hidden layers of DynamicsNet."""
+    dynamics_residual: bool = True
+    """DynamicsNet predicts the normalised state increment (True) or the next state."""
+    activation: Activation = "silu"
+    """Activation of the policy and dynamics networks."""
+    cost_activation: Activation = "silu"
+    """Activation of CostNet; must be smooth ("relu" has a zero control Hessian and is
+    only offered to reproduce the paper's prototype)."""
+    layer_norm: bool = False
+    """LayerNorm after each hidden layer of the policy and dynamics networks."""
+    embedding_dim: int = 8
+    """Size of each agent's private cost embedding."""
+    embedding: Literal["auto", "episode", "identity", "index"] = "auto"
+    """What an embedding belongs to: each agent of each training episode ("episode"),
+    each agent identity of the data's agent_ids ("identity"), each agent index shared
+    by all episodes ("index", the paper's prototype); "auto": identity when the data
+    has agent_ids, else episode."""
+    control_dim: int | None = None
+    """Control size when the data has no controls and unknown dynamics (a latent
+    control); otherwise taken from the data."""
+
+    def __post_init__(self) -> None:
+        for name in ("policy_hidden", "cost_hidden", "dynamics_hidden", "embedding_dim"):
+            if getattr(self, name) < 1:
+                raise MadgError(f"model.{name} must be >= 1, got {getattr(self, name)}")
+        if self.cost_layers < 1:
+            raise MadgError(f"model.cost_layers must be >= 1, got {self.cost_layers}")
+        if self.policy_layers < 0 or self.dynamics_layers < 0:
+            raise MadgError("model.policy_layers and model.dynamics_layers must be >= 0")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights and options of the loss terms (total = sum of weight * term)."""
+
+    dynamics: float = 1.0
+    """Weight of the dynamics loss (paper: 1.0)."""
+    entropy: float = 0.1
+    """Weight of the ECE entropy term, the log-determinant of CostNet's control Hessian
+    (paper: 0.1). entropy / ece is the ECE temperature tau."""
+    ece: float = 0.1
+    """Weight of the ECE cost term (paper: 0.1)."""
+    acceleration: float = 0.1
+    """Weight of the acceleration loss (paper: 0.1)."""
+    embedding: float = 0.1
+    """Weight of the embedding loss (||e|| - 1)^2 (paper: 0.1)."""
+    logdet: Literal["diagonal", "exact"] = "diagonal"
+    """log det of the Hessian: sum of the log diagonal (fast, the paper's) or of the log
+    eigenvalues (exact)."""
+    hessian_floor: float = 1e-3
+    """Curvatures (normalised control units) are passed through floor*softplus(h/floor)
+    before the log, so a non-convex CostNet gets a finite, convexifying gradient."""
+    hessian_max: float = 1e4
+    """Curvatures above this are clipped in the log-determinant (bounds the entropy
+    term when demonstrations are noise-free)."""
+    rollout_steps: int = 1
+    """Length L of the windows: the dynamics loss compares an L-step rollout of policy
+    and dynamics with the data (1: one-step prediction)."""
+    recorded_dynamics: bool = True
+    """Also train DynamicsNet on the recorded controls (when the data has them)."""
+
+    def __post_init__(self) -> None:
+        for name in ("dynamics", "entropy", "ece", "acceleration", "embedding"):
+            if getattr(self, name) < 0:
+                raise MadgError(f"loss.{name} weight must be >= 0, got {getattr(self, name)}")
+        if self.rollout_steps < 1:
+            raise MadgError(f"loss.rollout_steps must be >= 1, got {self.rollout_steps}")
+        if not 0 < self.hessian_floor < self.hessian_max:
+            raise MadgError("need 0 < loss.hessian_floor < loss.hessian_max")
+
+    @property
+    def weights(self) -> dict[str, float]:
+        """The weight of each term, by term name."""
+        return {k: float(getattr(self, k)) for k in TERMS}
+
+
+#: Names of the loss terms, in the order of the paper's list (Sec. III).
+TERMS = ("dynamics", "acceleration", "embedding", "ece", "entropy")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on (written to the run's settings.json)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """The networks."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """The loss terms."""
+    epochs: int = 300
+    """Most passes over the training windows."""
+    batch_size: int = 512
+    """Windows per optimiser step (the global batch under DDP)."""
+    optimizer: Literal["adamw", "adam"] = "adamw"
+    """Optimiser of networks and embeddings."""
+    lr: float = 3e-3
+    """Peak learning rate."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay of the network weights (not biases, not embeddings)."""
+    schedule: Literal["cosine", "constant"] = "cosine"
+    """Learning-rate schedule: linear warm-up then cosine decay to lr * lr_final over
+    all epochs, or constant."""
+    warmup_epochs: float = 1.0
+    """Linear warm-up length in epochs (cosine schedule)."""
+    lr_final: float = 0.05
+    """Final learning rate as a fraction of lr (cosine schedule)."""
+    grad_clip: float = 1.0
+    """Clip the global gradient norm to this (0: off)."""
+    patience: int = 20
+    """Stop after this many epochs without a validation improvement (0: never)."""
+    min_delta: float = 1e-3
+    """Relative improvement of the validation metric that counts."""
+    early_stopping_metric: str = "val_ade"
+    """Validation column that selects the best checkpoint and drives early stopping
+    (val_ade: rollout error of held-out agents after adaptation; or val_total,
+    val_dynamics, ...)."""
+    val_observed: int = 10
+    """Validation protocol: steps k of each validation episode observed; the embeddings
+    of agents not seen in training are fitted on them, the losses and the rollout
+    error (val_ade, val_fde) are measured on the rest."""
+    val_adapt_steps: int = 25
+    """Adam steps on the validation embeddings per epoch (warm-started each epoch)."""
+    val_adapt_lr: float = 0.05
+    """Learning rate of the validation embeddings."""
+    seed: int = 0
+    """Seed of initialisation and batch order (same seed, same numbers)."""
+    device: str = "cpu"
+    """Training device ("cpu", "cuda", "cuda:1", ...)."""
+    dtype: Literal["float32", "float64"] = "float32"
+    """Parameter and data precision."""
+    figure_episodes: int = 4
+    """Held-out episodes written to predictions.pt for Fig. 5."""
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1:
+            raise MadgError(f"epochs must be >= 1, got {self.epochs}")
+        if self.batch_size < 1:
+            raise MadgError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not self.lr > 0:
+            raise MadgError(f"lr must be > 0, got {self.lr}")
+        if self.val_observed < 1:
+            raise MadgError(f"val_observed must be >= 1, got {self.val_observed}")
+        if self.patience < 0 or self.val_adapt_steps < 0 or self.grad_clip < 0:
+            raise MadgError("patience, val_adapt_steps and grad_clip must be >= 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
+        """Rebuild from :meth:`to_dict` output (unknown keys are an error)."""
+        return _from_dict(cls, data)
+
+
+T = TypeVar("T")
+
+
+def _from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
+    known = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise MadgError(f"unknown {cls.__name__} settings: {', '.join(unknown)}")
+    kw: dict[str, Any] = {}
+    for k, v in data.items():
+        sub = {"model": ModelConfig, "loss": LossConfig}.get(k) if cls is TrainConfig else None
+        kw[k] = _from_dict(sub, v) if sub is not None and isinstance(v, Mapping) else v
+    try:
+        return cls(**kw)
+    except TypeError as e:
+        raise MadgError(f"bad {cls.__name__} settings: {e}") from e
+
+
+def merge(config: TrainConfig, overrides: Mapping[str, Any]) -> TrainConfig:
+    """``config`` with ``overrides`` applied; nested ``model`` / ``loss`` dicts update
+    only the keys they name."""
+    top = dict(overrides)
+    model = top.pop("model", None)
+    loss = top.pop("loss", None)
+    out = _from_dict(TrainConfig, {**_shallow(config), **top})
+    if model:
+        out = replace(out, model=_from_dict(ModelConfig, {**_shallow(config.model), **model}))
+    if loss:
+        out = replace(out, loss=_from_dict(LossConfig, {**_shallow(config.loss), **loss}))
+    return out
+
+
+def _shallow(obj: Any) -> dict[str, Any]:
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+
+
+def load_config_file(path: Path) -> dict[str, Any]:
+    """A JSON file of settings overrides (see :func:`merge`)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError) as e:
+        raise MadgError(f"cannot read config {path}: {e}") from e
+    if not isinstance(data, dict):
+        raise MadgError(f"config {path} must hold a JSON object")
+    return data

@@ -1,0 +1,269 @@
+"""The networks of the learned model (paper Sec. III, Fig. 1), batch-first.
+
+All networks see normalised inputs (see :class:`madg.learn.model.MADGModel`, which owns
+the normalisation statistics). Shapes: S samples, N agents, n state and m control size
+per agent, d embedding size.
+
+* :class:`JointPolicy`: joint state and every embedding -> every control (Fig. 1).
+* :class:`EgoPolicy`: one network shared by all agents: ego state, ego embedding and the
+  others (relative state, embedding) encoded and pooled -> ego control; any N.
+* :class:`CostNet`: (ego state, joint state or pooled others, ego control, ego
+  embedding) -> scalar, shared by all agents. Its hidden layers are smooth and its
+  control derivatives (gradient, Hessian diagonal or full Hessian) are propagated in
+  forward mode alongside the value, so the ECE loss needs no double backward.
+* :class:`DynamicsNet`: (ego state, ego control) -> next ego state, shared by agents.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from madg.learn.config import Activation
+
+
+def activation_module(name: Activation) -> nn.Module:
+    return {"silu": nn.SiLU, "softplus": nn.Softplus, "tanh": nn.Tanh, "relu": nn.ReLU}[name]()
+
+
+def activation_with_derivatives(name: str, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """sigma(z), sigma'(z), sigma''(z) elementwise."""
+    if name == "silu":
+        s = torch.sigmoid(z)
+        a = z * s
+        d1 = s * (1 + z * (1 - s))
+        d2 = s * (1 - s) * (2 + z * (1 - 2 * s))
+    elif name == "softplus":
+        s = torch.sigmoid(z)
+        a = nn.functional.softplus(z)
+        d1 = s
+        d2 = s * (1 - s)
+    elif name == "tanh":
+        a = torch.tanh(z)
+        d1 = 1 - a * a
+        d2 = -2 * a * d1
+    elif name == "relu":
+        a = torch.relu(z)
+        d1 = (z > 0).to(z.dtype)
+        d2 = torch.zeros_like(z)
+    else:
+        raise ValueError(f"unknown activation {name!r}")
+    return a, d1, d2
+
+
+class MLP(nn.Module):
+    """``layers`` hidden layers of width ``hidden`` then a linear output layer.
+
+    ``out_scale`` scales the initial output weights (0 gives a network that starts at a
+    constant output, e.g. the mean control)."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        hidden: int,
+        layers: int,
+        out_dim: int,
+        activation: Activation = "silu",
+        layer_norm: bool = False,
+        out_scale: float = 1.0,
+    ) -> None:
+        super().__init__()
+        mods: list[nn.Module] = []
+        width = in_dim
+        for _ in range(layers):
+            mods.append(nn.Linear(width, hidden))
+            if layer_norm:
+                mods.append(nn.LayerNorm(hidden))
+            mods.append(activation_module(activation))
+            width = hidden
+        self.body = nn.Sequential(*mods)
+        self.out = nn.Linear(width, out_dim)
+        with torch.no_grad():
+            self.out.weight.mul_(out_scale)
+            if out_scale == 0:
+                self.out.bias.zero_()
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(self.body(x))
+
+
+def _others_index(N: int, device: torch.device) -> Tensor:
+    """(N, N-1) indices of the other agents of each agent, in order."""
+    idx = torch.arange(N, device=device)
+    return torch.stack([torch.cat([idx[:i], idx[i + 1 :]]) for i in range(N)]) if N > 1 else (
+        idx.new_zeros(N, 0)
+    )
+
+
+def relative_states(x: Tensor) -> Tensor:
+    """x_j - x_i of the others j of each agent i: (..., N, n) -> (..., N, N-1, n)."""
+    N = x.shape[-2]
+    o = _others_index(N, x.device)
+    return x[..., o, :] - x.unsqueeze(-2)
+
+
+class Pool(nn.Module):
+    """Combine per-other features (..., N, J, h) into (..., N, h): mean, max, or
+    attention with a query from the ego features (..., N, q). J = 0 gives zeros."""
+
+    def __init__(self, mode: str, hidden: int, query_dim: int) -> None:
+        super().__init__()
+        self.mode = mode
+        if mode == "attention":
+            self.query = nn.Linear(query_dim, hidden)
+            self.key = nn.Linear(hidden, hidden)
+        elif mode not in ("mean", "max"):
+            raise ValueError(f"unknown pooling {mode!r}")
+
+    def forward(self, feats: Tensor, ego: Tensor) -> Tensor:
+        if feats.shape[-2] == 0:
+            return feats.new_zeros(*feats.shape[:-2], feats.shape[-1])
+        if self.mode == "mean":
+            return feats.mean(-2)
+        if self.mode == "max":
+            return feats.amax(-2)
+        q = self.query(ego).unsqueeze(-2)  # (..., N, 1, h)
+        k = self.key(feats)
+        w = torch.softmax((q * k).sum(-1) / math.sqrt(k.shape[-1]), dim=-1)
+        return (w.unsqueeze(-1) * feats).sum(-2)
+
+
+class JointPolicy(nn.Module):
+    """The paper's PolicyNet: (x (S, N, n), e (S, N, d)) -> u (S, N, m), fixed N."""
+
+    def __init__(self, N: int, n: int, m: int, d: int, hidden: int, layers: int,
+                 activation: Activation, layer_norm: bool) -> None:
+        super().__init__()
+        self.N, self.m = N, m
+        self.net = MLP(N * (n + d), hidden, layers, N * m, activation, layer_norm, out_scale=0.1)
+
+    def forward(self, x: Tensor, rel: Tensor, e: Tensor) -> Tensor:
+        lead = x.shape[:-2]
+        z = torch.cat([x.flatten(-2), e.flatten(-2)], dim=-1)
+        return self.net(z).reshape(*lead, self.N, self.m)
+
+
+class EgoPolicy(nn.Module):
+    """Ego-centric PolicyNet shared by all agents: for agent i, encode each other j from
+    (x_j - x_i, e_j), pool over j, and map (x_i, e_i, pooled) to u_i. Any N."""
+
+    def __init__(self, n: int, m: int, d: int, hidden: int, layers: int,
+                 activation: Activation, layer_norm: bool, pooling: str) -> None:
+        super().__init__()
+        self.encoder = MLP(n + d, hidden, 1, hidden, activation, layer_norm)
+        self.pool = Pool(pooling, hidden, n + d)
+        self.head = MLP(n + d + hidden, hidden, layers, m, activation, layer_norm, out_scale=0.1)
+
+    def forward(self, x: Tensor, rel: Tensor, e: Tensor) -> Tensor:
+        N = x.shape[-2]
+        o = _others_index(N, x.device)
+        ego = torch.cat([x, e], dim=-1)  # (..., N, n + d)
+        others = torch.cat([rel, e[..., o, :]], dim=-1)  # (..., N, N-1, n + d)
+        pooled = self.pool(self.encoder(others), ego)
+        return self.head(torch.cat([ego, pooled], dim=-1))
+
+
+class CostNet(nn.Module):
+    """CostNet c(ego state, joint state | pooled others, ego control, ego embedding).
+
+    The context (everything but the control) enters the first layer through its own
+    linear map, the control through another, so the control derivatives start from the
+    constant matrix W_u and are propagated layer by layer (forward mode):
+    z' = W z_prev', z'' = W z_prev'', a' = s'(z) z', a'' = s''(z) z'^2 + s'(z) z''
+    (diagonal) or s''(z) z'_k z'_l + s'(z) z''_kl (full). This is exact and costs about
+    1 + 2m (diagonal) or 1 + m + m^2 (full) forward passes, with a first-order graph.
+    """
+
+    def __init__(self, N: int, n: int, m: int, d: int, hidden: int, layers: int,
+                 activation: Activation, context: str, pooling: str) -> None:
+        super().__init__()
+        self.N, self.m, self.context_mode, self.activation = N, m, context, activation
+        if context == "joint":
+            ctx_dim = n + N * n + d
+            self.encoder: MLP | None = None
+        elif context == "pooled":
+            self.encoder = MLP(n, hidden, 1, hidden, activation)
+            self.pool = Pool(pooling, hidden, n + d)
+            ctx_dim = n + hidden + d
+        else:
+            raise ValueError(f"unknown cost context {context!r}")
+        self.ctx_in = nn.Linear(ctx_dim, hidden)
+        self.u_in = nn.Linear(m, hidden, bias=False)
+        self.hidden = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers - 1))
+        self.out = nn.Linear(hidden, 1)
+
+    def context(self, x: Tensor, rel: Tensor, e: Tensor) -> Tensor:
+        """Per-agent context features (..., N, c) from normalised states x (..., N, n),
+        relative states rel (..., N, N-1, n) and embeddings e (..., N, d)."""
+        if self.encoder is None:
+            N = x.shape[-2]
+            joint = x.flatten(-2).unsqueeze(-2).expand(*x.shape[:-2], N, -1)
+            return torch.cat([x, joint, e], dim=-1)
+        pooled = self.pool(self.encoder(rel), torch.cat([x, e], dim=-1))
+        return torch.cat([x, pooled, e], dim=-1)
+
+    def forward(self, ctx: Tensor, u: Tensor) -> Tensor:
+        """Cost (...,) of normalised controls u (..., m) in context ctx (..., c)."""
+        h = self.ctx_in(ctx) + self.u_in(u)
+        for layer in self.hidden:
+            h = layer(_act(self.activation, h))
+        return self.out(_act(self.activation, h)).squeeze(-1)
+
+    def derivatives(
+        self, ctx: Tensor, u: Tensor, hessian: str = "diagonal"
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Cost (S,), control gradient (S, m) and control Hessian, diagonal (S, m) or
+        full (S, m, m), at normalised controls u (S, m); every output is differentiable
+        in the parameters and in (ctx, u)."""
+        if hessian not in ("diagonal", "full"):
+            raise ValueError(f"hessian must be 'diagonal' or 'full', got {hessian!r}")
+        full = hessian == "full"
+        z = self.ctx_in(ctx) + self.u_in(u)  # (S, h)
+        Jz = self.u_in.weight.unsqueeze(0).expand(z.shape[0], -1, -1)  # (S, h, m)
+        Kz: Tensor | None = None  # second derivatives of z; zero for the first layer
+        layers = [*self.hidden, self.out]
+        for layer in layers:
+            a, d1, d2 = activation_with_derivatives(self.activation, z)
+            Ja = d1.unsqueeze(-1) * Jz
+            if full:
+                Ka = d2[..., None, None] * Jz.unsqueeze(-1) * Jz.unsqueeze(-2)
+                if Kz is not None:
+                    Ka = Ka + d1[..., None, None] * Kz
+            else:
+                Ka = d2.unsqueeze(-1) * Jz * Jz
+                if Kz is not None:
+                    Ka = Ka + d1.unsqueeze(-1) * Kz
+            W = layer.weight  # (h_out, h)
+            z = layer(a)
+            Jz = torch.einsum("oh,shm->som", W, Ja)
+            Kz = torch.einsum("oh,shkl->sokl", W, Ka) if full else torch.einsum("oh,shm->som", W, Ka)
+        assert Kz is not None
+        return z.squeeze(-1), Jz.squeeze(1), Kz.squeeze(1)
+
+
+def _act(name: str, z: Tensor) -> Tensor:
+    """sigma(z) by name, without building a module."""
+    if name == "silu":
+        return nn.functional.silu(z)
+    if name == "softplus":
+        return nn.functional.softplus(z)
+    if name == "tanh":
+        return torch.tanh(z)
+    return torch.relu(z)
+
+
+class DynamicsNet(nn.Module):
+    """DynamicsNet: normalised (x_i (..., n), u_i (..., m)) -> (..., n), shared by all
+    agents; the model turns the output into the next state (residual or absolute)."""
+
+    def __init__(self, n: int, m: int, hidden: int, layers: int, activation: Activation,
+                 layer_norm: bool, residual: bool) -> None:
+        super().__init__()
+        self.residual = residual
+        self.net = MLP(n + m, hidden, layers, n, activation, layer_norm,
+                       out_scale=0.1 if residual else 1.0)
+
+    def forward(self, x: Tensor, u: Tensor) -> Tensor:
+        return self.net(torch.cat([x, u], dim=-1))
