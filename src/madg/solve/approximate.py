@@ -365,7 +365,8 @@ def expand_game(
     n, d = x.shape[-1], C.shape[-1]
     bad = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
     for p in (A, Bm, C, c, Q_T, l_T):
-        bad |= ~torch.isfinite(p).flatten(1).all(1)
+        # NaN and inf survive a sum, so one reduction per tensor finds them.
+        bad |= ~torch.isfinite(p.flatten(1).sum(1))
     if bad.any():
         keep = ~bad
         A, Bm, C, c, Q_T, l_T = (

@@ -41,12 +41,15 @@ class SolverSettings:
 
     max_iterations: int = 50
     """Most LQ solves per game (the first, at the initial nominal, included)."""
-    tolerance: float = 1e-4
-    """Converged when the equilibrium residual max_t ||a_t||_inf falls below this."""
+    tolerance: float = 1e-3
+    """Converged when the equilibrium residual max_t ||a_t||_inf (the largest control change
+    the next LQ step proposes, in control units) falls below this. The default is far
+    below the spread of ECE control samples (of order 0.1-1)."""
     temperature: float = 1.0
     """ECE temperature tau: covariance tau (S^ii)^-1; 0 gives the deterministic Nash game."""
-    max_step_halvings: int = 10
-    """Line-search halvings of the step size before a game is declared stalled."""
+    max_step_halvings: int = 8
+    """Shorter steps 2^-1 .. 2^-K tried (together) when a full step makes no progress;
+    a game with none that does is stalled."""
     control_regularization: float = 1e-6
     """Added to the diagonal of each agent's own-control cost Hessian."""
     state_regularization: float = 0.0
@@ -86,11 +89,13 @@ class GameSolution:
         offsets: (B, T, M) offsets in absolute coordinates: u_t = -P_t x_t - offsets_t
             reproduces the nominal, offsets_t = -(controls_t + P_t states_t).
         covariances: (B, T, M, M) block-diagonal ECE covariances (per-agent blocks).
-        value_matrices: (B, T+1, N, n, n) value Hessians Z^i_t (deviation coordinates).
-        value_vectors: (B, T+1, N, n) value gradients zeta^i_t (deviation coordinates).
+        value_matrices: (B, N, n, n) value Hessians Z^i_0 of the first step (deviation
+            coordinates; :func:`madg.solve.solve_lq_game` gives every step's).
+        value_vectors: (B, N, n) value gradients zeta^i_0 of the first step.
         costs: (B, N) each agent's total cost along the nominal trajectory.
         converged: (B,) equilibrium residual below the tolerance.
-        iterations: (B,) LQ solves used.
+        iterations: (B,) iterations used (LQ expansions at accepted or tried iterates; a
+            line search over several shorter steps counts once).
         residual: (B,) final equilibrium residual max_t ||a_t||_inf.
         failed: (B,) non-finite rollout or ill-posed LQ game (result is the last good one).
         temperature: the ECE temperature the covariances were computed with.
@@ -156,7 +161,7 @@ def _solve_regularized(
     every agent's problem well-posed; returns the solution and the shifts used."""
     mu = mu.clone()
     base = lq if bool((mu == 0).all()) else shift_regularize(lq, mu)
-    sol = solve_lq_game(base, settings.temperature, check=False)
+    sol = solve_lq_game(base, settings.temperature, check=False, keep_values=False)
     for _ in range(settings.max_regularization_increases):
         bad = torch.nonzero(~sol.ok).flatten()
         if bad.numel() == 0:
@@ -166,6 +171,7 @@ def _solve_regularized(
             shift_regularize(lq.select(bad), mu[bad]),
             settings.temperature,
             check=False,
+            keep_values=False,
         )
         for k in ("P", "a", "Z", "zeta", "covariance", "ok"):
             getattr(sol, k)[bad] = getattr(sub, k)
@@ -242,6 +248,55 @@ def _initial_controls(
     return game.rollout(x0, u), u
 
 
+@dataclass
+class _Iterate:
+    """The current iterate of every game (mutated in place by accepted steps)."""
+
+    x: Tensor
+    u: Tensor
+    P: Tensor
+    a: Tensor
+    Z: Tensor
+    zeta: Tensor
+    cov: Tensor
+    res: Tensor
+    mu: Tensor
+
+
+def _line_search_round(
+    game: Game,
+    x0: Tensor,
+    idx: Tensor,
+    alpha: Tensor | None,
+    it: _Iterate,
+    settings: SolverSettings,
+    group: int = 1,
+) -> Tensor:
+    """Try the steps ``alpha`` (None: full steps) for the games ``idx`` (which may repeat,
+    in consecutive groups of ``group`` candidates per game, longest step first). Accept,
+    per game, the first candidate that lowers the residual; return the games with none."""
+    if alpha is None:
+        alpha = x0.new_ones(idx.numel())
+    sub = game.select(idx) if game.batch_size > 1 else game
+    xc, uc = _rollout(sub, x0[idx], it.x[idx], it.u[idx], it.P[idx], it.a[idx], alpha)
+    mu_try = it.mu[idx] * 0.1
+    mu_try = torch.where(
+        mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
+    )
+    csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings)
+    ok = (cres < it.res[idx]).view(-1, group)
+    any_ok = ok.any(1)
+    first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
+    games = idx.view(-1, group)[:, 0]
+    pick = torch.arange(games.numel(), device=idx.device) * group + first
+    acc, tgt = pick[any_ok], games[any_ok]
+    it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
+    it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
+    it.zeta[tgt], it.cov[tgt] = csol.zeta[acc], csol.covariance[acc]
+    it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
+    return games[~any_ok]
+
+
 def solve_game(
     game: Game,
     x0: Tensor,
@@ -271,44 +326,31 @@ def solve_game(
     failed = ~torch.isfinite(res)
     iterations = torch.ones(b, dtype=torch.long, device=x0.device)
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
-    # The current iterate's LQ solution, kept per game.
-    P, a, Z, zeta, cov = sol.P, sol.a, sol.Z, sol.zeta, sol.covariance
+    # The current iterate and its LQ solution, kept per game.
+    state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.covariance, res, mu)
 
     for _ in range(settings.max_iterations - 1):
         active = (res >= settings.tolerance) & ~failed & ~stalled
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
-        sub = game.select(idx) if game.batch_size > 1 else game
-        alpha = x0.new_ones(idx.numel())
-        pending = torch.ones(idx.numel(), dtype=torch.bool, device=x0.device)
-        for _h in range(settings.max_step_halvings + 1):
-            pidx = torch.nonzero(pending).flatten()
-            gidx = idx[pidx]
-            g_sub = sub.select(pidx) if sub.batch_size > 1 else sub
-            xc, uc = _rollout(
-                g_sub, x0[gidx], xbar[gidx], ubar[gidx], P[gidx], a[gidx], alpha[pidx]
+        # Full steps for every active game first; the games whose full step makes no
+        # progress then try all shorter steps 2^-1 .. 2^-K at once (one batched call),
+        # keeping the longest that does.
+        rejected = _line_search_round(game, x0, idx, None, state, settings)
+        iterations[idx] += 1
+        if rejected.numel():
+            K = settings.max_step_halvings
+            rep = rejected.repeat_interleave(K)
+            alpha = (0.5 ** torch.arange(1, K + 1, dtype=x0.dtype, device=x0.device)).repeat(
+                rejected.numel()
             )
-            mu_try = torch.clamp(mu[gidx] * 0.1, min=settings.state_regularization)
-            mu_try = torch.where(
-                mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
-            )
-            csol, cres, cmu = _expand_and_solve(g_sub, xc, uc, mu_try, settings)
-            accept = cres < res[gidx]
-            if accept.any():
-                acc = torch.nonzero(accept).flatten()
-                tgt = gidx[acc]
-                xbar[tgt], ubar[tgt] = xc[acc], uc[acc]
-                P[tgt], a[tgt], Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
-                zeta[tgt], cov[tgt], res[tgt] = csol.zeta[acc], csol.covariance[acc], cres[acc]
-                mu[tgt] = cmu[acc]
-            iterations[gidx] += 1
-            pending[pidx[accept]] = False
-            if not pending.any():
-                break
-            alpha = torch.where(pending, alpha * 0.5, alpha)
-        stalled[idx[pending]] = True
+            still = _line_search_round(game, x0, rep, alpha, state, settings, group=K)
+            iterations[rejected] += 1
+            stalled[still] = True
 
+    xbar, ubar, P, res = state.x, state.u, state.P, state.res
+    Z, zeta, cov = state.Z, state.zeta, state.cov
     converged = res < settings.tolerance
     offsets = -(ubar + (P @ xbar[:, :-1].unsqueeze(-1)).squeeze(-1))
     return GameSolution(
@@ -317,8 +359,8 @@ def solve_game(
         gains=P,
         offsets=offsets,
         covariances=cov,
-        value_matrices=Z,
-        value_vectors=zeta,
+        value_matrices=Z[:, 0],
+        value_vectors=zeta[:, 0],
         costs=total_costs(game, xbar, ubar),
         converged=converged,
         iterations=iterations,

@@ -141,8 +141,9 @@ class LQSolution:
     Attributes:
         P: (B, T, M, n) feedback gains.
         a: (B, T, M) feedforward offsets.
-        Z: (B, T+1, N, n, n) value matrices.
-        zeta: (B, T+1, N, n) value vectors.
+        Z: (B, T+1, N, n, n) value matrices (time axis of length 1, step 0 only, when
+            solved with ``keep_values=False``).
+        zeta: (B, T+1, N, n) value vectors (likewise).
         covariance: (B, T, M, M) block-diagonal ECE covariance, blocks tau (S^{ii})^{-1}.
         ok: (B,) False where a coupled system was singular or an agent's own-control
             Hessian S^{ii} was not positive definite (its minimisation is ill-posed).
@@ -176,20 +177,25 @@ def stage_expansions(game: LQGame) -> tuple[Tensor, Tensor]:
     return C, torch.cat([l, r], -1)
 
 
-def solve_lq_game(game: LQGame, temperature: float = 1.0, *, check: bool = True) -> LQSolution:
+def solve_lq_game(
+    game: LQGame, temperature: float = 1.0, *, check: bool = True, keep_values: bool = True
+) -> LQSolution:
     """Solve the batched LQ game backward in time (recursion in the module docstring).
 
     Implemented through each agent's stage Q-function over z = (x, u),
     W = [A B], K_t = [I; -P_t], k_t = [0; -a_t]:
     Qf^i = C^i + W'Z^i_{t+1}W, qf^i = c^i + W'zeta^i_{t+1}, Z^i_t = K'Qf^i K,
     zeta^i_t = K'(Qf^i k + qf^i), which expands to the recursion above. The agents'
-    products share W and K, so each is one batched matrix product over all agents.
+    products share W and K, so each is one batched matrix product over all agents, and
+    value vectors ride along as an extra column.
 
     Args:
         game: the LQ game.
         temperature: tau >= 0 scaling the ECE covariance (0: deterministic Nash).
         check: raise :class:`SolverError` if any game is ill-posed; with False the
             per-game ``ok`` flag reports it instead (the iterative solver uses this).
+        keep_values: store the value functions of every step (else only step 0's, and
+            ``Z``/``zeta`` have a time axis of length 1).
     """
     if temperature < 0:
         raise ValueError(f"temperature must be >= 0, got {temperature}")
@@ -205,40 +211,47 @@ def solve_lq_game(game: LQGame, temperature: float = 1.0, *, check: bool = True)
     W = torch.cat([A, Bm], -1)  # (b, T, n, d)
     WT = W.transpose(-1, -2)
     eye_n = torch.eye(n, dtype=dt, device=dev).expand(b, n, n)
-    zero_n = A.new_zeros(b, n)
+    zero_n = A.new_zeros(b, n, 1)
 
     P_all = A.new_empty(b, T, M, n)
     a_all = A.new_empty(b, T, M)
     S_all = A.new_empty(b, T, M, M)
     info_all = torch.zeros(b, T, dtype=torch.int32, device=dev)
-    Z_all = A.new_empty(b, T + 1, N, n, n)
-    zeta_all = A.new_empty(b, T + 1, N, n)
+    Tv = T + 1 if keep_values else 1
+    Z_all = A.new_empty(b, Tv, N, n, n)
+    zeta_all = A.new_empty(b, Tv, N, n)
 
-    Z, zeta = game.Q_T, game.l_T
-    Z_all[:, T], zeta_all[:, T] = Z, zeta
+    # V = [Z | zeta] per agent: (b, N, n, n+1).
+    V = torch.cat([game.Q_T, game.l_T.unsqueeze(-1)], dim=-1)
+    if keep_values:
+        Z_all[:, T], zeta_all[:, T] = V[..., :n], V[..., n]
     for t in range(T - 1, -1, -1):
         Wt, WtT = W[:, t], WT[:, t]
-        ZW = (Z.reshape(b, N * n, n) @ Wt).reshape(b, N, n, d)
-        WZW = WtT @ ZW.transpose(1, 2).reshape(b, n, N * d)  # (b, d, N*d)
-        Qf = C[:, t] + WZW.reshape(b, d, N, d).transpose(1, 2)  # (b, N, d, d)
-        qf = c[:, t] + (WtT @ zeta.transpose(1, 2)).transpose(1, 2)  # (b, N, d)
+        # [Z W | zeta] then W' [Z W | zeta] = [W'ZW | W'zeta], all agents in one product.
+        ZW = torch.cat([V[..., :n] @ Wt.unsqueeze(1), V[..., n:]], dim=-1)  # (b, N, n, d+1)
+        G = (WtT @ ZW.transpose(1, 2).reshape(b, n, N * (d + 1))).reshape(b, d, N, d + 1)
+        G = G.transpose(1, 2)  # (b, N, d, d+1)
+        Qf = C[:, t] + G[..., :d]  # (b, N, d, d)
+        qf = c[:, t] + G[..., d]  # (b, N, d)
         # Agent i's first-order condition sits in its own control rows.
         rows = Qf[:, owner, urows]  # (b, M, d): [Y | S]
         S = rows[..., n:]
         rhs = torch.cat([rows[..., :n], qf[:, owner, urows].unsqueeze(-1)], dim=-1)
         sol, info = torch.linalg.solve_ex(S, rhs)
         Pt, at = sol[..., :n], sol[..., n]
-        K = torch.cat([eye_n, -Pt], dim=-2)  # (b, d, n)
-        k = torch.cat([zero_n, -at], dim=-1)  # (b, d)
-        Qf2 = Qf.reshape(b, N * d, d)
-        QfK = (Qf2 @ K).reshape(b, N, d, n)
-        Z = K.transpose(-1, -2) @ QfK.transpose(1, 2).reshape(b, d, N * n)
-        Z = Z.reshape(b, n, N, n).transpose(1, 2)
-        Z = 0.5 * (Z + Z.transpose(-1, -2))
-        v = (Qf2 @ k.unsqueeze(-1)).reshape(b, N, d) + qf
-        zeta = (K.transpose(-1, -2) @ v.transpose(1, 2)).transpose(1, 2)
+        # [K | k] = [[I, 0], [-P, -a]]; then K'(Qf [K | k] + [0 | qf]) = [Z | zeta].
+        Kk = torch.cat([torch.cat([eye_n, zero_n], -1), -sol], dim=-2)  # (b, d, n+1)
+        QK = Qf @ Kk.unsqueeze(1)  # (b, N, d, n+1)
+        QK[..., n] += qf
+        V = Kk[..., :n].transpose(-1, -2) @ QK.transpose(1, 2).reshape(b, d, N * (n + 1))
+        V = V.reshape(b, n, N, n + 1).transpose(1, 2)
+        if t % 8 == 0:  # re-symmetrize Z against rounding drift
+            Zs = V[..., :n]
+            V = torch.cat([0.5 * (Zs + Zs.transpose(-1, -2)), V[..., n:]], dim=-1)
         P_all[:, t], a_all[:, t], S_all[:, t], info_all[:, t] = Pt, at, S, info
-        Z_all[:, t], zeta_all[:, t] = Z, zeta
+        if keep_values or t == 0:
+            tv = t if keep_values else 0
+            Z_all[:, tv], zeta_all[:, tv] = V[..., :n], V[..., n]
 
     # ECE covariance: tau (S^{ii})^{-1}, block by block via the block-diagonal part.
     Sd = torch.where(block, S_all, torch.zeros((), dtype=dt, device=dev))
