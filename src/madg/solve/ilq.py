@@ -47,6 +47,9 @@ class SolverSettings:
     below the spread of ECE control samples (of order 0.1-1)."""
     temperature: float = 1.0
     """ECE temperature tau: covariance tau (S^ii)^-1; 0 gives the deterministic Nash game."""
+    max_forced_steps: int = 20
+    """Times per game a step is taken without progress when no step size makes any (a
+    non-monotone escape, e.g. from a symmetric stand-off); then the game is stalled."""
     max_step_halvings: int = 8
     """Shorter steps 2^-1 .. 2^-K tried (together) when a full step makes no progress;
     a game with none that does is stalled."""
@@ -271,10 +274,13 @@ def _line_search_round(
     it: _Iterate,
     settings: SolverSettings,
     group: int = 1,
+    force: Tensor | None = None,
 ) -> Tensor:
     """Try the steps ``alpha`` (None: full steps) for the games ``idx`` (which may repeat,
     in consecutive groups of ``group`` candidates per game, longest step first). Accept,
-    per game, the first candidate that lowers the residual; return the games with none."""
+    per game, the first candidate that lowers the residual; return the games with none.
+    Games flagged in ``force`` (one flag per game) instead take their lowest-residual
+    finite candidate even without progress (a non-monotone escape from a stall)."""
     if alpha is None:
         alpha = x0.new_ones(idx.numel())
     sub = game.select(idx) if game.batch_size > 1 else game
@@ -288,6 +294,11 @@ def _line_search_round(
     any_ok = ok.any(1)
     first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
     games = idx.view(-1, group)[:, 0]
+    if force is not None:
+        cr = cres.view(-1, group)
+        take = force & ~any_ok & torch.isfinite(cr).any(1)
+        first = torch.where(take, torch.argmin(cr, dim=1), first)
+        any_ok = any_ok | take
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
@@ -326,6 +337,7 @@ def solve_game(
     failed = ~torch.isfinite(res)
     iterations = torch.ones(b, dtype=torch.long, device=x0.device)
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
+    forced = torch.zeros(b, dtype=torch.long, device=x0.device)
     # The current iterate and its LQ solution, kept per game.
     state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.covariance, res, mu)
 
@@ -345,7 +357,11 @@ def solve_game(
             alpha = (0.5 ** torch.arange(1, K + 1, dtype=x0.dtype, device=x0.device)).repeat(
                 rejected.numel()
             )
-            still = _line_search_round(game, x0, rep, alpha, state, settings, group=K)
+            force = forced[rejected] < settings.max_forced_steps
+            still = _line_search_round(
+                game, x0, rep, alpha, state, settings, group=K, force=force
+            )
+            forced[rejected] += force.long()
             iterations[rejected] += 1
             stalled[still] = True
 
