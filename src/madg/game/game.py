@@ -157,13 +157,6 @@ class Game:
         return torch.stack(xs, dim=1)
 
     # ---- parameters ---------------------------------------------------------------
-    def params_at(self, i: int, t: int | slice, batch: int | None = None) -> dict[str, Tensor]:
-        """Agent i's parameters with time-varying ones taken at step(s) t."""
-        out: dict[str, Tensor] = {}
-        for k, v in self.params[i].items():
-            out[k] = v[:, t] if k in self.time_varying else v
-        return out
-
     def with_params(self, params: Sequence[Mapping[str, Tensor]]) -> Game:
         """The same game with other private parameters."""
         return replace(self, params=tuple(params))

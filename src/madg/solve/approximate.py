@@ -1,11 +1,13 @@
 """Linearize dynamics and quadratize costs along a trajectory with torch autodiff.
 
-Each sample (game b, step t) is independent, so Jacobians and Hessians of the batched
-callables come from forward-mode products with the d basis vectors, vectorized with
-``torch.func.vmap``: d Jacobian-vector products give the Jacobian, and forward-over-
-reverse on the gradient gives the Hessian. The control gradient and the state-control
-cross terms are kept (the prior work dropped them, so its fixed point was not a
-stationary point of each agent's cost).
+Each sample (game b, step t) is independent, so the gradient of a batched callable's
+sum is every sample's gradient at once, and one more reverse pass per coordinate gives
+every sample's Hessian column (reverse-over-reverse through autograd's C++ engine, which
+on the CPU beats ``torch.func.vmap`` over tangents). Built-in feature costs are
+differentiated on each feature's own inputs, which keeps the passes few and lets
+indefinite pairwise terms be projected onto the PSD cone in closed form. The control
+gradient and the state-control cross terms are kept (the prior work dropped them, so its
+fixed point was not a stationary point of each agent's cost).
 """
 
 from __future__ import annotations
@@ -382,13 +384,6 @@ def expand_game(
             own = ctrl[us]
             C[:, :, i, own, own] += control_floor
     return _lq_from_stage(A, Bm, C, c, Q_T, l_T, game.control_dims), bad
-
-
-def with_stage(lq: LQGame, C: Tensor, c: Tensor) -> LQGame:
-    """Attach the stacked stage expansion (see :func:`madg.solve.lq.stage_expansions`)
-    so the solver does not rebuild it."""
-    lq.__dict__["_stage"] = (C, c)
-    return lq
 
 
 def shift_regularize(lq: LQGame, mu: Tensor) -> LQGame:

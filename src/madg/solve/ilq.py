@@ -13,8 +13,10 @@ nonlinear multi-player general-sum differential games", ICRA 2020; MaxEnt-MADG A
    true dynamics. The iteration's fixed point is a = 0 (the LQ step proposes no change,
    so every agent's first-order condition holds), so the merit is the equilibrium
    residual rho = max_t ||a_t||_inf of the LQ game at the candidate: a step is accepted
-   only if it lowers rho, else alpha halves. The candidate's expansion is the next
-   iteration's, so an accepted full step costs nothing extra.
+   only if it lowers rho, else shorter steps alpha = 2^-k are tried, two per batched
+   call. The candidate's expansion is the next iteration's, so an accepted full step
+   costs nothing extra. When no step makes progress (a symmetric stand-off, say), the
+   best candidate is taken anyway a bounded number of times before the game is stalled.
 
 A game has converged when rho < tolerance. Games stop independently: converged, stalled
 (no step size makes progress) or failed (non-finite rollout, singular coupled system),
@@ -346,24 +348,26 @@ def solve_game(
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
-        # Full steps for every active game first; the games whose full step makes no
-        # progress then try all shorter steps 2^-1 .. 2^-K at once (one batched call),
-        # keeping the longest that does.
+        # Full steps for every active game first.
         rejected = _line_search_round(game, x0, idx, None, state, settings)
         iterations[idx] += 1
-        if rejected.numel():
-            K = settings.max_step_halvings
+        # Rejected games try shorter steps two at a time (2^-1, 2^-2; then 2^-3, 2^-4 ...),
+        # one batched call per pair, keeping the longest step that makes progress.
+        k = 1
+        while rejected.numel() and k <= settings.max_step_halvings:
+            K = min(2, settings.max_step_halvings - k + 1)
             rep = rejected.repeat_interleave(K)
-            alpha = (0.5 ** torch.arange(1, K + 1, dtype=x0.dtype, device=x0.device)).repeat(
+            alpha = (0.5 ** torch.arange(k, k + K, dtype=x0.dtype, device=x0.device)).repeat(
                 rejected.numel()
             )
-            force = forced[rejected] < settings.max_forced_steps
-            still = _line_search_round(
-                game, x0, rep, alpha, state, settings, group=K, force=force
-            )
+            last = k + K > settings.max_step_halvings
+            force = (forced[rejected] < settings.max_forced_steps) & last
+            still = _line_search_round(game, x0, rep, alpha, state, settings, group=K, force=force)
             forced[rejected] += force.long()
             iterations[rejected] += 1
-            stalled[still] = True
+            rejected = still
+            k += K
+        stalled[rejected] = True
 
     xbar, ubar, P, res = state.x, state.u, state.P, state.res
     Z, zeta, cov = state.Z, state.zeta, state.cov
