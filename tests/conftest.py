@@ -13,6 +13,10 @@ import torch
 
 from madg.solve.lq import LQGame
 
+# The tests solve many tiny problems; intra-op threads only add synchronisation (on a
+# busy 2-core machine two threads made a small solve ~10x slower than one).
+torch.set_num_threads(1)
+
 
 @pytest.fixture(autouse=True)
 def _seed_torch() -> None:
@@ -76,7 +80,9 @@ def lq_game_from_numpy(
     )
 
 
-def random_psd(rng: np.random.Generator, k: int, floor: float = 0.0, scale: float = 1.0) -> np.ndarray:
+def random_psd(
+    rng: np.random.Generator, k: int, floor: float = 0.0, scale: float = 1.0
+) -> np.ndarray:
     """A random symmetric PSD matrix (k, k) with eigenvalues >= floor."""
     X = rng.standard_normal((k, k))
     return scale * (X @ X.T) / k + floor * np.eye(k)

@@ -5,6 +5,10 @@ class MadgError(Exception):
     """Base class of madg's own errors: a user-facing, one-line message."""
 
 
+class InvalidValueError(MadgError, ValueError):
+    """A setting or argument has an impossible value (a negative horizon, say)."""
+
+
 class ShapeError(MadgError, ValueError):
     """A tensor or array has the wrong shape for what it is used as."""
 

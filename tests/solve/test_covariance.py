@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from madg.game.library import MAXENT_MADG_X0, MAXENT_MADG_WEIGHTS, maxent_madg_game
+from madg.game import Agent, Game, LinearDynamics, QuadraticCost
+from madg.game.library import MAXENT_MADG_WEIGHTS, MAXENT_MADG_X0, maxent_madg_game
 from madg.solve import SolverSettings, simulate, solve_game, solve_lq_game
+from madg.solve.approximate import expand_game
 
 
 def _game_with_cross_terms(make_lq, random_lq, seed, dims, n, T):
@@ -64,33 +66,55 @@ def _crossing(horizon=10):
     return maxent_madg_game(x0, horizon=horizon), x0
 
 
-def unicycle_own_control_hessian_covariance(sol, game, tau, control_regularization):
-    """tau (R^ii + B^i'Z^i B^i)^-1 for the MaxEnt-MADG game, from hand-derived terms:
-    the control-effort Hessian 2 w2 I (+ the solver's own-control regularization) and the
-    unicycle input matrix (dt on (v, theta) rows); Z from the returned value matrices."""
-    dt = game.dt
+def first_step_values(sol):
+    """Z^i_0 (B, N, n, n) whether value_matrices holds every step's or only step 0's."""
+    Z = sol.value_matrices
+    return Z[:, 0] if Z.ndim == 5 else Z
+
+
+def unicycle_covariance(Z_next, game, tau, control_regularization):
+    """tau (R^ii + B^i'Z^i B^i)^-1 per agent for the MaxEnt-MADG game, from hand-derived
+    terms: the control-effort Hessian 2 w2 I (+ the solver's own-control regularization)
+    and the unicycle input matrix (dt on the (v, theta) rows). Z_next (N, n, n)."""
     w = torch.tensor(MAXENT_MADG_WEIGHTS[2], dtype=torch.float64)
     Bi = torch.zeros(4, 2, dtype=torch.float64)
-    Bi[2, 0] = Bi[3, 1] = dt
-    T, M = game.horizon, game.control_dim
-    out = torch.zeros(T, M, M, dtype=torch.float64)
-    for t in range(T):
-        for i, (xs, us) in enumerate(zip(game.state_slices, game.control_slices, strict=True)):
-            Zi = sol.value_matrices[0, t + 1, i][xs, xs]
-            S = (2 * w[i, 1] + control_regularization) * torch.eye(2, dtype=torch.float64)
-            S = S + Bi.T @ Zi @ Bi
-            out[t, us, us] = tau * torch.linalg.inv(S)
+    Bi[2, 0] = Bi[3, 1] = game.dt
+    M = game.control_dim
+    out = torch.zeros(M, M, dtype=torch.float64)
+    for i, (xs, us) in enumerate(zip(game.state_slices, game.control_slices, strict=True)):
+        S = (2 * w[i, 1] + control_regularization) * torch.eye(2, dtype=torch.float64)
+        out[us, us] = tau * torch.linalg.inv(S + Bi.T @ Z_next[i][xs, xs] @ Bi)
     return out
 
 
 def test_solve_game_covariance_identity_and_zero_temperature():
     game, x0 = _crossing()
-    tau = 0.5
+    tau, T = 0.5, game.horizon
     base = SolverSettings(temperature=tau, tolerance=1e-10, max_iterations=50)
     hot = solve_game(game, x0, base)
     assert bool(hot.converged.all())
-    expected = unicycle_own_control_hessian_covariance(hot, game, tau, base.control_regularization)
-    torch.testing.assert_close(hot.covariances[0], expected, rtol=1e-9, atol=1e-12)
+    reg = base.control_regularization
+    # Last step: Z_T is the terminal cost Hessian; on agent i's own (v, theta) rows only
+    # the tracking term 2 w1 acts (collision depends on positions only), so by hand
+    # Sigma^i_{T-1} = tau / (2 w2 + reg + 2 w1 dt^2) I.
+    w = torch.tensor(MAXENT_MADG_WEIGHTS[2], dtype=torch.float64)
+    for i, us in enumerate(game.control_slices):
+        expected = tau / (2 * w[i, 1] + reg + 2 * w[i, 0] * game.dt**2)
+        torch.testing.assert_close(
+            hot.covariances[0, T - 1, us, us], expected * torch.eye(2, dtype=torch.float64),
+            rtol=1e-9, atol=1e-12,
+        )
+    # Every step: Z_{t+1} from the LQ expansion at the returned nominal (what the solver's
+    # last LQ solve saw), the rest by hand.
+    lq, bad = expand_game(game, hot.states, hot.controls, True, reg)
+    assert not bool(bad.any())
+    Z = solve_lq_game(lq, temperature=tau).Z[0]
+    torch.testing.assert_close(first_step_values(hot)[0], Z[0], rtol=1e-8, atol=1e-8)
+    for t in range(T):
+        torch.testing.assert_close(
+            hot.covariances[0, t], unicycle_covariance(Z[t + 1], game, tau, reg),
+            rtol=1e-8, atol=1e-12,
+        )
 
     cold = solve_game(game, x0, SolverSettings(temperature=0.0, tolerance=1e-10, max_iterations=50))
     assert bool((cold.covariances == 0).all())
@@ -133,6 +157,35 @@ def test_sampled_controls_have_the_ece_covariance():
     err = roll2.controls[:, 0] - many.mean_control(0, roll2.states[:, 0])
     assert _empirical_check(err, 2.0 * sol.covariances[0, 0], num_se=5.0)
     assert not _empirical_check(err, sol.covariances[0, 0], num_se=5.0)
+
+
+def test_sampled_controls_have_correlated_lq_covariance():
+    """An LQ game whose per-agent covariances are strongly correlated (R^ii with large
+    off-diagonals), so a wrong square root of Sigma (e.g. L'L for LL') is detected."""
+    F64 = torch.float64
+    Rii = torch.tensor([[1.0, 0.9], [0.9, 1.0]], dtype=F64)
+    R = torch.block_diag(Rii, torch.tensor([[2.0, -1.7], [-1.7, 2.0]], dtype=F64))
+    Q = torch.eye(4, dtype=F64)
+    A = torch.tensor([[1.0, 0.2], [0.0, 1.0]], dtype=F64)
+    Bi = torch.tensor([[1.0, 0.5], [0.3, 2.0]], dtype=F64)
+    agents = tuple(
+        Agent(LinearDynamics(A, Bi), QuadraticCost(Q=Q * (1 + i), R=R)) for i in range(2)
+    )
+    game = Game(agents=agents, horizon=3, dt=0.1)
+    x0 = torch.tensor([[1.0, -1.0, 0.5, 2.0]], dtype=F64)
+    sol = solve_game(game, x0, SolverSettings(temperature=0.5))
+    cov = sol.covariances[0, 0]
+    corr = cov[0, 1] / torch.sqrt(cov[0, 0] * cov[1, 1])
+    assert abs(float(corr)) > 0.3  # genuinely correlated
+    S = 4000
+    many = sol.select(torch.zeros(S, dtype=torch.long))
+    roll = simulate(game, many, generator=torch.Generator().manual_seed(9))
+    for t in range(game.horizon):
+        err = roll.controls[:, t] - many.mean_control(t, roll.states[:, t])
+        assert _empirical_check(err, sol.covariances[0, t], num_se=5.0), t
+        # A wrong square root gives a different covariance: detected.
+        L = torch.linalg.cholesky(sol.covariances[0, t])
+        assert not _empirical_check(err, L.T @ L, num_se=5.0), t
 
 
 def test_zero_temperature_simulation_is_the_nominal_trajectory():

@@ -178,3 +178,16 @@ def test_missing_cross_and_linear_terms_are_zero(make_lq):
     # ...and the terms matter when present.
     s2 = solve_lq_game(make_lq(*args, H=g["H"], r=g["r"], **kw))
     assert (s2.a - s0.a).abs().max() > 1e-2
+
+
+def test_keep_values_false_changes_nothing_but_the_stored_values(make_lq):
+    rng = np.random.default_rng(5)
+    g = random_general_game(rng, 3, (1, 2), T=4)
+    lq = make_lq(g["A"], g["B"], g["Q"], g["R"], g["Q_T"], g["dims"], horizon=4,
+                 l=g["l"], l_T=g["l_T"], H=g["H"], r=g["r"])
+    full = solve_lq_game(lq, temperature=0.5)
+    lean = solve_lq_game(lq, temperature=0.5, keep_values=False)
+    for k in ("P", "a", "covariance", "ok"):
+        torch.testing.assert_close(getattr(lean, k), getattr(full, k), rtol=0, atol=0)
+    torch.testing.assert_close(lean.Z[:, 0], full.Z[:, 0], rtol=0, atol=0)
+    torch.testing.assert_close(lean.zeta[:, 0], full.zeta[:, 0], rtol=0, atol=0)

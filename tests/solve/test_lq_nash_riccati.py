@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.optimize
 
 from madg.solve import solve_lq_game
 
@@ -30,25 +31,21 @@ def _blocks(problem, dims):
     return Bs, Rs
 
 
-def best_response_nash(A, Bs, Qs, Rs, tol=1e-13, max_sweeps=2000):
-    """Stationary feedback-Nash gains by Gauss-Seidel sweeps of DARE best responses;
-    values by discrete Lyapunov equations of the closed loop."""
+def best_response_nash(A, Bs, Qs, Rs, sweeps=8):
+    """Stationary feedback-Nash gains and values, computed independently of madg:
+    a few Gauss-Seidel sweeps of DARE best responses (values from discrete Lyapunov
+    equations of the closed loop) give a starting point, from which Newton's method
+    (scipy.optimize.root) solves the coupled Riccati equations to machine precision."""
     N, n = len(Bs), A.shape[0]
-    P = [np.zeros((B.shape[1], n)) for B in Bs]
-    for _ in range(max_sweeps):
-        change = 0.0
+    ms = [B.shape[1] for B in Bs]
+    P = [np.zeros((m, n)) for m in ms]
+    for _ in range(sweeps):
         for i in range(N):
             others = [j for j in range(N) if j != i]
             Ai = A - sum((Bs[j] @ P[j] for j in others), np.zeros((n, n)))
             Qi = Qs[i] + sum((P[j].T @ Rs[i][j] @ P[j] for j in others), np.zeros((n, n)))
             X = scipy.linalg.solve_discrete_are(Ai, Bs[i], Qi, Rs[i][i])
-            Pi = np.linalg.solve(Rs[i][i] + Bs[i].T @ X @ Bs[i], Bs[i].T @ X @ Ai)
-            change = max(change, float(np.abs(Pi - P[i]).max()))
-            P[i] = Pi
-        if change < tol:
-            break
-    else:
-        raise AssertionError("best-response iteration did not converge")
+            P[i] = np.linalg.solve(Rs[i][i] + Bs[i].T @ X @ Bs[i], Bs[i].T @ X @ Ai)
     F = A - sum(Bs[j] @ P[j] for j in range(N))
     Z = [
         scipy.linalg.solve_discrete_lyapunov(
@@ -56,22 +53,45 @@ def best_response_nash(A, Bs, Qs, Rs, tol=1e-13, max_sweeps=2000):
         )
         for i in range(N)
     ]
-    return P, Z
+
+    def unpack(v):
+        out_P, out_Z, k = [], [], 0
+        for m in ms:
+            out_P.append(v[k : k + m * n].reshape(m, n))
+            k += m * n
+        for _ in range(N):
+            out_Z.append(v[k : k + n * n].reshape(n, n))
+            k += n * n
+        return out_P, out_Z
+
+    def residual(v):
+        return np.concatenate([e.ravel() for e in coupled_riccati_equations(A, Bs, Qs, Rs,
+                                                                             *unpack(v))])
+
+    v0 = np.concatenate([x.ravel() for x in P + Z])
+    # Success is judged by the caller, from the residual of the equations themselves
+    # (hybr may report "no further improvement" once at machine precision).
+    sol = scipy.optimize.root(residual, v0, method="hybr", options={"xtol": 1e-14})
+    return unpack(sol.x)
 
 
-def coupled_riccati_residual(A, Bs, Qs, Rs, P, Z):
+def coupled_riccati_equations(A, Bs, Qs, Rs, P, Z):
+    """Residuals of the stationary coupled Riccati equations (module docstring)."""
     N = len(Bs)
     F = A - sum(Bs[j] @ P[j] for j in range(N))
-    res = 0.0
+    out = []
     for i in range(N):
         BZ = Bs[i].T @ Z[i]
         lhs = (Rs[i][i] + BZ @ Bs[i]) @ P[i] + sum(
-            BZ @ Bs[j] @ P[j] for j in range(N) if j != i
+            (BZ @ Bs[j] @ P[j] for j in range(N) if j != i), np.zeros_like(P[i])
         )
-        res = max(res, float(np.abs(lhs - BZ @ A).max()))
-        rhs = Qs[i] + sum(P[j].T @ Rs[i][j] @ P[j] for j in range(N)) + F.T @ Z[i] @ F
-        res = max(res, float(np.abs(Z[i] - rhs).max()))
-    return res
+        out.append(lhs - BZ @ A)
+        out.append(Z[i] - Qs[i] - sum(P[j].T @ Rs[i][j] @ P[j] for j in range(N)) - F.T @ Z[i] @ F)
+    return out
+
+
+def coupled_riccati_residual(A, Bs, Qs, Rs, P, Z):
+    return max(float(np.abs(e).max()) for e in coupled_riccati_equations(A, Bs, Qs, Rs, P, Z))
 
 
 @pytest.mark.parametrize(
@@ -86,7 +106,7 @@ def test_long_horizon_gains_match_stationary_nash(make_lq, random_lq, dims, n, s
     P_ref, Z_ref = best_response_nash(A, Bs, Qs, Rs)
     assert coupled_riccati_residual(A, Bs, Qs, Rs, P_ref, Z_ref) < 1e-9
 
-    T = 400
+    T = 200
     game = make_lq(A, prob["B"], prob["Q"], prob["R"], prob["Q"], dims, horizon=T)
     sol = solve_lq_game(game, temperature=0.0)
     assert bool(sol.ok.all())

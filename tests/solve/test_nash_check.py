@@ -116,6 +116,11 @@ def test_lq_nash_passes_and_wrong_strategies_fail(make_lq, random_lq, dims, n, s
 # ---- nonlinear games ------------------------------------------------------------------
 
 
+def _params_at(game, i: int, t: int) -> dict[str, Tensor]:
+    """Agent i's parameters at step t (time-varying ones sliced)."""
+    return {k: (v[:, t] if k in game.time_varying else v) for k, v in game.params[i].items()}
+
+
 def game_closed_loop_costs(game, x0: Tensor, gains: Tensor, offsets: Tensor) -> Callable:
     """Costs (K, N) of the rollout u_t = -gains_t x_t - offsets_t - delta_t through the
     game's true dynamics and costs (not the solver's approximations); batch-1 game."""
@@ -129,11 +134,11 @@ def game_closed_loop_costs(game, x0: Tensor, gains: Tensor, offsets: Tensor) -> 
             u = -x @ gains[t].T - offsets[t] - delta[:, t]
             tt = torch.full((K,), float(t), dtype=x.dtype)
             for i, agent in enumerate(game.agents):
-                total[:, i] += agent.cost(x, u, tt, game.params_at(i, t))
+                total[:, i] += agent.cost(x, u, tt, _params_at(game, i, t))
             x = game.step(x, u)
         tt = torch.full((K,), float(game.horizon), dtype=x.dtype)
         for i, agent in enumerate(game.agents):
-            total[:, i] += agent.cost(x, None, tt, game.params_at(i, game.horizon))
+            total[:, i] += agent.cost(x, None, tt, _params_at(game, i, game.horizon))
         return total
 
     return costs

@@ -18,7 +18,7 @@ from functools import cached_property
 import torch
 from torch import Tensor
 
-from madg.errors import NonFiniteError, ShapeError
+from madg.errors import InvalidValueError, NonFiniteError, ShapeError
 from madg.game.costs import Cost
 from madg.game.dynamics import Dynamics
 
@@ -52,11 +52,11 @@ class Game:
 
     def __post_init__(self) -> None:
         if len(self.agents) == 0:
-            raise ValueError("a game needs at least one agent")
+            raise InvalidValueError("a game needs at least one agent")
         if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+            raise InvalidValueError(f"horizon must be >= 1, got {self.horizon}")
         if not self.dt > 0:
-            raise ValueError(f"dt must be > 0, got {self.dt}")
+            raise InvalidValueError(f"dt must be > 0, got {self.dt}")
         if not self.params:
             object.__setattr__(self, "params", tuple({} for _ in self.agents))
         if len(self.params) != len(self.agents):
@@ -64,7 +64,7 @@ class Game:
         for i, a in enumerate(self.agents):
             dt = getattr(a.dynamics, "dt", None)
             if dt is not None and abs(float(dt) - self.dt) > 1e-12:
-                raise ValueError(f"agent {i} dynamics has dt={dt}, the game dt={self.dt}")
+                raise InvalidValueError(f"agent {i} dynamics has dt={dt}, the game dt={self.dt}")
         batch = {1}
         for i, p in enumerate(self.params):
             for k, v in p.items():

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from madg.errors import InvalidValueError
 from madg.game.costs import (
     AccelerationNorm,
     Collision,
@@ -151,7 +152,7 @@ def navigation_game(
     B, N, _ = goals.shape
     make = {"double_integrator": DoubleIntegrator, "unicycle": Unicycle}
     if dynamics not in make:
-        raise ValueError(f"unknown dynamics {dynamics!r}; choose from {sorted(make)}")
+        raise InvalidValueError(f"unknown dynamics {dynamics!r}; choose from {sorted(make)}")
     dyn = [make[dynamics](dt) for _ in range(N)]
     xs, us, pos = _layout(dyn)
     agents, params = [], []

@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
+from madg.errors import InvalidValueError
 from madg.game.game import Game
 from madg.game.library import MAXENT_MADG_WEIGHTS, maxent_madg_game
 from madg.solve.ilq import GameSolution, SolverSettings, solve_game
@@ -30,7 +31,7 @@ def crossing_benchmark_game(
 ) -> tuple[Game, Tensor]:
     """The benchmark's batch of games and initial states (B, 4N)."""
     if agents < 2:
-        raise ValueError(f"the crossing benchmark needs >= 2 agents, got {agents}")
+        raise InvalidValueError(f"the crossing benchmark needs >= 2 agents, got {agents}")
     g = torch.Generator().manual_seed(seed)
     if agents == 2:
         base = torch.tensor([[-4.0, 0.0, 1.33, 0.0], [0.0, -4.0, 1.33, math.pi / 2]])

@@ -10,9 +10,11 @@ nonlinear multi-player general-sum differential games", ICRA 2020; MaxEnt-MADG A
    shift per game where an agent's own-control problem is still ill-posed;
 2. solve the LQ game in deviation coordinates: du_t = -P_t dx_t - a_t;
 3. line search: u_t = u_bar_t - P_t (x_t - x_bar_t) - alpha a_t rolled out through the
-   true dynamics. The iteration's fixed point is a = 0 (the LQ step proposes no change,
-   so every agent's first-order condition holds), so the merit is the equilibrium
-   residual rho = max_t ||a_t||_inf of the LQ game at the candidate: a step is accepted
+   true dynamics. The iteration's fixed point is a = 0, where S a = y = 0: every agent's
+   Q-function is stationary in its own control (first-order conditions). The merit is
+   that equilibrium residual, rho = max_t ||y_t||_inf of the LQ game at the candidate
+   (a gradient, not the curvature-scaled step a, which a stiff cost such as a smoothed
+   norm near its kink makes tiny far from the equilibrium): a step is accepted
    only if it lowers rho, else shorter steps alpha = 2^-k are tried, two per batched
    call. The candidate's expansion is the next iteration's, so an accepted full step
    costs nothing extra. When no step makes progress (a symmetric stand-off, say), the
@@ -31,7 +33,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from madg.errors import ShapeError
+from madg.errors import InvalidValueError, ShapeError
 from madg.game.game import Game
 from madg.solve.approximate import _flat_params, expand_game, shift_regularize
 from madg.solve.lq import LQGame, LQSolution, solve_lq_game
@@ -42,11 +44,10 @@ class SolverSettings:
     """Settings of :func:`solve_game`."""
 
     max_iterations: int = 50
-    """Most LQ solves per game (the first, at the initial nominal, included)."""
+    """Most iterations per game (the expansion at the initial nominal counts as one)."""
     tolerance: float = 1e-3
-    """Converged when the equilibrium residual max_t ||a_t||_inf (the largest control change
-    the next LQ step proposes, in control units) falls below this. The default is far
-    below the spread of ECE control samples (of order 0.1-1)."""
+    """Converged when the equilibrium residual max_t ||y_t||_inf (the largest gradient of any
+    agent's Q-function in its own control, cost units per control unit) falls below this."""
     temperature: float = 1.0
     """ECE temperature tau: covariance tau (S^ii)^-1; 0 gives the deterministic Nash game."""
     max_forced_steps: int = 20
@@ -72,15 +73,15 @@ class SolverSettings:
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
-            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+            raise InvalidValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
         if not self.tolerance > 0:
-            raise ValueError(f"tolerance must be > 0, got {self.tolerance}")
+            raise InvalidValueError(f"tolerance must be > 0, got {self.tolerance}")
         if self.temperature < 0:
-            raise ValueError(f"temperature must be >= 0, got {self.temperature}")
+            raise InvalidValueError(f"temperature must be >= 0, got {self.temperature}")
         if self.control_regularization <= 0:
-            raise ValueError("control_regularization must be > 0")
+            raise InvalidValueError("control_regularization must be > 0")
         if self.state_regularization < 0:
-            raise ValueError("state_regularization must be >= 0")
+            raise InvalidValueError("state_regularization must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -99,10 +100,14 @@ class GameSolution:
         value_vectors: (B, N, n) value gradients zeta^i_0 of the first step.
         costs: (B, N) each agent's total cost along the nominal trajectory.
         converged: (B,) equilibrium residual below the tolerance.
-        iterations: (B,) iterations used (LQ expansions at accepted or tried iterates; a
-            line search over several shorter steps counts once).
-        residual: (B,) final equilibrium residual max_t ||a_t||_inf.
-        failed: (B,) non-finite rollout or ill-posed LQ game (result is the last good one).
+        iterations: (B,) iterations used, at most ``max_iterations`` (the expansion at the
+            initial nominal counts as the first; an iteration's line search may try
+            several step sizes).
+        residual: (B,) final equilibrium residual max_t ||y_t||_inf (see the module doc).
+        failed: (B,) the initial nominal could not be expanded (non-finite rollout or
+            ill-posed LQ game); such a game's states may be non-finite, its gains and
+            offsets are zero. Later failures only reject steps (the result is the last
+            good iterate).
         temperature: the ECE temperature the covariances were computed with.
     """
 
@@ -178,7 +183,7 @@ def _solve_regularized(
             check=False,
             keep_values=False,
         )
-        for k in ("P", "a", "Z", "zeta", "covariance", "ok"):
+        for k in ("P", "a", "Z", "zeta", "covariance", "ok", "control_gradient"):
             getattr(sol, k)[bad] = getattr(sub, k)
     return sol, mu
 
@@ -199,7 +204,7 @@ def _expand_and_solve(
     bad |= nonfinite
     sol, mu = _solve_regularized(lq, mu, settings)
     bad |= ~sol.ok
-    residual = sol.a.abs().flatten(1).amax(1)
+    residual = sol.control_gradient.abs().flatten(1).amax(1)
     residual = torch.where(bad, torch.full_like(residual, float("inf")), residual)
     return sol, residual, mu
 
@@ -298,8 +303,11 @@ def _line_search_round(
     games = idx.view(-1, group)[:, 0]
     if force is not None:
         cr = cres.view(-1, group)
-        take = force & ~any_ok & torch.isfinite(cr).any(1)
-        first = torch.where(take, torch.argmin(cr, dim=1), first)
+        best = torch.argmin(cr, dim=1)
+        best_res = cr.gather(1, best.unsqueeze(1)).squeeze(1)
+        # A forced step may worsen the residual, but not by more than 10x (no divergence).
+        take = force & ~any_ok & (best_res < 10.0 * it.res[games])
+        first = torch.where(take, best, first)
         any_ok = any_ok | take
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
@@ -364,7 +372,6 @@ def solve_game(
             force = (forced[rejected] < settings.max_forced_steps) & last
             still = _line_search_round(game, x0, rep, alpha, state, settings, group=K, force=force)
             forced[rejected] += force.long()
-            iterations[rejected] += 1
             rejected = still
             k += K
         stalled[rejected] = True
@@ -372,7 +379,11 @@ def solve_game(
     xbar, ubar, P, res = state.x, state.u, state.P, state.res
     Z, zeta, cov = state.Z, state.zeta, state.cov
     converged = res < settings.tolerance
-    offsets = -(ubar + (P @ xbar[:, :-1].unsqueeze(-1)).squeeze(-1))
+    # A game that failed at its very first iterate has no good one: keep its numbers
+    # finite (zero gains and offsets) instead of 0 * inf = NaN.
+    xsafe = torch.where(failed[:, None, None], torch.zeros_like(xbar), xbar)
+    offsets = -(ubar + (P @ xsafe[:, :-1].unsqueeze(-1)).squeeze(-1))
+    offsets = torch.where(failed[:, None, None], torch.zeros_like(offsets), offsets)
     return GameSolution(
         states=xbar,
         controls=ubar,
@@ -381,7 +392,11 @@ def solve_game(
         covariances=cov,
         value_matrices=Z[:, 0],
         value_vectors=zeta[:, 0],
-        costs=total_costs(game, xbar, ubar),
+        costs=torch.where(
+            failed[:, None],
+            torch.full_like(costs_ := total_costs(game, xbar, ubar), float("inf")),
+            costs_,
+        ),
         converged=converged,
         iterations=iterations,
         residual=res,

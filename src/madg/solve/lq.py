@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from madg.errors import NonFiniteError, ShapeError, SolverError
+from madg.errors import InvalidValueError, NonFiniteError, ShapeError, SolverError
 
 
 @dataclass(frozen=True)
@@ -147,6 +147,8 @@ class LQSolution:
         covariance: (B, T, M, M) block-diagonal ECE covariance, blocks tau (S^{ii})^{-1}.
         ok: (B,) False where a coupled system was singular or an agent's own-control
             Hessian S^{ii} was not positive definite (its minimisation is ill-posed).
+        control_gradient: (B, T, M) y: each agent's Q-function gradient in its own
+            control at u = 0 (S a = y); zero exactly at an equilibrium of the game.
     """
 
     P: Tensor
@@ -155,6 +157,7 @@ class LQSolution:
     zeta: Tensor
     covariance: Tensor
     ok: Tensor
+    control_gradient: Tensor
 
 
 def _block_mask(control_dims: Sequence[int], device: torch.device) -> tuple[Tensor, Tensor]:
@@ -198,7 +201,7 @@ def solve_lq_game(
             ``Z``/``zeta`` have a time axis of length 1).
     """
     if temperature < 0:
-        raise ValueError(f"temperature must be >= 0, got {temperature}")
+        raise InvalidValueError(f"temperature must be >= 0, got {temperature}")
     A, Bm = game.A, game.B
     b, T, n, _ = A.shape
     M = Bm.shape[-1]
@@ -216,6 +219,7 @@ def solve_lq_game(
     P_all = A.new_empty(b, T, M, n)
     a_all = A.new_empty(b, T, M)
     S_all = A.new_empty(b, T, M, M)
+    y_all = A.new_empty(b, T, M)
     info_all = torch.zeros(b, T, dtype=torch.int32, device=dev)
     Tv = T + 1 if keep_values else 1
     Z_all = A.new_empty(b, Tv, N, n, n)
@@ -249,6 +253,7 @@ def solve_lq_game(
             Zs = V[..., :n]
             V = torch.cat([0.5 * (Zs + Zs.transpose(-1, -2)), V[..., n:]], dim=-1)
         P_all[:, t], a_all[:, t], S_all[:, t], info_all[:, t] = Pt, at, S, info
+        y_all[:, t] = rhs[..., n]
         if keep_values or t == 0:
             tv = t if keep_values else 0
             Z_all[:, tv], zeta_all[:, tv] = V[..., :n], V[..., n]
@@ -272,4 +277,6 @@ def solve_lq_game(
             "a coupled system S is singular or an agent's own-control Hessian "
             "R^ii + B^i'Z^iB^i is not positive definite"
         )
-    return LQSolution(P=P_all, a=a_all, Z=Z_all, zeta=zeta_all, covariance=cov, ok=ok)
+    return LQSolution(
+        P=P_all, a=a_all, Z=Z_all, zeta=zeta_all, covariance=cov, ok=ok, control_gradient=y_all
+    )

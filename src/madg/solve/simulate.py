@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from madg.errors import ShapeError
+from madg.errors import InvalidValueError, ShapeError
 from madg.game.game import Game
 from madg.solve.ilq import GameSolution, SolverSettings, solve_game
 
@@ -70,11 +70,11 @@ def _covariance_scale(solution_temperature: float, temperature: float | None) ->
     """Factor turning the solution's covariances into those at ``temperature``; None: no noise."""
     tau = solution_temperature if temperature is None else temperature
     if tau < 0:
-        raise ValueError(f"temperature must be >= 0, got {tau}")
+        raise InvalidValueError(f"temperature must be >= 0, got {tau}")
     if tau == 0:
         return None
     if solution_temperature == 0:
-        raise ValueError(
+        raise InvalidValueError(
             "the solution was computed at temperature 0 (no covariances); re-solve at the "
             "temperature you want to sample at"
         )
@@ -164,7 +164,7 @@ def simulate_receding(
     settings = settings or SolverSettings()
     x = game.check_state(x0)
     if steps < 1 or window < 1:
-        raise ValueError(f"steps and window must be >= 1, got {steps}, {window}")
+        raise InvalidValueError(f"steps and window must be >= 1, got {steps}, {window}")
     scale = (
         None if control_noise is not None else _covariance_scale(settings.temperature, temperature)
     )

@@ -1,0 +1,57 @@
+"""Convergence contracts of solve_game beyond LQ games: a convex navigation game (the
+paper's goal-distance and acceleration-norm features, double integrators, agents that do
+not interact) has a unique equilibrium, which the solver must reach from a cold start;
+the iteration budget is respected."""
+
+from __future__ import annotations
+
+import torch
+
+from madg.game.library import navigation_game
+from madg.solve import SolverSettings, solve_game
+
+F64 = torch.float64
+
+
+def _convex_navigation(T=10, dt=0.1):
+    # weights (goal distance, inverse distance, acceleration norm) + control effort 1.0:
+    # each agent's problem is strictly convex in its own controls and independent of the
+    # other's (no inverse-distance term).
+    goals = torch.tensor([[[5.0, 0.0], [0.0, 5.0]]], dtype=F64)
+    w = torch.tensor([[[1.0, 0.0, 0.1], [1.0, 0.0, 0.1]]], dtype=F64)
+    game = navigation_game(goals, w, horizon=T, dt=dt, control_effort=1.0)
+    x0 = torch.tensor([[-5.0, 0.1, 0.0, 0.0, 0.0, -5.0, 0.0, 0.0]], dtype=F64)
+    return game, x0
+
+
+def test_convex_navigation_game_converges_from_rest():
+    game, x0 = _convex_navigation()
+    settings = SolverSettings(temperature=0.0, tolerance=1e-6, max_iterations=50)
+    # Reference optimum: the same solver warm started near the optimum (accelerating at
+    # ~0.2 m/s^2 toward the goal), where it converges easily.
+    warm = torch.zeros(1, game.horizon, game.control_dim, dtype=F64)
+    warm[..., 0] = warm[..., 3] = 0.2
+    ref = solve_game(game, x0, settings, warm_start=warm)
+    assert bool(ref.converged.all())
+    # The goal pull exceeds the acceleration-norm threshold: the optimum does accelerate.
+    assert float(ref.controls[0, 0, 0]) > 0.1
+
+    cold = solve_game(game, x0, settings)  # zero initial controls
+    assert bool(cold.converged.all()), (
+        f"cold start stopped at residual {cold.residual.tolist()} after "
+        f"{cold.iterations.tolist()} iterations, controls up to "
+        f"{cold.controls.abs().max().item():.2e} (optimum {ref.controls.abs().max().item():.2e})"
+    )
+    torch.testing.assert_close(cold.controls, ref.controls, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(cold.costs, ref.costs, rtol=1e-8, atol=1e-8)
+
+
+def test_iterations_respect_max_iterations():
+    """SolverSettings.max_iterations: 'Most LQ solves per game (the first ... included)'."""
+    goals = torch.tensor([[[5.0, 0.0], [0.0, 5.0]]], dtype=F64)
+    w = torch.tensor([[[1.0, 1.0, 0.1], [1.0, 1.0, 0.1]]], dtype=F64)
+    game = navigation_game(goals, w, horizon=10, dt=0.5, control_effort=0.5)
+    x0 = torch.tensor([[-5.0, 0.0, 0.0, 0.0, 0.0, -5.0, 0.0, 0.0]], dtype=F64)
+    for k in (1, 2, 3):
+        sol = solve_game(game, x0, SolverSettings(max_iterations=k))
+        assert int(sol.iterations.max()) <= k, (k, sol.iterations.tolist())
