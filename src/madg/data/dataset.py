@@ -42,6 +42,8 @@ class Dataset:
         weight_names: the names of the entries of ``params["weights"]``.
         seed: the seed the data was generated with (or None).
         stats: quality statistics (JSON-serialisable), see :mod:`madg.data.stats`.
+        episode_index: (E,) int64 index of each episode in the run that generated it
+            (shards and merges keep it), or None.
     """
 
     states: Tensor
@@ -56,6 +58,7 @@ class Dataset:
     weight_names: tuple[str, ...] = ()
     seed: int | None = None
     stats: Mapping[str, Any] = field(default_factory=dict)
+    episode_index: Tensor | None = None
 
     def __post_init__(self) -> None:
         s = self.states
@@ -83,6 +86,10 @@ class Dataset:
             raise DataError("split values must be 0 (train), 1 (val) or 2 (test)")
         if self.agent_ids is not None and tuple(self.agent_ids.shape) != (E, N):
             raise DataError(f"agent_ids must be (E={E}, N={N}), got {tuple(self.agent_ids.shape)}")
+        if self.episode_index is not None and tuple(self.episode_index.shape) != (E,):
+            raise DataError(
+                f"episode_index must be (E={E},), got {tuple(self.episode_index.shape)}"
+            )
         if not self.dt > 0:
             raise DataError(f"dt must be > 0, got {self.dt}")
         if "weights" in self.params and self.weight_names:
@@ -122,6 +129,7 @@ class Dataset:
             params={k: v[index] for k, v in self.params.items()},
             split=self.split[index],
             agent_ids=None if self.agent_ids is None else self.agent_ids[index],
+            episode_index=None if self.episode_index is None else self.episode_index[index],
         )
 
     def split_subset(self, name: str) -> Dataset:

@@ -1,0 +1,303 @@
+"""Import and export: the prior work's ``demo_data`` layout and generic ``.npz`` arrays.
+
+``demo_data`` (MaxEnt-MADG, notes Sec. 3): an HDF5 (JLD2) file with one float64 dataset
+``demo_data`` of shape (F, T+1, E) = (features, time, demonstrations) as h5py shows it,
+F = 10 N for N unicycles: rows 0..4N-1 the joint state (x, y, v, theta per agent),
+4N..8N-1 the reference (the zero-control rollout of the initial state), 8N..10N-1 the
+controls (a, omega per agent) with the last time column zero.
+
+Generic arrays (``.npz``): ``states`` (E, T+1, N, n) or ``positions`` (E, T+1, N, 2)
+(one of the two; a 3-d array is one episode), optional ``controls`` (E, T, N, m),
+``dt``, ``agent_ids`` (E, N), ``split`` (E,), ``episode_index`` (E,), private
+parameters ``param_<name>`` (E, N, k) (``goal`` and ``weights`` also without the
+prefix) and ``weight_names``. State-only demonstrations of any number of agents import.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from torch import Tensor
+
+from madg.data.dataset import Dataset
+from madg.data.generate import split_assignment, with_stats
+from madg.data.io import HDF5_SIGNATURE, atomic_path, open_hdf5
+from madg.data.stats import DYNAMICS, zero_control_rollout
+from madg.errors import DataError
+from madg.game.library import MAXENT_MADG_FEATURES, MAXENT_MADG_WEIGHTS
+
+DEMO_STATE, DEMO_CONTROL = 4, 2
+"""The demo_data layout's state and control size per agent (unicycles)."""
+
+
+def _split(seed: int, episodes: int, fractions: Sequence[float]) -> Tensor:
+    if len(fractions) != 3 or min(fractions) < 0 or abs(sum(fractions) - 1) > 1e-6:
+        raise DataError(f"split must be three fractions >= 0 that sum to 1, got {tuple(fractions)}")
+    return split_assignment(seed, episodes, fractions)
+
+
+# ---- demo_data -------------------------------------------------------------------------
+
+
+def import_demo_data(
+    path: Path,
+    dt: float = 0.1,
+    seed: int = 0,
+    split: Sequence[float] = (0.8, 0.1, 0.1),
+    prior_weights: bool = True,
+    radius: float = 0.25,
+) -> Dataset:
+    """Read a ``demo_data`` file (the prior work's data set) into a Dataset of unicycles.
+
+    Args:
+        dt: the time step of the demonstrations (the prior work's 0.1 s).
+        seed: seed of the train/val/test split.
+        prior_weights: store the prior work's true weights ([1, 1, 8 | 0.5, 0.5, 10] for
+            two agents; the layout itself carries none) as the private parameters.
+        radius: agent radius, for the statistics.
+    """
+    path = Path(path)
+    with open_hdf5(path) as f:
+        if "demo_data" not in f or not isinstance(f["demo_data"], h5py.Dataset):
+            raise DataError(f"{path}: no 'demo_data' dataset (not the prior work's layout)")
+        try:
+            arr = np.asarray(f["demo_data"][()], dtype=np.float64)
+        except OSError:
+            raise DataError(f"{path}: 'demo_data' cannot be read (truncated or damaged "
+                            "file)") from None
+    if arr.ndim != 3:
+        raise DataError(f"{path}: demo_data must be (features, time, demos), got shape {arr.shape}")
+    F, T1, E = arr.shape
+    per_agent = 2 * DEMO_STATE + DEMO_CONTROL
+    if F % per_agent or F == 0:
+        raise DataError(f"{path}: demo_data has {F} feature rows; the layout needs 10 per agent "
+                        "(4 state, 4 reference, 2 control)")
+    if T1 < 2:
+        raise DataError(f"{path}: demo_data needs at least 2 time steps, got {T1}")
+    N = F // per_agent
+    x = torch.from_numpy(arr).permute(2, 1, 0)  # (E, T+1, F)
+    states = x[:, :, : DEMO_STATE * N].reshape(E, T1, N, DEMO_STATE)
+    controls = x[:, :-1, 2 * DEMO_STATE * N :].reshape(E, T1 - 1, N, DEMO_CONTROL)
+    params: dict[str, Tensor] = {}
+    names: tuple[str, ...] = ()
+    if prior_weights and N in MAXENT_MADG_WEIGHTS:
+        w = torch.tensor(MAXENT_MADG_WEIGHTS[N], dtype=torch.float64)
+        params["weights"] = w.expand(E, N, 3).clone()
+        names = MAXENT_MADG_FEATURES
+    ds = Dataset(
+        states=states.contiguous(),
+        controls=controls.contiguous(),
+        params=params,
+        split=_split(seed, E, split),
+        dt=float(dt),
+        dynamics="unicycle",
+        scenario="imported",
+        settings={"source": str(path), "format": "demo_data", "radius": radius, "seed": seed,
+                  "split": list(split), "prior_weights": prior_weights},
+        weight_names=names,
+        seed=seed,
+    )
+    return with_stats(ds)
+
+
+def export_demo_data(ds: Dataset, path: Path, overwrite: bool = False) -> Path:
+    """Write ``ds`` in the ``demo_data`` layout (needs unicycle-sized states (4) and
+    controls (2) per agent; the reference rows are the zero-control rollouts)."""
+    if ds.controls is None:
+        raise DataError("the demo_data layout needs controls; this data set has none")
+    if ds.state_dim != DEMO_STATE or ds.control_dim != DEMO_CONTROL:
+        raise DataError(f"the demo_data layout needs 4 states and 2 controls per agent, this "
+                        f"data set has {ds.state_dim} and {ds.control_dim}")
+    if ds.dynamics not in DYNAMICS:
+        raise DataError(f"cannot compute the demo_data reference rows for dynamics "
+                        f"{ds.dynamics!r} (known: {', '.join(sorted(DYNAMICS))})")
+    E, T1, N, _ = ds.states.shape
+    ref = zero_control_rollout(ds)
+    ctrl = torch.cat([ds.controls, ds.controls.new_zeros(E, 1, N, DEMO_CONTROL)], dim=1)
+    rows = torch.cat([ds.states.reshape(E, T1, -1), ref.reshape(E, T1, -1),
+                      ctrl.reshape(E, T1, -1)], dim=-1)  # (E, T+1, F)
+    arr = np.ascontiguousarray(rows.permute(2, 1, 0).numpy().astype(np.float64))
+    with atomic_path(Path(path), overwrite) as tmp, h5py.File(tmp, "w") as f:
+        f.create_dataset("demo_data", data=arr)
+    return Path(path)
+
+
+# ---- generic arrays ----------------------------------------------------------------------
+
+
+def _array(z: Any, name: str, ndim: int, shape: dict[int, int], path: Path, what: str) -> Tensor:
+    a = np.asarray(z[name])
+    if a.ndim != ndim or any(a.shape[i] != n for i, n in shape.items()):
+        raise DataError(f"{path}: {name!r} must be {what}, got shape {a.shape}")
+    if a.dtype.kind not in "fiu":
+        raise DataError(f"{path}: {name!r} must be numeric, got dtype {a.dtype}")
+    return torch.from_numpy(a.astype(np.float64 if a.dtype.kind == "f" else np.int64))
+
+
+def import_arrays(
+    path: Path,
+    dt: float | None = None,
+    seed: int = 0,
+    split: Sequence[float] = (0.8, 0.1, 0.1),
+    derive_velocity: bool = True,
+    radius: float = 0.25,
+) -> Dataset:
+    """Read generic arrays (``.npz``, see the module docstring) into a Dataset.
+
+    Args:
+        dt: time step; overrides the file's ``dt`` (one of the two is needed).
+        seed: seed of the split (when the file has no ``split``).
+        derive_velocity: for ``positions``, append finite-difference velocities
+            v_t = (p_{t+1} - p_t) / dt (the last repeated), giving states (x, y, vx, vy).
+        radius: agent radius, for the statistics.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path}: no such file")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise DataError(f"{path}: not a readable .npz archive ({type(e).__name__})") from None
+    if not hasattr(z, "files"):
+        raise DataError(f"{path}: not an .npz archive of named arrays")
+    with z:
+        keys = set(z.files)
+        if ("states" in keys) == ("positions" in keys):
+            raise DataError(f"{path}: needs exactly one of 'states' (E, T+1, N, n) or 'positions' "
+                            f"(E, T+1, N, 2); has {sorted(keys)}")
+        name = "states" if "states" in keys else "positions"
+        raw = np.asarray(z[name])
+        single = raw.ndim == 3
+        if raw.ndim not in (3, 4):
+            raise DataError(f"{path}: {name!r} must be (E, T+1, N, n) or (T+1, N, n), got shape "
+                            f"{raw.shape}")
+
+        def get(k: str, ndim: int, shape: dict[int, int], what: str) -> Tensor:
+            # Array k of ndim dims whose sizes `shape` (dim -> size) are checked; a
+            # single-episode file has no leading E dim.
+            if single:
+                sub = {i - 1: n for i, n in shape.items() if i > 0}
+                return _array(z, k, ndim - 1, sub, path, what).unsqueeze(0)
+            return _array(z, k, ndim, shape, path, what)
+
+        x = get(name, 4, {3: 2} if name == "positions" else {}, "(E, T+1, N, 2)"
+                if name == "positions" else "(E, T+1, N, n)").to(torch.float64)
+        E, T1, N, _ = x.shape
+        if T1 < 2:
+            raise DataError(f"{path}: {name!r} needs at least 2 time steps, got {T1}")
+        if dt is None:
+            if "dt" not in keys:
+                raise DataError(f"{path}: no 'dt' in the file; pass the time step (--dt)")
+            dt = float(np.asarray(z["dt"]))
+        if not dt > 0:
+            raise DataError(f"{path}: dt must be > 0, got {dt}")
+        if name == "positions" and derive_velocity:
+            v = (x[:, 1:] - x[:, :-1]) / dt
+            x = torch.cat([x, torch.cat([v, v[:, -1:]], dim=1)], dim=-1)
+        controls = None
+        if "controls" in keys:
+            controls = get("controls", 4, {0: E, 1: T1 - 1, 2: N},
+                           f"(E={E}, T={T1 - 1}, N={N}, m)").to(torch.float64)
+        params: dict[str, Tensor] = {}
+        for k in sorted(keys):
+            pname = k[len("param_"):] if k.startswith("param_") else None
+            pname = k if k in ("goal", "weights") else pname
+            if pname:
+                params[pname] = get(k, 3, {0: E, 1: N}, f"(E={E}, N={N}, k)").to(torch.float64)
+        agent_ids = get("agent_ids", 2, {0: E, 1: N}, f"(E={E}, N={N})").long() \
+            if "agent_ids" in keys else None
+        episode_index = None
+        if "episode_index" in keys:
+            episode_index = torch.from_numpy(np.asarray(z["episode_index"]).astype(np.int64))
+            episode_index = episode_index.reshape(-1)
+        if "split" in keys:
+            sp = torch.from_numpy(np.asarray(z["split"]).astype(np.int64)).reshape(-1)
+            if tuple(sp.shape) != (E,):
+                raise DataError(f"{path}: 'split' must be (E={E},), got shape {tuple(sp.shape)}")
+        else:
+            sp = _split(seed, E, split)
+        names = tuple(str(s) for s in np.asarray(z["weight_names"]).reshape(-1)) \
+            if "weight_names" in keys else ()
+        meta = {k: _scalar_str(z, k) for k in ("scenario", "dynamics", "settings") if k in keys}
+    settings: dict[str, Any] = {"source": str(path), "format": "npz", "radius": radius,
+                                "seed": seed, "split": list(split),
+                                "derive_velocity": derive_velocity}
+    if "settings" in meta:
+        try:
+            settings["original_settings"] = json.loads(meta["settings"])
+        except json.JSONDecodeError:
+            settings["original_settings"] = meta["settings"]
+    try:
+        ds = Dataset(
+            states=x.contiguous(),
+            controls=controls,
+            params=params,
+            split=sp,
+            dt=float(dt),
+            dynamics=meta.get("dynamics", "unknown"),
+            scenario="imported",
+            settings=settings,
+            agent_ids=agent_ids,
+            weight_names=names if "weights" in params else (),
+            seed=seed,
+            episode_index=episode_index,
+        )
+    except DataError as e:
+        raise DataError(f"{path}: {e}") from None
+    return with_stats(ds)
+
+
+def _scalar_str(z: Any, k: str) -> str:
+    return str(np.asarray(z[k]).reshape(-1)[0])
+
+
+def export_arrays(ds: Dataset, path: Path, overwrite: bool = False) -> Path:
+    """Write ``ds`` as generic arrays (``.npz``) that :func:`import_arrays` reads back."""
+    arrays: dict[str, np.ndarray] = {
+        "states": ds.states.numpy(),
+        "split": ds.split.numpy(),
+        "dt": np.asarray(ds.dt),
+        "scenario": np.asarray(ds.scenario),
+        "dynamics": np.asarray(ds.dynamics),
+        "settings": np.asarray(json.dumps(dict(ds.settings), sort_keys=True)),
+    }
+    if ds.controls is not None:
+        arrays["controls"] = ds.controls.numpy()
+    for k, v in ds.params.items():
+        arrays[f"param_{k}"] = v.numpy()
+    if ds.weight_names:
+        arrays["weight_names"] = np.asarray(ds.weight_names)
+    if ds.agent_ids is not None:
+        arrays["agent_ids"] = ds.agent_ids.numpy()
+    if ds.episode_index is not None:
+        arrays["episode_index"] = ds.episode_index.numpy()
+    path = Path(path)
+    with atomic_path(path, overwrite) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+    return path
+
+
+def detect_format(path: Path) -> str:
+    """``"npz"``, ``"demo_data"`` or ``"madg"`` from a file's contents."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path}: no such file")
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+    if head[:4] == b"PK\x03\x04":
+        return "npz"
+    if head != HDF5_SIGNATURE:
+        raise DataError(f"{path}: neither an HDF5 file (demo_data or madg data set) nor an "
+                        ".npz archive")
+    with open_hdf5(path) as f:
+        if "demo_data" in f:
+            return "demo_data"
+        if f.attrs.get("format") is not None:
+            return "madg"
+    raise DataError(f"{path}: neither a demo_data file, a madg data set nor an .npz archive")

@@ -1,0 +1,632 @@
+"""Data generation: episodes simulated from the ECE policies of the solver.
+
+Boundedly rational agents sample their controls from the entropic cost equilibrium of
+their game (Mehr et al. 2023, Thm. 1): u_t ~ N(-P_t x_t - a_t, Sigma_t) with
+Sigma_t = tau (R^ii + B^i' Z^i_{t+1} B^i)^-1, or, as the prior work did, from the Nash
+mean plus isotropic noise. Two modes:
+
+* ``full``: one full-horizon solve per episode, rolled out with closed-loop feedback;
+* ``receding``: a ``window``-step game re-solved at every step from the current state,
+  warm started by the previous solution shifted one step (the prior work's data).
+
+All episodes of a run (or of a batch of ``batch_size``) are solved together.
+
+Reproducibility: every random number of episode e comes from generators seeded by a hash
+of (seed, e): its scenario draws, its agent identities and its simulation noise (drawn
+up front, (T, M) per episode). The solver treats the games of a batch independently, so
+an episode's numbers do not depend on which other episodes share its batch, and a shard
+``I/N`` of a run is exactly the same episodes made in the whole run.
+
+Games whose solve does not converge are retried (the scenario's next warm start and
+twice the iterations per retry); those still not converged are dropped and counted in
+the statistics, never kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+from madg.data.dataset import TEST, TRAIN, VAL, Dataset
+from madg.data.scenarios import Episodes, Scenario, get_scenario
+from madg.data.stats import quality_stats
+from madg.errors import DataError, MadgError
+from madg.game.game import Game
+from madg.solve.ilq import SolverSettings, solve_game
+from madg.solve.simulate import window_game
+
+Progress = Callable[[str, int, int], None]
+"""progress(stage, done, total): called as generation advances (for a progress bar)."""
+
+
+@dataclass(frozen=True)
+class GenerateSettings:
+    """What to generate: the scenario, how many episodes, how agents sample, the split."""
+
+    scenario: str = "crossing"
+    """Scenario: crossing (two double integrators), maxent-madg (the prior work's
+    unicycles) or circle (N agents heading for the opposite point)."""
+    episodes: int = 500
+    """Number of episodes of the whole run (a shard makes a slice of them)."""
+    seed: int = 0
+    """Seed of every random draw (episode e uses generators seeded from (seed, e))."""
+    agents: int | None = None
+    """Number of agents (circle: default 4; maxent-madg: 2 or 3; crossing: 2)."""
+    horizon: int | None = None
+    """Simulated steps per episode (default: the scenario's, 60)."""
+    dt: float | None = None
+    """Time step in seconds (default: the scenario's, 0.1)."""
+    mode: Literal["default", "full", "receding"] = "default"
+    """full: one full-horizon solve with closed-loop feedback; receding: a window
+    re-solved every step; default: the scenario's (maxent-madg receding, others full)."""
+    window: int = 10
+    """Steps of the re-solved game in receding mode."""
+    temperature: float | None = None
+    """ECE temperature tau (default: the scenario's, 0.2 for crossing and circle)."""
+    sampling: Literal["default", "ece", "isotropic", "mean"] = "default"
+    """Control sampling: ece (the ECE covariance at the temperature), isotropic (mean
+    plus N(0, control_noise^2 I), the prior work's), mean (deterministic Nash); default:
+    the scenario's (maxent-madg isotropic, others ece)."""
+    control_noise: float | None = None
+    """Standard deviation of isotropic control noise (default: the scenario's, 1.0)."""
+    process_noise: float = 0.0
+    """Standard deviation of additive state noise per step."""
+    population: int | None = None
+    """Number of agent identities with fixed weights (none: weights drawn per episode)."""
+    random_initial: bool = False
+    """maxent-madg: perturb the prior work's fixed initial state per episode."""
+    options: str = ""
+    """Scenario parameters as a JSON object, e.g. '{"path_length": [5, 7]}' (see
+    docs/data-format.md for each scenario's parameters and their defaults)."""
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    """Fractions of train, validation and test episodes (a seeded split by episode)."""
+    shard: str | None = None
+    """Make only the slice I/N (0 <= I < N) of the run's episodes, e.g. 0/4."""
+    max_iterations: int = 50
+    """Most LQ solves per game (each retry doubles it)."""
+    tolerance: float | None = None
+    """Convergence tolerance of the solver's equilibrium residual max_t ||a_t||_inf, in
+    control units (default: the scenario's, 1e-3; maxent-madg 1e-2, 1% of its noise)."""
+    retries: int = 2
+    """Retries of games that did not converge before they are dropped."""
+    batch_size: int = 0
+    """Episodes solved together (0: all episodes of the run in one batch)."""
+    threads: int = 0
+    """Torch CPU threads during generation (0: torch's default)."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Settings resolved against the scenario: everything generation needs.
+
+    Attributes:
+        settings: the settings as given.
+        scenario: the scenario.
+        config: the scenario's configuration (its parameters, overrides applied).
+        mode, temperature, sampling, control_noise, tolerance: resolved choices.
+        episodes: global indices of the episodes to make (the shard's slice).
+    """
+
+    settings: GenerateSettings
+    scenario: Scenario
+    config: Any
+    mode: str
+    temperature: float
+    sampling: str
+    control_noise: float
+    tolerance: float
+    episodes: range
+
+    def as_json(self) -> dict[str, Any]:
+        """The resolved settings (JSON-serialisable), stored with the data."""
+        # Only the generation settings (a command's output path etc. are not data).
+        s = {f.name: getattr(self.settings, f.name) for f in fields(GenerateSettings)}
+        s["split"] = list(s["split"])
+        s.update(mode=self.mode, temperature=self.temperature, sampling=self.sampling,
+                 control_noise=self.control_noise, tolerance=self.tolerance)
+        cfg = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()}
+        return {"generate": s, "scenario": cfg}
+
+
+def parse_shard(shard: str | None) -> tuple[int, int]:
+    """``"I/N"`` -> (I, N); None -> (0, 1)."""
+    if shard is None:
+        return 0, 1
+    try:
+        i_s, n_s = shard.split("/")
+        i, n = int(i_s), int(n_s)
+    except ValueError:
+        raise MadgError(f"shard must be I/N with integers 0 <= I < N, got {shard!r}") from None
+    if n < 1 or not 0 <= i < n:
+        raise MadgError(f"shard must be I/N with 0 <= I < N, got {shard!r}")
+    return i, n
+
+
+def shard_range(episodes: int, shard: str | None) -> range:
+    """The episodes of shard I/N of a run of ``episodes``: a contiguous slice."""
+    i, n = parse_shard(shard)
+    return range(i * episodes // n, (i + 1) * episodes // n)
+
+
+def resolve(settings: GenerateSettings) -> Plan:
+    """Check the settings and resolve the scenario's defaults; raises MadgError naming
+    the first impossible parameter (before any work is done)."""
+    s = settings
+    scenario = get_scenario(s.scenario)
+    if s.episodes < 1:
+        raise MadgError(f"episodes must be >= 1, got {s.episodes}")
+    try:
+        options = json.loads(s.options) if s.options.strip() else {}
+    except json.JSONDecodeError as e:
+        raise MadgError(f"options must be a JSON object: {e}") from None
+    if not isinstance(options, dict):
+        raise MadgError(f"options must be a JSON object, got {s.options!r}")
+    cfg = scenario.configure(
+        options,
+        num_agents=s.agents,
+        horizon=s.horizon,
+        dt=s.dt,
+        random_initial=True if s.random_initial else None,
+    )
+    mode = scenario.mode if s.mode == "default" else s.mode
+    sampling = scenario.sampling if s.sampling == "default" else s.sampling
+    temperature = scenario.temperature if s.temperature is None else s.temperature
+    noise = scenario.control_noise if s.control_noise is None else s.control_noise
+    if temperature < 0:
+        raise MadgError(f"temperature must be >= 0, got {temperature}")
+    if noise < 0 or s.process_noise < 0:
+        raise MadgError("control_noise and process_noise must be >= 0")
+    if sampling == "ece" and temperature == 0:
+        sampling = "mean"
+    if mode == "receding" and s.window < 1:
+        raise MadgError(f"window must be >= 1, got {s.window}")
+    if s.population is not None:
+        if not scenario.population:
+            raise MadgError(f"scenario {scenario.name!r} has fixed weights; --population is "
+                            "not available for it")
+        if s.population < cfg.num_agents:
+            raise MadgError(f"population must have at least the {cfg.num_agents} agents of an "
+                            f"episode, got {s.population}")
+    if len(s.split) != 3 or min(s.split) < 0 or abs(sum(s.split) - 1.0) > 1e-6:
+        raise MadgError(f"split must be three fractions >= 0 that sum to 1, got {s.split}")
+    tolerance = scenario.tolerance if s.tolerance is None else s.tolerance
+    if s.max_iterations < 1 or not tolerance > 0 or s.retries < 0:
+        raise MadgError("max_iterations must be >= 1, tolerance > 0 and retries >= 0")
+    if s.batch_size < 0 or s.threads < 0:
+        raise MadgError("batch_size and threads must be >= 0")
+    if parse_shard(s.shard)[1] > s.episodes:
+        raise MadgError(f"shard {s.shard} splits {s.episodes} episodes into more shards than "
+                        "episodes")
+    return Plan(s, scenario, cfg, mode, float(temperature), sampling, float(noise),
+                float(tolerance), shard_range(s.episodes, s.shard))
+
+
+# ---- randomness ----------------------------------------------------------------------
+
+
+def stream_seed(seed: int, stream: str, index: int) -> int:
+    """A 64-bit generator seed for item ``index`` of ``stream`` under ``seed`` (a hash, so
+    neighbouring episodes get unrelated streams)."""
+    h = hashlib.blake2b(f"madg/{stream}/{seed}/{index}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little")
+
+
+def _generator(seed: int, stream: str, index: int) -> torch.Generator:
+    return torch.Generator().manual_seed(stream_seed(seed, stream, index))
+
+
+def episode_draws(
+    seed: int, episodes: Sequence[int], draws: int, population: int | None, num_agents: int
+) -> tuple[Tensor, Tensor | None]:
+    """Per-episode uniforms (B, draws) and agent identities (B, N) (distinct identities
+    per episode, uniform over the population) or None."""
+    us, ids = [], []
+    for e in episodes:
+        g = _generator(seed, "episode", e)
+        us.append(torch.rand(draws, generator=g, dtype=torch.float64))
+        if population is not None:
+            ids.append(torch.randperm(population, generator=g)[:num_agents])
+    u = torch.stack(us) if us else torch.zeros(0, draws, dtype=torch.float64)
+    return u, (torch.stack(ids) if population is not None else None)
+
+
+def identity_uniforms(seed: int, population: int, k: int = 3) -> Tensor:
+    """Uniforms (P, k) that fix the weights of each identity of a population."""
+    return torch.stack(
+        [torch.rand(k, generator=_generator(seed, "identity", p), dtype=torch.float64)
+         for p in range(population)]
+    )
+
+
+def episode_noise(
+    seed: int, episodes: Sequence[int], steps: int, controls: int, states: int, process: bool
+) -> tuple[Tensor, Tensor | None]:
+    """Standard normal control noise (B, T, M) and process noise (B, T, n) or None."""
+    eps, proc = [], []
+    for e in episodes:
+        g = _generator(seed, "noise", e)
+        eps.append(torch.randn(steps, controls, generator=g, dtype=torch.float64))
+        if process:
+            proc.append(torch.randn(steps, states, generator=g, dtype=torch.float64))
+    return torch.stack(eps), (torch.stack(proc) if process else None)
+
+
+def split_assignment(seed: int, episodes: int, fractions: Sequence[float]) -> Tensor:
+    """Split (E,) of all episodes of a run: a seeded permutation puts round(f_train E)
+    episodes in train, round(f_val E) in val and the rest in test."""
+    perm = torch.randperm(episodes, generator=_generator(seed, "split", 0))
+    rank = torch.empty_like(perm)
+    rank[perm] = torch.arange(episodes)
+    n_train = round(fractions[0] * episodes)
+    n_val = round(fractions[1] * episodes)
+    split = torch.full((episodes,), TEST, dtype=torch.int64)
+    split[rank < n_train + n_val] = VAL
+    split[rank < n_train] = TRAIN
+    return split
+
+
+# ---- simulation ------------------------------------------------------------------------
+
+
+def _sample(mean: Tensor, chol: Tensor | None, eps: Tensor, std: float | None) -> Tensor:
+    """mean (B, M) + L eps (L (B, M, M) Cholesky factor) or + std * eps; else the mean."""
+    if chol is not None:
+        return mean + (chol @ eps.unsqueeze(-1)).squeeze(-1)
+    if std is not None:
+        return mean + std * eps
+    return mean
+
+
+def _cholesky(cov: Tensor) -> Tensor:
+    L, info = torch.linalg.cholesky_ex(cov)
+    return torch.where((info == 0)[..., None, None], L, torch.zeros_like(L))
+
+
+@dataclass(frozen=True)
+class _Noise:
+    """How controls are sampled: ``sampling`` and the pre-drawn noise of the batch."""
+
+    sampling: str
+    std: float
+    eps: Tensor  # (B, T, M)
+    process: Tensor | None  # (B, T, n)
+    process_std: float
+
+
+def _step(game: Game, x: Tensor, u: Tensor, noise: _Noise, t: int) -> Tensor:
+    nxt = game.step(x, u)
+    if noise.process is not None:
+        nxt = nxt + noise.process_std * noise.process[:, t]
+    return nxt
+
+
+@dataclass
+class _Outcome:
+    """Per-episode results of one batch (B episodes)."""
+
+    states: Tensor  # (B, T+1, n)
+    controls: Tensor  # (B, T, M)
+    converged: Tensor  # (B,)
+    iterations: Tensor  # (B,)
+    retried: Tensor  # (B,)
+
+
+def _full(ep: Episodes, solver: SolverSettings, retries: int, noise: _Noise,
+          progress: Callable[[], None]) -> _Outcome:
+    """One full-horizon solve per episode (retried on the next warm start with twice the
+    iterations), then a closed-loop rollout of the sampled ECE policy.
+
+    The rollout is :func:`madg.solve.simulate`'s, but with each episode's pre-drawn noise
+    (``simulate`` draws one batch-wide stream, which would tie an episode's numbers to
+    its batch)."""
+    warm = ep.warm_starts
+    sol = solve_game(ep.game, ep.x0, solver, warm_start=warm[0] if warm else None)
+    retried = torch.zeros_like(sol.converged)
+    progress()
+    for r in range(1, retries + 1):
+        bad = torch.nonzero(~sol.converged).flatten()
+        if bad.numel() == 0:
+            break
+        ws = warm[r % len(warm)][bad] if warm else None
+        settings = replace(solver, max_iterations=solver.max_iterations * 2**r)
+        sub = solve_game(ep.game.select(bad), ep.x0[bad], settings, warm_start=ws)
+        retried[bad] = True
+        sol.iterations[bad] += sub.iterations
+        fix, ok = bad[sub.converged], sub.converged
+        for name in ("states", "controls", "gains", "offsets", "covariances", "converged"):
+            getattr(sol, name)[fix] = getattr(sub, name)[ok]
+        progress()
+    chol = _cholesky(sol.covariances) if noise.sampling == "ece" else None
+    std = noise.std if noise.sampling == "isotropic" else None
+    xs, us = [ep.x0], []
+    for t in range(sol.horizon):
+        x = xs[-1]
+        u = _sample(sol.mean_control(t, x), None if chol is None else chol[:, t],
+                    noise.eps[:, t], std)
+        us.append(u)
+        xs.append(_step(ep.game, x, u, noise, t))
+    return _Outcome(torch.stack(xs, 1), torch.stack(us, 1), sol.converged, sol.iterations,
+                    retried)
+
+
+def _receding(ep: Episodes, steps: int, window: int, solver: SolverSettings, retries: int,
+              noise: _Noise, progress: Callable[[], None]) -> _Outcome:
+    """Receding horizon: at each step a ``window``-step game is solved from the current
+    state (warm started by the previous solution shifted one step) and its first sampled
+    control applied. Games whose solve does not converge are re-solved at once with
+    twice the iterations per retry; a converged solve does not depend on the iteration
+    budget, so this equals re-simulating the episode with the larger budget. An episode
+    counts as converged when all its solves did."""
+    game, b = ep.game, ep.x0.shape[0]
+    xs, us = [ep.x0], []
+    conv = torch.ones(b, dtype=torch.bool)
+    retried = torch.zeros(b, dtype=torch.bool)
+    iters = torch.zeros(b, dtype=torch.long)
+    std = noise.std if noise.sampling == "isotropic" else None
+    warm: Tensor | None = None
+    for s in range(steps):
+        x = xs[-1]
+        sol = solve_game(window_game(game, s, window), x, solver, warm_start=warm)
+        ok, controls, cov = sol.converged.clone(), sol.controls.clone(), sol.covariances[:, 0]
+        iters += sol.iterations
+        for r in range(1, retries + 1):
+            bad = torch.nonzero(~ok).flatten()
+            if bad.numel() == 0:
+                break
+            sub = solve_game(window_game(game.select(bad), s, window), x[bad],
+                             replace(solver, max_iterations=solver.max_iterations * 2**r),
+                             warm_start=None if warm is None else warm[bad])
+            retried[bad] = True
+            iters[bad] += sub.iterations
+            fix = bad[sub.converged]
+            controls[fix], cov[fix] = sub.controls[sub.converged], sub.covariances[sub.converged, 0]
+            ok[fix] = True
+        conv &= ok
+        chol = _cholesky(cov) if noise.sampling == "ece" else None
+        u = _sample(controls[:, 0], chol, noise.eps[:, s], std)
+        us.append(u)
+        xs.append(_step(game, x, u, noise, s))
+        warm = torch.cat([controls[:, 1:], controls[:, -1:]], dim=1)
+        progress()
+    return _Outcome(torch.stack(xs, 1), torch.stack(us, 1), conv, iters, retried)
+
+
+# ---- the run ------------------------------------------------------------------------------
+
+
+def generate(settings: GenerateSettings, progress: Progress | None = None) -> Dataset:
+    """Generate the data set (or the shard) that ``settings`` describe.
+
+    Returns a :class:`~madg.data.Dataset` of the converged episodes with their global
+    ``episode_index``, split, private parameters and quality statistics (including how
+    many episodes were retried and dropped)."""
+    plan = resolve(settings)
+    s = plan.settings
+    old_threads = torch.get_num_threads()
+    if s.threads > 0:
+        torch.set_num_threads(s.threads)
+    try:
+        return _generate(plan, progress)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _generate(plan: Plan, progress: Progress | None) -> Dataset:
+    s, sc, cfg = plan.settings, plan.scenario, plan.config
+    N, T = cfg.num_agents, cfg.horizon
+    episodes = list(plan.episodes)
+    solver = SolverSettings(max_iterations=s.max_iterations, tolerance=plan.tolerance,
+                            temperature=plan.temperature if plan.sampling == "ece" else 0.0)
+    identity_w = None
+    if s.population is not None:
+        identity_w = sc.weights_from_uniform(cfg, identity_uniforms(s.seed, s.population))
+    split_all = split_assignment(s.seed, s.episodes, s.split)
+    batch = s.batch_size or max(len(episodes), 1)
+    chunks = [episodes[i : i + batch] for i in range(0, len(episodes), batch)]
+    # Progress units: per chunk, the solve and each retry (full) or each step (receding).
+    per_chunk = T if plan.mode == "receding" else 1 + s.retries
+    units = per_chunk * len(chunks)
+    done = 0
+    stage = "solving" if plan.mode == "full" else "receding-horizon steps"
+
+    def tick(to: int | None = None) -> None:
+        nonlocal done
+        done = min(done + 1 if to is None else to, units)
+        if progress is not None:
+            progress(stage, done, units)
+
+    parts: list[tuple[list[int], _Outcome, Episodes, Tensor | None]] = []
+    for c, chunk in enumerate(chunks):
+        u, ids = episode_draws(s.seed, chunk, sc.draws(cfg), s.population, N)
+        weights = None if ids is None or identity_w is None else identity_w[ids]
+        ep = sc.build(cfg, u, weights, s.window)
+        M, n = ep.game.control_dim, ep.game.state_dim
+        eps, proc = episode_noise(s.seed, chunk, T, M, n, s.process_noise > 0)
+        noise = _Noise(plan.sampling, plan.control_noise, eps, proc, s.process_noise)
+        if plan.mode == "full":
+            if ep.game.horizon != T:
+                raise MadgError(f"scenario {sc.name!r} cannot run in full mode")
+            out = _full(ep, solver, s.retries, noise, tick)
+            tick((c + 1) * per_chunk)  # retries that were not needed
+        else:
+            out = _receding(ep, T, s.window, solver, s.retries, noise, tick)
+        parts.append((chunk, out, ep, ids))
+
+    return _assemble(plan, parts, split_all, N)
+
+
+def _assemble(plan: Plan, parts: list[tuple[list[int], _Outcome, Episodes, Tensor | None]],
+              split_all: Tensor, N: int) -> Dataset:
+    s, sc, cfg = plan.settings, plan.scenario, plan.config
+    states, controls, index, ids_all = [], [], [], []
+    params: dict[str, list[Tensor]] = {}
+    dropped: list[int] = []
+    retried = first_try = iterations = 0
+    for chunk, out, ep, ids in parts:
+        keep = out.converged
+        idx = torch.tensor(chunk, dtype=torch.int64)
+        dropped += idx[~keep].tolist()
+        retried += int(out.retried.sum())
+        first_try += int((keep & ~out.retried).sum())
+        iterations += int(out.iterations.sum())
+        B = len(chunk)
+        x, u = out.states[keep], out.controls[keep]
+        states.append(x.reshape(*x.shape[:2], N, x.shape[2] // N))
+        controls.append(u.reshape(*u.shape[:2], N, u.shape[2] // N))
+        index.append(idx[keep])
+        for k, v in ep.params.items():
+            params.setdefault(k, []).append(v.reshape(B, N, -1)[keep])
+        if ids is not None:
+            ids_all.append(ids[keep])
+    episode_index = torch.cat(index)
+    kept = int(episode_index.numel())
+    if kept == 0:
+        raise DataError(f"no episode converged (all {len(plan.episodes)} dropped); try more "
+                        "--max-iterations or --retries, or other scenario options")
+    generation = {
+        "requested": len(plan.episodes),
+        "generated": kept,
+        "dropped": len(dropped),
+        "dropped_episodes": dropped,
+        "retried": retried,
+        "converged_first_try": first_try,
+        "solver_iterations": iterations,
+        "episode_ranges": [[plan.episodes.start, plan.episodes.stop]],
+    }
+    ds = Dataset(
+        states=torch.cat(states),
+        controls=torch.cat(controls),
+        params={k: torch.cat(v) for k, v in params.items()},
+        split=split_all[episode_index],
+        dt=float(cfg.dt),
+        dynamics=sc.dynamics,
+        scenario=sc.name,
+        settings=plan.as_json(),
+        agent_ids=torch.cat(ids_all) if ids_all else None,
+        weight_names=tuple(sc.weight_names(cfg)),
+        seed=s.seed,
+        episode_index=episode_index,
+    )
+    return with_stats(ds, generation)
+
+
+def with_stats(ds: Dataset, generation: Mapping[str, Any] | None = None) -> Dataset:
+    """The data set with its quality statistics (and generation counts) computed."""
+    stats = quality_stats(ds)
+    if generation is not None:
+        stats["generation"] = dict(generation)
+    return replace(ds, stats=stats)
+
+
+# ---- shards ---------------------------------------------------------------------------------
+
+
+def _ranges_union(ranges: Sequence[Sequence[int]]) -> list[list[int]]:
+    out: list[list[int]] = []
+    for a, b in sorted((int(r[0]), int(r[1])) for r in ranges):
+        if out and a < out[-1][1]:
+            raise DataError(f"shards overlap: episodes {a}..{min(b, out[-1][1]) - 1} appear twice")
+        if out and a == out[-1][1]:
+            out[-1][1] = b
+        else:
+            out.append([a, b])
+    return out
+
+
+def merge(datasets: Sequence[Dataset]) -> Dataset:
+    """Join shards of one run (same scenario, settings except the shard, and seed) into
+    the data set the whole run makes: episodes ordered by ``episode_index``, statistics
+    recomputed and generation counts summed."""
+    if not datasets:
+        raise DataError("nothing to merge")
+    first = datasets[0]
+
+    def key(d: Dataset) -> str:
+        st = json.loads(json.dumps(dict(d.settings)))
+        st.get("generate", {}).pop("shard", None)
+        return json.dumps(
+            [st, d.scenario, d.dynamics, d.dt, d.seed, list(d.weight_names), d.num_agents,
+             d.horizon, d.state_dim, d.control_dim, sorted(d.params),
+             d.agent_ids is None],
+            sort_keys=True,
+        )
+
+    k0 = key(first)
+    for i, d in enumerate(datasets[1:], start=1):
+        if key(d) != k0:
+            raise DataError(f"shard {i} was not made by the same run as shard 0 (settings, "
+                            "scenario, seed or shapes differ)")
+        if d.episode_index is None:
+            raise DataError(f"shard {i} has no episode_index; only generated shards merge")
+    if first.episode_index is None:
+        raise DataError("shard 0 has no episode_index; only generated shards merge")
+    gens = [dict(d.stats.get("generation", {})) for d in datasets]
+    ranges = _ranges_union([r for g in gens for r in g.get("episode_ranges", [])])
+    index = torch.cat([d.episode_index for d in datasets if d.episode_index is not None])
+    if index.unique().numel() != index.numel():
+        raise DataError("shards overlap: some episodes appear twice")
+    order = torch.argsort(index)
+
+    def cat(xs: list[Tensor]) -> Tensor:
+        return torch.cat(xs)[order]
+
+    controls = None if first.controls is None else cat([d.controls for d in datasets])  # type: ignore[misc]
+    ds = replace(
+        first,
+        states=cat([d.states for d in datasets]),
+        controls=controls,
+        params={k: cat([d.params[k] for d in datasets]) for k in first.params},
+        split=cat([d.split for d in datasets]),
+        agent_ids=None if first.agent_ids is None else cat([d.agent_ids for d in datasets]),  # type: ignore[misc]
+        episode_index=index[order],
+        settings=_without_shard(first.settings),
+    )
+    generation: dict[str, Any] = {
+        "requested": sum(int(g.get("requested", 0)) for g in gens),
+        "generated": ds.num_episodes,
+        "dropped": sum(int(g.get("dropped", 0)) for g in gens),
+        "dropped_episodes": sorted(e for g in gens for e in g.get("dropped_episodes", [])),
+        "retried": sum(int(g.get("retried", 0)) for g in gens),
+        "converged_first_try": sum(int(g.get("converged_first_try", 0)) for g in gens),
+        "solver_iterations": sum(int(g.get("solver_iterations", 0)) for g in gens),
+        "episode_ranges": ranges,
+    }
+    return with_stats(ds, generation)
+
+
+def _without_shard(settings: Mapping[str, Any]) -> dict[str, Any]:
+    out = json.loads(json.dumps(dict(settings)))
+    if "generate" in out:
+        out["generate"]["shard"] = None
+    return out
+
+
+def expected_episodes(ds: Dataset) -> int | None:
+    """The number of episodes of the whole run ``ds`` comes from (None if unknown)."""
+    try:
+        return int(ds.settings["generate"]["episodes"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+__all__ = [
+    "GenerateSettings",
+    "Plan",
+    "episode_draws",
+    "episode_noise",
+    "expected_episodes",
+    "generate",
+    "merge",
+    "parse_shard",
+    "resolve",
+    "shard_range",
+    "split_assignment",
+    "stream_seed",
+    "with_stats",
+]

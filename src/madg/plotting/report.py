@@ -1,0 +1,56 @@
+"""Figures of the study report: prediction error against horizon for every method, and
+the online-adaptation error against the number of observed steps k."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from madg.plotting.learn import _save  # noqa: E402
+
+
+def plot_error_by_horizon(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
+    """Mean position error per step ahead, one line per method (band: +- 1 sd over seeds)."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for method, cs in curves.items():
+        if method.startswith("ablation:") or "error_by_horizon" not in cs:
+            continue
+        arr = np.array(cs["error_by_horizon"], dtype=float)
+        if arr.ndim != 2 or arr.size == 0:
+            continue
+        m, sd = arr.mean(0), arr.std(0)
+        steps = np.arange(1, arr.shape[1] + 1)
+        ax.plot(steps, m, label=method)
+        if arr.shape[0] > 1:
+            ax.fill_between(steps, m - sd, m + sd, alpha=0.2)
+    ax.set_xlabel("steps ahead")
+    ax.set_ylabel("position error (m)")
+    ax.set_title("Prediction error against horizon (held-out agents)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_adaptation(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
+    """ADE after fitting the embedding on k observed steps, against the mean embedding."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for method, cs in curves.items():
+        rows = cs.get("adaptation_k")
+        if not rows:
+            continue
+        arr = np.array(rows, dtype=float)
+        ax.plot(arr[:, 0], arr[:, 1], "o-", label=f"{method}: fitted embedding")
+        ax.plot(arr[:, 0], arr[:, 2], "s--", label=f"{method}: mean embedding")
+    ax.set_xlabel("observed steps k")
+    ax.set_ylabel("ADE of steps k+1..T (m)")
+    ax.set_title("Online adaptation of new agents' embeddings")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
