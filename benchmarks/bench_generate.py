@@ -47,6 +47,8 @@ class BenchSettings:
     """Episodes per run (the targets are for 500)."""
     threads: int = 1
     """Torch CPU threads (1 is fastest on a busy 2-core machine; 0: torch's default)."""
+    tolerance: float = 1e-3
+    """Solver tolerance (generation's default 1e-3)."""
 
 
 def _load() -> float | None:
@@ -63,7 +65,8 @@ def main(s: BenchSettings) -> None:
     names = list(CASES) if s.case == "both" else [s.case]
     for name in names:
         base, target = CASES[name]
-        settings = GenerateSettings(**{**base.__dict__, "episodes": s.episodes})
+        settings = GenerateSettings(**{**base.__dict__, "episodes": s.episodes,
+                                       "tolerance": s.tolerance})
         times, cpu, ds = [], [], None
         for r in range(s.runs):
             t0, c0 = time.perf_counter(), time.process_time()
@@ -83,7 +86,8 @@ def main(s: BenchSettings) -> None:
             "episodes": s.episodes, "horizon": ds.horizon, "mode": ds.settings["generate"]["mode"],
             "median_s": round(med, 3), "runs_s": [round(t, 3) for t in times],
             "median_cpu_s": round(med_cpu, 3), "load_average_1min": _load(),
-            "target_s": target, "generated": gen["generated"], "dropped": gen["dropped"],
+            "target_s": target, "tolerance": s.tolerance,
+            "generated": gen["generated"], "dropped": gen["dropped"],
             "retried": gen["retried"],
             "lq_solves_per_episode": gen["solver_iterations"] / s.episodes,
             "threads": torch.get_num_threads(), "cpus": os.cpu_count(),

@@ -31,7 +31,7 @@ def _digest(path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _assert_same(a: Dataset, b: Dataset, settings: bool = True) -> None:
+def _assert_same(a: Dataset, b: Dataset) -> None:
     assert torch.equal(a.states, b.states)
     assert a.controls is not None and b.controls is not None
     assert torch.equal(a.controls, b.controls)
@@ -42,8 +42,7 @@ def _assert_same(a: Dataset, b: Dataset, settings: bool = True) -> None:
     assert a.episode_index is not None and b.episode_index is not None
     assert torch.equal(a.episode_index, b.episode_index)
     assert dict(a.stats) == dict(b.stats)
-    if settings:
-        assert dict(a.settings) == dict(b.settings)
+    assert dict(a.settings) == dict(b.settings)
 
 
 def test_same_seed_same_file_contents(small_crossing, tmp_path, SMALL):
@@ -69,7 +68,7 @@ def test_shards_merge_to_the_one_run_result(small_crossing, tmp_path, SMALL):
     save(small_crossing, tmp_path / "one.h5")
     assert _digest(tmp_path / "merged.h5") == _digest(tmp_path / "one.h5")
     # Batches of any size give the same episodes (the solver treats games independently).
-    _assert_same(generate(replace(SMALL, batch_size=4)), small_crossing, settings=False)
+    _assert_same(generate(replace(SMALL, batch_size=4)), small_crossing)
 
 
 def test_merge_refuses_overlaps_and_foreign_shards(small_crossing, SMALL):
@@ -175,3 +174,30 @@ def test_shard_ranges_partition_the_run():
     assert parse_shard(None) == (0, 1)
     parts = [shard_range(10, f"{i}/3") for i in range(3)]
     assert [list(p) for p in parts] == [[0, 1, 2], [3, 4, 5], [6, 7, 8, 9]]
+
+
+def test_noise_free_rollout_is_the_solvers_nominal_trajectory(SMALL):
+    """With sampling "mean" the closed-loop rollout of the feedback policy reproduces the
+    solver's own nominal trajectory (an independent computation of the same episodes)."""
+    from madg.solve import SolverSettings, solve_game
+
+    s = replace(SMALL, episodes=3, sampling="mean")
+    ds = generate(s)
+    plan = resolve(s)
+    u, _ = episode_draws(s.seed, range(3), plan.scenario.draws(plan.config), None, 2)
+    ep = plan.scenario.build(plan.config, u, None, plan.config.horizon)
+    sol = solve_game(ep.game, ep.x0, SolverSettings(tolerance=s.tolerance, temperature=0.0),
+                     warm_start=ep.warm_starts[0])
+    assert bool(sol.converged.all())
+    torch.testing.assert_close(ds.states.reshape(3, s.horizon + 1, 8), sol.states,
+                               atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("scenario", "mode"), [("maxent-madg", "full"), ("crossing", "receding")]
+)
+def test_every_scenario_runs_in_both_modes(scenario, mode):
+    ds = generate(GenerateSettings(scenario=scenario, mode=mode, episodes=2, horizon=8,
+                                   window=5, seed=0))
+    assert ds.num_episodes == 2 and ds.settings["generate"]["mode"] == mode
+    assert ds.stats["generation"]["dropped"] == 0

@@ -41,6 +41,9 @@ from madg.game.game import Game
 from madg.solve.ilq import SolverSettings, solve_game
 from madg.solve.simulate import window_game
 
+EXECUTION_ONLY = frozenset({"batch_size", "threads"})
+"""GenerateSettings fields that do not change the data (not stored in the file)."""
+
 Progress = Callable[[str, int, int], None]
 """progress(stage, done, total): called as generation advances (for a progress bar)."""
 
@@ -90,15 +93,18 @@ class GenerateSettings:
     """Make only the slice I/N (0 <= I < N) of the run's episodes, e.g. 0/4."""
     max_iterations: int = 50
     """Most LQ solves per game (each retry doubles it)."""
-    tolerance: float | None = None
+    tolerance: float = 1e-3
     """Convergence tolerance of the solver's equilibrium residual max_t ||a_t||_inf, in
-    control units (default: the scenario's, 1e-3; maxent-madg 1e-2, 1% of its noise)."""
+    control units (1e-2 makes maxent-madg about 20% faster and is still 1% of its noise)."""
     retries: int = 2
     """Retries of games that did not converge before they are dropped."""
     batch_size: int = 0
-    """Episodes solved together (0: all episodes of the run in one batch)."""
-    threads: int = 0
-    """Torch CPU threads during generation (0: torch's default)."""
+    """Episodes solved together (0: all episodes of the run in one batch); does not
+    change the data."""
+    threads: int = 1
+    """Torch CPU threads during generation (0: torch's default). One is fastest on a
+    shared 2-core machine: the solver's small batched matrices gain little from
+    intra-op threads and lose much when the cores are busy. Does not change the data."""
 
 
 @dataclass(frozen=True)
@@ -109,7 +115,7 @@ class Plan:
         settings: the settings as given.
         scenario: the scenario.
         config: the scenario's configuration (its parameters, overrides applied).
-        mode, temperature, sampling, control_noise, tolerance: resolved choices.
+        mode, temperature, sampling, control_noise: resolved generation choices.
         episodes: global indices of the episodes to make (the shard's slice).
     """
 
@@ -120,16 +126,17 @@ class Plan:
     temperature: float
     sampling: str
     control_noise: float
-    tolerance: float
     episodes: range
 
     def as_json(self) -> dict[str, Any]:
         """The resolved settings (JSON-serialisable), stored with the data."""
-        # Only the generation settings (a command's output path etc. are not data).
-        s = {f.name: getattr(self.settings, f.name) for f in fields(GenerateSettings)}
+        # Only what determines the data: not a command's output path, nor the batch size
+        # and thread count (shards made with other values still merge).
+        s = {f.name: getattr(self.settings, f.name) for f in fields(GenerateSettings)
+             if f.name not in EXECUTION_ONLY}
         s["split"] = list(s["split"])
         s.update(mode=self.mode, temperature=self.temperature, sampling=self.sampling,
-                 control_noise=self.control_noise, tolerance=self.tolerance)
+                 control_noise=self.control_noise)
         cfg = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()}
         return {"generate": s, "scenario": cfg}
 
@@ -195,8 +202,7 @@ def resolve(settings: GenerateSettings) -> Plan:
                             f"episode, got {s.population}")
     if len(s.split) != 3 or min(s.split) < 0 or abs(sum(s.split) - 1.0) > 1e-6:
         raise MadgError(f"split must be three fractions >= 0 that sum to 1, got {s.split}")
-    tolerance = scenario.tolerance if s.tolerance is None else s.tolerance
-    if s.max_iterations < 1 or not tolerance > 0 or s.retries < 0:
+    if s.max_iterations < 1 or not s.tolerance > 0 or s.retries < 0:
         raise MadgError("max_iterations must be >= 1, tolerance > 0 and retries >= 0")
     if s.batch_size < 0 or s.threads < 0:
         raise MadgError("batch_size and threads must be >= 0")
@@ -204,7 +210,7 @@ def resolve(settings: GenerateSettings) -> Plan:
         raise MadgError(f"shard {s.shard} splits {s.episodes} episodes into more shards than "
                         "episodes")
     return Plan(s, scenario, cfg, mode, float(temperature), sampling, float(noise),
-                float(tolerance), shard_range(s.episodes, s.shard))
+                shard_range(s.episodes, s.shard))
 
 
 # ---- randomness ----------------------------------------------------------------------
@@ -364,12 +370,13 @@ def _receding(ep: Episodes, steps: int, window: int, solver: SolverSettings, ret
     budget, so this equals re-simulating the episode with the larger budget. An episode
     counts as converged when all its solves did."""
     game, b = ep.game, ep.x0.shape[0]
+    # The first solve starts from the scenario's warm start cut to the window.
+    warm = ep.warm_starts[0][:, :window] if ep.warm_starts else None
     xs, us = [ep.x0], []
     conv = torch.ones(b, dtype=torch.bool)
     retried = torch.zeros(b, dtype=torch.bool)
     iters = torch.zeros(b, dtype=torch.long)
     std = noise.std if noise.sampling == "isotropic" else None
-    warm: Tensor | None = None
     for s in range(steps):
         x = xs[-1]
         sol = solve_game(window_game(game, s, window), x, solver, warm_start=warm)
@@ -421,7 +428,7 @@ def _generate(plan: Plan, progress: Progress | None) -> Dataset:
     s, sc, cfg = plan.settings, plan.scenario, plan.config
     N, T = cfg.num_agents, cfg.horizon
     episodes = list(plan.episodes)
-    solver = SolverSettings(max_iterations=s.max_iterations, tolerance=plan.tolerance,
+    solver = SolverSettings(max_iterations=s.max_iterations, tolerance=s.tolerance,
                             temperature=plan.temperature if plan.sampling == "ece" else 0.0)
     identity_w = None
     if s.population is not None:
@@ -445,13 +452,12 @@ def _generate(plan: Plan, progress: Progress | None) -> Dataset:
     for c, chunk in enumerate(chunks):
         u, ids = episode_draws(s.seed, chunk, sc.draws(cfg), s.population, N)
         weights = None if ids is None or identity_w is None else identity_w[ids]
-        ep = sc.build(cfg, u, weights, s.window)
+        # The game's horizon: the re-solved window (receding) or the whole episode.
+        ep = sc.build(cfg, u, weights, s.window if plan.mode == "receding" else T)
         M, n = ep.game.control_dim, ep.game.state_dim
         eps, proc = episode_noise(s.seed, chunk, T, M, n, s.process_noise > 0)
         noise = _Noise(plan.sampling, plan.control_noise, eps, proc, s.process_noise)
         if plan.mode == "full":
-            if ep.game.horizon != T:
-                raise MadgError(f"scenario {sc.name!r} cannot run in full mode")
             out = _full(ep, solver, s.retries, noise, tick)
             tick((c + 1) * per_chunk)  # retries that were not needed
         else:

@@ -339,8 +339,9 @@ def maxent_madg(
     cfg: MaxEntConfig, u: Tensor, weights: Tensor | None = None, window: int = 10
 ) -> Episodes:
     """The ``maxent-madg`` scenario for B episodes from uniforms u (B, 4N) (used only
-    with ``random_initial``); the game's horizon is the receding ``window`` and its
-    reference covers the whole simulation plus one window."""
+    with ``random_initial``); the game's horizon is ``window`` (the receding window, or
+    the whole episode for a full-horizon solve) and its reference covers the whole
+    simulation plus one window."""
     B, N = u.shape[0], cfg.num_agents
     base = torch.tensor(MAXENT_MADG_X0[N], dtype=u.dtype, device=u.device).expand(B, 4 * N)
     x0 = base.clone()
@@ -370,7 +371,9 @@ class Scenario:
     Attributes:
         name: the name on the command line.
         config_type: the frozen configuration dataclass (parameters and ranges).
-        build: ``build(config, u, weights, window) -> Episodes``.
+        build: ``build(config, u, weights, window) -> Episodes``; ``window`` is the
+            horizon of the game to solve (scenarios without time-varying parameters
+            build the whole episode's game and ignore it).
         draws: number of uniforms per episode, ``draws(config)``.
         dynamics: the agents' dynamics name stored with the data.
         weight_names: names of the private weights.
@@ -380,7 +383,6 @@ class Scenario:
         sampling: default control sampling, "ece" (the ECE covariance at the
             temperature) or "isotropic" (N(0, control_noise^2 I) around the mean).
         control_noise: default standard deviation of isotropic control noise.
-        tolerance: default solver tolerance on the equilibrium residual (control units).
         population: whether agent identities with fixed weights are supported.
     """
 
@@ -394,7 +396,6 @@ class Scenario:
     temperature: float = 0.2
     sampling: str = "ece"
     control_noise: float = 1.0
-    tolerance: float = 1e-3
     population: bool = True
 
     def configure(self, options: Mapping[str, Any] | None = None, **overrides: Any) -> Any:
@@ -491,9 +492,6 @@ SCENARIOS: dict[str, Scenario] = {
         temperature=1.0,
         sampling="isotropic",
         control_noise=1.0,
-        # 1% of the N(0, I) control noise; far stricter than the prior work's own stop
-        # (sum |x - x_bar| <= 1) and about 40% fewer LQ solves than 1e-3.
-        tolerance=1e-2,
         population=False,
     ),
 }
