@@ -37,6 +37,17 @@ class ModelConfig:
     """Width of CostNet's hidden layers."""
     cost_layers: int = 2
     """Number of hidden layers of CostNet (>= 1)."""
+    cost_form: Literal["quadratic", "mlp"] = "quadratic"
+    """CostNet's form: a learned quadratic in the ego control (state- and
+    embedding-dependent minimiser and curvature) plus a bounded smooth residual, or a
+    plain smooth MLP of all inputs (see madg.learn.networks.CostNet)."""
+    cost_residual: float = 0.0
+    """Bound A of the quadratic form's non-quadratic residual (0: none, the default: a
+    residual lets the curvature at the policy's control go negative, which the entropy
+    term then exploits)."""
+    cost_control_prior: float = 0.0
+    """CostNet adds this times 1/2 ||u||^2 (controls in units of the data's standard
+    deviation); useful for the "mlp" form (an initially convex cost)."""
     cost_context: Literal["joint", "pooled"] = "joint"
     """CostNet's view of the others: the whole joint state (the paper, fixed N) or the
     others relative to the ego agent, pooled (any N)."""
@@ -92,6 +103,17 @@ class LossConfig:
     """Weight of the acceleration loss (paper: 0.1)."""
     embedding: float = 0.1
     """Weight of the embedding loss (||e|| - 1)^2 (paper: 0.1)."""
+    correction: float = 1.0
+    """Weight (as a multiple of ``ece``) of the Laplace correction term: with 1 the ECE
+    terms plus the correction are the importance-sampled negative log-likelihood of
+    the demonstrations (guided cost learning with the policy's ECE Gaussian as the
+    sampler), so the cost cannot fall away from the data unseen; 0 gives the paper's
+    pure Laplace ECE loss."""
+    correction_samples: int = 8
+    """Samples per agent and step of the correction's importance sampler."""
+    correction_scale: float = 1.5
+    """The sampler's standard deviation as a multiple of the Laplace one (wider
+    proposals see more of the cost)."""
     logdet: Literal["diagonal", "exact"] = "diagonal"
     """log det of the Hessian: sum of the log diagonal (fast, the paper's) or of the log
     eigenvalues (exact)."""
@@ -101,6 +123,9 @@ class LossConfig:
     hessian_max: float = 1e4
     """Curvatures above this are clipped in the log-determinant (bounds the entropy
     term when demonstrations are noise-free)."""
+    newton_radius: float = 3.0
+    """Trust region (normalised control units: data standard deviations) of the Newton
+    step that estimates the cost's minimiser from the policy's control."""
     rollout_steps: int = 1
     """Length L of the windows: the dynamics loss compares an L-step rollout of policy
     and dynamics with the data (1: one-step prediction)."""
@@ -113,17 +138,22 @@ class LossConfig:
                 raise MadgError(f"loss.{name} weight must be >= 0, got {getattr(self, name)}")
         if self.rollout_steps < 1:
             raise MadgError(f"loss.rollout_steps must be >= 1, got {self.rollout_steps}")
+        if self.correction < 0 or self.correction_samples < 1 or self.correction_scale <= 0:
+            raise MadgError("need loss.correction >= 0, correction_samples >= 1, "
+                            "correction_scale > 0")
         if not 0 < self.hessian_floor < self.hessian_max:
             raise MadgError("need 0 < loss.hessian_floor < loss.hessian_max")
 
     @property
     def weights(self) -> dict[str, float]:
         """The weight of each term, by term name."""
-        return {k: float(getattr(self, k)) for k in TERMS}
+        w = {k: float(getattr(self, k)) for k in TERMS if k != "correction"}
+        w["correction"] = float(self.ece * self.correction)
+        return w
 
 
-#: Names of the loss terms, in the order of the paper's list (Sec. III).
-TERMS = ("dynamics", "acceleration", "embedding", "ece", "entropy")
+#: Names of the loss terms: the paper's (Sec. III), then the Laplace correction.
+TERMS = ("dynamics", "acceleration", "embedding", "ece", "entropy", "correction")
 
 
 @dataclass(frozen=True)
@@ -134,14 +164,17 @@ class TrainConfig:
     """The networks."""
     loss: LossConfig = field(default_factory=LossConfig)
     """The loss terms."""
-    epochs: int = 300
-    """Most passes over the training windows."""
+    epochs: int = 100
+    """Most passes over the training windows (the cosine schedule spans them)."""
     batch_size: int = 512
     """Windows per optimiser step (the global batch under DDP)."""
     optimizer: Literal["adamw", "adam"] = "adamw"
     """Optimiser of networks and embeddings."""
     lr: float = 3e-3
     """Peak learning rate."""
+    embedding_lr: float = 10.0
+    """Learning rate of the embedding table as a multiple of lr (each row only gets a
+    gradient from its own episode's windows, a small share of each batch)."""
     weight_decay: float = 1e-4
     """AdamW weight decay of the network weights (not biases, not embeddings)."""
     schedule: Literal["cosine", "constant"] = "cosine"
@@ -165,10 +198,14 @@ class TrainConfig:
     """Validation protocol: steps k of each validation episode observed; the embeddings
     of agents not seen in training are fitted on them, the losses and the rollout
     error (val_ade, val_fde) are measured on the rest."""
-    val_adapt_steps: int = 25
-    """Adam steps on the validation embeddings per epoch (warm-started each epoch)."""
+    val_adapt_steps: int = 50
+    """Adam steps fitting the validation embeddings each epoch (from the mean embedding,
+    as for new agents at test time)."""
     val_adapt_lr: float = 0.05
     """Learning rate of the validation embeddings."""
+    adapt_terms: Literal["all", "prediction"] = "all"
+    """Loss new agents' embeddings are fitted with (validation, Fig. 5, ``madg adapt``):
+    the training loss ("all") or its prediction terms only (no ECE terms)."""
     seed: int = 0
     """Seed of initialisation and batch order (same seed, same numbers)."""
     device: str = "cpu"

@@ -7,35 +7,41 @@ mean of its samples' losses (what makes data-parallel training exact).
 The ECE terms (derivation, with the signs used here; also in docs/model.md).
 Under the entropic cost equilibrium agent i's control is distributed as
 p(u_i | x) = exp(-C_i(x, u_i) / tau) / Z_i(x), tau the temperature. Expand C_i to second
-order around its minimiser u*_i, with H_i the Hessian of C_i in u_i (Laplace):
-    Z_i = exp(-C_i(u*) / tau) (2 pi tau)^{m/2} det(H_i)^{-1/2},
-    -tau log p(u_obs) = C_i(u_obs) - C_i(u*) - (tau/2) log det H_i + const.      (1)
-The second equality is the negative log-likelihood of a demonstrated control: a cost
-difference minus half the log-determinant. Its last two terms, -tau log Z_i = C_i(u*)
-+ (tau/2) log det H_i, are the agent's free energy ("the cost plus the entropy-weighted
-log-determinant" of the paper): minimising it over u gives the mean of
-exp(-C_i/tau) to first order in tau (its gradient (tau/2) d log det H is the skewness
-correction from the mode to the mean).
+order around its minimiser u*, H its Hessian in u_i (Laplace):
+    Z_i = exp(-C_i(u*) / tau) (2 pi tau)^{m/2} det(H)^{-1/2},
+    -tau log p(u_obs) = C_i(u_obs) - C_i(u*) - (tau/2) log det H + const.        (1)
+The negative log-likelihood of a demonstrated control is a cost difference minus half
+the log-determinant: minimising it lowers the cost of demonstrated controls, raises
+the cost's minimum and sharpens the curvature until exp(-C/tau) has the
+demonstrations' spread. (C(u*) + (tau/2) log det H = -tau log Z is the agent's free
+energy: "the cost plus the entropy-weighted log-determinant" of the paper; (1) is the
+demonstration's cost minus that free energy.)
 
-So the two parties get two objectives on one expression:
-* CostNet and the embeddings minimise (1) with u* the policy's control: lower the cost
-  of demonstrated controls, raise it at the policy's control, sharpen the curvature
-  until exp(-C/tau) has the demonstrations' spread;
-* PolicyNet minimises the free energy C_i(u_pi) + (tau/2) log det H_i(u_pi): its
-  control is pushed to the minimiser (to first order, the mean) of the learned cost.
-Both come from one loss by feeding CostNet the policy's control through a gradient
-reversal (identity forward, negated gradient backward):
-    L_ece     = w_ece     * mean[C(u_obs) - C(R(u_pi))]
-    L_entropy = w_entropy * mean[-1/2 log det H(R(u_pi))],     tau = w_entropy / w_ece.
-CostNet's gradient of L_ece + L_entropy is that of (1); the policy's (through R) is that
-of the free energy. Curvatures are taken in normalised control units and pass through a
-soft floor before the log (a non-convex cost gets a finite gradient towards convexity).
+The minimiser u* is estimated from the policy's control u_pi by one Newton step,
+C(u*) ~ C(u_pi) - 1/2 g'H^-1 g (g, H the gradient and Hessian at u_pi). Without that
+correction (u* := u_pi) the cost-net objective C(u_obs) - C(u_pi) is unbounded below
+whenever u_pi is not exactly the minimiser (a steep slope at u_pi "explains" the
+data), which made the policy's ECE gradient explode; with it, (1) is, for a quadratic
+cost, exactly the Gaussian negative log-likelihood 1/2 (d + H^-1 g)'H(d + H^-1 g)
+- (tau/2) log det H, d = u_obs - u_pi, bounded below.
+
+So, with tau = w_entropy / w_ece and everything at the policy's detached control:
+    L_ece     = w_ece     * mean[C(u_obs) - C(u_pi) + 1/2 g'H^-1 g + g.(u_pi - sg(u_pi))]
+    L_entropy = w_entropy * mean[-1/2 log det H(u_pi)]
+CostNet and the embeddings descend (1). The last ECE summand is zero in value; its
+gradient in the policy is exactly that of C(u_pi) with CostNet frozen, so the policy
+is pushed to a minimiser of the learned cost (the ECE policy's mean is the cost's
+minimiser for a quadratic cost; the free energy's (tau/2) d log det H / du skewness
+correction to the mean would need third derivatives and is not used). Curvatures are
+taken in normalised control units and pass through a soft floor before the log (a
+non-convex cost gets a finite gradient towards convexity).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -43,22 +49,6 @@ from torch import Tensor
 from madg.learn.config import TERMS, LossConfig
 from madg.learn.model import MADGModel
 from madg.learn.windows import Batch
-
-
-class _ReverseGrad(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx: object, x: Tensor) -> Tensor:  # type: ignore[override]
-        return x.view_as(x)
-
-    @staticmethod
-    def backward(ctx: object, g: Tensor) -> Tensor:  # type: ignore[override]
-        return -g
-
-
-def reverse_grad(x: Tensor) -> Tensor:
-    """Identity in the forward pass, negated gradient in the backward pass."""
-    return _ReverseGrad.apply(x)  # type: ignore[no-untyped-call, no-any-return]
-
 
 # ---- metrics ---------------------------------------------------------------------
 
@@ -95,6 +85,9 @@ class EceMetrics(Metrics):
     """Mean learned cost of the demonstrated controls."""
     cost_policy: Tensor
     """Mean learned cost of the policy's controls."""
+    newton: Tensor
+    """Mean Newton decrement 1/2 g'H^-1 g at the policy's controls (0 when the policy
+    sits at the cost's minimiser)."""
 
 
 @dataclass(frozen=True)
@@ -133,18 +126,78 @@ def embedding_loss(e: Tensor) -> tuple[Tensor, EmbeddingMetrics]:
     return ((norm - 1) ** 2).mean(), EmbeddingMetrics(mean_norm=norm.detach().mean())
 
 
-def ece_loss(cost_demo: Tensor, cost_policy: Tensor) -> tuple[Tensor, EceMetrics]:
-    """Cost term of the ECE loss, mean[C(u_obs) - C(u_pi)] (see the module docstring;
-    ``cost_policy`` must be evaluated at the policy's control through
-    :func:`reverse_grad` for the policy to be pushed to the cost's minimiser)."""
-    value = (cost_demo - cost_policy).mean()
-    return value, EceMetrics(cost_demo=cost_demo.detach().mean(),
-                             cost_policy=cost_policy.detach().mean())
+def policy_term(grad: Tensor, u: Tensor) -> Tensor:
+    """sg(g) . (u - sg(u)) per sample: zero in value, and its gradient in the policy's
+    parameters is that of the learned cost C(sg(theta), u_pi) (g = dC/du at u_pi), so
+    descending it moves the policy's control towards a minimiser of the cost."""
+    return (grad.detach() * (u - u.detach())).sum(-1)
+
+
+def ece_loss(cost_demo: Tensor, cost_policy: Tensor, newton: Tensor | None = None,
+             policy: Tensor | None = None) -> tuple[Tensor, EceMetrics]:
+    """Cost term of the ECE loss (see the module docstring):
+    mean[C(u_obs) - (C(u_pi) - newton) + policy].
+
+    C(u_obs) - (C(u_pi) - newton) is the demonstrated control's cost above the cost's
+    minimum, estimated by one Newton step from the policy's (detached) control
+    (``newton`` = 1/2 g'H^-1 g, :func:`newton_decrement`; None: 0): it trains CostNet
+    and the embeddings. ``policy`` (:func:`policy_term`) is zero in value and trains the
+    policy; None: the policy gets no gradient from this term."""
+    est_min = cost_policy if newton is None else cost_policy - newton
+    per = cost_demo - est_min
+    if policy is not None:
+        per = per + policy
+    zero = cost_demo.new_zeros(())
+    return per.mean(), EceMetrics(
+        cost_demo=cost_demo.detach().mean(), cost_policy=cost_policy.detach().mean(),
+        newton=zero if newton is None else newton.detach().mean(),
+    )
+
+
+def newton_step(grad: Tensor, hessian: Tensor, mode: str = "diagonal", radius: float = 3.0
+                ) -> tuple[Tensor, Tensor]:
+    """Minimise the quadratic model g'd + 1/2 d'Hd of the cost around a control over
+    the box |d_k| <= radius along each curvature direction (the coordinates for
+    ``mode="diagonal"``, H by its diagonal (..., m); the eigenvectors of the full H
+    (..., m, m) for ``"exact"``). Returns the step d (..., m) and the decrement
+    -(g'd + 1/2 d'Hd) >= 0 (...,): 1/2 g'H^-1 g where the Newton step fits the box,
+    growing only linearly in g outside it and where the cost is not convex (where the
+    plain Newton step would be unbounded)."""
+    if mode == "diagonal":
+        g, h, V = grad, hessian, None
+    elif mode == "exact":
+        lam, V = torch.linalg.eigh(0.5 * (hessian + hessian.transpose(-1, -2)))
+        g, h = (V.transpose(-1, -2) @ grad.unsqueeze(-1)).squeeze(-1), lam
+    else:
+        raise ValueError(f"unknown log-det mode {mode!r}; choose 'diagonal' or 'exact'")
+    inside = (h > 0) & (g.abs() <= radius * h)
+    h_in = torch.where(inside, h, torch.ones_like(h))
+    step = torch.where(inside, -g / h_in, -radius * torch.sign(g))
+    dec = torch.where(inside, 0.5 * g * g / h_in, radius * g.abs() - 0.5 * h * radius**2)
+    if V is not None:
+        step = (V @ step.unsqueeze(-1)).squeeze(-1)
+    return step, dec.sum(-1)
+
+
+def newton_decrement(grad: Tensor, hessian: Tensor, mode: str = "diagonal",
+                     radius: float = 3.0) -> Tensor:
+    """The decrement of :func:`newton_step`: how far the cost's quadratic model at a
+    control falls below it at its (box-constrained) minimiser."""
+    return newton_step(grad, hessian, mode, radius)[1]
 
 
 def soft_floor(h: Tensor, floor: float) -> Tensor:
     """floor * softplus(h / floor): ~h for h >> floor, positive everywhere."""
     return floor * torch.nn.functional.softplus(h / floor)
+
+
+def log_soft_floor(h: Tensor, floor: float) -> Tensor:
+    """log(soft_floor(h)) without underflow: ~log h for h >> floor and
+    log(floor) + h / floor (a linear penalty on negative curvature) for h << -floor."""
+    z = h / floor
+    safe = torch.clamp(z, min=-30.0)
+    inner = torch.log(torch.nn.functional.softplus(safe))
+    return math.log(floor) + torch.where(z > -30.0, inner, z)
 
 
 def curvatures(hessian: Tensor, mode: str = "diagonal") -> Tensor:
@@ -166,7 +219,7 @@ def log_det(hessian: Tensor, mode: str = "diagonal", floor: float = 1e-3,
     (``mode="diagonal"``, hessian (..., m) holding the diagonal: the paper's product of
     the diagonal) or of the log eigenvalues (``"exact"``, hessian (..., m, m)). Each
     curvature passes :func:`soft_floor` and is clipped at ``maximum``."""
-    logs = torch.log(soft_floor(curvatures(hessian, mode), floor))
+    logs = log_soft_floor(curvatures(hessian, mode), floor)
     return torch.clamp(logs, max=math.log(maximum)).sum(-1)
 
 
@@ -176,10 +229,65 @@ def entropy_loss(hessian: Tensor, mode: str = "diagonal", floor: float = 1e-3,
     control distribution up to a constant; see the module docstring for the sign).
     ``hessian`` as for :func:`log_det`."""
     h = curvatures(hessian, mode)
-    logs = torch.clamp(torch.log(soft_floor(h, floor)), max=math.log(maximum)).sum(-1)
+    logs = torch.clamp(log_soft_floor(h, floor), max=math.log(maximum)).sum(-1)
     return -0.5 * logs.mean(), EntropyMetrics(
         logdet=logs.detach().mean(), nonconvex=(h.detach() <= 0).any(-1).to(logs.dtype).mean()
     )
+
+
+@dataclass(frozen=True)
+class CorrectionMetrics(Metrics):
+    ess: Tensor
+    """Mean effective sample size of the importance sampler, as a fraction of K."""
+
+
+def laplace_correction(cost: Any, ctx: Tensor, center: Tensor, hessian: Tensor,
+                       log_z_laplace: Tensor | None, noise: Tensor, tau: float,
+                       config: LossConfig) -> tuple[Tensor, CorrectionMetrics]:
+    """tau * (log Z_hat - log Z_laplace), mean over samples.
+
+    Z = integral of exp(-C(u)/tau) du is estimated by importance sampling from a fixed
+    (detached) proposal, an even mixture of the Laplace Gaussian of the ECE policy at
+    the estimated minimiser, N(center, s^2 tau H^-1) (s = correction_scale), and a broad
+    Gaussian N(center, I) of the data's spread (controls are normalised; it keeps a
+    cost from hiding mass where a collapsed Laplace Gaussian does not look):
+    log Z_hat = logsumexp_k(-C(u_k)/tau - log q(u_k)) - log K. Added to the ECE and
+    entropy terms (whose own -tau log Z_laplace it cancels), the sum is
+    C(u_obs) + tau log Z_hat, the importance-sampled negative log-likelihood (guided
+    cost learning's estimator). ``log_z_laplace`` None (tau = 0) gives 0."""
+    if log_z_laplace is None:
+        return ctx.new_zeros(()), CorrectionMetrics(ess=ctx.new_ones(()))
+    S, K, m = noise.shape
+    r2 = config.newton_radius**2
+    if config.logdet == "diagonal":
+        lam, V = hessian, None
+    else:
+        lam, V = torch.linalg.eigh(0.5 * (hessian + hessian.transpose(-1, -2)))
+    curv = torch.exp(torch.clamp(log_soft_floor(lam, config.hessian_floor),
+                                 max=math.log(config.hessian_max)))
+    std = config.correction_scale * torch.sqrt(tau / torch.clamp(curv, min=1.0 / r2))
+
+    def to_frame(d: Tensor) -> Tensor:  # control offsets -> curvature frame
+        return d if V is None else (d.unsqueeze(-2) @ V.unsqueeze(1)).squeeze(-2)
+
+    def from_frame(z: Tensor) -> Tensor:
+        return z if V is None else (V.unsqueeze(1) @ z.unsqueeze(-1)).squeeze(-1)
+
+    k_lap = (K + 1) // 2
+    u = torch.cat([center.unsqueeze(1) + from_frame(std.unsqueeze(1) * noise[:, :k_lap]),
+                   center.unsqueeze(1) + noise[:, k_lap:]], dim=1)  # (S, K, m)
+    d = u - center.unsqueeze(1)
+    z = to_frame(d) / std.unsqueeze(1)
+    half_log_2pi = 0.5 * m * math.log(2 * math.pi)
+    log_q_lap = -0.5 * (z * z).sum(-1) - torch.log(std).sum(-1, keepdim=True) - half_log_2pi
+    log_q_broad = -0.5 * (d * d).sum(-1) - half_log_2pi
+    log_q = (torch.logaddexp(log_q_lap, log_q_broad) - math.log(2.0)) if K > 1 else log_q_lap
+    c = cost(ctx.unsqueeze(1), u)  # (S, K): the context projection is shared
+    logw = -c / tau - log_q
+    log_z = torch.logsumexp(logw, dim=1) - math.log(K)
+    w = torch.softmax(logw.detach(), dim=1)
+    ess = (1.0 / (w * w).sum(1)).mean() / K
+    return (tau * (log_z - log_z_laplace)).mean(), CorrectionMetrics(ess=ess)
 
 
 # ---- the total ---------------------------------------------------------------------
@@ -241,23 +349,38 @@ def compute_losses(model: MADGModel, batch: Batch, emb: Tensor, config: LossConf
     metrics.update(em.as_dict("embedding_"))
 
     need_ece = config.ece > 0 or config.entropy > 0
+    terms["correction"] = zero
     if need_ece and batch.controls is not None:
-        ctx = model.cost_context(xd, e_rep).reshape(B * L * N, -1)
-        u_obs = model.norm_control(batch.controls).reshape(B * L * N, -1)
-        u_rev = reverse_grad(model.norm_control(u_pi)).reshape(B * L * N, -1)
+        S = B * L * N
+        ctx = model.cost_context(xd, e_rep).reshape(S, -1)
+        u_obs = model.norm_control(batch.controls).reshape(S, -1)
+        u_n = model.norm_control(u_pi).reshape(S, -1)
+        hmode = "diagonal" if config.logdet == "diagonal" else "full"
+        # One forward-mode pass at the policy's (detached) control trains CostNet;
+        # the policy descends the cost through its exact gradient there.
+        c_pi, g_pi, h_pi = model.cost.derivatives(ctx, u_n.detach(), hmode)
+        step, newton = newton_step(g_pi, h_pi, config.logdet, config.newton_radius)
         c_demo = model.cost(ctx, u_obs)
-        if config.entropy > 0:
-            hmode = "diagonal" if config.logdet == "diagonal" else "full"
-            c_pi, grad, hess = model.cost.derivatives(ctx, u_rev, hmode)
-            terms["entropy"], hm = entropy_loss(hess, config.logdet, config.hessian_floor,
-                                                config.hessian_max)
-            metrics.update(hm.as_dict("entropy_"))
-            metrics["ece_grad_norm"] = grad.detach().norm(dim=-1).mean()
-        else:
-            c_pi = model.cost(ctx, u_rev)
-            terms["entropy"] = zero
-        terms["ece"], cm = ece_loss(c_demo, c_pi)
+        terms["ece"], cm = ece_loss(c_demo, c_pi, newton, policy_term(g_pi, u_n))
         metrics.update(cm.as_dict("ece_"))
+        terms["entropy"], hm = entropy_loss(h_pi, config.logdet, config.hessian_floor,
+                                            config.hessian_max)
+        metrics.update(hm.as_dict("entropy_"))
+        if config.correction > 0 and config.ece > 0:
+            K, m = config.correction_samples, u_n.shape[-1]
+            noise = batch.noise
+            if noise is None or noise.shape[-2] != K:
+                gen = torch.Generator().manual_seed(0)
+                noise = torch.randn(S, K, m, generator=gen, dtype=torch.float64)
+            noise = noise.reshape(S, K, m).to(u_n)
+            tau = config.entropy / config.ece
+            ld = log_det(h_pi, config.logdet, config.hessian_floor, config.hessian_max)
+            log_z_lap = (-(c_pi - newton) / tau + 0.5 * m * math.log(2 * math.pi * tau)
+                         - 0.5 * ld) if tau > 0 else None
+            terms["correction"], pm = laplace_correction(
+                model.cost, ctx, u_n.detach() + step.detach(), h_pi.detach(), log_z_lap,
+                noise, tau, config)
+            metrics.update(pm.as_dict("correction_"))
     else:
         terms["ece"] = zero
         terms["entropy"] = zero

@@ -91,8 +91,9 @@ def compute_stats(states: Tensor, controls: Tensor | None, dynamics: str, dt: fl
     def std(v: Tensor, ref: Tensor | None = None) -> Tensor:
         s = v.std(0, unbiased=False) if v.shape[0] > 1 else torch.ones_like(v[0])
         # Constant dimensions (e.g. a fixed speed) must not divide by ~0.
-        floor = 1e-6 if ref is None else 1e-3 * ref
-        return torch.clamp(s, min=1e-6) if ref is None else torch.maximum(s, floor)
+        if ref is None:
+            return torch.clamp(s, min=1e-6)
+        return torch.maximum(s, 1e-3 * ref)
 
     s_std = std(x)
     s_std = torch.maximum(s_std, torch.full_like(s_std, 1e-3) * s_std.max())
@@ -152,7 +153,8 @@ class MADGModel(nn.Module):
             self.policy = EgoPolicy(n, m, d, config.policy_hidden, config.policy_layers,
                                     config.activation, config.layer_norm, config.pooling)
         self.cost = CostNet(N, n, m, d, config.cost_hidden, config.cost_layers,
-                            config.cost_activation, config.cost_context, config.pooling)
+                            config.cost_activation, config.cost_context, config.pooling,
+                            config.cost_control_prior, config.cost_form, config.cost_residual)
         self.known: Dynamics | None = None
         self.dynamics_net: DynamicsNet | None = None
         if config.dynamics == "known":

@@ -17,6 +17,7 @@ per agent, d embedding size.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
@@ -165,21 +166,77 @@ class EgoPolicy(nn.Module):
         return self.head(torch.cat([ego, pooled], dim=-1))
 
 
-class CostNet(nn.Module):
-    """CostNet c(ego state, joint state | pooled others, ego control, ego embedding).
+class ControlMLP(nn.Module):
+    """A smooth MLP f(features, u) -> scalar with its control derivatives in forward mode.
 
-    The context (everything but the control) enters the first layer through its own
-    linear map, the control through another, so the control derivatives start from the
-    constant matrix W_u and are propagated layer by layer (forward mode):
-    z' = W z_prev', z'' = W z_prev'', a' = s'(z) z', a'' = s''(z) z'^2 + s'(z) z''
-    (diagonal) or s''(z) z'_k z'_l + s'(z) z''_kl (full). This is exact and costs about
-    1 + 2m (diagonal) or 1 + m + m^2 (full) forward passes, with a first-order graph.
+    The features enter the first layer through one linear map, the control u through
+    another, so the control derivatives start from the constant matrix W_u and are
+    propagated layer by layer: z' = W z_prev', z'' = W z_prev'', a' = s'(z) z',
+    a'' = s''(z) z'^2 + s'(z) z'' (diagonal) or s''(z) z'_k z'_l + s'(z) z''_kl (full).
+    This is exact and costs about 1 + 2m (diagonal) or 1 + m + m^2 (full) forward passes,
+    with a first-order autograd graph (no double backward)."""
+
+    def __init__(self, in_dim: int, m: int, hidden: int, layers: int, activation: str) -> None:
+        super().__init__()
+        self.activation = activation
+        self.ctx_in = nn.Linear(in_dim, hidden)
+        self.u_in = nn.Linear(m, hidden, bias=False)
+        self.hidden = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers - 1))
+        self.out = nn.Linear(hidden, 1)
+
+    def forward(self, feats: Tensor, u: Tensor) -> Tensor:
+        h = self.ctx_in(feats) + self.u_in(u)
+        for layer in self.hidden:
+            h = layer(_act(self.activation, h))
+        return self.out(_act(self.activation, h)).squeeze(-1)
+
+    def derivatives(self, feats: Tensor, u: Tensor, full: bool) -> tuple[Tensor, Tensor, Tensor]:
+        # Derivatives are kept control-major, J (m, S, h) and K (m, S, h) or (m, m, S, h),
+        # so each layer's propagation is one matmul with the layer's weight.
+        z = self.ctx_in(feats) + self.u_in(u)  # (S, h)
+        J = self.u_in.weight.t().unsqueeze(1)  # (m, 1, h): dz/du of the first layer
+        K: Tensor | None = None  # second derivatives of z; zero for the first layer
+        for layer in (*self.hidden, self.out):
+            a, d1, d2 = activation_with_derivatives(self.activation, z)
+            Ja = d1 * J
+            Ka = d2 * J.unsqueeze(1) * J.unsqueeze(0) if full else d2 * J * J
+            if K is not None:
+                Ka = Ka + d1 * K
+            Wt = layer.weight.t()
+            z = layer(a)
+            J, K = Ja @ Wt, Ka @ Wt
+        assert K is not None
+        c = z.squeeze(-1)
+        g = J.squeeze(-1).t()  # (S, m)
+        h = K.squeeze(-1).permute(2, 0, 1) if full else K.squeeze(-1).t()
+        return c, g, h
+
+
+class CostNet(nn.Module):
+    """CostNet c(ego state, joint state | pooled others, ego control, ego embedding),
+    one network shared by all agents; controls u in normalised units.
+
+    ``form="quadratic"`` (default): a trunk phi = MLP(context) and
+        c = b(phi) + 1/2 (u - mu(phi))' P(phi) (u - mu(phi)) + A tanh(f(phi, u) / A),
+    P = L L' + p_min I with L lower triangular (softplus diagonal), f a smooth MLP: a
+    state- and embedding-dependent minimiser and curvature (the exact ECE form of an
+    LQ game) plus a bounded non-quadratic residual (|.| <= A = ``residual``). The bound
+    keeps exp(-c/tau) normalisable: a flexible cost cannot hide deep wells away from the
+    data, which the Laplace/importance-sampled likelihood would not see.
+    ``form="mlp"``: c = f(context, u), a plain smooth MLP (the paper's literal form).
+
+    Control derivatives (gradient, Hessian diagonal or full) come in forward mode
+    (:meth:`derivatives`), so the ECE loss needs no double backward.
+    ``control_prior`` k adds k/2 ||u||^2.
     """
 
     def __init__(self, N: int, n: int, m: int, d: int, hidden: int, layers: int,
-                 activation: Activation, context: str, pooling: str) -> None:
+                 activation: Activation, context: str, pooling: str,
+                 control_prior: float = 0.0, form: str = "quadratic",
+                 residual: float = 1.0) -> None:
         super().__init__()
         self.N, self.m, self.context_mode, self.activation = N, m, context, activation
+        self.control_prior, self.form, self.residual = float(control_prior), form, float(residual)
         if context == "joint":
             ctx_dim = n + N * n + d
             self.encoder: MLP | None = None
@@ -189,10 +246,36 @@ class CostNet(nn.Module):
             ctx_dim = n + hidden + d
         else:
             raise ValueError(f"unknown cost context {context!r}")
-        self.ctx_in = nn.Linear(ctx_dim, hidden)
-        self.u_in = nn.Linear(m, hidden, bias=False)
-        self.hidden = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers - 1))
-        self.out = nn.Linear(hidden, 1)
+        self.f: ControlMLP | None = None
+        if form == "mlp":
+            self.f = ControlMLP(ctx_dim, m, hidden, layers, activation)
+        elif form == "quadratic":
+            mods: list[nn.Module] = []
+            width = ctx_dim
+            for _ in range(layers):
+                mods += [nn.Linear(width, hidden), activation_module(activation)]
+                width = hidden
+            self.trunk = nn.Sequential(*mods)
+            self.mu = nn.Linear(width, m)
+            self.chol = nn.Linear(width, m * (m + 1) // 2)
+            self.bias = nn.Linear(width, 1)
+            with torch.no_grad():  # start at P = I around the mean control
+                self.mu.weight.mul_(0.1)
+                self.mu.bias.zero_()
+                self.chol.weight.mul_(0.1)
+                self.chol.bias.zero_()
+                self.chol.bias[:m] = math.log(math.e - 1.0)  # softplus^-1(1)
+            self.f = ControlMLP(width, m, hidden, 1, activation) if residual > 0 else None
+            rows, cols = torch.tril_indices(m, m)
+            diag = rows == cols
+            # diagonal entries first in the head's output, then the strict lower part
+            order = torch.cat([torch.nonzero(diag).flatten(), torch.nonzero(~diag).flatten()])
+            self.register_buffer("tril_rows", rows[order], persistent=False)
+            self.register_buffer("tril_cols", cols[order], persistent=False)
+        else:
+            raise ValueError(f"unknown cost form {form!r}; choose 'quadratic' or 'mlp'")
+
+    p_min = 1e-3
 
     def context(self, x: Tensor, rel: Tensor, e: Tensor) -> Tensor:
         """Per-agent context features (..., N, c) from normalised states x (..., N, n),
@@ -204,12 +287,34 @@ class CostNet(nn.Module):
         pooled = self.pool(self.encoder(rel), torch.cat([x, e], dim=-1))
         return torch.cat([x, pooled, e], dim=-1)
 
+    def _quadratic(self, ctx: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """phi (..., h), minimiser mu (..., m), precision P (..., m, m), offset b (...)."""
+        phi = self.trunk(ctx)
+        m = self.m
+        raw = self.chol(phi)
+        vals = torch.cat([nn.functional.softplus(raw[..., :m]), raw[..., m:]], dim=-1)
+        Lc = phi.new_zeros(*phi.shape[:-1], m, m)
+        Lc = _fill_tril(Lc, self.tril_rows, self.tril_cols, vals)  # type: ignore[arg-type]
+        eye = torch.eye(m, dtype=phi.dtype, device=phi.device)
+        P = Lc @ Lc.transpose(-1, -2) + self.p_min * eye
+        return phi, self.mu(phi), P, self.bias(phi).squeeze(-1)
+
     def forward(self, ctx: Tensor, u: Tensor) -> Tensor:
-        """Cost (...,) of normalised controls u (..., m) in context ctx (..., c)."""
-        h = self.ctx_in(ctx) + self.u_in(u)
-        for layer in self.hidden:
-            h = layer(_act(self.activation, h))
-        return self.out(_act(self.activation, h)).squeeze(-1)
+        """Cost (...,) of normalised controls u (..., m) in context ctx (...', c) (the
+        leading shapes broadcast, e.g. ctx (S, 1, c) with u (S, K, m))."""
+        if self.form == "mlp":
+            assert self.f is not None
+            c = self.f(ctx, u)
+        else:
+            phi, mu, P, b = self._quadratic(ctx)
+            dlt = u - mu
+            c = b + 0.5 * (dlt.unsqueeze(-2) @ P @ dlt.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+            if self.f is not None:
+                A = self.residual
+                c = c + A * torch.tanh(self.f(phi, u) / A)
+        if self.control_prior:
+            c = c + 0.5 * self.control_prior * (u * u).sum(-1)
+        return c
 
     def derivatives(
         self, ctx: Tensor, u: Tensor, hessian: str = "diagonal"
@@ -220,27 +325,45 @@ class CostNet(nn.Module):
         if hessian not in ("diagonal", "full"):
             raise ValueError(f"hessian must be 'diagonal' or 'full', got {hessian!r}")
         full = hessian == "full"
-        z = self.ctx_in(ctx) + self.u_in(u)  # (S, h)
-        Jz = self.u_in.weight.unsqueeze(0).expand(z.shape[0], -1, -1)  # (S, h, m)
-        Kz: Tensor | None = None  # second derivatives of z; zero for the first layer
-        layers = [*self.hidden, self.out]
-        for layer in layers:
-            a, d1, d2 = activation_with_derivatives(self.activation, z)
-            Ja = d1.unsqueeze(-1) * Jz
-            if full:
-                Ka = d2[..., None, None] * Jz.unsqueeze(-1) * Jz.unsqueeze(-2)
-                if Kz is not None:
-                    Ka = Ka + d1[..., None, None] * Kz
-            else:
-                Ka = d2.unsqueeze(-1) * Jz * Jz
-                if Kz is not None:
-                    Ka = Ka + d1.unsqueeze(-1) * Kz
-            W = layer.weight  # (h_out, h)
-            z = layer(a)
-            Jz = torch.einsum("oh,shm->som", W, Ja)
-            Kz = torch.einsum("oh,shkl->sokl", W, Ka) if full else torch.einsum("oh,shm->som", W, Ka)
-        assert Kz is not None
-        return z.squeeze(-1), Jz.squeeze(1), Kz.squeeze(1)
+        m = self.m
+        eye = torch.eye(m, dtype=u.dtype, device=u.device)
+        if self.form == "mlp":
+            assert self.f is not None
+            c, g, h = self.f.derivatives(ctx, u, full)
+        else:
+            phi, mu, P, b = self._quadratic(ctx)
+            dlt = u - mu
+            Pd = (P @ dlt.unsqueeze(-1)).squeeze(-1)
+            c = b + 0.5 * (dlt * Pd).sum(-1)
+            g = Pd
+            h = P if full else torch.diagonal(P, dim1=-2, dim2=-1)
+            if self.f is not None:
+                A = self.residual
+                fv, fg, fh = self.f.derivatives(phi, u, full)
+                t = torch.tanh(fv / A)
+                s1 = 1 - t * t  # d tanh(f/A) A / df
+                s2 = -2 * t * s1 / A
+                c = c + A * t
+                g = g + s1.unsqueeze(-1) * fg
+                if full:
+                    outer = fg.unsqueeze(-1) * fg.unsqueeze(-2)
+                    h = h + s1[:, None, None] * fh + s2[:, None, None] * outer
+                else:
+                    h = h + s1.unsqueeze(-1) * fh + s2.unsqueeze(-1) * fg * fg
+        if self.control_prior:
+            k = self.control_prior
+            c = c + 0.5 * k * (u * u).sum(-1)
+            g = g + k * u
+            h = h + k * (eye if full else 1.0)
+        return c, g, h
+
+
+def _fill_tril(L: Tensor, rows: Tensor, cols: Tensor, vals: Tensor) -> Tensor:
+    """L (..., m, m) with L[..., rows[k], cols[k]] = vals[..., k] (out of place)."""
+    m = L.shape[-1]
+    flat = L.reshape(*L.shape[:-2], m * m)
+    idx = (rows * m + cols).expand(*vals.shape)
+    return flat.scatter(-1, idx, vals).reshape(L.shape)
 
 
 def _act(name: str, z: Tensor) -> Tensor:
@@ -267,3 +390,46 @@ class DynamicsNet(nn.Module):
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
         return self.net(torch.cat([x, u], dim=-1))
+
+
+class FunctionPolicy(nn.Module):
+    """A known policy in place of PolicyNet: ``fn(x, rel, e) -> u`` on normalised
+    states (..., N, n), relative states (..., N, N-1, n), embeddings (..., N, d),
+    returning normalised controls (..., N, m)."""
+
+    def __init__(self, fn: Callable[[Tensor, Tensor, Tensor], Tensor]) -> None:
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, x: Tensor, rel: Tensor, e: Tensor) -> Tensor:
+        return self.fn(x, rel, e)
+
+
+class FunctionCost(nn.Module):
+    """A known cost in place of CostNet: ``fn(ctx, u) -> (S,)`` with the joint context
+    of :class:`CostNet` (ego state, joint state, ego embedding; normalised) and
+    normalised controls u (S, m). Control derivatives come from autograd (double
+    backward), so ``fn`` must be twice differentiable in u."""
+
+    def __init__(self, fn: Callable[[Tensor, Tensor], Tensor]) -> None:
+        super().__init__()
+        self.fn = fn
+
+    def context(self, x: Tensor, rel: Tensor, e: Tensor) -> Tensor:
+        N = x.shape[-2]
+        joint = x.flatten(-2).unsqueeze(-2).expand(*x.shape[:-2], N, -1)
+        return torch.cat([x, joint, e], dim=-1)
+
+    def forward(self, ctx: Tensor, u: Tensor) -> Tensor:
+        return self.fn(ctx, u)
+
+    def derivatives(self, ctx: Tensor, u: Tensor, hessian: str = "diagonal"
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+        with torch.enable_grad():
+            uu = u if u.requires_grad else u.detach().requires_grad_(True)
+            c = self.fn(ctx, uu)
+            (g,) = torch.autograd.grad(c.sum(), uu, create_graph=True)
+            rows = [torch.autograd.grad(g[:, k].sum(), uu, create_graph=True)[0]
+                    for k in range(u.shape[-1])]
+        H = torch.stack(rows, dim=-2)
+        return c, g, (torch.diagonal(H, dim1=-2, dim2=-1) if hessian == "diagonal" else H)

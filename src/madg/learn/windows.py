@@ -70,6 +70,7 @@ class Batch:
     controls: Tensor | None  # (B, L, N, m)
     prev: Tensor  # (B, N, n); x_{t0-1}, or x_{t0} where t0 = 0
     slots: Tensor  # (B, N)
+    noise: Tensor | None = None  # (B, L, N, K, m) standard normal draws of the ECE sampler
 
     @property
     def size(self) -> int:

@@ -1,0 +1,134 @@
+"""Checkpoints and run directories.
+
+A checkpoint is one ``torch.save`` file (loaded with ``weights_only=True``: plain
+containers and tensors only) holding the model's weights and normalisation statistics,
+the optimiser state, the training settings, the model spec, the data fingerprint, the
+validation embeddings, the early-stopping state and the metric history, so ``--resume``
+continues exactly where the run stopped.
+
+A run directory holds settings.json, metrics.csv, last.pt (every epoch), best.pt (the
+best validation epoch), predictions.pt (Fig. 5's data) and the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from madg.errors import DataError
+from madg.learn.config import TrainConfig
+from madg.learn.model import STAT_NAMES, MADGModel, ModelSpec
+
+FORMAT = "madg-learn-checkpoint"
+VERSION = 1
+REQUIRED = ("format", "version", "config", "spec", "model", "epoch")
+
+
+def atomic_write_bytes(path: Path, write: Any) -> None:
+    """Call ``write(tmp_path)`` then rename tmp_path onto ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, lambda p: Path(p).write_text(json.dumps(obj, indent=2) + "\n"))
+
+
+def save_checkpoint(path: Path, state: Mapping[str, Any]) -> None:
+    """Write a checkpoint atomically (a crash never leaves a half-written file)."""
+    full = {"format": FORMAT, "version": VERSION, **state}
+    atomic_write_bytes(path, lambda p: torch.save(full, p))
+
+
+def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read and validate a checkpoint; DataError if it is corrupt or not one."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # truncated, garbage, foreign pickle...
+        raise DataError(f"corrupt checkpoint {path}: {type(e).__name__}: {e}") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise DataError(f"{path} is not a madg learn checkpoint")
+    missing = [k for k in REQUIRED if k not in ckpt]
+    if missing:
+        raise DataError(f"corrupt checkpoint {path}: missing {', '.join(missing)}")
+    if ckpt["version"] != VERSION:
+        raise DataError(f"checkpoint {path} has format version {ckpt['version']}, "
+                        f"this madg reads {VERSION}")
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: Mapping[str, Any], path: Path | str = "checkpoint") -> MADGModel:
+    """Rebuild the model of a checkpoint (on the CPU, in the checkpoint's dtype)."""
+    try:
+        config = TrainConfig.from_dict(ckpt["config"])
+        spec = ModelSpec.from_dict(ckpt["spec"])
+        state = ckpt["model"]
+        stats = {k: state[k] for k in STAT_NAMES}
+        dtype = torch.float64 if config.dtype == "float64" else torch.float32
+        with _default_dtype(dtype):
+            model = MADGModel(config.model, spec, stats)
+        model.load_state_dict(state)
+    except DataError:
+        raise
+    except Exception as e:
+        raise DataError(f"corrupt checkpoint {path}: cannot rebuild the model "
+                        f"({type(e).__name__}: {e})") from e
+    return model.to(dtype)
+
+
+class _default_dtype:
+    def __init__(self, dtype: torch.dtype) -> None:
+        self.dtype = dtype
+
+    def __enter__(self) -> None:
+        self.old = torch.get_default_dtype()
+        torch.set_default_dtype(self.dtype)
+
+    def __exit__(self, *exc: object) -> None:
+        torch.set_default_dtype(self.old)
+
+
+@dataclass(frozen=True)
+class Run:
+    """A trained run loaded from its directory."""
+
+    model: MADGModel
+    config: TrainConfig
+    spec: ModelSpec
+    checkpoint: dict[str, Any]
+    path: Path
+
+
+def load_run(run_dir: Path, which: str = "best") -> Run:
+    """The model of a run directory: ``which`` = "best" (best.pt, else last.pt) or
+    "last"."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"no run directory {run_dir}")
+    names = ["best.pt", "last.pt"] if which == "best" else ["last.pt"]
+    for name in names:
+        if (run_dir / name).exists():
+            path = run_dir / name
+            break
+    else:
+        raise FileNotFoundError(f"{run_dir} holds no checkpoint ({' or '.join(names)})")
+    ckpt = load_checkpoint(path)
+    model = model_from_checkpoint(ckpt, path)
+    model.eval()
+    return Run(model=model, config=TrainConfig.from_dict(ckpt["config"]),
+               spec=ModelSpec.from_dict(ckpt["spec"]), checkpoint=ckpt, path=path)

@@ -1,0 +1,79 @@
+"""Smoke runs of the learning commands: madg train, madg adapt, madg plot run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from madg.cli.main import main
+
+io = pytest.importorskip("madg.data.io")
+
+
+@pytest.fixture(scope="module")
+def data_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from learn.conftest import goal_seeking  # tests/learn's synthetic data
+
+    path = tmp_path_factory.mktemp("data") / "goals.h5"
+    io.save(goal_seeking(E=12, T=8), path)
+    return path
+
+
+def test_train_adapt_plot_commands(data_file: Path, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"model": {"embedding_dim": 2}, "val_observed": 3}))
+    assert main(["train", str(data_file), "--out", str(run), "--preset", "quick",
+                 "--epochs", "2", "--config", str(cfg), "--dynamics", "known",
+                 "--no-progress", "--threads", "1"]) == 0
+    for name in ("settings.json", "metrics.csv", "last.pt", "best.pt", "predictions.pt",
+                 "fig4_losses.png", "fig5_predictions.png"):
+        assert (run / name).exists(), name
+    settings = json.loads((run / "settings.json").read_text())
+    assert settings["train"]["model"]["embedding_dim"] == 2
+    assert settings["train"]["model"]["dynamics"] == "known"
+    assert settings["train"]["epochs"] == 2
+    assert settings["command"]["data"] == str(data_file)
+    out = capsys.readouterr().out
+    assert "trained 2 epochs" in out
+    # resume continues the run with its own settings (nothing left to do here)
+    assert main(["train", str(data_file), "--out", str(run), "--resume", "--no-progress"]) == 0
+    assert main(["train", str(data_file), "--out", str(run), "--resume", "--epochs", "5"]) == 1
+    assert "--resume continues the run" in capsys.readouterr().err
+    # an existing run is not overwritten
+    assert main(["train", str(data_file), "--out", str(run), "--no-progress"]) == 1
+    assert "exists" in capsys.readouterr().err
+
+    adapt_dir = tmp_path / "adapt"
+    assert main(["adapt", str(run), str(data_file), "--out", str(adapt_dir), "--observed", "3",
+                 "--steps", "5"]) == 0
+    res = json.loads((adapt_dir / "adapt.json").read_text())
+    assert res["fitted"]["ade"] > 0 and res["mean_embedding"]["ade"] > 0
+    saved = torch.load(adapt_dir / "adapt.pt", weights_only=True)
+    assert saved["embeddings"].shape[-1] == 2
+    assert (adapt_dir / "fig5_predictions.png").exists()
+
+    figs = tmp_path / "figs"
+    assert main(["plot", "run", str(run), "--out", str(figs)]) == 0
+    assert (figs / "fig4_losses.png").exists() and (figs / "fig5_predictions.png").exists()
+
+
+def test_learning_commands_report_bad_input(data_file: Path, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", str(tmp_path / "missing.h5"), "--out", str(tmp_path / "r")]) == 1
+    assert "missing.h5" in capsys.readouterr().err
+    bad_cfg = tmp_path / "bad.json"
+    bad_cfg.write_text(json.dumps({"model": {"no_such_field": 1}}))
+    assert main(["train", str(data_file), "--out", str(tmp_path / "r2"), "--config",
+                 str(bad_cfg)]) == 1
+    assert "no_such_field" in capsys.readouterr().err
+    run = tmp_path / "r3"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"garbage")
+    assert main(["adapt", str(run), str(data_file), "--out", str(tmp_path / "a")]) == 1
+    assert "corrupt checkpoint" in capsys.readouterr().err
+    assert main(["plot", "run", str(tmp_path / "nowhere")]) == 1
