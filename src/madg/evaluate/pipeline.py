@@ -85,7 +85,7 @@ class StudySettings:
     """Training preset of madg's model (madg.learn.presets)."""
     epochs: int = 40
     """Most epochs of each main training run (early stopping may end it sooner)."""
-    ablation_epochs: int = 15
+    ablation_epochs: int = 8
     """Most epochs of each ablation's training run."""
     ablations: tuple[str, ...] = DEFAULT_ABLATIONS
     """Ablation variants (names in madg.evaluate.pipeline.ABLATIONS)."""
@@ -260,8 +260,8 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
         for name in s.ablations:
             step(f"ablation {name}")
             cfg, n_train = _ablation_config(train_cfgs["ablation"], ABLATIONS[name][1])
-            sub = _limit_training(data, n_train, s.seed) if n_train else data
-            _madg_method(sub, s, out, res, cfg, f"ablation:{name}", bar, full=False)
+            abl_data = _limit_training(data, n_train, s.seed) if n_train else data
+            _madg_method(abl_data, s, out, res, cfg, f"ablation:{name}", bar, full=False)
             bar.advance(task)
 
     seconds = time.perf_counter() - t0
@@ -278,7 +278,9 @@ def _train_configs(s: StudySettings) -> dict[str, Any]:
     main = replace(base, epochs=min(base.epochs, s.epochs), device=s.device,
                    val_observed=s.observed)
     abl = replace(main, epochs=min(base.epochs, s.ablation_epochs))
-    proto = replace(preset("prototype"), epochs=min(s.epochs, 100), device=s.device,
+    # The prototype's batches of 60 transitions make its epochs ~10x slower than the
+    # model's; the study gives it 10 (its preset trains 100).
+    proto = replace(preset("prototype"), epochs=min(s.epochs, 10), device=s.device,
                     val_observed=s.observed)
     if s.quick:
         proto = replace(proto, epochs=1)
