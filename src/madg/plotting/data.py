@@ -20,6 +20,7 @@ from matplotlib.patches import Circle  # noqa: E402
 from madg.data.dataset import Dataset  # noqa: E402
 from madg.data.stats import dataset_radius, pairwise_min_distance  # noqa: E402
 from madg.errors import DataError  # noqa: E402
+from madg.plotting._save import save_figure, temporary_path  # noqa: E402
 
 EPISODE_FIGURE = "fig2_episode_{index}.png"
 ALL_FIGURE = "fig3_all_episodes.png"
@@ -28,23 +29,6 @@ ANIMATION = "episode_{index}.gif"
 
 def _color(i: int) -> Any:
     return plt.get_cmap("tab10")(i % 10)
-
-
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-
-
-def _save(fig: Any, path: Path) -> Path:
-    path = Path(path)
-    tmp = _tmp(path)
-    try:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def _check_index(ds: Dataset, index: int) -> None:
@@ -98,7 +82,7 @@ def plot_episode(ds: Dataset, index: int, path: Path) -> Path:
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_all(ds: Dataset, path: Path, max_episodes: int | None = None) -> Path:
@@ -124,7 +108,7 @@ def plot_all(ds: Dataset, path: Path, max_episodes: int | None = None) -> Path:
     for h in leg.legend_handles:
         if h is not None:
             h.set_alpha(1.0)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def animate_episode(ds: Dataset, index: int, path: Path, fps: int | None = None) -> Path:
@@ -163,7 +147,7 @@ def animate_episode(ds: Dataset, index: int, path: Path, fps: int | None = None)
 
     anim = FuncAnimation(fig, frame, frames=pos.shape[0], blit=False)
     path = Path(path)
-    tmp = _tmp(path)
+    tmp = temporary_path(path)
     try:
         anim.save(str(tmp), writer=PillowWriter(fps=fps or max(1, round(1 / ds.dt))), dpi=80)
         os.replace(tmp, path)

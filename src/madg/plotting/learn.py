@@ -6,7 +6,6 @@ held-out episodes). Matplotlib with the Agg backend; files are written atomicall
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from madg.errors import DataError  # noqa: E402
+from madg.plotting._save import save_figure  # noqa: E402
 
 LOSS_FIGURE = "fig4_losses.png"
 PREDICTION_FIGURE = "fig5_predictions.png"
@@ -32,19 +32,6 @@ _PANELS = (
     ("correction", "ECE Laplace correction"),
     ("ade", "rollout error (val ADE)"),
 )
-
-
-def _save(fig: Any, path: Path) -> Path:
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    try:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def plot_losses(history: Sequence[dict[str, float]], path: Path, title: str = "") -> Path:
@@ -78,7 +65,7 @@ def plot_losses(history: Sequence[dict[str, float]], path: Path, title: str = ""
         ax.axis("off")
     fig.suptitle(title or "Loss terms per epoch (Fig. 4)", fontsize=12)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_predictions(pred: dict[str, Any], path: Path, title: str = "") -> Path:
@@ -120,7 +107,7 @@ def plot_predictions(pred: dict[str, Any], path: Path, title: str = "") -> Path:
             ax.legend(fontsize=7, loc="best")
     fig.suptitle(title or "Predicted against true trajectories (Fig. 5)", fontsize=12)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_run(run_dir: Path, out_dir: Path | None = None) -> list[Path]:

@@ -13,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from madg.plotting.learn import _save  # noqa: E402
+from madg.plotting._save import save_figure  # noqa: E402
 
 
 def plot_error_by_horizon(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
@@ -35,7 +35,7 @@ def plot_error_by_horizon(curves: Mapping[str, Mapping[str, Any]], path: Path) -
     ax.set_title("Prediction error against horizon (held-out agents)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_adaptation(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
@@ -53,4 +53,4 @@ def plot_adaptation(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path
     ax.set_title("Online adaptation of new agents' embeddings")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
