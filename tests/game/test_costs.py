@@ -128,3 +128,67 @@ def test_features_are_batch_first(S):
               ReferenceTracking((0, 1, 2, 3)), Speed((2, 3))):
         v = f(x, u, t, p)
         assert v.shape == (S,), f.name
+
+
+# ---- closed-form derivatives against autograd -------------------------------------
+
+
+def _local_features():
+    return [
+        GoalDistance(position=(0, 1)),
+        GoalQuadratic(position=(4, 5)),
+        ReferenceTracking(state=(0, 1, 2, 3)),
+        Speed(velocity=(2, 3)),
+        AccelerationNorm(control=(0, 1)),
+        ControlEffort(control=(2, 3)),
+    ]
+
+
+@pytest.mark.parametrize("feature", _local_features(), ids=lambda f: f.name)
+def test_local_feature_derivatives_match_autograd(feature):
+    gen = torch.Generator().manual_seed(3)
+    S, n = 7, X.shape[1]
+    x = torch.randn(S, n, generator=gen, dtype=F64)
+    u = torch.randn(S, U.shape[1], generator=gen, dtype=F64)
+    t = torch.zeros(S, dtype=F64)
+    p = {
+        "goal": torch.randn(S, 2, generator=gen, dtype=F64),
+        "reference": torch.randn(S, 4, generator=gen, dtype=F64),
+    }
+    ins = list(feature.inputs(n))
+    z = torch.cat([x, u], -1)
+
+    def f(zi):
+        zz = z.clone()
+        zz[:, ins] = zi
+        return feature(zz[:, :n], zz[:, n:], t, p)
+
+    zi = z[:, ins].clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(f(zi).sum(), zi, create_graph=True)
+    H = torch.stack([torch.autograd.grad(g[:, k].sum(), zi, retain_graph=True)[0]
+                     for k in range(len(ins))], dim=-1)
+    g_cf, H_cf = feature.derivatives(x, u, t, p)
+    torch.testing.assert_close(g_cf, g.detach(), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(H_cf, H.detach(), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "feature",
+    [InverseDistance(position=(0, 1), others=OTHERS), Collision(position=(0, 1), others=OTHERS)],
+    ids=lambda f: f.name,
+)
+def test_pair_derivatives_match_autograd(feature):
+    gen = torch.Generator().manual_seed(4)
+    # distances from well inside the collision radius (clamped base) to far away
+    delta = torch.randn(9, 2, 2, generator=gen, dtype=F64) * torch.tensor(
+        [0.05, 0.3, 1.0, 3.0, 10.0, 0.5, 2.0, 0.01, 0.7], dtype=F64
+    ).view(-1, 1, 1)
+    p = {"radius": torch.full((9,), 0.25, dtype=F64)}
+    dl = delta.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(feature.pair(dl, p).sum(), dl, create_graph=True)
+    h0 = torch.autograd.grad(g[..., 0].sum(), dl, retain_graph=True)[0]
+    h1 = torch.autograd.grad(g[..., 1].sum(), dl)[0]
+    H = torch.stack([h0, h1], dim=-1)
+    g_cf, H_cf = feature.pair_derivatives(delta, p)
+    torch.testing.assert_close(g_cf, g.detach(), rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(H_cf, H.detach(), rtol=1e-9, atol=1e-10)

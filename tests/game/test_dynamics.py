@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from madg.game import DoubleIntegrator, Dynamics, LinearDynamics, Unicycle
@@ -64,3 +65,23 @@ def test_linear_dynamics_and_batch_shapes():
 def test_models_satisfy_the_protocol():
     for f in (DoubleIntegrator(), Unicycle(), LinearDynamics(torch.eye(2), torch.eye(2))):
         assert isinstance(f, Dynamics)
+
+
+@pytest.mark.parametrize(
+    "model",
+    [
+        DoubleIntegrator(0.1),
+        Unicycle(0.2),
+        LinearDynamics(torch.randn(3, 3, dtype=F64), torch.randn(3, 2, dtype=F64)),
+    ],
+    ids=["double_integrator", "unicycle", "linear"],
+)
+def test_closed_form_jacobians_match_autograd(model):
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(6, model.state_dim, generator=gen, dtype=torch.float64)
+    u = torch.randn(6, model.control_dim, generator=gen, dtype=torch.float64)
+    A, B = model.jacobians(x, u)
+    for s in range(6):
+        Ja, Jb = torch.autograd.functional.jacobian(model, (x[s : s + 1], u[s : s + 1]))
+        torch.testing.assert_close(A[s], Ja[0, :, 0], rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(B[s], Jb[0, :, 0], rtol=1e-12, atol=1e-12)

@@ -54,6 +54,38 @@ def _zeros(x: Tensor) -> Tensor:
     return x.new_zeros(x.shape[:-1])
 
 
+def _square_derivatives(d: Tensor) -> tuple[Tensor, Tensor]:
+    """Gradient 2d (S, k) and Hessian 2I (S, k, k) of ||d||^2 in d."""
+    k = d.shape[-1]
+    eye = torch.eye(k, dtype=d.dtype, device=d.device)
+    return 2.0 * d, (2.0 * eye).expand(*d.shape[:-1], k, k)
+
+
+def _smooth_norm_derivatives(d: Tensor, eps: float) -> tuple[Tensor, Tensor]:
+    """Gradient d/s and Hessian I/s - dd'/s^3 of s = sqrt(||d||^2 + eps) in d."""
+    k = d.shape[-1]
+    inv = torch.rsqrt((d * d).sum(-1) + eps)  # 1/s
+    g = d * inv.unsqueeze(-1)
+    eye = torch.eye(k, dtype=d.dtype, device=d.device)
+    h = inv[..., None, None] * (eye - g.unsqueeze(-1) * g.unsqueeze(-2))
+    return g, h
+
+
+def radial_pair_derivatives(
+    delta: Tensor, r: Tensor, f1: Tensor, f2: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Gradient (S, J, 2) and Hessian (S, J, 2, 2) in delta of f(r), r = sqrt(|delta|^2 + e),
+    from the radial derivatives f1 = f'(r), f2 = f''(r) (each (S, J)):
+    grad = f1 delta / r, hess = (f2 / r^2 - f1 / r^3) delta delta' + (f1 / r) I."""
+    inv = 1.0 / r
+    g = (f1 * inv).unsqueeze(-1) * delta
+    alpha = (f2 - f1 * inv) * inv * inv
+    eye = torch.eye(2, dtype=delta.dtype, device=delta.device)
+    h = alpha[..., None, None] * (delta.unsqueeze(-1) * delta.unsqueeze(-2))
+    h = h + (f1 * inv)[..., None, None] * eye
+    return g, h
+
+
 @dataclass(frozen=True)
 class GoalDistance:
     """Smoothed distance to the goal, ``sqrt(||p - g||^2 + eps)``; param ``goal`` (S, 2)."""
@@ -71,6 +103,12 @@ class GoalDistance:
         d = x[..., _idx(self.position)] - params["goal"]
         return torch.sqrt((d * d).sum(-1) + self.eps)
 
+    def derivatives(
+        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
+    ) -> tuple[Tensor, Tensor]:
+        """Closed-form gradient (S, k) and Hessian (S, k, k) over :meth:`inputs`."""
+        return _smooth_norm_derivatives(x[..., _idx(self.position)] - params["goal"], self.eps)
+
 
 @dataclass(frozen=True)
 class GoalQuadratic:
@@ -86,6 +124,11 @@ class GoalQuadratic:
     def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
         d = x[..., _idx(self.position)] - params["goal"]
         return (d * d).sum(-1)
+
+    def derivatives(
+        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
+    ) -> tuple[Tensor, Tensor]:
+        return _square_derivatives(x[..., _idx(self.position)] - params["goal"])
 
 
 def _relative(x: Tensor, position: tuple[int, int], others: tuple[tuple[int, int], ...]) -> Tensor:
@@ -113,6 +156,12 @@ class InverseDistance:
         """Per-pair values (S, J) from relative positions delta (S, J, 2)."""
         return 1.0 / (_norm(delta) + self.eps)
 
+    def pair_derivatives(self, delta: Tensor, params: Params) -> tuple[Tensor, Tensor]:
+        """Closed-form gradient (S, J, 2) and Hessian (S, J, 2, 2) of :meth:`pair` in delta."""
+        r = _norm(delta)
+        inv = 1.0 / (r + self.eps)
+        return radial_pair_derivatives(delta, r, -inv * inv, 2.0 * inv * inv * inv)
+
     def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
         return self.pair(_relative(x, self.position, self.others), params).sum(-1)
 
@@ -134,6 +183,18 @@ class Collision:
         # The base stays positive for d > -1/scale; clamp so a deep overlap cannot flip it.
         base = torch.clamp(self.scale * d + 1.0, min=1e-3)
         return base.pow(-self.power)
+
+    def pair_derivatives(self, delta: Tensor, params: Params) -> tuple[Tensor, Tensor]:
+        """Closed-form gradient (S, J, 2) and Hessian (S, J, 2, 2) of :meth:`pair` in delta
+        (zero where the base is clamped, as autodiff gives)."""
+        r = _norm(delta)
+        raw = self.scale * (r - 2.0 * params["radius"].unsqueeze(-1)) + 1.0
+        live = raw > 1e-3
+        base = torch.clamp(raw, min=1e-3)
+        p, sc = self.power, self.scale
+        f1 = torch.where(live, -p * sc * base.pow(-p - 1.0), torch.zeros_like(base))
+        f2 = torch.where(live, p * (p + 1.0) * sc * sc * base.pow(-p - 2.0), torch.zeros_like(base))
+        return radial_pair_derivatives(delta, r, f1, f2)
 
     def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
         return self.pair(_relative(x, self.position, self.others), params).sum(-1)
@@ -157,6 +218,12 @@ class AccelerationNorm:
         a = u[..., _idx(self.control)]
         return torch.sqrt((a * a).sum(-1) + self.eps)
 
+    def derivatives(
+        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
+    ) -> tuple[Tensor, Tensor]:
+        assert u is not None, "control features have no derivatives at the terminal step"
+        return _smooth_norm_derivatives(u[..., _idx(self.control)], self.eps)
+
 
 @dataclass(frozen=True)
 class ControlEffort:
@@ -175,6 +242,12 @@ class ControlEffort:
         a = u[..., _idx(self.control)]
         return (a * a).sum(-1)
 
+    def derivatives(
+        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
+    ) -> tuple[Tensor, Tensor]:
+        assert u is not None, "control features have no derivatives at the terminal step"
+        return _square_derivatives(u[..., _idx(self.control)])
+
 
 @dataclass(frozen=True)
 class ReferenceTracking:
@@ -192,6 +265,11 @@ class ReferenceTracking:
         d = x[..., _idx(self.state)] - params["reference"]
         return (d * d).sum(-1)
 
+    def derivatives(
+        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
+    ) -> tuple[Tensor, Tensor]:
+        return _square_derivatives(x[..., _idx(self.state)] - params["reference"])
+
 
 @dataclass(frozen=True)
 class Speed:
@@ -207,6 +285,11 @@ class Speed:
     def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
         v = x[..., _idx(self.velocity)]
         return (v * v).sum(-1)
+
+    def derivatives(
+        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
+    ) -> tuple[Tensor, Tensor]:
+        return _square_derivatives(x[..., _idx(self.velocity)])
 
 
 @dataclass(frozen=True)

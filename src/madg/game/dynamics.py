@@ -3,9 +3,11 @@
 A dynamics model maps an agent's state ``x`` (S, n_i) and control ``u`` (S, m_i) to the
 next state (S, n_i). Any object with ``state_dim``, ``control_dim`` and such a
 ``__call__`` satisfies :class:`Dynamics`, so a learned ``nn.Module`` drops into the
-solver unchanged. The solver differentiates it with ``torch.func``; it must therefore be
+solver unchanged. The solver differentiates it with autograd; it must therefore be
 a pure function of its inputs (no in-place writes to them, no data-dependent Python
-control flow on tensor values).
+control flow on tensor values). A model may also provide ``jacobians(x, u)`` returning
+its Jacobians (S, n_i, n_i) and (S, n_i, m_i) in closed form, which the solver then
+uses instead of autograd (the built-in models do).
 """
 
 from __future__ import annotations
@@ -48,6 +50,15 @@ class DoubleIntegrator:
         p, v = x[..., 0:2], x[..., 2:4]
         return torch.cat([p + v * self.dt, v + u * self.dt], dim=-1)
 
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Closed-form df/dx (S, 4, 4) and df/du (S, 4, 2) (constant)."""
+        A = torch.eye(4, dtype=x.dtype, device=x.device)
+        A[0, 2] = A[1, 3] = self.dt
+        B = torch.zeros(4, 2, dtype=x.dtype, device=x.device)
+        B[2, 0] = B[3, 1] = self.dt
+        lead = x.shape[:-1]
+        return A.expand(*lead, 4, 4), B.expand(*lead, 4, 2)
+
     def velocity(self, x: Tensor) -> Tensor:
         """Planar velocity (..., 2) of states (..., 4)."""
         return x[..., 2:4]
@@ -76,6 +87,19 @@ class Unicycle:
             dim=-1,
         )
 
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Closed-form df/dx (S, 4, 4) and df/du (S, 4, 2)."""
+        v, th = x[..., 2], x[..., 3]
+        dt = self.dt
+        c, s = torch.cos(th) * dt, torch.sin(th) * dt
+        lead = x.shape[:-1]
+        A = torch.eye(4, dtype=x.dtype, device=x.device).repeat(*lead, 1, 1)
+        A[..., 0, 2], A[..., 0, 3] = c, -v * s
+        A[..., 1, 2], A[..., 1, 3] = s, v * c
+        B = torch.zeros(4, 2, dtype=x.dtype, device=x.device)
+        B[2, 0] = B[3, 1] = dt
+        return A, B.expand(*lead, 4, 2)
+
     def velocity(self, x: Tensor) -> Tensor:
         """Planar velocity (..., 2) of states (..., 4)."""
         v, th = x[..., 2], x[..., 3]
@@ -101,3 +125,9 @@ class LinearDynamics:
         A = self.A.to(x)
         B = self.B.to(x)
         return x @ A.transpose(-1, -2) + u @ B.transpose(-1, -2)
+
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """df/dx = A (S, n, n) and df/du = B (S, n, m)."""
+        lead = x.shape[:-1]
+        A, B = self.A.to(x), self.B.to(x)
+        return A.expand(*lead, *A.shape[-2:]), B.expand(*lead, *B.shape[-2:])

@@ -78,8 +78,11 @@ def _runs(idx: Sequence[int]) -> list[tuple[int, slice]]:
     return out
 
 
-def _flat_params(game: Game, i: int, b: int, steps: int, offset: int = 0) -> dict[str, Tensor]:
-    """Agent i's parameters for ``steps`` consecutive steps, flattened to (b * steps, ...)."""
+def _flat_params(
+    game: Game, i: int, b: int, steps: int, offset: int = 0, time_major: bool = False
+) -> dict[str, Tensor]:
+    """Agent i's parameters for ``steps`` consecutive steps, flattened to (b * steps, ...)
+    (sample s = b' * steps + t, or with ``time_major`` s = t * b + b')."""
     out = {}
     for k, v in game.params[i].items():
         if k in game.time_varying:
@@ -87,42 +90,62 @@ def _flat_params(game: Game, i: int, b: int, steps: int, offset: int = 0) -> dic
             v = v.expand(b, *v.shape[1:])
         else:
             v = v.unsqueeze(1).expand(b, steps, *v.shape[1:])
+        if time_major:
+            v = v.transpose(0, 1)
         out[k] = v.reshape(b * steps, *v.shape[2:])
     return out
+
+
+def _time_major_samples(v: Tensor) -> Tensor:
+    """(B, T, ...) -> (T * B, ...) with sample s = t * B + b."""
+    return v.transpose(0, 1).reshape(v.shape[0] * v.shape[1], *v.shape[2:])
+
+
+def _agent_jacobians(dyn: Any, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+    """df/dx (S, n_i, n_i) and df/du (S, n_i, m_i): closed form where the model provides
+    ``jacobians``, else autograd."""
+    jac = getattr(dyn, "jacobians", None)
+    if jac is not None:
+        return jac(x, u)
+    ni = x.shape[-1]
+
+    def f(w: Tensor) -> Tensor:
+        return dyn(w[:, :ni], w[:, ni:])
+
+    _, J = batched_jacobian(f, torch.cat([x, u], dim=-1))
+    return J[:, :, :ni], J[:, :, ni:]
 
 
 def linearize_dynamics(game: Game, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
     """A (B, T, n, n) and B (B, T, n, M) of the joint dynamics at states x (B, T, n)
     and controls u (B, T, M); agents' dynamics are independent, so A and B are
-    block-structured (agents sharing one model are differentiated in one call)."""
+    block-structured (agents sharing one model are differentiated in one call).
+
+    The results are views of time-major storage (T, B, ...), the layout the LQ solver's
+    backward pass reads step by step."""
     b, T, n = x.shape
     M = u.shape[-1]
     S = b * T
-    A = x.new_zeros(S, n, n)
-    Bm = x.new_zeros(S, n, M)
-    xf, uf = x.reshape(S, n), u.reshape(S, M)
+    A = x.new_zeros(T, b, n, n)
+    Bm = x.new_zeros(T, b, n, M)
+    xf, uf = _time_major_samples(x), _time_major_samples(u)
+    Af, Bf = A.view(S, n, n), Bm.view(S, n, M)
     shared = game._shared_dynamics
     if shared is not None:
         N, ni = game.num_agents, game.state_dims[0]
-        z = torch.cat([xf.reshape(S, N, ni), uf.reshape(S, N, -1)], dim=-1).reshape(S * N, -1)
-        _, J = batched_jacobian(lambda w: shared(w[:, :ni], w[:, ni:]), z)
-        J = J.reshape(S, N, ni, -1)
+        Ja, Jb = _agent_jacobians(shared, xf.reshape(S * N, ni), uf.reshape(S * N, -1))
+        Ja, Jb = Ja.reshape(S, N, ni, ni), Jb.reshape(S, N, ni, -1)
         for i, (xs, us) in enumerate(zip(game.state_slices, game.control_slices, strict=True)):
-            A[:, xs, xs] = J[:, i, :, :ni]
-            Bm[:, xs, us] = J[:, i, :, ni:]
-        return A.reshape(b, T, n, n), Bm.reshape(b, T, n, M)
-    for agent, xs, us in zip(game.agents, game.state_slices, game.control_slices, strict=True):
-        ni = xs.stop - xs.start
-        z = torch.cat([xf[:, xs], uf[:, us]], dim=-1)
-        dyn = agent.dynamics
-
-        def f(w: Tensor, dyn: Any = dyn, ni: int = ni) -> Tensor:
-            return dyn(w[:, :ni], w[:, ni:])
-
-        _, J = batched_jacobian(f, z)
-        A[:, xs, xs] = J[:, :, :ni]
-        Bm[:, xs, us] = J[:, :, ni:]
-    return A.reshape(b, T, n, n), Bm.reshape(b, T, n, M)
+            Af[:, xs, xs] = Ja[:, i]
+            Bf[:, xs, us] = Jb[:, i]
+    else:
+        for agent, xs, us in zip(
+            game.agents, game.state_slices, game.control_slices, strict=True
+        ):
+            Ja, Jb = _agent_jacobians(agent.dynamics, xf[:, xs], uf[:, us])
+            Af[:, xs, xs] = Ja
+            Bf[:, xs, us] = Jb
+    return A.transpose(0, 1), Bm.transpose(0, 1)
 
 
 def _psd2(h: Tensor) -> Tensor:
@@ -136,6 +159,32 @@ def _psd2(h: Tensor) -> Tensor:
     top = (hi / torch.clamp(2 * rad, min=1e-300))[..., None, None] * (h - lo[..., None, None] * eye)
     out = torch.where((hi <= 0)[..., None, None], torch.zeros_like(h), top)
     return torch.where((lo >= 0)[..., None, None], h, out)
+
+
+def _as_index(ins: Sequence[int]) -> slice | list[int]:
+    """A slice for contiguous indices (a strided view), else the list."""
+    if all(b == a + 1 for a, b in zip(ins, ins[1:], strict=False)):
+        return slice(ins[0], ins[-1] + 1)
+    return list(ins)
+
+
+def _add_at(out: Tensor, v: Tensor, rows: Sequence[int], cols: Sequence[int] | None = None) -> None:
+    """out[rows] += v (or out[rows, cols] += v), in place, on leading coordinate axes."""
+    r = _as_index(rows)
+    if cols is None:
+        if isinstance(r, slice):
+            out[r] += v
+        else:
+            for j, k in enumerate(rows):
+                out[k] += v[j]
+        return
+    c = _as_index(cols)
+    if isinstance(r, slice) and isinstance(c, slice):
+        out[r, c] += v
+        return
+    for j, k in enumerate(rows):
+        for jj, kk in enumerate(cols):
+            out[k, kk] += v[j, jj]
 
 
 def _is_structured(cost: object) -> bool:
@@ -172,10 +221,18 @@ def _structured_expansion(
     n = x.shape[-1]
     z = x if u is None else torch.cat([x, u], dim=-1)
     w = params["weights"]
-    lead = grad_out.shape[:-1]  # the outputs may be (b, T, ...) views of one (S, ...)
+    lead = grad_out.shape[:-1]  # the outputs may be (T, b, ...) views of one (S, ...)
+    nl = len(lead)
+    # Writes go through sample-last views (coordinates first): with the solver's
+    # sample-last storage every block write is a few contiguous streams.
+    g_sl = grad_out.movedim(-1, 0)  # (d, *lead)
+    h_sl = hess_out.movedim((-2, -1), (0, 1))  # (d, d, *lead)
 
     def shaped(v: Tensor) -> Tensor:
-        return v.reshape(*lead, *v.shape[1:])
+        """(S, *rest) -> (*rest, *lead)."""
+        k = v.ndim - 1
+        v = v.reshape(*lead, *v.shape[1:])
+        return v.permute(*range(nl, nl + k), *range(nl))
 
     if u is None and not cost.terminal:
         return
@@ -185,27 +242,49 @@ def _structured_expansion(
         local = [(k, f) for k, f in local if all(c < n for c in f.inputs(n))]
     if local:
         coords = sorted({c for _, f in local for c in f.inputs(n)})
-
-        def f_loc(zz: Tensor) -> Tensor:
-            xx, uu = zz[:, :n], (None if u is None else zz[:, n:])
-            return sum(w[:, k] * f(xx, uu, t, params) for k, f in local)  # type: ignore[return-value]
-
-        gval, cols = _hessian_columns(f_loc, z, coords)
-        idx = torch.tensor(coords, device=z.device)
-        block = torch.stack(cols, dim=-1).index_select(1, idx)  # (S, k, k)
-        block = 0.5 * (block + block.transpose(-1, -2))
         convex = all(getattr(f, "convex", False) for _, f in local) and bool(
             (w[:, [k for k, _ in local]] >= 0).all()
         )
+        xx, uu = z[:, :n], (None if u is None else z[:, n:])
+        gval: Tensor | None
+        if all(hasattr(f, "derivatives") for _, f in local):
+            closed = [(k, f.inputs(n), *f.derivatives(xx, uu, t, params)) for k, f in local]  # type: ignore[attr-defined]
+            for k, ins, g, _ in closed:  # exact gradients straight into place
+                _add_at(g_sl, shaped(w[:, k].unsqueeze(-1) * g), ins)
+            gval = None
+            if not convexify or convex:
+                # Convex: each Hessian straight into place, no block to project.
+                for k, ins, _, h in closed:
+                    _add_at(h_sl, shaped(w[:, k, None, None] * h), ins, ins)
+                local = []
+            else:
+                pos = {c: j for j, c in enumerate(coords)}
+                block = z.new_zeros(z.shape[0], len(coords), len(coords))
+                blk = block.movedim((-2, -1), (0, 1))
+                for k, ins, _, h in closed:
+                    loc = tuple(pos[c] for c in ins)
+                    _add_at(blk, (w[:, k, None, None] * h).movedim((-2, -1), (0, 1)), loc, loc)
+        else:
+
+            def f_loc(zz: Tensor) -> Tensor:
+                xz, uz = zz[:, :n], (None if u is None else zz[:, n:])
+                return sum(w[:, k] * f(xz, uz, t, params) for k, f in local)  # type: ignore[return-value]
+
+            gval, cols = _hessian_columns(f_loc, z, coords)
+            idx = torch.tensor(coords, device=z.device)
+            block = torch.stack(cols, dim=-1).index_select(1, idx)  # (S, k, k)
+            block = 0.5 * (block + block.transpose(-1, -2))
+    if local:
         if convexify and not convex:
             block = _project_psd(block, 0.0)
-        grad_out += shaped(gval)
-        block = shaped(block)
+        if gval is not None:
+            g_sl += shaped(gval)
+        block = shaped(block)  # (k, k, *lead)
         runs = _runs(coords)
         for ra, sa in runs:
             for rb, sb in runs:
                 la, lb = sa.stop - sa.start, sb.stop - sb.start
-                hess_out[..., sa, sb] = block[..., ra : ra + la, rb : rb + lb]
+                h_sl[sa, sb] += block[ra : ra + la, rb : rb + lb]
     for k, f in pairs:
         pf: Any = f
         p0 = pf.position[0]
@@ -219,28 +298,45 @@ def _structured_expansion(
         def f_pair(dl: Tensor, f: object = f, wk: Tensor = wk) -> Tensor:
             return wk * f.pair(dl, params).sum(-1)  # type: ignore[attr-defined]
 
-        # Pairs are independent, so the Hessian in delta is block-diagonal over j and
-        # two passes (one per planar axis, all pairs at once) give every 2x2 block.
-        with torch.enable_grad():
-            dl = delta.detach().requires_grad_(True)
-            (gd,) = torch.autograd.grad(f_pair(dl).sum(), dl, create_graph=True)
-            h0 = torch.autograd.grad(gd[..., 0].sum(), dl, retain_graph=True)[0]
-            h1 = torch.autograd.grad(gd[..., 1].sum(), dl)[0]
-        gd = shaped(gd.detach())  # (*lead, J, 2)
-        h = torch.stack([h0, h1], dim=-1)  # (S, J, 2, 2)
-        h = 0.5 * (h + h.transpose(-1, -2))
+        if hasattr(pf, "pair_derivatives"):
+            gd, h = pf.pair_derivatives(delta, params)
+            gd = wk[:, None, None] * gd
+            h = wk[:, None, None, None] * h
+        else:
+            # Pairs are independent, so the Hessian in delta is block-diagonal over j and
+            # two passes (one per planar axis, all pairs at once) give every 2x2 block.
+            with torch.enable_grad():
+                dl = delta.detach().requires_grad_(True)
+                (gd,) = torch.autograd.grad(f_pair(dl).sum(), dl, create_graph=True)
+                h0 = torch.autograd.grad(gd[..., 0].sum(), dl, retain_graph=True)[0]
+                h1 = torch.autograd.grad(gd[..., 1].sum(), dl)[0]
+            gd = gd.detach()
+            h = torch.stack([h0, h1], dim=-1)  # (S, J, 2, 2)
+            h = 0.5 * (h + h.transpose(-1, -2))
         if convexify:
             h = _psd2(h)
-        h = shaped(h)
+        gd, h = shaped(gd), shaped(h)  # (J, 2, *lead), (J, 2, 2, *lead)
         ps = slice(p0, p0 + 2)
-        grad_out[..., ps] += gd.sum(-2)
-        hess_out[..., ps, ps] += h.sum(-3)
+        g_sl[ps] += gd.sum(0)
+        h_sl[ps, ps] += h.sum(0)
         for j, o in enumerate(others):
             os_ = slice(o, o + 2)
-            grad_out[..., os_] -= gd[..., j, :]
-            hess_out[..., ps, os_] -= h[..., j, :, :]
-            hess_out[..., os_, ps] -= h[..., j, :, :]
-            hess_out[..., os_, os_] += h[..., j, :, :]
+            g_sl[os_] -= gd[j]
+            h_sl[ps, os_] -= h[j]
+            h_sl[os_, ps] -= h[j]
+            h_sl[os_, os_] += h[j]
+
+
+def _stage_storage(x: Tensor, T: int, N: int, d: int) -> tuple[Tensor, Tensor]:
+    """Zeroed stage Hessians C (B, T, N, d, d) and gradients c (B, T, N, d) as views of
+    storage (T, N, d, d, B) and (T, N, d, B), games innermost: each block a feature
+    writes is contiguous runs over the games (a batch-first layout makes each write a
+    strided walk over the whole tensor), and each step is one contiguous slab that
+    :func:`madg.solve.lq.solve_lq_game` reads in place."""
+    b = x.shape[0]
+    C = x.new_zeros(T, N, d, d, b).permute(4, 0, 1, 2, 3)
+    c = x.new_zeros(T, N, d, b).permute(3, 0, 1, 2)
+    return C, c
 
 
 def quadratize_costs(
@@ -249,7 +345,8 @@ def quadratize_costs(
     """Second-order expansion of every agent's cost along (x (B, T+1, n), u (B, T, M)).
 
     Returns the stage Hessians C (B, T, N, d, d) and gradients c (B, T, N, d) over
-    z = (x, u), d = n + M, and the terminal Q_T (B, N, n, n), l_T (B, N, n).
+    z = (x, u), d = n + M (views of time-major storage, see :func:`_stage_storage`), and
+    the terminal Q_T (B, N, n, n), l_T (B, N, n).
     With ``convexify``, Hessians are made PSD (exact gradients): structured feature
     costs per feature (:func:`_structured_expansion`), any other cost by an eigenvalue
     clip of its state block and own-control block.
@@ -259,17 +356,18 @@ def quadratize_costs(
     M = u.shape[-1]
     N = game.num_agents
     d = n + M
-    C = x.new_zeros(b, T, N, d, d)
-    c = x.new_zeros(b, T, N, d)
+    C, c = _stage_storage(x, T, N, d)
+    C_tm, c_tm = C.transpose(0, 1), c.transpose(0, 1)  # (T, b, N, d, d), (T, b, N, d)
     Q_T = x.new_zeros(b, N, n, n)
     l_T = x.new_zeros(b, N, n)
-    z = torch.cat([x[:, :T], u], dim=-1).reshape(b * T, d)
-    t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat(b)
+    # Samples in time-major order s = t * b + b', matching the storage.
+    z = _time_major_samples(torch.cat([x[:, :T], u], dim=-1))
+    t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat_interleave(b)
     xT = x[:, T]
     t_end = torch.full((b,), float(T), device=x.device, dtype=x.dtype)
     for i, agent in enumerate(game.agents):
         cost = agent.cost
-        p_run = _flat_params(game, i, b, T)
+        p_run = _flat_params(game, i, b, T, time_major=True)
         p_end = _flat_params(game, i, b, 1, offset=T)
         if _is_structured(cost):
             _structured_expansion(
@@ -279,29 +377,28 @@ def quadratize_costs(
                 t_run,
                 p_run,
                 convexify,
-                c[:, :, i],
-                C[:, :, i],
+                c_tm[:, :, i],
+                C_tm[:, :, i],
             )
             _structured_expansion(cost, xT, None, t_end, p_end, convexify, l_T[:, i], Q_T[:, i])
             continue
-        else:
 
-            def run_cost(w: Tensor, cost: Any = cost, p: dict[str, Tensor] = p_run) -> Tensor:
-                return cost(w[:, :n], w[:, n:], t_run, p)
+        def run_cost(w: Tensor, cost: Any = cost, p: dict[str, Tensor] = p_run) -> Tensor:
+            return cost(w[:, :n], w[:, n:], t_run, p)
 
-            def end_cost(w: Tensor, cost: Any = cost, p: dict[str, Tensor] = p_end) -> Tensor:
-                return cost(w, None, t_end, p)
+        def end_cost(w: Tensor, cost: Any = cost, p: dict[str, Tensor] = p_end) -> Tensor:
+            return cost(w, None, t_end, p)
 
-            g, h = batched_gradient_hessian(run_cost, z)
-            gT, hT = batched_gradient_hessian(end_cost, xT)
-            if convexify:
-                us = game.control_slices[i]
-                own = slice(n + us.start, n + us.stop)
-                h[:, :n, :n] = _project_psd(h[:, :n, :n], 0.0)
-                h[:, own, own] = _project_psd(h[:, own, own], 0.0)
-                hT = _project_psd(hT, 0.0)
-        C[:, :, i] = h.reshape(b, T, d, d)
-        c[:, :, i] = g.reshape(b, T, d)
+        g, h = batched_gradient_hessian(run_cost, z)
+        gT, hT = batched_gradient_hessian(end_cost, xT)
+        if convexify:
+            us = game.control_slices[i]
+            own = slice(n + us.start, n + us.stop)
+            h[:, :n, :n] = _project_psd(h[:, :n, :n], 0.0)
+            h[:, own, own] = _project_psd(h[:, own, own], 0.0)
+            hT = _project_psd(hT, 0.0)
+        C_tm[:, :, i] = h.reshape(T, b, d, d)
+        c_tm[:, :, i] = g.reshape(T, b, d)
         Q_T[:, i], l_T[:, i] = hT, gT
     return C, c, Q_T, l_T
 
@@ -367,22 +464,19 @@ def expand_game(
     n, d = x.shape[-1], C.shape[-1]
     bad = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
     for p in (A, Bm, C, c, Q_T, l_T):
-        # NaN and inf survive a sum, so one reduction per tensor finds them.
-        bad |= ~torch.isfinite(p.flatten(1).sum(1))
+        # NaN and inf survive a sum, so one reduction per tensor finds them (reduced in
+        # place over the strided views, no copy).
+        bad |= ~torch.isfinite(p.sum(dim=tuple(range(1, p.ndim))))
     if bad.any():
-        keep = ~bad
-        A, Bm, C, c, Q_T, l_T = (
-            torch.where(keep.view(-1, *([1] * (p.ndim - 1))), p, torch.zeros_like(p))
-            for p in (A, Bm, C, c, Q_T, l_T)
-        )
-        C[..., n:, n:] += torch.where(keep, 0.0, 1.0).view(-1, 1, 1, 1, 1) * torch.eye(
-            d - n, dtype=C.dtype, device=C.device
-        )
+        # Placeholder games in place (the storage layout is kept).
+        for p in (A, Bm, C, c, Q_T, l_T):
+            p[bad] = 0.0
+        eye = torch.eye(d - n, dtype=C.dtype, device=C.device)
+        C[..., n:, n:] += bad.to(C.dtype).view(-1, 1, 1, 1, 1) * eye
     if control_floor > 0:
-        ctrl = torch.arange(n, d, device=C.device)
         for i, us in enumerate(game.control_slices):
-            own = ctrl[us]
-            C[:, :, i, own, own] += control_floor
+            for k in range(n + us.start, n + us.stop):
+                C[:, :, i, k, k] += control_floor
     return _lq_from_stage(A, Bm, C, c, Q_T, l_T, game.control_dims), bad
 
 

@@ -15,8 +15,8 @@ nonlinear multi-player general-sum differential games", ICRA 2020; MaxEnt-MADG A
    that equilibrium residual, rho = max_t ||y_t||_inf of the LQ game at the candidate
    (a gradient, not the curvature-scaled step a, which a stiff cost such as a smoothed
    norm near its kink makes tiny far from the equilibrium): a step is accepted
-   only if it lowers rho, else shorter steps alpha = 2^-k are tried, two per batched
-   call. The candidate's expansion is the next iteration's, so an accepted full step
+   only if it lowers rho, else all shorter steps alpha = 2^-k, k = 1..K, are tried in
+   one batched call. The candidate's expansion is the next iteration's, so an accepted full step
    costs nothing extra. When no step makes progress (a symmetric stand-off, say), the
    best candidate is taken anyway a bounded number of times before the game is stalled.
 
@@ -36,7 +36,7 @@ from torch import Tensor
 from madg.errors import InvalidValueError, ShapeError
 from madg.game.game import Game
 from madg.solve.approximate import _flat_params, expand_game, shift_regularize
-from madg.solve.lq import LQGame, LQSolution, solve_lq_game
+from madg.solve.lq import LQGame, LQSolution, ece_covariance, solve_lq_game
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,8 @@ class SolverSettings:
     """Times per game a step is taken without progress when no step size makes any (a
     non-monotone escape, e.g. from a symmetric stand-off); then the game is stalled."""
     max_step_halvings: int = 8
-    """Shorter steps 2^-1 .. 2^-K tried (together) when a full step makes no progress;
-    a game with none that does is stalled."""
+    """Shorter steps 2^-1 .. 2^-K tried (in one batched call) when a full step makes no
+    progress; a game with none that does is stalled."""
     control_regularization: float = 1e-6
     """Added to the diagonal of each agent's own-control cost Hessian."""
     state_regularization: float = 0.0
@@ -171,7 +171,9 @@ def _solve_regularized(
     every agent's problem well-posed; returns the solution and the shifts used."""
     mu = mu.clone()
     base = lq if bool((mu == 0).all()) else shift_regularize(lq, mu)
-    sol = solve_lq_game(base, settings.temperature, check=False, keep_values=False)
+    sol = solve_lq_game(
+        base, settings.temperature, check=False, keep_values=False, covariance=False
+    )
     for _ in range(settings.max_regularization_increases):
         bad = torch.nonzero(~sol.ok).flatten()
         if bad.numel() == 0:
@@ -182,8 +184,9 @@ def _solve_regularized(
             settings.temperature,
             check=False,
             keep_values=False,
+            covariance=False,
         )
-        for k in ("P", "a", "Z", "zeta", "covariance", "ok", "control_gradient"):
+        for k in ("P", "a", "Z", "zeta", "own_hessian", "ok", "control_gradient"):
             getattr(sol, k)[bad] = getattr(sub, k)
     return sol, mu
 
@@ -268,7 +271,7 @@ class _Iterate:
     a: Tensor
     Z: Tensor
     zeta: Tensor
-    cov: Tensor
+    own: Tensor
     res: Tensor
     mu: Tensor
 
@@ -313,7 +316,7 @@ def _line_search_round(
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
     it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
-    it.zeta[tgt], it.cov[tgt] = csol.zeta[acc], csol.covariance[acc]
+    it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
     return games[~any_ok]
 
@@ -349,7 +352,7 @@ def solve_game(
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
     forced = torch.zeros(b, dtype=torch.long, device=x0.device)
     # The current iterate and its LQ solution, kept per game.
-    state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.covariance, res, mu)
+    state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.own_hessian, res, mu)
 
     for _ in range(settings.max_iterations - 1):
         active = (res >= settings.tolerance) & ~failed & ~stalled
@@ -359,25 +362,24 @@ def solve_game(
         # Full steps for every active game first.
         rejected = _line_search_round(game, x0, idx, None, state, settings)
         iterations[idx] += 1
-        # Rejected games try shorter steps two at a time (2^-1, 2^-2; then 2^-3, 2^-4 ...),
-        # one batched call per pair, keeping the longest step that makes progress.
-        k = 1
-        while rejected.numel() and k <= settings.max_step_halvings:
-            K = min(2, settings.max_step_halvings - k + 1)
+        # Rejected games try every shorter step 2^-1 .. 2^-K in one batched call (the
+        # candidates of a few games are cheap next to a call's fixed cost), keeping the
+        # longest step that makes progress.
+        K = settings.max_step_halvings
+        if rejected.numel() and K > 0:
             rep = rejected.repeat_interleave(K)
-            alpha = (0.5 ** torch.arange(k, k + K, dtype=x0.dtype, device=x0.device)).repeat(
+            alpha = (0.5 ** torch.arange(1, K + 1, dtype=x0.dtype, device=x0.device)).repeat(
                 rejected.numel()
             )
-            last = k + K > settings.max_step_halvings
-            force = (forced[rejected] < settings.max_forced_steps) & last
+            force = forced[rejected] < settings.max_forced_steps
             still = _line_search_round(game, x0, rep, alpha, state, settings, group=K, force=force)
             forced[rejected] += force.long()
             rejected = still
-            k += K
         stalled[rejected] = True
 
     xbar, ubar, P, res = state.x, state.u, state.P, state.res
-    Z, zeta, cov = state.Z, state.zeta, state.cov
+    Z, zeta = state.Z, state.zeta
+    cov = ece_covariance(state.own, settings.temperature)
     converged = res < settings.tolerance
     # A game that failed at its very first iterate has no good one: keep its numbers
     # finite (zero gains and offsets) instead of 0 * inf = NaN.

@@ -144,20 +144,38 @@ class LQSolution:
         Z: (B, T+1, N, n, n) value matrices (time axis of length 1, step 0 only, when
             solved with ``keep_values=False``).
         zeta: (B, T+1, N, n) value vectors (likewise).
-        covariance: (B, T, M, M) block-diagonal ECE covariance, blocks tau (S^{ii})^{-1}.
+        covariance: (B, T, M, M) block-diagonal ECE covariance, blocks tau (S^{ii})^{-1};
+            None when solved with ``covariance=False`` (:func:`ece_covariance` of
+            ``own_hessian`` gives it later).
         ok: (B,) False where a coupled system was singular or an agent's own-control
             Hessian S^{ii} was not positive definite (its minimisation is ill-posed).
         control_gradient: (B, T, M) y: each agent's Q-function gradient in its own
             control at u = 0 (S a = y); zero exactly at an equilibrium of the game.
+        own_hessian: (B, T, M, M) the block-diagonal part of S, blocks S^{ii} (each
+            agent's Q-function Hessian in its own control).
     """
 
     P: Tensor
     a: Tensor
     Z: Tensor
     zeta: Tensor
-    covariance: Tensor
+    covariance: Tensor | None
     ok: Tensor
     control_gradient: Tensor
+    own_hessian: Tensor
+
+
+def ece_covariance(own_hessian: Tensor, temperature: float) -> Tensor:
+    """ECE covariances tau (S^{ii})^{-1} (..., M, M) from block-diagonal own-control
+    Hessians (..., M, M); blocks that are not positive definite give tau I."""
+    if temperature < 0:
+        raise InvalidValueError(f"temperature must be >= 0, got {temperature}")
+    if temperature == 0:
+        return torch.zeros_like(own_hessian)
+    L, info = torch.linalg.cholesky_ex(own_hessian)
+    eye = torch.eye(own_hessian.shape[-1], dtype=own_hessian.dtype, device=own_hessian.device)
+    L = torch.where((info == 0)[..., None, None], L, eye)
+    return temperature * torch.cholesky_inverse(L)
 
 
 def _block_mask(control_dims: Sequence[int], device: torch.device) -> tuple[Tensor, Tensor]:
@@ -165,6 +183,10 @@ def _block_mask(control_dims: Sequence[int], device: torch.device) -> tuple[Tens
         torch.arange(len(control_dims), device=device), torch.tensor(control_dims, device=device)
     )
     return owner, owner.unsqueeze(0) == owner.unsqueeze(1)
+
+
+def _contiguous(v: Tensor) -> Tensor:
+    return v if v.is_contiguous() else v.contiguous()
 
 
 def stage_expansions(game: LQGame) -> tuple[Tensor, Tensor]:
@@ -181,7 +203,12 @@ def stage_expansions(game: LQGame) -> tuple[Tensor, Tensor]:
 
 
 def solve_lq_game(
-    game: LQGame, temperature: float = 1.0, *, check: bool = True, keep_values: bool = True
+    game: LQGame,
+    temperature: float = 1.0,
+    *,
+    check: bool = True,
+    keep_values: bool = True,
+    covariance: bool = True,
 ) -> LQSolution:
     """Solve the batched LQ game backward in time (recursion in the module docstring).
 
@@ -199,6 +226,8 @@ def solve_lq_game(
             per-game ``ok`` flag reports it instead (the iterative solver uses this).
         keep_values: store the value functions of every step (else only step 0's, and
             ``Z``/``zeta`` have a time axis of length 1).
+        covariance: compute the ECE covariances (the iterative solver defers them to its
+            final iterate).
     """
     if temperature < 0:
         raise InvalidValueError(f"temperature must be >= 0, got {temperature}")
@@ -211,65 +240,69 @@ def solve_lq_game(
     owner, block = _block_mask(game.control_dims, dev)
     urows = n + torch.arange(M, device=dev)
     C, c = stage_expansions(game)
-    W = torch.cat([A, Bm], -1)  # (b, T, n, d)
-    WT = W.transpose(-1, -2)
-    eye_n = torch.eye(n, dtype=dt, device=dev).expand(b, n, n)
-    zero_n = A.new_zeros(b, n, 1)
+    # Step t's stage terms as (b, d_row, N, d_col) and (b, d, N): read in place from
+    # the solver's own storage (T, N, d, d, b), else from a time-major copy.
+    Cs, cs = C.permute(1, 2, 3, 4, 0), c.permute(1, 2, 3, 0)
+    if Cs.is_contiguous() and cs.is_contiguous():
+        Ct, ct = Cs.permute(0, 4, 2, 1, 3), cs.permute(0, 3, 2, 1)  # (T, b, d, N, d), (T, b, d, N)
+    else:
+        Ct = _contiguous(C.permute(1, 0, 3, 2, 4))
+        ct = _contiguous(c.permute(1, 0, 3, 2))
+    Wt = torch.cat([_contiguous(A.transpose(0, 1)), _contiguous(Bm.transpose(0, 1))], -1)
+    # [I | 0] rows of [K | k] = [[I, 0], [-P, -a]].
+    eye_pad = torch.cat([torch.eye(n, dtype=dt, device=dev), A.new_zeros(n, 1)], -1)
+    eye_pad = eye_pad.expand(b, n, n + 1)
 
-    P_all = A.new_empty(b, T, M, n)
-    a_all = A.new_empty(b, T, M)
-    S_all = A.new_empty(b, T, M, M)
-    y_all = A.new_empty(b, T, M)
-    info_all = torch.zeros(b, T, dtype=torch.int32, device=dev)
+    P_all = A.new_empty(T, b, M, n)
+    a_all = A.new_empty(T, b, M)
+    S_all = A.new_empty(T, b, M, M)
+    y_all = A.new_empty(T, b, M)
+    info_all = torch.zeros(T, b, dtype=torch.int32, device=dev)
     Tv = T + 1 if keep_values else 1
-    Z_all = A.new_empty(b, Tv, N, n, n)
-    zeta_all = A.new_empty(b, Tv, N, n)
+    V_all = A.new_empty(Tv, b, n, N, n + 1)
 
-    # V = [Z | zeta] per agent: (b, N, n, n+1).
-    V = torch.cat([game.Q_T, game.l_T.unsqueeze(-1)], dim=-1)
+    # V[:, r, i] = [Z^i | zeta^i][r]: all agents' value rows side by side, (b, n, N, n+1).
+    V = _contiguous(torch.cat([game.Q_T, game.l_T.unsqueeze(-1)], dim=-1).transpose(1, 2))
     if keep_values:
-        Z_all[:, T], zeta_all[:, T] = V[..., :n], V[..., n]
+        V_all[T] = V
     for t in range(T - 1, -1, -1):
-        Wt, WtT = W[:, t], WT[:, t]
-        # [Z W | zeta] then W' [Z W | zeta] = [W'ZW | W'zeta], all agents in one product.
-        ZW = torch.cat([V[..., :n] @ Wt.unsqueeze(1), V[..., n:]], dim=-1)  # (b, N, n, d+1)
-        G = (WtT @ ZW.transpose(1, 2).reshape(b, n, N * (d + 1))).reshape(b, d, N, d + 1)
-        G = G.transpose(1, 2)  # (b, N, d, d+1)
-        Qf = C[:, t] + G[..., :d]  # (b, N, d, d)
-        qf = c[:, t] + G[..., d]  # (b, N, d)
+        W = Wt[t]
+        # W' [Z | zeta] for all agents in one product, then (W'Z) W.
+        G = (W.mT @ V.view(b, n, N * (n + 1))).view(b, d, N, n + 1)
+        Qf = (G[..., :n].reshape(b, d * N, n) @ W).view(b, d, N, d) + Ct[t]
+        qf = G[..., n] + ct[t]  # (b, d, N)
         # Agent i's first-order condition sits in its own control rows.
-        rows = Qf[:, owner, urows]  # (b, M, d): [Y | S]
+        rows = Qf[:, urows, owner]  # (b, M, d): [Y | S]
+        yt = qf[:, urows, owner]  # (b, M)
         S = rows[..., n:]
-        rhs = torch.cat([rows[..., :n], qf[:, owner, urows].unsqueeze(-1)], dim=-1)
+        rhs = torch.cat([rows[..., :n], yt.unsqueeze(-1)], dim=-1)
         sol, info = torch.linalg.solve_ex(S, rhs)
-        Pt, at = sol[..., :n], sol[..., n]
-        # [K | k] = [[I, 0], [-P, -a]]; then K'(Qf [K | k] + [0 | qf]) = [Z | zeta].
-        Kk = torch.cat([torch.cat([eye_n, zero_n], -1), -sol], dim=-2)  # (b, d, n+1)
-        QK = Qf @ Kk.unsqueeze(1)  # (b, N, d, n+1)
+        # K'(Qf [K | k] + [0 | qf]) = [Z | zeta] per agent.
+        Kk = torch.cat([eye_pad, -sol], dim=-2)  # (b, d, n+1)
+        QK = (Qf.view(b, d * N, d) @ Kk).view(b, d, N, n + 1)
         QK[..., n] += qf
-        V = Kk[..., :n].transpose(-1, -2) @ QK.transpose(1, 2).reshape(b, d, N * (n + 1))
-        V = V.reshape(b, n, N, n + 1).transpose(1, 2)
+        V = (Kk[..., :n].mT @ QK.view(b, d, N * (n + 1))).view(b, n, N, n + 1)
         if t % 8 == 0:  # re-symmetrize Z against rounding drift
             Zs = V[..., :n]
-            V = torch.cat([0.5 * (Zs + Zs.transpose(-1, -2)), V[..., n:]], dim=-1)
-        P_all[:, t], a_all[:, t], S_all[:, t], info_all[:, t] = Pt, at, S, info
-        y_all[:, t] = rhs[..., n]
-        if keep_values or t == 0:
-            tv = t if keep_values else 0
-            Z_all[:, tv], zeta_all[:, tv] = V[..., :n], V[..., n]
-
-    # ECE covariance: tau (S^{ii})^{-1}, block by block via the block-diagonal part.
+            V = torch.cat([0.5 * (Zs + Zs.permute(0, 3, 2, 1)), V[..., n:]], dim=-1)
+        P_all[t], a_all[t], S_all[t], info_all[t], y_all[t] = sol[..., :n], sol[..., n], S, info, yt
+        if keep_values:
+            V_all[t] = V
+    if not keep_values:
+        V_all[0] = V
+    # Each agent's own-control Hessian S^{ii} must be positive definite (its Q-function
+    # has a minimum in its own control); the ECE covariance is tau (S^{ii})^{-1}.
     Sd = torch.where(block, S_all, torch.zeros((), dtype=dt, device=dev))
-    Sd = 0.5 * (Sd + Sd.transpose(-1, -2))
-    L, cinfo = torch.linalg.cholesky_ex(Sd)
-    ok = (info_all == 0).all(1) & (cinfo == 0).all(1)
-    ok &= torch.isfinite(P_all).flatten(1).all(1) & torch.isfinite(a_all).flatten(1).all(1)
-    if temperature > 0:
-        eye_m = torch.eye(M, dtype=dt, device=dev)
-        L = torch.where((cinfo == 0)[..., None, None], L, eye_m)
-        cov = temperature * torch.cholesky_inverse(L)
-    else:
-        cov = A.new_zeros(b, T, M, M)
+    Sd = 0.5 * (Sd + Sd.transpose(-1, -2))  # (T, b, M, M)
+    _, cinfo = torch.linalg.cholesky_ex(Sd)
+    ok = (info_all == 0).all(0) & (cinfo == 0).all(0)
+    ok &= torch.isfinite(P_all).all(-1).all(-1).all(0) & torch.isfinite(a_all).all(-1).all(0)
+    own = Sd.transpose(0, 1)
+    cov = ece_covariance(own, temperature) if covariance else None
+    # Batch-first views of the time-major results.
+    V_bf = V_all.permute(1, 0, 3, 2, 4)  # (b, Tv, N, n, n+1), Z symmetric
+    Z_all, zeta_all = V_bf[..., :n], V_bf[..., n]
+    P_all, a_all, y_all = P_all.transpose(0, 1), a_all.transpose(0, 1), y_all.transpose(0, 1)
     if check and not bool(ok.all()):
         bad = torch.nonzero(~ok).flatten().tolist()
         raise SolverError(
@@ -278,5 +311,12 @@ def solve_lq_game(
             "R^ii + B^i'Z^iB^i is not positive definite"
         )
     return LQSolution(
-        P=P_all, a=a_all, Z=Z_all, zeta=zeta_all, covariance=cov, ok=ok, control_gradient=y_all
+        P=P_all,
+        a=a_all,
+        Z=Z_all,
+        zeta=zeta_all,
+        covariance=cov,
+        ok=ok,
+        control_gradient=y_all,
+        own_hessian=own,
     )
