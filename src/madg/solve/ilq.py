@@ -15,10 +15,12 @@ nonlinear multi-player general-sum differential games", ICRA 2020; MaxEnt-MADG A
    that equilibrium residual, rho = max_t ||y_t||_inf of the LQ game at the candidate
    (a gradient, not the curvature-scaled step a, which a stiff cost such as a smoothed
    norm near its kink makes tiny far from the equilibrium): a step is accepted
-   only if it lowers rho, else all shorter steps alpha = 2^-k, k = 1..K, are tried in
-   one batched call. The candidate's expansion is the next iteration's, so an accepted full step
-   costs nothing extra. When no step makes progress (a symmetric stand-off, say), the
-   best candidate is taken anyway a bounded number of times before the game is stalled.
+   only if it lowers rho, else shorter steps alpha = 2^-k are tried, k = 1..K in one
+   batched call when few games need them, else k = 1..3 first (where nearly all
+   accepted steps lie) and then the rest. The candidate's expansion is the next
+   iteration's, so an accepted step costs nothing extra. When no step makes progress
+   (a symmetric stand-off, say), the best candidate is taken anyway a bounded number
+   of times before the game is stalled.
 
 A game has converged when rho < tolerance. Games stop independently: converged, stalled
 (no step size makes progress) or failed (non-finite rollout, singular coupled system),
@@ -276,6 +278,10 @@ class _Iterate:
     mu: Tensor
 
 
+_FEW_CANDIDATES = 256
+"""Below this many step candidates a batched call costs about its fixed overhead."""
+
+
 def _line_search_round(
     game: Game,
     x0: Tensor,
@@ -285,14 +291,13 @@ def _line_search_round(
     settings: SolverSettings,
     group: int = 1,
     force: Tensor | None = None,
-) -> Tensor:
-    """Try the steps ``alpha`` (None: full steps) for the games ``idx`` (which may repeat,
-    in consecutive groups of ``group`` candidates per game, longest step first). Accept,
-    per game, the first candidate that lowers the residual; return the games with none.
-    Games flagged in ``force`` (one flag per game) instead take their lowest-residual
-    finite candidate even without progress (a non-monotone escape from a stall)."""
-    if alpha is None:
-        alpha = x0.new_ones(idx.numel())
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
+    groups of ``group`` candidates per game, longest step first). Accept, per game, the
+    first candidate that lowers the residual. Games flagged in ``force`` (one flag per
+    game) instead take their lowest-residual finite candidate even without progress (a
+    non-monotone escape from a stall). Returns the games with no accepted step, the
+    games with one, and the accepted step sizes."""
     sub = game.select(idx) if game.batch_size > 1 else game
     xc, uc = _rollout(sub, x0[idx], it.x[idx], it.u[idx], it.P[idx], it.a[idx], alpha)
     mu_try = it.mu[idx] * 0.1
@@ -318,7 +323,7 @@ def _line_search_round(
     it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
-    return games[~any_ok]
+    return games[~any_ok], tgt, alpha[acc]
 
 
 def solve_game(
@@ -360,20 +365,27 @@ def solve_game(
         if idx.numel() == 0:
             break
         # Full steps for every active game first.
-        rejected = _line_search_round(game, x0, idx, None, state, settings)
+        full = x0.new_ones(idx.numel())
+        rejected, _, _ = _line_search_round(game, x0, idx, full, state, settings)
         iterations[idx] += 1
-        # Rejected games try every shorter step 2^-1 .. 2^-K in one batched call (the
-        # candidates of a few games are cheap next to a call's fixed cost), keeping the
-        # longest step that makes progress.
+        # Rejected games try the shorter steps 2^-k, k = 1..K, keeping the longest that
+        # makes progress: all in one batched call when they are few (a call's fixed cost
+        # dominates), else k = 1..3 first (where nearly all accepted steps lie).
         K = settings.max_step_halvings
-        if rejected.numel() and K > 0:
-            rep = rejected.repeat_interleave(K)
-            alpha = (0.5 ** torch.arange(1, K + 1, dtype=x0.dtype, device=x0.device)).repeat(
-                rejected.numel()
+        few = rejected.numel() * K <= _FEW_CANDIDATES
+        for lo, hi in ((1, K),) if few else ((1, min(3, K)), (4, K)):
+            if rejected.numel() == 0 or hi < lo:
+                continue
+            G = hi - lo + 1
+            rep = rejected.repeat_interleave(G)
+            scale = 0.5 ** torch.arange(lo, hi + 1, dtype=x0.dtype, device=x0.device)
+            alpha = scale.repeat(rejected.numel())
+            force = (forced[rejected] < settings.max_forced_steps) if hi == K else None
+            still, _, _ = _line_search_round(
+                game, x0, rep, alpha, state, settings, group=G, force=force
             )
-            force = forced[rejected] < settings.max_forced_steps
-            still = _line_search_round(game, x0, rep, alpha, state, settings, group=K, force=force)
-            forced[rejected] += force.long()
+            if force is not None:
+                forced[rejected] += force.long()
             rejected = still
         stalled[rejected] = True
 
