@@ -286,7 +286,7 @@ def _line_search_round(
     game: Game,
     x0: Tensor,
     idx: Tensor,
-    alpha: Tensor | None,
+    alpha: Tensor,
     it: _Iterate,
     settings: SolverSettings,
     group: int = 1,
