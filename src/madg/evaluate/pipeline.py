@@ -50,16 +50,12 @@ ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "embedding_16": ("embedding size 16", {"model.embedding_dim": 16}),
     "episodes_50": ("50 training episodes", {"train_episodes": 50}),
     "episodes_100": ("100 training episodes", {"train_episodes": 100}),
+    "episodes_2000": ("2000 training episodes (1600 more, same test split)",
+                      {"train_episodes": 2000}),
+    "agents_3": ("3 agents (own 3-agent data set, same size)", {"agents": 3}),
 }
 
-DEFAULT_ABLATIONS = (
-    "no_ece",
-    "no_entropy",
-    "no_acceleration",
-    "no_embedding_loss",
-    "exact_logdet",
-    "known_dynamics",
-)
+DEFAULT_ABLATIONS = tuple(ABLATIONS)
 
 
 @dataclass(frozen=True)
@@ -99,18 +95,24 @@ class StudySettings:
     """Run MA-IRL on the prior work's maxent-madg demonstrations (weight recovery)."""
     mairl_demos: int = 200
     """Demonstrations of the MA-IRL weight-recovery experiment."""
-    mairl_iterations: int = 20
-    """MA-IRL iterations (both agents updated from one set of rollouts per iteration)."""
+    mairl_iterations: int = 40
+    """MA-IRL iterations (the prior work's schedule: agents updated in turn)."""
     quick: bool = False
     """A reduced study for smoke tests (tiny data, networks and budgets)."""
     overwrite: bool = False
     """Replace an existing report directory's contents."""
     device: str = "cpu"
     """Torch device of training."""
+    workers: int = 0
+    """Processes running the study's independent jobs (trainings, data sets, baselines)
+    side by side, one torch thread each; 0: one per CPU core (at most 4), 1: all in this
+    process."""
 
     def __post_init__(self) -> None:
         if self.seeds < 1 or self.episodes < 10:
             raise MadgError("a study needs seeds >= 1 and episodes >= 10")
+        if self.workers < 0:
+            raise MadgError(f"workers must be >= 0, got {self.workers}")
         unknown = [a for a in self.ablations if a not in ABLATIONS]
         if unknown:
             raise MadgError(f"unknown ablations {unknown}; choose from {sorted(ABLATIONS)}")
@@ -134,7 +136,13 @@ class StudySettings:
             mairl_demos=min(self.mairl_demos, 6),
             mairl_iterations=min(self.mairl_iterations, 3),
             preset="quick" if self.preset == "default" else self.preset,
+            workers=1,
         )
+
+    def worker_count(self) -> int:
+        import os
+
+        return self.workers or max(1, min(4, os.cpu_count() or 1))
 
 
 BASELINES = ("constant_velocity", "behaviour_cloning", "oracle", "prototype", "mairl_goal")
@@ -177,6 +185,19 @@ class Results:
     values: dict[str, dict[str, list[float]]] = field(default_factory=dict)
     curves: dict[str, dict[str, list[list[float]]]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    stages: dict[str, float] = field(default_factory=dict)
+    """Wall-clock seconds of each stage of the study."""
+
+    def merge(self, other: Results) -> None:
+        """Append another job's values, curves, notes and stage times."""
+        for method, ms in other.values.items():
+            for metric, vals in ms.items():
+                self.values.setdefault(method, {}).setdefault(metric, []).extend(vals)
+        for method, cs in other.curves.items():
+            for name, curves in cs.items():
+                self.curves.setdefault(method, {}).setdefault(name, []).extend(curves)
+        self.notes.extend(other.notes)
+        self.stages.update(other.stages)
 
     def add(self, method: str, metric: str, value: float | None) -> None:
         if value is None or (isinstance(value, float) and math.isnan(value)):
@@ -216,7 +237,12 @@ def _record_eval(res: Results, method: str, ev: Any) -> None:
 
 # ---- the study --------------------------------------------------------------------------
 def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Path:
-    """Run the whole study and write the report; returns the report directory."""
+    """Run the whole study and write the report; returns the report directory.
+
+    Every training run (per method, variant and seed), baseline and extra data set is an
+    independent job; with ``workers`` > 1 they run side by side in worker processes (one
+    torch thread each), and their results are merged in a fixed order, so the report does
+    not depend on which job finished first."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     s = settings.resolved()
@@ -230,45 +256,189 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
     (out / "figures").mkdir(exist_ok=True)
     t0 = time.perf_counter()
     torch.manual_seed(s.seed)
-    res = Results()
-    train_cfgs = _train_configs(s)
-    steps_total = 4 + len(s.ablations)
+    cfgs = _train_configs(s)
+    jobs = _Jobs(s.worker_count())
+    results: dict[tuple[int, int], Results] = {}  # (group, seed) -> a job's results
+    order: list[str] = []  # the method groups, in report order
+
+    def group(name: str) -> int:
+        if name not in order:
+            order.append(name)
+        return order.index(name)
+
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/"
                   "{task.total}"), TimeElapsedColumn(), transient=False) as bar:
-        task = bar.add_task("madg run", total=steps_total)
+        task = bar.add_task("madg run: starting", total=1)
+        pending: dict[Any, tuple[str, Any]] = {}
 
-        def step(msg: str) -> None:
-            bar.update(task, description=f"madg run: {msg}")
+        def submit(kind: str, key: Any, fn: Callable[..., Any], *args: Any) -> None:
+            pending[jobs.submit(fn, *args)] = (kind, key)
+            bar.update(task, total=len(pending) + int(bar.tasks[0].completed))
 
-        step("generating data")
-        data = _study_data(s, out)
-        bar.advance(task)
-
-        step("training madg's model")
-        main_runs = _madg_method(data, s, out, res, train_cfgs["main"], "madg", bar, full=True)
-        bar.advance(task)
-
-        step("baselines")
-        _baselines(data, s, out, res, train_cfgs)
-        bar.advance(task)
-
-        step("MA-IRL on maxent-madg demonstrations")
+        # Jobs needing no study data first, so the workers start while it is generated.
         if s.mairl:
-            _mairl_recovery(s, out, res, log)
-        bar.advance(task)
-
+            submit("result", (group("mairl"), 0), _mairl_job, s)
         for name in s.ablations:
-            step(f"ablation {name}")
-            cfg, n_train = _ablation_config(train_cfgs["ablation"], ABLATIONS[name][1])
-            abl_data = _limit_training(data, n_train, s.seed) if n_train else data
-            _madg_method(abl_data, s, out, res, cfg, f"ablation:{name}", bar, full=False)
-            bar.advance(task)
+            ov = ABLATIONS[name][1]
+            if "agents" in ov:
+                gs = _generate_settings(s, agents=int(ov["agents"]))
+                submit("data", name, _generate_job, gs)
+            elif int(ov.get("train_episodes", 0)) > s.episodes:
+                n_more = int(ov["train_episodes"]) - _train_count(s)
+                gs = _generate_settings(s, episodes=n_more, seed=s.seed + 100_003)
+                submit("data", name, _generate_job, gs)
+        bar.update(task, description="madg run: generating the study's data set")
+        data = _study_data(s, out)
+        t_data = time.perf_counter() - t0
 
+        def submit_training(method: str, d: Dataset, cfg: Any, full: bool) -> None:
+            g = group(method)
+            for i in range(s.seeds):
+                submit("result", (g, i), _madg_job, d, s, out, cfg, method, i, full)
+
+        submit_training("madg", data, cfgs["main"], True)
+        for name in s.baselines:
+            if name == "prototype":
+                submit_training("prototype", data, cfgs["prototype"], False)
+            elif name == "behaviour_cloning":
+                g = group(name)
+                for i in range(s.seeds):
+                    submit("result", (g, i), _baseline_job, name, data, s, i)
+            else:
+                submit("result", (group(name), 0), _baseline_job, name, data, s, 0)
+        for name in s.ablations:
+            cfg, n_train = _ablation_config(cfgs["ablation"], ABLATIONS[name][1])
+            group(f"ablation:{name}")
+            if "agents" in ABLATIONS[name][1] or (n_train or 0) > s.episodes:
+                continue  # submitted when its own data set is ready
+            abl = _limit_training(data, n_train, s.seed) if n_train else data
+            submit_training(f"ablation:{name}", abl, cfg, False)
+        while pending:
+            bar.update(task, description=f"madg run: {len(pending)} jobs left "
+                       f"({jobs.workers} worker{'s' if jobs.workers > 1 else ''})")
+            for fut in jobs.wait_first(list(pending)):
+                kind, key = pending.pop(fut)
+                value = fut.result()
+                bar.advance(task)
+                if kind == "result":
+                    results[key] = value
+                    continue
+                # An extra data set is ready: train its ablation on it.
+                name = str(key)
+                cfg, n_train = _ablation_config(cfgs["ablation"], ABLATIONS[name][1])
+                d = value if "agents" in ABLATIONS[name][1] else _with_training(data, value)
+                submit_training(f"ablation:{name}", d, cfg, False)
+        jobs.close()
+    res = Results()
+    res.stages["study data set"] = t_data
+    for key in sorted(results):
+        res.merge(results[key])
     seconds = time.perf_counter() - t0
-    _figures(data, out, res, main_runs)
+    res.stages["all jobs (wall)"] = seconds
+    main_runs = sorted((out / "runs").glob("madg-seed*"))
+    _figures(data, out, res, main_runs[:1])
     _write_report(s, out, res, seconds, data)
     log(f"madg run: report written to {out} in {seconds:.0f} s")
     return out
+
+
+class _Jobs:
+    """Run jobs in a pool of worker processes, or in this process with one worker."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self.pool: Any = None
+        if workers > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self.pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(
+                "spawn"), initializer=_worker_init)
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
+        from concurrent.futures import Future
+
+        if self.pool is not None:
+            return self.pool.submit(fn, *args)
+        fut: Future[Any] = Future()
+        fut.set_result(fn(*args))  # errors propagate at once, in this process
+        return fut
+
+    def wait_first(self, futures: list[Any]) -> list[Any]:
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        done, _ = wait(futures, return_when=FIRST_COMPLETED)
+        return sorted(done, key=futures.index)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)
+
+
+def _generate_settings(s: StudySettings, **overrides: Any) -> Any:
+    from madg.data.generate import GenerateSettings
+
+    kw: dict[str, Any] = {"scenario": s.scenario, "episodes": s.episodes, "seed": s.seed,
+                          "agents": s.agents}
+    kw.update(overrides)
+    return GenerateSettings(**kw)
+
+
+def _generate_job(gs: Any) -> Dataset:
+    from madg.data.generate import generate
+
+    return generate(gs)
+
+
+def _train_count(s: StudySettings) -> int:
+    """Training episodes of the study's data set (its 80 % split)."""
+    from madg.data.generate import split_assignment
+
+    return int((split_assignment(s.seed, s.episodes, (0.8, 0.1, 0.1)) == TRAIN).sum())
+
+
+def _with_training(data: Dataset, extra: Dataset) -> Dataset:
+    """The study's data set with ``extra``'s episodes added to its training split."""
+    if extra.num_agents != data.num_agents or extra.horizon != data.horizon:
+        raise DataError("extra training episodes do not match the study's data set")
+    ctrl = None
+    if data.controls is not None and extra.controls is not None:
+        ctrl = torch.cat([data.controls, extra.controls])
+    return replace(
+        data,
+        states=torch.cat([data.states, extra.states]),
+        controls=ctrl,
+        params={k: torch.cat([v, extra.params[k]]) for k, v in data.params.items()},
+        split=torch.cat([data.split, torch.full_like(extra.split, TRAIN)]),
+        agent_ids=None if data.agent_ids is None or extra.agent_ids is None
+        else torch.cat([data.agent_ids, extra.agent_ids]),
+        episode_index=None,
+    )
+
+
+def _madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, method: str, i: int,
+              full: bool) -> Results:
+    res = Results()
+    _madg_seed(data, s, out, res, cfg, method, i, full)
+    return res
+
+
+def _baseline_job(name: str, data: Dataset, s: StudySettings, i: int) -> Results:
+    res = Results()
+    _baseline(name, data, s, res, i)
+    return res
+
+
+def _mairl_job(s: StudySettings) -> Results:
+    res = Results()
+    t = time.perf_counter()
+    _mairl_recovery(s, res)
+    res.stages["MA-IRL weight recovery"] = time.perf_counter() - t
+    return res
 
 
 def _train_configs(s: StudySettings) -> dict[str, Any]:
@@ -291,7 +461,8 @@ def _ablation_config(cfg: Any, overrides: Mapping[str, Any]) -> tuple[Any, int |
     from madg.learn.config import merge
 
     n_train = overrides.get("train_episodes")
-    rest = {k: v for k, v in overrides.items() if k != "train_episodes"}
+    # Data-set overrides (training episodes, agents) are the study's business.
+    rest = {k: v for k, v in overrides.items() if k not in ("train_episodes", "agents")}
     nested: dict[str, Any] = {}
     for k, v in rest.items():
         head, _, tail = k.partition(".")
@@ -322,76 +493,74 @@ def _study_data(s: StudySettings, out: Path) -> Dataset:
     return data
 
 
-def _madg_method(
-    data: Dataset, s: StudySettings, out: Path, res: Results, cfg: Any, method: str,
-    bar: Any, full: bool,
-) -> list[Path]:
-    """Train over seeds, adapt held-out agents, evaluate; returns the run directories."""
+def _madg_seed(
+    data: Dataset, s: StudySettings, out: Path, res: Results, cfg: Any, method: str, i: int,
+    full: bool,
+) -> Path:
+    """Train with seed ``s.seed + i``, adapt the held-out agents, evaluate; returns the run
+    directory. ``full`` adds the probe, the in-sample setting and (seed 0) the
+    adaptation curve."""
     from madg.evaluate import metrics as M
     from madg.evaluate.protocol import EvaluationSettings, evaluate_predictions, select_split
     from madg.learn.adapt import adapt
     from madg.learn.train import train
 
-    runs = []
     test_idx = select_split(data, "test")
     test = data.subset(test_idx)
     ev_settings = EvaluationSettings(observed=s.observed)
-    for i in range(s.seeds):
-        seed = s.seed + i
-        run_dir = out / "runs" / f"{method.replace(':', '-')}-seed{seed}"
-        t = time.perf_counter()
-        tr = train(data, replace(cfg, seed=seed), run_dir)
-        res.add(method, "train_seconds", time.perf_counter() - t)
-        res.add(method, "epochs", tr.epochs)
-        runs.append(run_dir)
-        t = time.perf_counter()
-        ad = adapt(tr.model, test, observed=s.observed, steps=s.adapt_steps, loss=cfg.loss,
-                   seed=seed)
-        k = s.observed
-        ev = evaluate_predictions(ad.predicted[:, k + 1 :].to(test.states), test, k, ev_settings,
-                                  method, time.perf_counter() - t)
-        _record_eval(res, method, ev)
-        ev0 = evaluate_predictions(ad.predicted_initial[:, k + 1 :].to(test.states), test, k,
-                                   ev_settings, f"{method} (mean embedding)")
-        res.add(method, "ade_mean_embedding", ev0.ade)
-        if ev0.ade > 0:
-            res.add(method, "adaptation_gain", 1.0 - ev.ade / ev0.ade)
-        if not full:
-            continue
-        _record_eval(res, f"{method} (mean embedding)", ev0)
-        # Embedding probe: fit on the training agents' learned embeddings, score on the
-        # held-out agents' fitted ones.
-        learned = _training_embeddings(tr.model, data)
-        if learned is not None:
-            emb_tr, idx_tr = learned
-            for name in ("goal", "weights"):
-                if name in data.params:
-                    try:
-                        probe = M.linear_probe(emb_tr, data.params[name][idx_tr].to(emb_tr),
-                                               ad.embeddings.detach().to(emb_tr),
-                                               test.params[name].to(emb_tr), ridge=1e-3)
-                        res.add(method, f"probe_r2_{name}", float(probe.mean_r2))
-                    except MadgError as e:
-                        res.notes.append(f"probe {name} skipped: {e}")
-        # In-sample: training episodes with their learned embeddings.
-        _in_sample(tr.model, data, s, res, method)
-        # Adaptation curve: error against k (first seed only; it is a curve per k).
-        if i == 0:
-            curve = []
-            for kk in s.adaptation_ks:
-                if not 1 <= kk < data.horizon:
-                    continue
-                a2 = adapt(tr.model, test, observed=kk, steps=s.adapt_steps, loss=cfg.loss,
-                           seed=seed)
-                e2 = evaluate_predictions(a2.predicted[:, kk + 1 :].to(test.states), test, kk,
-                                          EvaluationSettings(observed=kk))
-                e0 = evaluate_predictions(a2.predicted_initial[:, kk + 1 :].to(test.states),
-                                          test, kk, EvaluationSettings(observed=kk))
-                curve.append((kk, e2.ade, e0.ade))
-            res.curves.setdefault(method, {})["adaptation_k"] = [[float(c) for c in row]
-                                                                 for row in curve]
-    del test_idx
-    return runs
+    seed = s.seed + i
+    run_dir = out / "runs" / f"{method.replace(':', '-')}-seed{seed}"
+    t = time.perf_counter()
+    tr = train(data, replace(cfg, seed=seed), run_dir)
+    res.add(method, "train_seconds", time.perf_counter() - t)
+    res.add(method, "epochs", tr.epochs)
+    t = time.perf_counter()
+    ad = adapt(tr.model, test, observed=s.observed, steps=s.adapt_steps, loss=cfg.loss,
+               seed=seed)
+    k = s.observed
+    ev = evaluate_predictions(ad.predicted[:, k + 1 :].to(test.states), test, k, ev_settings,
+                              method, time.perf_counter() - t)
+    _record_eval(res, method, ev)
+    ev0 = evaluate_predictions(ad.predicted_initial[:, k + 1 :].to(test.states), test, k,
+                               ev_settings, f"{method} (mean embedding)")
+    res.add(method, "ade_mean_embedding", ev0.ade)
+    if ev0.ade > 0:
+        res.add(method, "adaptation_gain", 1.0 - ev.ade / ev0.ade)
+    if not full:
+        return run_dir
+    _record_eval(res, f"{method} (mean embedding)", ev0)
+    # Embedding probe: fit on the training agents' learned embeddings, score on the
+    # held-out agents' fitted ones.
+    learned = _training_embeddings(tr.model, data)
+    if learned is not None:
+        emb_tr, idx_tr = learned
+        for name in ("goal", "weights"):
+            if name in data.params:
+                try:
+                    probe = M.linear_probe(emb_tr, data.params[name][idx_tr].to(emb_tr),
+                                           ad.embeddings.detach().to(emb_tr),
+                                           test.params[name].to(emb_tr), ridge=1e-3)
+                    res.add(method, f"probe_r2_{name}", float(probe.mean_r2))
+                except MadgError as e:
+                    res.notes.append(f"probe {name} skipped: {e}")
+    # In-sample: training episodes with their learned embeddings.
+    _in_sample(tr.model, data, s, res, method)
+    # Adaptation curve: error against k (first seed only; it is a curve per k).
+    if i == 0:
+        curve = []
+        for kk in s.adaptation_ks:
+            if not 1 <= kk < data.horizon:
+                continue
+            a2 = adapt(tr.model, test, observed=kk, steps=s.adapt_steps, loss=cfg.loss,
+                       seed=seed)
+            e2 = evaluate_predictions(a2.predicted[:, kk + 1 :].to(test.states), test, kk,
+                                      EvaluationSettings(observed=kk))
+            e0 = evaluate_predictions(a2.predicted_initial[:, kk + 1 :].to(test.states),
+                                      test, kk, EvaluationSettings(observed=kk))
+            curve.append((kk, e2.ade, e0.ade))
+        res.curves.setdefault(method, {})["adaptation_k"] = [[float(c) for c in row]
+                                                             for row in curve]
+    return run_dir
 
 
 def _training_embeddings(model: Any, data: Dataset) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -426,8 +595,8 @@ def _in_sample(model: Any, data: Dataset, s: StudySettings, res: Results, method
     res.add(method, "fde_in_sample", ev.fde)
 
 
-def _baselines(data: Dataset, s: StudySettings, out: Path, res: Results,
-               cfgs: Mapping[str, Any]) -> None:
+def _baseline(name: str, data: Dataset, s: StudySettings, res: Results, i: int) -> None:
+    """Evaluate one baseline (seed ``s.seed + i`` where it trains) on the test split."""
     from madg.evaluate.baselines import (
         BCSettings,
         ConstantVelocity,
@@ -440,59 +609,51 @@ def _baselines(data: Dataset, s: StudySettings, out: Path, res: Results,
     from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
 
     ev_settings = EvaluationSettings(observed=s.observed)
-    for name in s.baselines:
-        if name == "constant_velocity":
-            _record_eval(res, "constant_velocity",
-                         evaluate_predictor(ConstantVelocity(), data, ev_settings,
-                                            "constant_velocity"))
-        elif name == "behaviour_cloning":
-            for i in range(s.seeds):
-                bc = train_behaviour_cloning(
-                    data, BCSettings(seed=s.seed + i, steps=200 if s.quick else 1500))
-                _record_eval(res, "behaviour_cloning",
-                             evaluate_predictor(bc, data, ev_settings, "behaviour_cloning"))
-        elif name == "oracle":
-            _record_eval(res, "oracle", evaluate_predictor(Oracle(data), data, ev_settings,
-                                                           "oracle"))
-        elif name == "prototype":
-            _madg_method(data, s, out, res, cfgs["prototype"], "prototype", None, full=False)
-        elif name == "mairl_goal":
-            pred = MAIRLPredictor(data, settings=MAIRLSettings(
-                iterations=3 if s.quick else 12, schedule="simultaneous",
-                rollout=RolloutSettings(mode="closed_loop", rollouts=10, control_noise=None)))
-            _record_eval(res, "mairl_goal", evaluate_predictor(pred, data, ev_settings,
-                                                               "mairl_goal"))
+    if name == "constant_velocity":
+        predictor: Any = ConstantVelocity()
+    elif name == "behaviour_cloning":
+        predictor = train_behaviour_cloning(
+            data, BCSettings(seed=s.seed + i, steps=200 if s.quick else 1500))
+    elif name == "oracle":
+        predictor = Oracle(data)
+    elif name == "mairl_goal":
+        predictor = MAIRLPredictor(data, settings=MAIRLSettings(
+            iterations=3 if s.quick else 12, schedule="simultaneous",
+            rollout=RolloutSettings(mode="closed_loop", rollouts=10, control_noise=None)))
+    else:
+        raise MadgError(f"unknown baseline {name!r}")
+    _record_eval(res, name, evaluate_predictor(predictor, data, ev_settings, name))
 
 
-def _mairl_recovery(s: StudySettings, out: Path, res: Results, log: Callable[[str], None]
-                    ) -> None:
+def _mairl_recovery(s: StudySettings, res: Results) -> None:
     """MA-IRL on the prior work's data set: recovered against true weights (cosine)."""
     from madg.data.generate import GenerateSettings, generate
     from madg.evaluate import metrics as M
     from madg.evaluate.baselines import MAIRLSettings, RolloutSettings, mairl
     from madg.evaluate.baselines.mairl import dataset_demonstrations, dataset_game_builder
 
+    # Demonstrations and model rollouts alike sample the closed-loop ECE policy of one
+    # 60-step solve with the prior work's N(0, I) control noise (its receding re-plans
+    # cost ~40 s an MA-IRL iteration here; benchmarks/bench_mairl.py measures both modes;
+    # demonstrations from re-plans with closed-loop model rollouts are a misspecified
+    # model, which recovers agent 0's weights at cosine ~0.6 only).
     demos_ds = generate(GenerateSettings(scenario="maxent-madg", episodes=s.mairl_demos,
-                                         seed=s.seed))
+                                         seed=s.seed, mode="full"))
     demos = dataset_demonstrations(demos_ds)
     N = demos_ds.num_agents
-    # Model rollouts: one closed-loop solve of the 60-step game per iteration with the
-    # prior work's N(0, I) control noise (the receding re-plans of its data generation
-    # cost ~40 s an iteration here; benchmarks/bench_mairl.py measures both).
     make_game = dataset_game_builder(demos_ds, horizon=demos_ds.horizon)
     true_w = demos_ds.params["weights"][0]  # (N, 3)
     result = mairl(demos, make_game, torch.ones(1, N, 3, dtype=demos_ds.states.dtype),
-                   MAIRLSettings(iterations=s.mairl_iterations, schedule="simultaneous",
-                                 rollout=RolloutSettings(mode="closed_loop", rollouts=20),
-                                 seed=s.seed))
+                   MAIRLSettings(iterations=s.mairl_iterations, schedule="in_turn",
+                                 rollout=RolloutSettings(mode="closed_loop", rollouts=20,
+                                                         control_noise=1.0),
+                                 seed=s.seed + 1))
     cos = M.cosine_similarity(result.weights[0], true_w.to(result.weights))
     for i in range(N):
         res.add("mairl", f"cosine_agent{i}", float(cos[i]))
         res.values.setdefault("mairl", {})[f"weights_agent{i}"] = [
             float(v) for v in result.weights[0, i]]
     res.add("mairl", "runtime_s", result.runtime_s)
-    log(f"MA-IRL: recovered {result.weights[0].tolist()} (true {true_w.tolist()}), "
-        f"cosine {cos.tolist()}")
 
 
 # ---- figures and report ----------------------------------------------------------------
@@ -569,6 +730,7 @@ def _write_report(s: StudySettings, out: Path, res: Results, seconds: float,
         "targets": [{"target": t, "measured": m, "met": ok} for t, m, ok in tg],
         "notes": res.notes,
         "seconds": seconds,
+        "stage_seconds": res.stages,
     })
     metrics = ["ade", "fde", "collision_rate", "goal_reach_rate", "min_distance_w1"]
     lines = [
@@ -625,6 +787,9 @@ def _write_report(s: StudySettings, out: Path, res: Results, seconds: float,
         lines.append(f"| {t} | {m} | {'yes' if ok else 'no'} |")
     if res.notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in res.notes]
+    if res.stages:
+        lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---|"]
+        lines += [f"| {k} | {v:.1f} |" for k, v in res.stages.items()]
     lines += ["", "## Figures", ""]
     for p in sorted((out / "figures").glob("*.png")):
         lines.append(f"![{p.stem}](figures/{p.name})")

@@ -196,6 +196,29 @@ def _is_structured(cost: object) -> bool:
     )
 
 
+class _Target:
+    """Where a cost's derivatives over z = (x, u) are added, in place: sample-last views
+    of a Hessian (D, D, *lead) and of one or two gradients (D, *lead) (a homogeneous
+    matrix holds the gradient in its row and its column). With ``shift`` = n, the
+    coordinates k >= n of z sit at k + 1 (the homogeneous layout (x, 1, u))."""
+
+    def __init__(self, hess: Tensor, grads: Sequence[Tensor], shift: int | None) -> None:
+        self.hess, self.grads, self.shift = hess, list(grads), shift
+
+    def map(self, ins: Sequence[int]) -> list[int]:
+        if self.shift is None:
+            return list(ins)
+        return [k + 1 if k >= self.shift else k for k in ins]
+
+    def add_grad(self, v: Tensor, ins: Sequence[int]) -> None:
+        idx = self.map(ins)
+        for g in self.grads:
+            _add_at(g, v, idx)
+
+    def add_hess(self, v: Tensor, rows: Sequence[int], cols: Sequence[int]) -> None:
+        _add_at(self.hess, v, self.map(rows), self.map(cols))
+
+
 def _structured_expansion(
     cost: object,
     x: Tensor,
@@ -203,13 +226,14 @@ def _structured_expansion(
     t: Tensor,
     params: dict[str, Tensor],
     convexify: bool,
-    grad_out: Tensor,
-    hess_out: Tensor,
+    target: _Target,
+    lead: tuple[int, ...],
 ) -> None:
     """Add the gradient and Hessian over z = (x, u) of a structured FeatureCost into
-    ``grad_out`` (S, d) and ``hess_out`` (S, d, d) (zero-initialised views).
+    ``target``, whose sample axes are ``lead`` (S = prod(lead) samples).
 
-    Autodiff runs on each feature's own inputs: local features on the union of their
+    Features with closed-form derivatives (every built-in one) are not differentiated
+    at all; others by autodiff on their own inputs: local features on the union of their
     input coordinates, pairwise features on the relative positions delta_j = p_i - p_j
     (their Hessian in (p_i, p_j) is [[h, -h], [-h, h]]). With ``convexify`` the local
     block is projected onto the PSD cone (skipped when every local feature is convex and
@@ -221,15 +245,10 @@ def _structured_expansion(
     n = x.shape[-1]
     z = x if u is None else torch.cat([x, u], dim=-1)
     w = params["weights"]
-    lead = grad_out.shape[:-1]  # the outputs may be (T, b, ...) views of one (S, ...)
     nl = len(lead)
-    # Writes go through sample-last views (coordinates first): with the solver's
-    # sample-last storage every block write is a few contiguous streams.
-    g_sl = grad_out.movedim(-1, 0)  # (d, *lead)
-    h_sl = hess_out.movedim((-2, -1), (0, 1))  # (d, d, *lead)
 
     def shaped(v: Tensor) -> Tensor:
-        """(S, *rest) -> (*rest, *lead)."""
+        """(S, *rest) -> (*rest, *lead): coordinates first, like the targets."""
         k = v.ndim - 1
         v = v.reshape(*lead, *v.shape[1:])
         return v.permute(*range(nl, nl + k), *range(nl))
@@ -246,16 +265,14 @@ def _structured_expansion(
             (w[:, [k for k, _ in local]] >= 0).all()
         )
         xx, uu = z[:, :n], (None if u is None else z[:, n:])
-        gval: Tensor | None
         if all(hasattr(f, "derivatives") for _, f in local):
             closed = [(k, f.inputs(n), *f.derivatives(xx, uu, t, params)) for k, f in local]  # type: ignore[attr-defined]
             for k, ins, g, _ in closed:  # exact gradients straight into place
-                _add_at(g_sl, shaped(w[:, k].unsqueeze(-1) * g), ins)
-            gval = None
+                target.add_grad(shaped(w[:, k].unsqueeze(-1) * g), ins)
             if not convexify or convex:
                 # Convex: each Hessian straight into place, no block to project.
                 for k, ins, _, h in closed:
-                    _add_at(h_sl, shaped(w[:, k, None, None] * h), ins, ins)
+                    target.add_hess(shaped(w[:, k, None, None] * h), ins, ins)
                 local = []
             else:
                 pos = {c: j for j, c in enumerate(coords)}
@@ -271,20 +288,20 @@ def _structured_expansion(
                 return sum(w[:, k] * f(xz, uz, t, params) for k, f in local)  # type: ignore[return-value]
 
             gval, cols = _hessian_columns(f_loc, z, coords)
+            target.add_grad(shaped(gval), range(z.shape[1]))
             idx = torch.tensor(coords, device=z.device)
             block = torch.stack(cols, dim=-1).index_select(1, idx)  # (S, k, k)
             block = 0.5 * (block + block.transpose(-1, -2))
     if local:
         if convexify and not convex:
             block = _project_psd(block, 0.0)
-        if gval is not None:
-            g_sl += shaped(gval)
         block = shaped(block)  # (k, k, *lead)
-        runs = _runs(coords)
+        mapped = target.map(coords)
+        runs = _runs(mapped)
         for ra, sa in runs:
             for rb, sb in runs:
                 la, lb = sa.stop - sa.start, sb.stop - sb.start
-                h_sl[sa, sb] += block[ra : ra + la, rb : rb + lb]
+                target.hess[sa, sb] += block[ra : ra + la, rb : rb + lb]
     for k, f in pairs:
         pf: Any = f
         p0 = pf.position[0]
@@ -316,48 +333,43 @@ def _structured_expansion(
         if convexify:
             h = _psd2(h)
         gd, h = shaped(gd), shaped(h)  # (J, 2, *lead), (J, 2, 2, *lead)
+        # Positions are state coordinates (< n): the same in both layouts.
         ps = slice(p0, p0 + 2)
-        g_sl[ps] += gd.sum(0)
-        h_sl[ps, ps] += h.sum(0)
+        hs = target.hess
+        for g in target.grads:
+            g[ps] += gd.sum(0)
+        hs[ps, ps] += h.sum(0)
         for j, o in enumerate(others):
             os_ = slice(o, o + 2)
-            g_sl[os_] -= gd[j]
-            h_sl[ps, os_] -= h[j]
-            h_sl[os_, ps] -= h[j]
-            h_sl[os_, os_] += h[j]
+            for g in target.grads:
+                g[os_] -= gd[j]
+            hs[ps, os_] -= h[j]
+            hs[os_, ps] -= h[j]
+            hs[os_, os_] += h[j]
 
 
-def _stage_storage(x: Tensor, T: int, N: int, d: int) -> tuple[Tensor, Tensor]:
-    """Zeroed stage Hessians C (B, T, N, d, d) and gradients c (B, T, N, d) as views of
-    storage (T, N, d, d, B) and (T, N, d, B), games innermost: each block a feature
-    writes is contiguous runs over the games (a batch-first layout makes each write a
-    strided walk over the whole tensor), and each step is one contiguous slab that
+def _stage_storage(x: Tensor, T: int, N: int, D: int) -> Tensor:
+    """Zeroed homogeneous stage matrices C~ (B, T, N, D, D) as a view of storage laid out
+    (T, N, D, D, B), games innermost: each block a feature writes is contiguous runs over
+    the games (a batch-first layout makes each write a strided walk over the whole
+    tensor), and each step is one contiguous slab that
     :func:`madg.solve.lq.solve_lq_game` reads in place."""
-    b = x.shape[0]
-    C = x.new_zeros(T, N, d, d, b).permute(4, 0, 1, 2, 3)
-    c = x.new_zeros(T, N, d, b).permute(3, 0, 1, 2)
-    return C, c
+    return x.new_zeros(T, N, D, D, x.shape[0]).permute(4, 0, 1, 2, 3)
 
 
-def quadratize_costs(
-    game: Game, x: Tensor, u: Tensor, convexify: bool = False
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Second-order expansion of every agent's cost along (x (B, T+1, n), u (B, T, M)).
-
-    Returns the stage Hessians C (B, T, N, d, d) and gradients c (B, T, N, d) over
-    z = (x, u), d = n + M (views of time-major storage, see :func:`_stage_storage`), and
-    the terminal Q_T (B, N, n, n), l_T (B, N, n).
-    With ``convexify``, Hessians are made PSD (exact gradients): structured feature
-    costs per feature (:func:`_structured_expansion`), any other cost by an eigenvalue
-    clip of its state block and own-control block.
-    """
+def _quadratize(
+    game: Game, x: Tensor, u: Tensor, convexify: bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Every agent's stage costs as homogeneous matrices C~ (B, T, N, D, D) over
+    z~ = (x, 1, u) (see :func:`madg.solve.lq.homogeneous_stage`) and the terminal
+    Q_T (B, N, n, n), l_T (B, N, n); details in :func:`quadratize_costs`."""
     b, T1, n = x.shape
     T = T1 - 1
     M = u.shape[-1]
     N = game.num_agents
     d = n + M
-    C, c = _stage_storage(x, T, N, d)
-    C_tm, c_tm = C.transpose(0, 1), c.transpose(0, 1)  # (T, b, N, d, d), (T, b, N, d)
+    C = _stage_storage(x, T, N, d + 1)
+    C_sl = C.permute(2, 3, 4, 1, 0)  # (N, D, D, T, b): coordinates first
     Q_T = x.new_zeros(b, N, n, n)
     l_T = x.new_zeros(b, N, n)
     # Samples in time-major order s = t * b + b', matching the storage.
@@ -369,18 +381,12 @@ def quadratize_costs(
         cost = agent.cost
         p_run = _flat_params(game, i, b, T, time_major=True)
         p_end = _flat_params(game, i, b, 1, offset=T)
+        run = _Target(C_sl[i], (C_sl[i, n], C_sl[i, :, n]), shift=n)
+        end = _Target(Q_T[:, i].permute(1, 2, 0), (l_T[:, i].permute(1, 0),), shift=None)
         if _is_structured(cost):
-            _structured_expansion(
-                cost,
-                z[:, :n],
-                z[:, n:],
-                t_run,
-                p_run,
-                convexify,
-                c_tm[:, :, i],
-                C_tm[:, :, i],
-            )
-            _structured_expansion(cost, xT, None, t_end, p_end, convexify, l_T[:, i], Q_T[:, i])
+            _structured_expansion(cost, z[:, :n], z[:, n:], t_run, p_run, convexify, run,
+                                  (T, b))
+            _structured_expansion(cost, xT, None, t_end, p_end, convexify, end, (b,))
             continue
 
         def run_cost(w: Tensor, cost: Any = cost, p: dict[str, Tensor] = p_run) -> Tensor:
@@ -397,10 +403,31 @@ def quadratize_costs(
             h[:, :n, :n] = _project_psd(h[:, :n, :n], 0.0)
             h[:, own, own] = _project_psd(h[:, own, own], 0.0)
             hT = _project_psd(hT, 0.0)
-        C_tm[:, :, i] = h.reshape(T, b, d, d)
-        c_tm[:, :, i] = g.reshape(T, b, d)
+        all_z = range(d)
+        run.add_grad(g.reshape(T, b, d).permute(2, 0, 1), all_z)
+        run.add_hess(h.reshape(T, b, d, d).permute(2, 3, 0, 1), all_z, all_z)
         Q_T[:, i], l_T[:, i] = hT, gT
-    return C, c, Q_T, l_T
+    return C, Q_T, l_T
+
+
+def quadratize_costs(
+    game: Game, x: Tensor, u: Tensor, convexify: bool = False
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Second-order expansion of every agent's cost along (x (B, T+1, n), u (B, T, M)).
+
+    Returns the stage Hessians C (B, T, N, d, d) and gradients c (B, T, N, d) over
+    z = (x, u), d = n + M, and the terminal Q_T (B, N, n, n), l_T (B, N, n).
+    With ``convexify``, Hessians are made PSD (exact gradients): structured feature
+    costs per feature (:func:`_structured_expansion`), any other cost by an eigenvalue
+    clip of its state block and own-control block. (The solver keeps the expansion in
+    homogeneous form, :func:`_quadratize`; this is its (x, u) reading.)
+    """
+    Ch, Q_T, l_T = _quadratize(game, x, u, convexify)
+    n = x.shape[-1]
+    D = Ch.shape[-1]
+    zi = torch.tensor([k for k in range(D) if k != n], device=x.device)
+    C = Ch.index_select(-1, zi).index_select(-2, zi)
+    return C, Ch[..., zi, n], Q_T, l_T
 
 
 def _project_psd(M_: Tensor, floor: float) -> Tensor:
@@ -424,27 +451,22 @@ def _project_psd(M_: Tensor, floor: float) -> Tensor:
 
 
 def _lq_from_stage(
-    A: Tensor,
-    Bm: Tensor,
-    C: Tensor,
-    c: Tensor,
-    Q_T: Tensor,
-    l_T: Tensor,
-    control_dims: tuple[int, ...],
+    A: Tensor, Bm: Tensor, C: Tensor, Q_T: Tensor, l_T: Tensor, control_dims: tuple[int, ...]
 ) -> LQGame:
+    """The LQ game whose stage costs are the homogeneous matrices C (B, T, N, D, D)."""
     n = A.shape[-1]
     return LQGame.trusted(
         A=A,
         B=Bm,
         Q=C[..., :n, :n],
-        l=c[..., :n],
-        R=C[..., n:, n:],
-        H=C[..., n:, :n],
-        r=c[..., n:],
+        l=C[..., :n, n],
+        R=C[..., n + 1 :, n + 1 :],
+        H=C[..., n + 1 :, :n],
+        r=C[..., n + 1 :, n],
         Q_T=Q_T,
         l_T=l_T,
         control_dims=control_dims,
-        stage=(C, c),
+        stage=C,
     )
 
 
@@ -460,36 +482,37 @@ def expand_game(
     so the batch stays finite, and the caller must treat them as failed.
     """
     A, Bm = linearize_dynamics(game, x[:, :-1], u)
-    C, c, Q_T, l_T = quadratize_costs(game, x, u, convexify)
-    n, d = x.shape[-1], C.shape[-1]
+    C, Q_T, l_T = _quadratize(game, x, u, convexify)
+    n, D = x.shape[-1], C.shape[-1]
     bad = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
-    for p in (A, Bm, C, c, Q_T, l_T):
-        # NaN and inf survive a sum, so one reduction per tensor finds them (reduced in
-        # place over the strided views, no copy).
+    for p in (A, Bm, Q_T, l_T):
+        # NaN and inf survive a sum, so one reduction per tensor finds them.
         bad |= ~torch.isfinite(p.sum(dim=tuple(range(1, p.ndim))))
+    # The stage storage (T, N, D, D, B) reduced over everything but the games: one
+    # contiguous pass.
+    bad |= ~torch.isfinite(C.permute(1, 2, 3, 4, 0).reshape(-1, C.shape[0]).sum(0))
     if bad.any():
         # Placeholder games in place (the storage layout is kept).
-        for p in (A, Bm, C, c, Q_T, l_T):
+        for p in (A, Bm, C, Q_T, l_T):
             p[bad] = 0.0
-        eye = torch.eye(d - n, dtype=C.dtype, device=C.device)
-        C[..., n:, n:] += bad.to(C.dtype).view(-1, 1, 1, 1, 1) * eye
+        eye = torch.eye(D - n - 1, dtype=C.dtype, device=C.device)
+        C[..., n + 1 :, n + 1 :] += bad.to(C.dtype).view(-1, 1, 1, 1, 1) * eye
     if control_floor > 0:
         for i, us in enumerate(game.control_slices):
-            for k in range(n + us.start, n + us.stop):
+            for k in range(n + 1 + us.start, n + 1 + us.stop):
                 C[:, :, i, k, k] += control_floor
-    return _lq_from_stage(A, Bm, C, c, Q_T, l_T, game.control_dims), bad
+    return _lq_from_stage(A, Bm, C, Q_T, l_T, game.control_dims), bad
 
 
 def shift_regularize(lq: LQGame, mu: Tensor) -> LQGame:
     """Levenberg-Marquardt shift: each agent's state Hessians (stage and terminal) + mu_b I
     for game b. Gradients are untouched, so a fixed point of the iteration still
     satisfies every agent's first-order conditions."""
-    from madg.solve.lq import stage_expansions
+    from madg.solve.lq import homogeneous_stage
 
-    C, c = stage_expansions(lq)
+    C = homogeneous_stage(lq).clone()
     n = lq.Q.shape[-1]
     eye_n = torch.eye(n, dtype=C.dtype, device=C.device)
-    C = C.clone()
     C[..., :n, :n] += mu.view(-1, 1, 1, 1, 1) * eye_n
     Q_T = lq.Q_T + mu.view(-1, 1, 1, 1) * eye_n
-    return _lq_from_stage(lq.A, lq.B, C, c, Q_T, lq.l_T, lq.control_dims)
+    return _lq_from_stage(lq.A, lq.B, C, Q_T, lq.l_T, lq.control_dims)

@@ -119,10 +119,7 @@ class LQGame:
         out = LQGame.trusted(**kw)
         stage = self.__dict__.get("_stage")
         if stage is not None:
-            out.__dict__["_stage"] = (
-                stage[0].index_select(0, index),
-                stage[1].index_select(0, index),
-            )
+            out.__dict__["_stage"] = stage.index_select(0, index)
         return out
 
     @property
@@ -189,17 +186,22 @@ def _contiguous(v: Tensor) -> Tensor:
     return v if v.is_contiguous() else v.contiguous()
 
 
-def stage_expansions(game: LQGame) -> tuple[Tensor, Tensor]:
-    """Each agent's stage cost as one Hessian (B, T, N, n+M, n+M) and gradient
-    (B, T, N, n+M) over z = (x, u)."""
+def homogeneous_stage(game: LQGame) -> Tensor:
+    """Each agent's stage cost as one symmetric matrix (B, T, N, D, D) over the
+    homogeneous z~ = (x, 1, u), D = n + 1 + M, so that c^i = 1/2 z~'C~ z~:
+    C~ = [[Q, l, H'], [l', 0, r'], [H, r, R]]."""
     cached = game.__dict__.get("_stage")
     if cached is not None:
         return cached
     Q, l, R = game.Q, game.l, game.R
-    H = game.H if game.H is not None else R.new_zeros(*R.shape[:-1], Q.shape[-1])
+    n = Q.shape[-1]
+    H = game.H if game.H is not None else R.new_zeros(*R.shape[:-1], n)
     r = game.r if game.r is not None else R.new_zeros(R.shape[:-1])
-    C = torch.cat([torch.cat([Q, H.transpose(-1, -2)], -1), torch.cat([H, R], -1)], -2)
-    return C, torch.cat([l, r], -1)
+    zero = Q.new_zeros(*Q.shape[:-2], 1, 1)
+    top = torch.cat([Q, l.unsqueeze(-1), H.transpose(-1, -2)], -1)
+    mid = torch.cat([l.unsqueeze(-2), zero, r.unsqueeze(-2)], -1)
+    bot = torch.cat([H, r.unsqueeze(-1), R], -1)
+    return torch.cat([top, mid, bot], -2)
 
 
 def solve_lq_game(
@@ -212,12 +214,13 @@ def solve_lq_game(
 ) -> LQSolution:
     """Solve the batched LQ game backward in time (recursion in the module docstring).
 
-    Implemented through each agent's stage Q-function over z = (x, u),
-    W = [A B], K_t = [I; -P_t], k_t = [0; -a_t]:
-    Qf^i = C^i + W'Z^i_{t+1}W, qf^i = c^i + W'zeta^i_{t+1}, Z^i_t = K'Qf^i K,
-    zeta^i_t = K'(Qf^i k + qf^i), which expands to the recursion above. The agents'
-    products share W and K, so each is one batched matrix product over all agents, and
-    value vectors ride along as an extra column.
+    Implemented in homogeneous coordinates x~ = (x, 1), z~ = (x, 1, u): each agent's stage
+    cost is one matrix C~ (:func:`homogeneous_stage`), its value V~ = [[Z, zeta], [zeta',
+    v0]], the dynamics x~' = W~ z~ with W~ = [[A, 0, B], [0, 1, 0]] and the strategy
+    z~ = K~ x~ with K~ = [[I, 0], [0, 1], [-P, -a]]. Then Qf~ = C~ + W~'V~W~, its own-
+    control rows are [Y | y | S], and V~_t = K~'Qf~K~, which expands to the recursion
+    above. The agents' products share W~ and K~, so each is one batched matrix product
+    over all agents, and no step needs a concatenation of value blocks.
 
     Args:
         game: the LQ game.
@@ -235,61 +238,55 @@ def solve_lq_game(
     b, T, n, _ = A.shape
     M = Bm.shape[-1]
     N = game.num_agents
-    d = n + M
+    n1, D = n + 1, n + 1 + M
     dev, dt = A.device, A.dtype
     owner, block = _block_mask(game.control_dims, dev)
-    urows = n + torch.arange(M, device=dev)
-    C, c = stage_expansions(game)
-    # Step t's stage terms as (b, d_row, N, d_col) and (b, d, N): read in place from
-    # the solver's own storage (T, N, d, d, b), else from a time-major copy.
-    Cs, cs = C.permute(1, 2, 3, 4, 0), c.permute(1, 2, 3, 0)
-    if Cs.is_contiguous() and cs.is_contiguous():
-        Ct, ct = Cs.permute(0, 4, 2, 1, 3), cs.permute(0, 3, 2, 1)  # (T, b, d, N, d), (T, b, d, N)
-    else:
-        Ct = _contiguous(C.permute(1, 0, 3, 2, 4))
-        ct = _contiguous(c.permute(1, 0, 3, 2))
-    Wt = torch.cat([_contiguous(A.transpose(0, 1)), _contiguous(Bm.transpose(0, 1))], -1)
-    # [I | 0] rows of [K | k] = [[I, 0], [-P, -a]].
-    eye_pad = torch.cat([torch.eye(n, dtype=dt, device=dev), A.new_zeros(n, 1)], -1)
-    eye_pad = eye_pad.expand(b, n, n + 1)
+    urows = n1 + torch.arange(M, device=dev)
+    C = homogeneous_stage(game)  # (b, T, N, D, D)
+    # Step t's stage matrices as (b, D_row, N, D_col): read in place from the solver's
+    # own storage (T, N, D, D, b), else from a time-major copy.
+    Cs = C.permute(1, 2, 3, 4, 0)
+    Ct = Cs.permute(0, 4, 2, 1, 3) if Cs.is_contiguous() else _contiguous(
+        C.permute(1, 0, 3, 2, 4))
+    # Homogeneous dynamics x~' = W~ z~, W~ = [[A, 0, B], [0, 1, 0]]: (T, b, n+1, D).
+    At, Bt = A.transpose(0, 1), Bm.transpose(0, 1)
+    Wt = A.new_zeros(T, b, n1, D)
+    Wt[..., :n, :n], Wt[..., :n, n1:], Wt[..., n, n] = At, Bt, 1.0
+    # [I; -P, -a] below the identity rows of x~: z~ = K~ x~.
+    eye1 = torch.eye(n1, dtype=dt, device=dev).expand(b, n1, n1)
 
-    P_all = A.new_empty(T, b, M, n)
-    a_all = A.new_empty(T, b, M)
-    S_all = A.new_empty(T, b, M, M)
-    y_all = A.new_empty(T, b, M)
+    sol_all = A.new_empty(T, b, M, n1)  # [P | a]
+    rows_all = A.new_empty(T, b, M, D)  # [Y | y | S]
     info_all = torch.zeros(T, b, dtype=torch.int32, device=dev)
     Tv = T + 1 if keep_values else 1
-    V_all = A.new_empty(Tv, b, n, N, n + 1)
+    V_all = A.new_empty(Tv, b, n1, N, n1)
 
-    # V[:, r, i] = [Z^i | zeta^i][r]: all agents' value rows side by side, (b, n, N, n+1).
-    V = _contiguous(torch.cat([game.Q_T, game.l_T.unsqueeze(-1)], dim=-1).transpose(1, 2))
+    # V~^i = [[Z, zeta], [zeta', v0]] for all agents side by side: (b, n+1, N, n+1).
+    VT = A.new_zeros(b, N, n1, n1)
+    VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = game.Q_T, game.l_T, game.l_T
+    V = _contiguous(VT.transpose(1, 2))
     if keep_values:
         V_all[T] = V
     for t in range(T - 1, -1, -1):
         W = Wt[t]
-        # W' [Z | zeta] for all agents in one product, then (W'Z) W.
-        G = (W.mT @ V.view(b, n, N * (n + 1))).view(b, d, N, n + 1)
-        Qf = (G[..., :n].reshape(b, d * N, n) @ W).view(b, d, N, d) + Ct[t]
-        qf = G[..., n] + ct[t]  # (b, d, N)
-        # Agent i's first-order condition sits in its own control rows.
-        rows = Qf[:, urows, owner]  # (b, M, d): [Y | S]
-        yt = qf[:, urows, owner]  # (b, M)
-        S = rows[..., n:]
-        rhs = torch.cat([rows[..., :n], yt.unsqueeze(-1)], dim=-1)
-        sol, info = torch.linalg.solve_ex(S, rhs)
-        # K'(Qf [K | k] + [0 | qf]) = [Z | zeta] per agent.
-        Kk = torch.cat([eye_pad, -sol], dim=-2)  # (b, d, n+1)
-        QK = (Qf.view(b, d * N, d) @ Kk).view(b, d, N, n + 1)
-        QK[..., n] += qf
-        V = (Kk[..., :n].mT @ QK.view(b, d, N * (n + 1))).view(b, n, N, n + 1)
-        if t % 8 == 0:  # re-symmetrize Z against rounding drift
-            Zs = V[..., :n]
-            V = torch.cat([0.5 * (Zs + Zs.permute(0, 3, 2, 1)), V[..., n:]], dim=-1)
-        P_all[t], a_all[t], S_all[t], info_all[t], y_all[t] = sol[..., :n], sol[..., n], S, info, yt
+        # Qf~^i = C~^i + W~' V~^i W~ for all agents in two products.
+        G = (W.mT @ V.view(b, n1, N * n1)).view(b, D * N, n1)
+        Qf = (G @ W).view(b, D, N, D) + Ct[t]
+        # Agent i's first-order condition sits in its own control rows: S [P | a] = [Y | y].
+        rows = Qf[:, urows, owner]  # (b, M, D)
+        sol, info = torch.linalg.solve_ex(rows[..., n1:], rows[..., :n1])
+        K = torch.cat([eye1, -sol], dim=-2)  # (b, D, n+1)
+        QK = (Qf.view(b, D * N, D) @ K).view(b, D, N * n1)
+        V = (K.mT @ QK).view(b, n1, N, n1)
+        if t % 8 == 0:  # re-symmetrize against rounding drift
+            V = 0.5 * (V + V.permute(0, 3, 2, 1))
+        sol_all[t], rows_all[t], info_all[t] = sol, rows, info
         if keep_values:
             V_all[t] = V
     if not keep_values:
         V_all[0] = V
+    P_all, a_all = sol_all[..., :n], sol_all[..., n]
+    S_all, y_all = rows_all[..., n1:], rows_all[..., n]
     # Each agent's own-control Hessian S^{ii} must be positive definite (its Q-function
     # has a minimum in its own control); the ECE covariance is tau (S^{ii})^{-1}.
     Sd = torch.where(block, S_all, torch.zeros((), dtype=dt, device=dev))
@@ -300,8 +297,8 @@ def solve_lq_game(
     own = Sd.transpose(0, 1)
     cov = ece_covariance(own, temperature) if covariance else None
     # Batch-first views of the time-major results.
-    V_bf = V_all.permute(1, 0, 3, 2, 4)  # (b, Tv, N, n, n+1), Z symmetric
-    Z_all, zeta_all = V_bf[..., :n], V_bf[..., n]
+    V_bf = V_all.permute(1, 0, 3, 2, 4)  # (b, Tv, N, n+1, n+1)
+    Z_all, zeta_all = V_bf[..., :n, :n], V_bf[..., :n, n]
     P_all, a_all, y_all = P_all.transpose(0, 1), a_all.transpose(0, 1), y_all.transpose(0, 1)
     if check and not bool(ok.all()):
         bad = torch.nonzero(~ok).flatten().tolist()
