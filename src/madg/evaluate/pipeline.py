@@ -52,7 +52,10 @@ ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "episodes_100": ("100 training episodes", {"train_episodes": 100}),
     "episodes_2000": ("2000 training episodes (1600 more, same test split)",
                       {"train_episodes": 2000}),
-    "agents_3": ("3 agents (own 3-agent data set, same size)", {"agents": 3}),
+    # The crossing has two agents by construction; agent counts are compared on the
+    # circle scenario (same costs and weight ranges), each with its own data set.
+    "circle_2": ("circle scenario, 2 agents (own data set)", {"scenario": "circle", "agents": 2}),
+    "circle_3": ("circle scenario, 3 agents (own data set)", {"scenario": "circle", "agents": 3}),
 }
 
 DEFAULT_ABLATIONS = tuple(ABLATIONS)
@@ -83,6 +86,9 @@ class StudySettings:
     """Most epochs of each main training run (early stopping may end it sooner)."""
     ablation_epochs: int = 8
     """Most epochs of each ablation's training run."""
+    patience: int = 8
+    """Early-stopping patience (epochs without a better validation ADE) of the main
+    runs; the validation split alone decides, the best epoch's weights are kept."""
     ablations: tuple[str, ...] = DEFAULT_ABLATIONS
     """Ablation variants (names in madg.evaluate.pipeline.ABLATIONS)."""
     adapt_steps: int = 150
@@ -243,8 +249,6 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
     independent job; with ``workers`` > 1 they run side by side in worker processes (one
     torch thread each), and their results are merged in a fixed order, so the report does
     not depend on which job finished first."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
     s = settings.resolved()
     out = Path(s.out)
     if out.exists() and any(out.iterdir()):
@@ -266,6 +270,33 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
             order.append(name)
         return order.index(name)
 
+    try:
+        data, t_data = _run_jobs(s, out, cfgs, jobs, results, group, t0)
+    except BaseException:
+        jobs.close(abort=True)
+        raise
+    jobs.close()
+    res = Results()
+    res.stages["study data set"] = t_data
+    for key in sorted(results):
+        res.merge(results[key])
+    seconds = time.perf_counter() - t0
+    res.stages["all jobs (wall)"] = seconds
+    main_runs = sorted((out / "runs").glob("madg-seed*"))
+    _figures(data, out, res, main_runs[:1])
+    _write_report(s, out, res, seconds, data)
+    log(f"madg run: report written to {out} in {seconds:.0f} s")
+    return out
+
+
+def _run_jobs(
+    s: StudySettings, out: Path, cfgs: Mapping[str, Any], jobs: _Jobs,
+    results: dict[tuple[int, int], Results], group: Callable[[str], int], t0: float,
+) -> tuple[Dataset, float]:
+    """Submit every job of the study, run them to the end; returns the study's data set
+    and the seconds until it was ready."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/"
                   "{task.total}"), TimeElapsedColumn(), transient=False) as bar:
         task = bar.add_task("madg run: starting", total=1)
@@ -281,7 +312,8 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
         for name in s.ablations:
             ov = ABLATIONS[name][1]
             if "agents" in ov:
-                gs = _generate_settings(s, agents=int(ov["agents"]))
+                gs = _generate_settings(s, agents=int(ov["agents"]),
+                                        scenario=str(ov.get("scenario", s.scenario)))
                 submit("data", name, _generate_job, gs)
             elif int(ov.get("train_episodes", 0)) > s.episodes:
                 n_more = int(ov["train_episodes"]) - _train_count(s)
@@ -328,18 +360,7 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
                 cfg, n_train = _ablation_config(cfgs["ablation"], ABLATIONS[name][1])
                 d = value if "agents" in ABLATIONS[name][1] else _with_training(data, value)
                 submit_training(f"ablation:{name}", d, cfg, False)
-        jobs.close()
-    res = Results()
-    res.stages["study data set"] = t_data
-    for key in sorted(results):
-        res.merge(results[key])
-    seconds = time.perf_counter() - t0
-    res.stages["all jobs (wall)"] = seconds
-    main_runs = sorted((out / "runs").glob("madg-seed*"))
-    _figures(data, out, res, main_runs[:1])
-    _write_report(s, out, res, seconds, data)
-    log(f"madg run: report written to {out} in {seconds:.0f} s")
-    return out
+    return data, t_data
 
 
 class _Jobs:
@@ -370,9 +391,20 @@ class _Jobs:
         done, _ = wait(futures, return_when=FIRST_COMPLETED)
         return sorted(done, key=futures.index)
 
-    def close(self) -> None:
-        if self.pool is not None:
+    def close(self, abort: bool = False) -> None:
+        """Wait for the workers to finish; with ``abort`` (an error, Ctrl-C) cancel the
+        queued jobs and stop the running ones instead of leaving orphans behind."""
+        if self.pool is None:
+            return
+        if not abort:
             self.pool.shutdown()
+            return
+        procs = list(getattr(self.pool, "_processes", {}).values())
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.join(timeout=5)
 
 
 def _worker_init() -> None:
@@ -446,7 +478,8 @@ def _train_configs(s: StudySettings) -> dict[str, Any]:
 
     base = preset(s.preset)
     main = replace(base, epochs=min(base.epochs, s.epochs), device=s.device,
-                   val_observed=s.observed)
+                   val_observed=s.observed, patience=min(base.patience, s.patience)
+                   if base.patience else 0)
     abl = replace(main, epochs=min(base.epochs, s.ablation_epochs))
     # The prototype's batches of 60 transitions make its epochs ~10x slower than the
     # model's; the study gives it 10 (its preset trains 100).
@@ -462,7 +495,8 @@ def _ablation_config(cfg: Any, overrides: Mapping[str, Any]) -> tuple[Any, int |
 
     n_train = overrides.get("train_episodes")
     # Data-set overrides (training episodes, agents) are the study's business.
-    rest = {k: v for k, v in overrides.items() if k not in ("train_episodes", "agents")}
+    rest = {k: v for k, v in overrides.items()
+            if k not in ("train_episodes", "agents", "scenario")}
     nested: dict[str, Any] = {}
     for k, v in rest.items():
         head, _, tail = k.partition(".")
