@@ -1,15 +1,21 @@
 """Solver benchmark: batched ECE solves of random unicycle crossing games.
 
-Runs ``madg bench solver`` for the issue's configurations and prints one JSON line per
-configuration (median of several runs). Usage:
+Runs ``madg bench solver``'s measurement for the issue's configurations (2 agents one
+game and 500 games; 3, 4 and 8 agents) and prints one JSON line per configuration
+(median of several runs after a warm-up; ``total_s_min`` is the fastest run), with the
+1-minute load average next to it (other work on the machine inflates wall times).
+Usage:
 
-    .venv/bin/python benchmarks/bench_solver.py [--quick]
+    .venv/bin/python benchmarks/bench_solver.py [--quick] [--threads 1] [--runs 5]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
+import os
+
+import torch
 
 from madg.solve.benchmark import run_solver_benchmark
 
@@ -23,12 +29,23 @@ CONFIGS = [
 
 
 def main() -> None:
-    quick = "--quick" in sys.argv
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="batches of at most 20, 2 runs")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: default)")
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--agents", type=int, nargs="*", default=None, help="only these counts")
+    args = ap.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     for cfg in CONFIGS:
-        batch = min(cfg["batch"], 20) if quick else cfg["batch"]
+        if args.agents and cfg["agents"] not in args.agents:
+            continue
+        batch = min(cfg["batch"], 20) if args.quick else cfg["batch"]
         res = run_solver_benchmark(agents=cfg["agents"], batch=batch, horizon=60,
-                                   runs=2 if quick else 5)
-        print(json.dumps(res.as_dict()), flush=True)
+                                   runs=2 if args.quick else args.runs)
+        row = res.as_dict()
+        row["load_average_1min"] = round(os.getloadavg()[0], 2)
+        print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":

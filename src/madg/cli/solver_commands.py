@@ -29,8 +29,8 @@ class BenchSolverSettings:
     """Floating-point precision of the solve."""
     max_iterations: int = 50
     """Most LQ solves per game."""
-    tolerance: float = 1e-4
-    """Convergence tolerance on the equilibrium residual."""
+    tolerance: float = 1e-3
+    """Convergence tolerance on the equilibrium residual (the solver's default)."""
     threads: int = 0
     """Torch CPU threads (0: torch's default)."""
     json: bool = False
