@@ -80,3 +80,29 @@ def test_one_step_learned_game_gives_back_the_learned_ece_policy(trained_run) ->
     other = learned_game(model, emb.flip(0), horizon=1, terminal="none")
     sol2 = solve_game(other, x0, SolverSettings(temperature=tau, tolerance=1e-6))
     assert (sol2.controls - sol.controls).abs().max() > 1e-3
+
+
+def test_learned_cost_predictions_replan_one_step_games(trained_run) -> None:  # type: ignore[no-untyped-def]
+    """The evaluation's "learned cost in the solver": each predicted step is the step of
+    the one-step learned game solved at the previous predicted state."""
+    from madg.errors import ShapeError
+    from madg.evaluate.protocol import learned_cost_predictions
+
+    data, res, _ = trained_run
+    model = res.model
+    train = data.split_subset("train").subset(torch.arange(3))
+    slots = torch.arange(6).reshape(3, 2)
+    emb = model.embeddings(slots).detach()
+    k = 4
+    pred = learned_cost_predictions(model, train, emb, k)
+    T, N = train.horizon, train.num_agents
+    assert pred.shape == (3, T - k, N, train.state_dim) and torch.isfinite(pred).all()
+    game = learned_game(model, emb, horizon=1, terminal="none")
+    settings = SolverSettings(temperature=0.0, tolerance=1e-4, max_iterations=50)
+    x = train.states[:, k].reshape(3, -1).double()
+    for s in range(2):
+        sol = solve_game(game, x, settings)
+        x = game.step(x, sol.controls[:, 0])
+        torch.testing.assert_close(pred[:, s].reshape(3, -1), x, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ShapeError):
+        learned_cost_predictions(model, train, emb[:2], k)

@@ -577,6 +577,17 @@ def _madg_seed(
                     res.add(method, f"probe_r2_{name}", float(probe.mean_r2))
                 except MadgError as e:
                     res.notes.append(f"probe {name} skipped: {e}")
+    # The learned cost in madg's solver (held-out agents, fitted embeddings).
+    from madg.evaluate.protocol import learned_cost_predictions
+
+    t = time.perf_counter()
+    try:
+        pred = learned_cost_predictions(tr.model, test, ad.embeddings.detach(), k)
+        ev_s = evaluate_predictions(pred, test, k, ev_settings, f"{method} (learned cost in "
+                                    "solver)", time.perf_counter() - t)
+        _record_eval(res, f"{method} (learned cost in solver)", ev_s)
+    except MadgError as e:
+        res.notes.append(f"learned cost in the solver skipped: {e}")
     # In-sample: training episodes with their learned embeddings.
     _in_sample(tr.model, data, s, res, method)
     # Adaptation curve: error against k (first seed only; it is a curve per k).

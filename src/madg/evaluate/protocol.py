@@ -31,6 +31,7 @@ from torch import Tensor
 from madg.data.dataset import SPLIT_NAMES, Dataset
 from madg.errors import DataError, NonFiniteError, ShapeError
 from madg.evaluate import metrics as M
+from madg.solve.ilq import SolverSettings
 
 #: The collision radius when neither the settings nor the data name one (MaxEnt-MADG's).
 DEFAULT_RADIUS = 0.25
@@ -367,3 +368,35 @@ def one_step_errors(
             raise ShapeError(f"predictor returned {tuple(out.shape)} for a one-step prediction")
         errs.append(M.position_errors(out.to(sub.states), sub.states[:, t + 1 : t + 2]).mean())
     return torch.stack(errs)
+
+
+def learned_cost_predictions(
+    model: Any,
+    data: Dataset,
+    embeddings: Tensor,
+    observed: int,
+    settings: SolverSettings | None = None,
+) -> Tensor:
+    """The learned cost plugged into madg's solver: predictions (E, T-k, N, n) of the
+    episodes of ``data`` from their states at step k, re-solving at every step a one-step
+    game whose agents have the learned cost (embeddings (E, N, d), e.g. fitted online)
+    and no terminal cost, and applying its mean (Nash) controls through the model's
+    dynamics.
+
+    One step, because the ECE loss makes CostNet the agents' soft state-action cost,
+    cost-to-go included (docs/model.md): the one-step game's equilibrium is the learned
+    ECE policy, while a longer game would count the future twice."""
+    from madg.learn.learned_cost import learned_game
+    from madg.solve import simulate_receding
+
+    check_observed(observed, data.horizon)
+    E, N = data.num_episodes, data.num_agents
+    if tuple(embeddings.shape[:2]) != (E, N):
+        raise ShapeError(f"embeddings must be (E={E}, N={N}, d), got {tuple(embeddings.shape)}")
+    settings = settings or SolverSettings(temperature=0.0, tolerance=1e-4, max_iterations=50)
+    game = learned_game(model, embeddings, horizon=1, terminal="none")
+    x_k = data.states[:, observed].reshape(E, -1).to(torch.float64)
+    with torch.no_grad():
+        roll = simulate_receding(game, x_k, steps=data.horizon - observed, window=1,
+                                 settings=replace(settings, temperature=0.0))
+    return roll.states[:, 1:].reshape(E, data.horizon - observed, N, -1)
