@@ -8,7 +8,7 @@ import pytest
 import torch
 from evaluate_fixtures import straight_line_data
 
-from madg.errors import DataError, NonFiniteError, ShapeError
+from madg.errors import DataError, InvalidValueError, NonFiniteError, ShapeError
 from madg.evaluate.baselines import ConstantVelocity
 from madg.evaluate.protocol import (
     EvaluationSettings,
@@ -134,3 +134,12 @@ def test_settings_are_validated():
         EvaluationSettings(split="holdout")
     with pytest.raises(ValueError):
         EvaluationSettings(goal_threshold=0.0)
+
+
+def test_one_step_velocity_errors_of_constant_velocity():
+    """Straight lines at constant speed: constant velocity's next velocity is exact."""
+    data = straight_line_data()
+    errs = one_step_errors(ConstantVelocity(), data, "test", quantity="velocity")
+    assert float(errs.abs().max()) < 1e-9
+    with pytest.raises(InvalidValueError):
+        one_step_errors(ConstantVelocity(), data, "test", quantity="speed")

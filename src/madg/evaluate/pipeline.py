@@ -577,6 +577,8 @@ def _madg_seed(
                     res.add(method, f"probe_r2_{name}", float(probe.mean_r2))
                 except MadgError as e:
                     res.notes.append(f"probe {name} skipped: {e}")
+    res.add(method, "one_step_velocity_error",
+            _one_step_model_error(tr.model, test, ad.embeddings, k))
     # The learned cost in madg's solver (held-out agents, fitted embeddings).
     from madg.evaluate.protocol import learned_cost_predictions
 
@@ -606,6 +608,25 @@ def _madg_seed(
         res.curves.setdefault(method, {})["adaptation_k"] = [[float(c) for c in row]
                                                              for row in curve]
     return run_dir
+
+
+def _one_step_model_error(model: Any, data: Dataset, embeddings: torch.Tensor, k: int
+                          ) -> float:
+    """Mean planar-velocity error (m/s) of one-step predictions x_{t+1} from the true x_t,
+    t = k..T-1 (held-out agents with their fitted embeddings), in one batched call."""
+    from madg.evaluate import metrics as M
+    from madg.evaluate.protocol import planar_velocity
+
+    p = next(model.parameters())
+    E, T = data.num_episodes, data.horizon
+    x = data.states[:, k:T]  # (E, T-k, N, n)
+    flat = x.reshape(E * (T - k), *x.shape[2:]).to(p)
+    emb = embeddings.detach().to(p).repeat_interleave(T - k, dim=0)
+    with torch.no_grad():
+        nxt, _ = model.rollout(flat, emb, 1)
+    pred = nxt[:, -1].reshape(x.shape).to(data.states)
+    return float(M.position_errors(planar_velocity(data, pred),
+                                   planar_velocity(data, data.states[:, k + 1 :])).mean())
 
 
 def _training_embeddings(model: Any, data: Dataset) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -668,6 +689,11 @@ def _baseline(name: str, data: Dataset, s: StudySettings, res: Results, i: int) 
     else:
         raise MadgError(f"unknown baseline {name!r}")
     _record_eval(res, name, evaluate_predictor(predictor, data, ev_settings, name))
+    if name in ("constant_velocity", "behaviour_cloning"):
+        from madg.evaluate.protocol import one_step_errors
+
+        res.add(name, "one_step_velocity_error", float(one_step_errors(
+            predictor, data, "test", start=s.observed, quantity="velocity").mean()))
 
 
 def _mairl_recovery(s: StudySettings, res: Results) -> None:
@@ -777,7 +803,8 @@ def _write_report(s: StudySettings, out: Path, res: Results, seconds: float,
         "seconds": seconds,
         "stage_seconds": res.stages,
     })
-    metrics = ["ade", "fde", "collision_rate", "goal_reach_rate", "min_distance_w1"]
+    metrics = ["ade", "fde", "collision_rate", "goal_reach_rate", "min_distance_w1",
+               "one_step_velocity_error"]
     lines = [
         "# madg study report", "",
         f"Scenario `{s.scenario}`, {data.num_episodes} episodes ({data.num_agents} agents, "

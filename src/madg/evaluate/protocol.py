@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import SPLIT_NAMES, Dataset
-from madg.errors import DataError, NonFiniteError, ShapeError
+from madg.errors import DataError, InvalidValueError, NonFiniteError, ShapeError
 from madg.evaluate import metrics as M
 from madg.solve.ilq import SolverSettings
 
@@ -353,10 +353,16 @@ def one_step_errors(
     data: Dataset,
     split: str = "test",
     start: int = 1,
+    quantity: str = "position",
 ) -> Tensor:
     """One-step prediction error: for every t in start..T-1 the predictor sees steps 0..t
-    and predicts step t+1; returns the mean position error (T-start,) per t, over the
-    split's episodes and agents (one predictor call per t)."""
+    and predicts step t+1; returns the mean error (T-start,) per t, over the split's
+    episodes and agents (one predictor call per t), of the ``quantity``: "position" (m)
+    or "velocity" (m/s, the planar velocity of the data's dynamics model: a one-step
+    position of a double integrator depends only on the known current velocity, so
+    the velocity is where a one-step prediction shows its control)."""
+    if quantity not in ("position", "velocity"):
+        raise InvalidValueError(f"quantity must be 'position' or 'velocity', got {quantity!r}")
     index = select_split(data, split)
     check_observed(start, data.horizon)
     sub = data.subset(index)
@@ -366,8 +372,21 @@ def one_step_errors(
         out = predictor(obs, replace(info, steps=1, episodes=index))
         if tuple(out.shape) != (sub.num_episodes, 1, sub.num_agents, sub.state_dim):
             raise ShapeError(f"predictor returned {tuple(out.shape)} for a one-step prediction")
-        errs.append(M.position_errors(out.to(sub.states), sub.states[:, t + 1 : t + 2]).mean())
+        pred, true = out.to(sub.states), sub.states[:, t + 1 : t + 2]
+        if quantity == "velocity":
+            pred, true = planar_velocity(sub, pred), planar_velocity(sub, true)
+        errs.append(M.position_errors(pred, true).mean())
     return torch.stack(errs)
+
+
+def planar_velocity(data: Dataset, states: Tensor) -> Tensor:
+    """Planar velocities (..., 2) of states (..., n) of ``data``'s dynamics model."""
+    from madg.learn.model import velocity_of
+
+    v = velocity_of(data.dynamics, data.dt, states)
+    if v is None:
+        raise DataError(f"no velocity for the data's dynamics {data.dynamics!r}")
+    return v
 
 
 def learned_cost_predictions(
