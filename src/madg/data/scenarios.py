@@ -70,7 +70,35 @@ class Episodes:
 
 
 @dataclass(frozen=True)
-class CrossingConfig:
+class NavigationCosts:
+    """The navigation scenarios' shared settings: the paper's costs with private weights
+    drawn per agent, ``w_goal sqrt(||p - g||^2 + 1e-3) + w_inv sum_j 1 / (||p_i - p_j||
+    + 1e-6) + w_acc sqrt(||a||^2 + 1e-6) + control_effort ||a||^2``, and the episode
+    length."""
+
+    horizon: int = 60
+    """Steps per episode."""
+    dt: float = 0.1
+    """Time step (s)."""
+    goal_weight: Range = (0.75, 1.5)
+    """Range of the private weight of the goal distance."""
+    inverse_distance_weight: Range = (1.0, 3.0)
+    """Range of the private weight of the inverse distance (summed over the others)."""
+    acceleration_weight: Range = (0.02, 0.1)
+    """Range of the private weight of the acceleration norm."""
+    control_effort: float = 0.4
+    """Fixed weight of the quadratic control effort ||a||^2 (all agents; it keeps the
+    ECE covariance bounded and the solver's Newton steps well posed)."""
+    radius: float = 0.25
+    """Agent radius (m), for the statistics: a collision is a distance below 2 radius."""
+    warm_start_duration: float = 4.0
+    """Duration (s) of the warm start's rest-to-rest motion to the goal."""
+    detour: float = 0.6
+    """Lateral amplitude (m) of the warm start's avoiding detour (solver initial guess)."""
+
+
+@dataclass(frozen=True)
+class CrossingConfig(NavigationCosts):
     """Two double-integrator agents whose paths cross (the ``crossing`` scenario).
 
     Geometry: a crossing point c uniform in [-crossing_region, crossing_region]^2;
@@ -80,13 +108,9 @@ class CrossingConfig:
     and goal g_i = c + (1 - f_i) L_i e_i. Moving at a common pace both agents would
     reach c at nearly the same time, so most episodes need avoidance.
     Costs per agent: ``w_goal sqrt(||p - g||^2 + 1e-3) + w_inv / (||p_i - p_j|| + 1e-6)
-    + w_acc sqrt(||a||^2 + 1e-6) + control_effort ||a||^2``.
+    + w_acc sqrt(||a||^2 + 1e-6) + control_effort ||a||^2`` (:class:`NavigationCosts`).
     """
 
-    horizon: int = 60
-    """Steps per episode."""
-    dt: float = 0.1
-    """Time step (s)."""
     path_length: Range = (6.0, 8.0)
     """Range of each agent's straight start-goal distance (m)."""
     crossing_angle: Range = (60.0, 120.0)
@@ -97,27 +121,12 @@ class CrossingConfig:
     """Each agent reaches the crossing point at 1/2 +- this fraction of its path."""
     initial_speed: Range = (0.0, 0.5)
     """Range of the initial speed along the path (m/s); 0 starts at rest."""
-    goal_weight: Range = (0.75, 1.5)
-    """Range of the private weight of the goal distance."""
-    inverse_distance_weight: Range = (1.0, 3.0)
-    """Range of the private weight of the inverse distance to the other agent."""
-    acceleration_weight: Range = (0.02, 0.1)
-    """Range of the private weight of the acceleration norm."""
-    control_effort: float = 0.4
-    """Fixed weight of the quadratic control effort ||a||^2 (all agents; it keeps the
-    ECE covariance bounded and the solver's Newton steps well posed)."""
-    radius: float = 0.25
-    """Agent radius (m), for the statistics: a collision is a distance below 2 radius."""
-    detour: float = 0.6
-    """Lateral amplitude (m) of the warm start's avoiding detour (solver initial guess)."""
-    warm_start_duration: float = 4.0
-    """Duration (s) of the warm start's rest-to-rest motion to the goal."""
     num_agents: int = 2
     """Number of agents (the crossing has exactly two)."""
 
 
 @dataclass(frozen=True)
-class CircleConfig:
+class CircleConfig(NavigationCosts):
     """N double integrators on a circle, each heading for the opposite point.
 
     Agent k starts at angle phi_0 + 2 pi k / N (+- ``angle_jitter``) on a circle of
@@ -128,30 +137,14 @@ class CircleConfig:
 
     num_agents: int = 4
     """Number of agents (2 to 16)."""
-    horizon: int = 60
-    """Steps per episode."""
-    dt: float = 0.1
-    """Time step (s)."""
     circle_radius: Range = (3.0, 4.0)
     """Range of the circle's radius (m)."""
     angle_jitter: float = 0.1
     """Each start angle is moved by up to this (rad)."""
     goal_jitter: float = 0.25
     """Each goal coordinate is moved by up to this (m)."""
-    goal_weight: Range = (0.75, 1.5)
-    """Range of the private weight of the goal distance."""
-    inverse_distance_weight: Range = (1.0, 3.0)
-    """Range of the private weight of the inverse distance (summed over the others)."""
-    acceleration_weight: Range = (0.02, 0.1)
-    """Range of the private weight of the acceleration norm."""
-    control_effort: float = 0.4
-    """Fixed weight of the quadratic control effort ||a||^2."""
-    radius: float = 0.25
-    """Agent radius (m), for the statistics."""
     detour: float = 0.8
     """Lateral amplitude (m) of the warm start's swerve (all to the right, a roundabout)."""
-    warm_start_duration: float = 4.0
-    """Duration (s) of the warm start's rest-to-rest motion to the goal."""
 
 
 @dataclass(frozen=True)
@@ -228,7 +221,7 @@ def detour_paths(
 
 
 def _navigation(
-    cfg: CrossingConfig | CircleConfig, start: Tensor, goal: Tensor, v0: Tensor,
+    cfg: NavigationCosts, start: Tensor, goal: Tensor, v0: Tensor,
     weights: Tensor, sides: list[Tensor],
 ) -> Episodes:
     B, N, _ = start.shape
@@ -242,7 +235,7 @@ def _navigation(
     return Episodes(game=game, x0=x0, params={"goal": goal, "weights": weights}, warm_starts=warm)
 
 
-def _paper_weights(u: Tensor, cfg: CrossingConfig | CircleConfig) -> Tensor:
+def _paper_weights(u: Tensor, cfg: NavigationCosts) -> Tensor:
     """(..., 3) uniforms -> the paper's three weights."""
     return torch.stack(
         [

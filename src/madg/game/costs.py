@@ -86,8 +86,45 @@ def radial_pair_derivatives(
     return g, h
 
 
+class _SquaredResidual:
+    """A local feature ``||r||^2`` of a residual r(x, u, params) over its inputs (zero
+    when r needs the control and there is none), with closed-form derivatives."""
+
+    def residual(self, x: Tensor, u: Tensor | None, params: Params) -> Tensor | None:
+        raise NotImplementedError
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        r = self.residual(x, u, params)
+        return _zeros(x) if r is None else (r * r).sum(-1)
+
+    def derivatives(
+        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
+    ) -> tuple[Tensor, Tensor]:
+        """Closed-form gradient (S, k) and Hessian (S, k, k) over the feature's inputs."""
+        r = self.residual(x, u, params)
+        assert r is not None, "control features have no derivatives at the terminal step"
+        return _square_derivatives(r)
+
+
+class _SmoothNormResidual(_SquaredResidual):
+    """A local feature ``sqrt(||r||^2 + eps)`` (zero without its control)."""
+
+    eps: float
+
+    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
+        r = self.residual(x, u, params)
+        return _zeros(x) if r is None else torch.sqrt((r * r).sum(-1) + self.eps)
+
+    def derivatives(
+        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
+    ) -> tuple[Tensor, Tensor]:
+        r = self.residual(x, u, params)
+        assert r is not None, "control features have no derivatives at the terminal step"
+        return _smooth_norm_derivatives(r, self.eps)
+
+
 @dataclass(frozen=True)
-class GoalDistance:
+class GoalDistance(_SmoothNormResidual):
     """Smoothed distance to the goal, ``sqrt(||p - g||^2 + eps)``; param ``goal`` (S, 2)."""
 
     position: tuple[int, int]
@@ -99,19 +136,12 @@ class GoalDistance:
         """Indices into z = (x, u) (u offset by n) the feature depends on."""
         return self.position
 
-    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
-        d = x[..., _idx(self.position)] - params["goal"]
-        return torch.sqrt((d * d).sum(-1) + self.eps)
-
-    def derivatives(
-        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
-    ) -> tuple[Tensor, Tensor]:
-        """Closed-form gradient (S, k) and Hessian (S, k, k) over :meth:`inputs`."""
-        return _smooth_norm_derivatives(x[..., _idx(self.position)] - params["goal"], self.eps)
+    def residual(self, x: Tensor, u: Tensor | None, params: Params) -> Tensor:
+        return x[..., _idx(self.position)] - params["goal"]
 
 
 @dataclass(frozen=True)
-class GoalQuadratic:
+class GoalQuadratic(_SquaredResidual):
     """Squared distance to the goal, ``||p - g||^2``; param ``goal`` (S, 2)."""
 
     position: tuple[int, int]
@@ -121,14 +151,8 @@ class GoalQuadratic:
     def inputs(self, n: int) -> tuple[int, ...]:
         return self.position
 
-    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
-        d = x[..., _idx(self.position)] - params["goal"]
-        return (d * d).sum(-1)
-
-    def derivatives(
-        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
-    ) -> tuple[Tensor, Tensor]:
-        return _square_derivatives(x[..., _idx(self.position)] - params["goal"])
+    def residual(self, x: Tensor, u: Tensor | None, params: Params) -> Tensor:
+        return x[..., _idx(self.position)] - params["goal"]
 
 
 def _relative(x: Tensor, position: tuple[int, int], others: tuple[tuple[int, int], ...]) -> Tensor:
@@ -201,7 +225,7 @@ class Collision:
 
 
 @dataclass(frozen=True)
-class AccelerationNorm:
+class AccelerationNorm(_SmoothNormResidual):
     """Smoothed norm of the agent's control, ``sqrt(||u_i||^2 + eps)``; 0 without control."""
 
     control: tuple[int, ...]
@@ -212,21 +236,12 @@ class AccelerationNorm:
     def inputs(self, n: int) -> tuple[int, ...]:
         return tuple(n + c for c in self.control)
 
-    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
-        if u is None:
-            return _zeros(x)
-        a = u[..., _idx(self.control)]
-        return torch.sqrt((a * a).sum(-1) + self.eps)
-
-    def derivatives(
-        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
-    ) -> tuple[Tensor, Tensor]:
-        assert u is not None, "control features have no derivatives at the terminal step"
-        return _smooth_norm_derivatives(u[..., _idx(self.control)], self.eps)
+    def residual(self, x: Tensor, u: Tensor | None, params: Params) -> Tensor | None:
+        return None if u is None else u[..., _idx(self.control)]
 
 
 @dataclass(frozen=True)
-class ControlEffort:
+class ControlEffort(_SquaredResidual):
     """Squared norm of the agent's control, ``||u_i||^2``; 0 without control."""
 
     control: tuple[int, ...]
@@ -236,21 +251,12 @@ class ControlEffort:
     def inputs(self, n: int) -> tuple[int, ...]:
         return tuple(n + c for c in self.control)
 
-    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
-        if u is None:
-            return _zeros(x)
-        a = u[..., _idx(self.control)]
-        return (a * a).sum(-1)
-
-    def derivatives(
-        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
-    ) -> tuple[Tensor, Tensor]:
-        assert u is not None, "control features have no derivatives at the terminal step"
-        return _square_derivatives(u[..., _idx(self.control)])
+    def residual(self, x: Tensor, u: Tensor | None, params: Params) -> Tensor | None:
+        return None if u is None else u[..., _idx(self.control)]
 
 
 @dataclass(frozen=True)
-class ReferenceTracking:
+class ReferenceTracking(_SquaredResidual):
     """Squared distance of the agent's state to its reference, ``||s_i - ref_i(t)||^2``;
     param ``reference`` (S, n_i), time-varying (the solver slices it at step t)."""
 
@@ -261,18 +267,12 @@ class ReferenceTracking:
     def inputs(self, n: int) -> tuple[int, ...]:
         return self.state
 
-    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
-        d = x[..., _idx(self.state)] - params["reference"]
-        return (d * d).sum(-1)
-
-    def derivatives(
-        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
-    ) -> tuple[Tensor, Tensor]:
-        return _square_derivatives(x[..., _idx(self.state)] - params["reference"])
+    def residual(self, x: Tensor, u: Tensor | None, params: Params) -> Tensor:
+        return x[..., _idx(self.state)] - params["reference"]
 
 
 @dataclass(frozen=True)
-class Speed:
+class Speed(_SquaredResidual):
     """Squared planar speed ``||v||^2`` from explicit velocity indices."""
 
     velocity: tuple[int, int]
@@ -282,14 +282,8 @@ class Speed:
     def inputs(self, n: int) -> tuple[int, ...]:
         return self.velocity
 
-    def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
-        v = x[..., _idx(self.velocity)]
-        return (v * v).sum(-1)
-
-    def derivatives(
-        self, x: Tensor, u: Tensor | None, t: Tensor, params: Params
-    ) -> tuple[Tensor, Tensor]:
-        return _square_derivatives(x[..., _idx(self.velocity)])
+    def residual(self, x: Tensor, u: Tensor | None, params: Params) -> Tensor:
+        return x[..., _idx(self.velocity)]
 
 
 @dataclass(frozen=True)
