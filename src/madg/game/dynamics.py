@@ -47,8 +47,8 @@ class DoubleIntegrator:
     velocity_indices: tuple[int, int] = (2, 3)
 
     def __call__(self, x: Tensor, u: Tensor) -> Tensor:
-        p, v = x[..., 0:2], x[..., 2:4]
-        return torch.cat([p + v * self.dt, v + u * self.dt], dim=-1)
+        # x + dt (v, a): one fused update (few torch calls matter in the solver's loops).
+        return x + torch.cat([x[..., 2:4], u], dim=-1) * self.dt
 
     def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         """Closed-form df/dx (S, 4, 4) and df/du (S, 4, 2) (constant)."""
@@ -79,13 +79,10 @@ class Unicycle:
     position_indices: tuple[int, int] = (0, 1)
 
     def __call__(self, x: Tensor, u: Tensor) -> Tensor:
-        px, py, v, th = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
-        a, w = u[..., 0], u[..., 1]
-        dt = self.dt
-        return torch.stack(
-            [px + v * torch.cos(th) * dt, py + v * torch.sin(th) * dt, v + a * dt, th + w * dt],
-            dim=-1,
-        )
+        v, th = x[..., 2:3], x[..., 3:4]
+        # x + dt (v cos(theta), v sin(theta), a, omega) in one fused update.
+        rate = torch.cat([v * torch.cos(th), v * torch.sin(th), u], dim=-1)
+        return x + rate * self.dt
 
     def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         """Closed-form df/dx (S, 4, 4) and df/du (S, 4, 2)."""

@@ -217,15 +217,19 @@ def _expand_and_solve(
 def _rollout(
     game: Game, x0: Tensor, xbar: Tensor, ubar: Tensor, P: Tensor, a: Tensor, alpha: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """Closed-loop rollout of u_t = u_bar_t - P_t (x_t - x_bar_t) - alpha a_t."""
+    """Closed-loop rollout of u_t = u_bar_t - P_t (x_t - x_bar_t) - alpha a_t, written as
+    u_t = f_t - P_t x_t with the feedforward f_t = u_bar_t + P_t x_bar_t - alpha a_t of
+    every step computed at once."""
     T = ubar.shape[1]
+    ff = ubar + (P @ xbar[:, :T].unsqueeze(-1)).squeeze(-1) - alpha[:, None, None] * a
+    x = x0
     xs, us = [x0], []
-    al = alpha.unsqueeze(-1)
     for t in range(T):
-        dx = xs[-1] - xbar[:, t]
-        ut = ubar[:, t] - (P[:, t] @ dx.unsqueeze(-1)).squeeze(-1) - al * a[:, t]
+        ut = torch.baddbmm(ff[:, t].unsqueeze(-1), P[:, t], x.unsqueeze(-1), alpha=-1.0)
+        ut = ut.squeeze(-1)
         us.append(ut)
-        xs.append(game.step(xs[-1], ut))
+        x = game.step(x, ut)
+        xs.append(x)
     return torch.stack(xs, dim=1), torch.stack(us, dim=1)
 
 

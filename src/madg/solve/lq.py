@@ -267,17 +267,22 @@ def solve_lq_game(
     V = _contiguous(VT.transpose(1, 2))
     if keep_values:
         V_all[T] = V
+    # Agent i's own control rows of its Qf~ (b, D, N, D), as flat indices of one gather.
+    cols = torch.arange(D, device=dev)
+    gather = ((urows * N + owner) * D).unsqueeze(1) + cols  # (M, D)
+    gather = gather.flatten()
     for t in range(T - 1, -1, -1):
         W = Wt[t]
-        # Qf~^i = C~^i + W~' V~^i W~ for all agents in two products.
-        G = (W.mT @ V.view(b, n1, N * n1)).view(b, D * N, n1)
-        Qf = (G @ W).view(b, D, N, D) + Ct[t]
+        # Qf~^i = C~^i + W~' V~^i W~ for all agents in two products (torch.bmm: no
+        # broadcasting bookkeeping, which costs more than the product on tiny matrices).
+        G = torch.bmm(W.mT, V.view(b, n1, N * n1)).view(b, D * N, n1)
+        Qf = torch.bmm(G, W).view(b, D, N, D) + Ct[t]
         # Agent i's first-order condition sits in its own control rows: S [P | a] = [Y | y].
-        rows = Qf[:, urows, owner]  # (b, M, D)
+        rows = Qf.view(b, D * N * D).index_select(1, gather).view(b, M, D)
         sol, info = torch.linalg.solve_ex(rows[..., n1:], rows[..., :n1])
         K = torch.cat([eye1, -sol], dim=-2)  # (b, D, n+1)
-        QK = (Qf.view(b, D * N, D) @ K).view(b, D, N * n1)
-        V = (K.mT @ QK).view(b, n1, N, n1)
+        QK = torch.bmm(Qf.view(b, D * N, D), K).view(b, D, N * n1)
+        V = torch.bmm(K.mT, QK).view(b, n1, N, n1)
         if t % 8 == 0:  # re-symmetrize against rounding drift
             V = 0.5 * (V + V.permute(0, 3, 2, 1))
         sol_all[t], rows_all[t], info_all[t] = sol, rows, info
