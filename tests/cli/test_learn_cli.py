@@ -61,6 +61,24 @@ def test_train_adapt_plot_commands(data_file: Path, tmp_path: Path,
     assert main(["plot", "run", str(run), "--out", str(figs)]) == 0
     assert (figs / "fig4_losses.png").exists() and (figs / "fig5_predictions.png").exists()
 
+    # madg evaluate: the run on its own data, then on data it does not belong to and
+    # with a k longer than the episodes.
+    ev = tmp_path / "ev.json"
+    assert main(["evaluate", str(run), str(data_file), "--observed", "3", "--adapt-steps",
+                 "3", "--out", str(ev)]) == 0
+    assert {r["method"] for r in json.loads(ev.read_text())["results"]} >= {"madg"}
+    from dataclasses import replace
+
+    other = tmp_path / "other.h5"
+    ds = io.load(data_file)
+    io.save(replace(ds, dt=0.25), other)
+    capsys.readouterr()
+    assert main(["evaluate", str(run), str(other), "--observed", "3"]) == 1
+    err = capsys.readouterr().err
+    assert "do not belong together" in err and "dt" in err
+    assert main(["evaluate", str(run), str(data_file), "--observed", "8"]) == 1
+    assert "observed steps k=8" in capsys.readouterr().err
+
 
 def test_learning_commands_report_bad_input(data_file: Path, tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:

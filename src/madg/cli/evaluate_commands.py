@@ -68,6 +68,8 @@ def evaluate(s: EvaluateSettings) -> int:
     from madg.evaluate.baselines import ConstantVelocity, Oracle
     from madg.evaluate.protocol import (
         EvaluationSettings,
+        check_model_data,
+        check_observed,
         evaluate_predictions,
         evaluate_predictor,
         select_split,
@@ -77,6 +79,8 @@ def evaluate(s: EvaluateSettings) -> int:
 
     data = io.load(s.data)
     run_ = load_run(s.run_dir)
+    check_model_data(run_.model, data, s.run_dir, s.data)
+    check_observed(s.observed, data.horizon)
     idx = select_split(data, s.split)
     sub = data.subset(idx)
     ev_s = EvaluationSettings(observed=s.observed, split=s.split)

@@ -419,3 +419,24 @@ def learned_cost_predictions(
         roll = simulate_receding(game, x_k, steps=data.horizon - observed, window=1,
                                  settings=replace(settings, temperature=0.0))
     return roll.states[:, 1:].reshape(E, data.horizon - observed, N, -1)
+
+
+def check_model_data(model: Any, data: Dataset, run_dir: object = "the run",
+                     data_path: object = "the data set") -> None:
+    """Raise :class:`DataError` naming both sides when a trained model and a data set do
+    not belong together: other agents' state or control sizes, time step or dynamics,
+    or (for a joint policy or cost context) another number of agents."""
+    spec = model.spec
+    problems = []
+    if spec.state_dim != data.state_dim:
+        problems.append(f"state size {spec.state_dim} vs {data.state_dim}")
+    if data.control_dim is not None and spec.control_dim != data.control_dim:
+        problems.append(f"control size {spec.control_dim} vs {data.control_dim}")
+    if abs(float(spec.dt) - float(data.dt)) > 1e-9:
+        problems.append(f"dt {spec.dt:g} s vs {data.dt:g} s")
+    if spec.dynamics != data.dynamics and "unknown" not in (spec.dynamics, data.dynamics):
+        problems.append(f"dynamics {spec.dynamics!r} vs {data.dynamics!r}")
+    if problems:
+        raise DataError(f"{run_dir} and {data_path} do not belong together (model vs data): "
+                        + ", ".join(problems))
+    model.check_agents(data.num_agents)
