@@ -66,7 +66,7 @@ def main(s: BenchSettings) -> None:
     for name in names:
         base, target = CASES[name]
         settings = GenerateSettings(**{**base.__dict__, "episodes": s.episodes,
-                                       "tolerance": s.tolerance})
+                                       "tolerance": s.tolerance, "threads": s.threads})
         times, cpu, ds = [], [], None
         for r in range(s.runs):
             t0, c0 = time.perf_counter(), time.process_time()

@@ -102,9 +102,10 @@ class GenerateSettings:
     """Episodes solved together (0: all episodes of the run in one batch); does not
     change the data."""
     threads: int = 1
-    """Torch CPU threads during generation (0: torch's default). One is fastest on a
-    shared 2-core machine: the solver's small batched matrices gain little from
-    intra-op threads and lose much when the cores are busy. Does not change the data."""
+    """Torch CPU threads during generation (0: torch's default). One is the safe choice
+    on a shared machine (intra-op threads lose much when the cores are busy); on an
+    idle 2-core machine two make the big batches of a full-horizon run ~1.5x faster.
+    Does not change the data."""
 
 
 @dataclass(frozen=True)
