@@ -414,7 +414,7 @@ def learned_cost_predictions(
         raise ShapeError(f"embeddings must be (E={E}, N={N}, d), got {tuple(embeddings.shape)}")
     settings = settings or SolverSettings(temperature=0.0, tolerance=1e-4, max_iterations=50)
     game = learned_game(model, embeddings, horizon=1, terminal="none")
-    x_k = data.states[:, observed].reshape(E, -1).to(torch.float64)
+    x_k = data.states[:, observed].reshape(E, -1).to(embeddings.device, torch.float64)
     with torch.no_grad():
         roll = simulate_receding(game, x_k, steps=data.horizon - observed, window=1,
                                  settings=replace(settings, temperature=0.0))
