@@ -52,7 +52,7 @@ class SolverSettings:
     agent's Q-function in its own control, cost units per control unit) falls below this."""
     temperature: float = 1.0
     """ECE temperature tau: covariance tau (S^ii)^-1; 0 gives the deterministic Nash game."""
-    max_forced_steps: int = 20
+    max_forced_steps: int = 40
     """Times per game a step is taken without progress when no step size makes any (a
     non-monotone escape, e.g. from a symmetric stand-off); then the game is stalled."""
     max_step_halvings: int = 8
