@@ -6,7 +6,6 @@ Matplotlib with the Agg backend; every file is written to a temporary name and r
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +19,7 @@ from matplotlib.patches import Circle  # noqa: E402
 from madg.data.dataset import Dataset  # noqa: E402
 from madg.data.stats import dataset_radius, pairwise_min_distance  # noqa: E402
 from madg.errors import DataError  # noqa: E402
-from madg.plotting._save import save_figure, temporary_path  # noqa: E402
+from madg.plotting._save import save_figure, write_atomically  # noqa: E402
 
 EPISODE_FIGURE = "fig2_episode_{index}.png"
 ALL_FIGURE = "fig3_all_episodes.png"
@@ -146,16 +145,8 @@ def animate_episode(ds: Dataset, index: int, path: Path, fps: int | None = None)
         return [*trails, *discs, title]
 
     anim = FuncAnimation(fig, frame, frames=pos.shape[0], blit=False)
-    path = Path(path)
-    tmp = temporary_path(path)
-    try:
-        anim.save(str(tmp), writer=PillowWriter(fps=fps or max(1, round(1 / ds.dt))), dpi=80)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    writer = PillowWriter(fps=fps or max(1, round(1 / ds.dt)))
+    return write_atomically(fig, path, lambda tmp: anim.save(str(tmp), writer=writer, dpi=80))
 
 
 def plot_dataset(ds: Dataset, out_dir: Path, episode: int = 0, gif: bool = True,

@@ -295,13 +295,12 @@ def _line_search_round(
     settings: SolverSettings,
     group: int = 1,
     force: Tensor | None = None,
-) -> tuple[Tensor, Tensor, Tensor]:
+) -> Tensor:
     """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
     groups of ``group`` candidates per game, longest step first). Accept, per game, the
-    first candidate that lowers the residual. Games flagged in ``force`` (one flag per
-    game) instead take their lowest-residual finite candidate even without progress (a
-    non-monotone escape from a stall). Returns the games with no accepted step, the
-    games with one, and the accepted step sizes."""
+    first candidate that lowers the residual; return the games with none. Games flagged
+    in ``force`` (one flag per game) instead take their lowest-residual finite candidate
+    even without progress (a non-monotone escape from a stall)."""
     sub = game.select(idx) if game.batch_size > 1 else game
     xc, uc = _rollout(sub, x0[idx], it.x[idx], it.u[idx], it.P[idx], it.a[idx], alpha)
     mu_try = it.mu[idx] * 0.1
@@ -327,7 +326,7 @@ def _line_search_round(
     it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
-    return games[~any_ok], tgt, alpha[acc]
+    return games[~any_ok]
 
 
 def solve_game(
@@ -370,7 +369,7 @@ def solve_game(
             break
         # Full steps for every active game first.
         full = x0.new_ones(idx.numel())
-        rejected, _, _ = _line_search_round(game, x0, idx, full, state, settings)
+        rejected = _line_search_round(game, x0, idx, full, state, settings)
         iterations[idx] += 1
         # Rejected games try the shorter steps 2^-k, k = 1..K, keeping the longest that
         # makes progress: all in one batched call when they are few (a call's fixed cost
@@ -385,7 +384,7 @@ def solve_game(
             scale = 0.5 ** torch.arange(lo, hi + 1, dtype=x0.dtype, device=x0.device)
             alpha = scale.repeat(rejected.numel())
             force = (forced[rejected] < settings.max_forced_steps) if hi == K else None
-            still, _, _ = _line_search_round(
+            still = _line_search_round(
                 game, x0, rep, alpha, state, settings, group=G, force=force
             )
             if force is not None:
