@@ -535,7 +535,12 @@ def _madg_seed(
     directory. ``full`` adds the probe, the in-sample setting and (seed 0) the
     adaptation curve."""
     from madg.evaluate import metrics as M
-    from madg.evaluate.protocol import EvaluationSettings, evaluate_predictions, select_split
+    from madg.evaluate.protocol import (
+        EvaluationSettings,
+        evaluate_predictions,
+        learned_cost_predictions,
+        select_split,
+    )
     from madg.learn.adapt import adapt
     from madg.learn.train import train
 
@@ -580,8 +585,6 @@ def _madg_seed(
     res.add(method, "one_step_velocity_error",
             _one_step_model_error(tr.model, test, ad.embeddings, k))
     # The learned cost in madg's solver (held-out agents, fitted embeddings).
-    from madg.evaluate.protocol import learned_cost_predictions
-
     t = time.perf_counter()
     try:
         pred = learned_cost_predictions(tr.model, test, ad.embeddings.detach(), k)
