@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import wait
 
 import pytest
 import torch
@@ -91,4 +92,7 @@ def test_worker_pool_runs_jobs_elsewhere_and_abort_stops_them():
         jobs.close(abort=True)
     assert time.perf_counter() - t < 30  # did not wait for the 60 s job
     assert all(not p.is_alive() for p in procs)
+    # The pool marks the killed job's future broken from its manager thread: give it a
+    # moment (it must not wait for the 60 s job).
+    wait([long], timeout=20)
     assert long.cancelled() or long.done()
