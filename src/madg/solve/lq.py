@@ -35,6 +35,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -241,20 +242,8 @@ def solve_lq_game(
     n1, D = n + 1, n + 1 + M
     dev, dt = A.device, A.dtype
     owner, block = _block_mask(game.control_dims, dev)
-    urows = n1 + torch.arange(M, device=dev)
     C = homogeneous_stage(game)  # (b, T, N, D, D)
-    # Step t's stage matrices as (b, D_row, N, D_col): read in place from the solver's
-    # own storage (T, N, D, D, b), else from a time-major copy.
-    Cs = C.permute(1, 2, 3, 4, 0)
-    Ct = Cs.permute(0, 4, 2, 1, 3) if Cs.is_contiguous() else _contiguous(
-        C.permute(1, 0, 3, 2, 4))
-    # Homogeneous dynamics x~' = W~ z~, W~ = [[A, 0, B], [0, 1, 0]]: (T, b, n+1, D).
-    At, Bt = A.transpose(0, 1), Bm.transpose(0, 1)
-    Wt = A.new_zeros(T, b, n1, D)
-    Wt[..., :n, :n], Wt[..., :n, n1:], Wt[..., n, n] = At, Bt, 1.0
-    # [I; -P, -a] below the identity rows of x~: z~ = K~ x~.
-    eye1 = torch.eye(n1, dtype=dt, device=dev).expand(b, n1, n1)
-
+    At, Bt = A.transpose(0, 1), Bm.transpose(0, 1)  # (T, b, ...)
     sol_all = A.new_empty(T, b, M, n1)  # [P | a]
     rows_all = A.new_empty(T, b, M, D)  # [Y | y | S]
     info_all = torch.zeros(T, b, dtype=torch.int32, device=dev)
@@ -265,31 +254,11 @@ def solve_lq_game(
     VT = A.new_zeros(b, N, n1, n1)
     VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = game.Q_T, game.l_T, game.l_T
     V = _contiguous(VT.transpose(1, 2))
-    if keep_values:
-        V_all[T] = V
-    # Agent i's own control rows of its Qf~ (b, D, N, D), as flat indices of one gather.
-    cols = torch.arange(D, device=dev)
-    gather = ((urows * N + owner) * D).unsqueeze(1) + cols  # (M, D)
-    gather = gather.flatten()
-    for t in range(T - 1, -1, -1):
-        W = Wt[t]
-        # Qf~^i = C~^i + W~' V~^i W~ for all agents in two products (torch.bmm: no
-        # broadcasting bookkeeping, which costs more than the product on tiny matrices).
-        G = torch.bmm(W.mT, V.view(b, n1, N * n1)).view(b, D * N, n1)
-        Qf = torch.bmm(G, W).view(b, D, N, D) + Ct[t]
-        # Agent i's first-order condition sits in its own control rows: S [P | a] = [Y | y].
-        rows = Qf.view(b, D * N * D).index_select(1, gather).view(b, M, D)
-        sol, info = torch.linalg.solve_ex(rows[..., n1:], rows[..., :n1])
-        K = torch.cat([eye1, -sol], dim=-2)  # (b, D, n+1)
-        QK = torch.bmm(Qf.view(b, D * N, D), K).view(b, D, N * n1)
-        V = torch.bmm(K.mT, QK).view(b, n1, N, n1)
-        if t % 8 == 0:  # re-symmetrize against rounding drift
-            V = 0.5 * (V + V.permute(0, 3, 2, 1))
-        sol_all[t], rows_all[t], info_all[t] = sol, rows, info
-        if keep_values:
-            V_all[t] = V
-    if not keep_values:
-        V_all[0] = V
+    out = (sol_all, rows_all, info_all, V_all)
+    if _use_kernel(game):
+        _kernel_backward(C, At, Bt, V, owner, keep_values, *out)
+    else:
+        _torch_backward(C, At, Bt, V, owner, keep_values, *out)
     P_all, a_all = sol_all[..., :n], sol_all[..., n]
     S_all, y_all = rows_all[..., n1:], rows_all[..., n]
     # Each agent's own-control Hessian S^{ii} must be positive definite (its Q-function
@@ -322,3 +291,127 @@ def solve_lq_game(
         control_gradient=y_all,
         own_hessian=own,
     )
+
+
+def _use_kernel(game: LQGame) -> bool:
+    """The compiled backward pass serves float64 CPU tensors outside autograd."""
+    from madg.solve._kernels import kernel_available
+
+    A = game.A
+    if A.device.type != "cpu" or A.dtype != torch.float64:
+        return False
+    if torch.is_grad_enabled() and any(
+        v is not None and v.requires_grad
+        for v in (A, game.B, game.Q, game.l, game.R, game.Q_T, game.l_T, game.H, game.r)
+    ):
+        return False
+    return kernel_available()
+
+
+def _sparse_columns(X: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Column pointers and row indices of the entries of X (T, b, r, c) that are
+    nonzero in some game and step."""
+    nz = X.ne(0).flatten(0, 1).any(0).T.numpy()  # (c, r)
+    ptr = np.zeros(nz.shape[0] + 1, dtype=np.int64)
+    ptr[1:] = np.cumsum(nz.sum(1))
+    return ptr, np.nonzero(nz)[1].astype(np.int64)
+
+
+def _kernel_backward(
+    C: Tensor,
+    At: Tensor,
+    Bt: Tensor,
+    V: Tensor,
+    owner: Tensor,
+    keep_values: bool,
+    sol_all: Tensor,
+    rows_all: Tensor,
+    info_all: Tensor,
+    V_all: Tensor,
+) -> None:
+    """The backward pass in the compiled kernel (:mod:`madg.solve._kernels`), writing
+    the outputs of :func:`_torch_backward` in place."""
+    from madg.solve._kernels import lq_backward, set_threads
+
+    Cs = _contiguous(C.permute(1, 2, 3, 4, 0))  # (T, N, D, D, b), the solver's layout
+    At, Bt = _contiguous(At), _contiguous(Bt)
+    # Entries of A and B nonzero in some game and step (compressed sparse columns): the
+    # products skip the others.
+    a_ptr, a_row = _sparse_columns(At)
+    b_ptr, b_row = _sparse_columns(Bt)
+    set_threads(torch.get_num_threads())
+    lq_backward(
+        Cs.numpy(),
+        At.numpy(),
+        Bt.numpy(),
+        V.numpy(),
+        owner.numpy(),
+        a_ptr,
+        a_row,
+        b_ptr,
+        b_row,
+        keep_values,
+        sol_all.numpy(),
+        rows_all.numpy(),
+        info_all.numpy(),
+        V_all.numpy(),
+    )
+
+
+def _torch_backward(
+    C: Tensor,
+    At: Tensor,
+    Bt: Tensor,
+    V: Tensor,
+    owner: Tensor,
+    keep_values: bool,
+    sol_all: Tensor,
+    rows_all: Tensor,
+    info_all: Tensor,
+    V_all: Tensor,
+) -> None:
+    """The backward pass in torch: writes [P | a] (T, b, M, n+1), the own-control rows
+    [Y | y | S] (T, b, M, D), the solve's info (T, b) and the values V_all
+    (Tv, b, n+1, N, n+1) (every step's, or step 0's) from the stage matrices C
+    (b, T, N, D, D), At (T, b, n, n), Bt (T, b, n, M) and the terminal values V."""
+    T, b, n, _ = At.shape
+    M = Bt.shape[-1]
+    N = V.shape[2]
+    n1, D = n + 1, n + 1 + M
+    dev, dt = At.device, At.dtype
+    urows = n1 + torch.arange(M, device=dev)
+    # Step t's stage matrices as (b, D_row, N, D_col): read in place from the solver's
+    # own storage (T, N, D, D, b), else from a time-major copy.
+    Cs = C.permute(1, 2, 3, 4, 0)
+    Ct = Cs.permute(0, 4, 2, 1, 3) if Cs.is_contiguous() else _contiguous(
+        C.permute(1, 0, 3, 2, 4))
+    # Homogeneous dynamics x~' = W~ z~, W~ = [[A, 0, B], [0, 1, 0]]: (T, b, n+1, D).
+    Wt = At.new_zeros(T, b, n1, D)
+    Wt[..., :n, :n], Wt[..., :n, n1:], Wt[..., n, n] = At, Bt, 1.0
+    # [I; -P, -a] below the identity rows of x~: z~ = K~ x~.
+    eye1 = torch.eye(n1, dtype=dt, device=dev).expand(b, n1, n1)
+    if keep_values:
+        V_all[T] = V
+    # Agent i's own control rows of its Qf~ (b, D, N, D), as flat indices of one gather.
+    cols = torch.arange(D, device=dev)
+    gather = ((urows * N + owner) * D).unsqueeze(1) + cols  # (M, D)
+    gather = gather.flatten()
+    for t in range(T - 1, -1, -1):
+        W = Wt[t]
+        # Qf~^i = C~^i + W~' V~^i W~ for all agents in two products (torch.bmm: no
+        # broadcasting bookkeeping, which costs more than the product on tiny matrices).
+        G = torch.bmm(W.mT, V.view(b, n1, N * n1)).view(b, D * N, n1)
+        Qf = torch.bmm(G, W).view(b, D, N, D) + Ct[t]
+        # Agent i's first-order condition sits in its own control rows: S [P | a] = [Y | y].
+        rows = Qf.view(b, D * N * D).index_select(1, gather).view(b, M, D)
+        sol, info = torch.linalg.solve_ex(rows[..., n1:], rows[..., :n1])
+        K = torch.cat([eye1, -sol], dim=-2)  # (b, D, n+1)
+        QK = torch.bmm(Qf.view(b, D * N, D), K).view(b, D, N * n1)
+        V = torch.bmm(K.mT, QK).view(b, n1, N, n1)
+        if t % 8 == 0:  # re-symmetrize against rounding drift
+            V = 0.5 * (V + V.permute(0, 3, 2, 1))
+        sol_all[t], rows_all[t], info_all[t] = sol, rows, info
+        if keep_values:
+            V_all[t] = V
+    if not keep_values:
+        V_all[0] = V

@@ -1,0 +1,289 @@
+"""Compiled CPU kernel of the LQ game's backward pass (numba).
+
+The torch backward pass (:func:`madg.solve.lq.solve_lq_game`) costs about 15 tensor
+calls per time step; on the CPU, with matrices of 13 x 13, their fixed cost dominates
+the arithmetic, and at a large batch the batched products run far below the core's
+speed. This kernel does the same recursion in compiled loops: games in blocks of
+``LANES`` side by side, innermost, so that every multiply-add runs over a contiguous
+run of games (SIMD), and the products skip the entries of A and B that are zero in
+every game and step (the joint dynamics are block-diagonal over agents, and each
+agent's Jacobians are sparse).
+
+Per game and step, with W~ = [[A, 0, B], [0, 1, 0]] and V~^i agent i's homogeneous
+value (see :func:`madg.solve.lq.solve_lq_game`):
+
+    Qf~^i = C~^i + W~'V~^i W~,    S [P | a] = [Y | y] (agent i's control rows of Qf~^i),
+    V~^i <- K~'Qf~^i K~,  K~ = [[I], [-P, -a]].
+
+The coupled systems of a block are solved together by Gaussian elimination without
+pivoting; a game whose pivot is small against its row (|d| <= 1e-3 max) is redone with
+partial pivoting, where an exactly zero pivot sets that step's ``info`` (as
+``torch.linalg.solve_ex`` does). The kernel serves float64 CPU tensors outside
+autograd (``MADG_NO_KERNEL=1`` turns it off); the torch pass serves every other case
+(CUDA, gradients, float32) and is the reference the tests compare it with. numba
+compiles the kernel on first use (~15 s) and caches it beside this file.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numba
+import numpy as np
+
+# numba's own thread pool: its OpenMP layer would share (and fight over) the OpenMP
+# runtime torch has loaded.
+if numba.config.THREADING_LAYER == "default":  # type: ignore[attr-defined]
+    numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]
+
+LANES = 64
+"""Games processed side by side (long enough runs for SIMD, short enough to stay in
+cache: a block's work arrays are ~200 KB for two unicycles)."""
+
+
+def kernel_available() -> bool:
+    """Whether the compiled backward pass is used (it is unless ``MADG_NO_KERNEL=1``)."""
+    return os.environ.get("MADG_NO_KERNEL", "") not in ("1", "true", "yes")
+
+
+def _lq_backward_py(
+    C: np.ndarray,
+    A: np.ndarray,
+    Bm: np.ndarray,
+    VT: np.ndarray,
+    owner: np.ndarray,
+    a_ptr: np.ndarray,
+    a_row: np.ndarray,
+    b_ptr: np.ndarray,
+    b_row: np.ndarray,
+    keep_values: bool,
+    sol_all: np.ndarray,
+    rows_all: np.ndarray,
+    info_all: np.ndarray,
+    V_all: np.ndarray,
+) -> None:
+    """The backward pass (compiled by numba below).
+
+    Args:
+        C: (T, N, D, D, B) homogeneous stage matrices, games innermost.
+        A: (T, B, n, n), Bm: (T, B, n, M) dynamics.
+        VT: (B, n+1, N, n+1) terminal homogeneous values.
+        owner: (M,) agent owning each control coordinate.
+        a_ptr, a_row: the rows k of column c of A that are nonzero in some game and step
+            are ``a_row[a_ptr[c]:a_ptr[c + 1]]`` (compressed sparse columns).
+        b_ptr, b_row: likewise for Bm.
+        keep_values: write every step's values to V_all (else only step 0's).
+        sol_all: out (T, B, M, n+1) [P | a]; rows_all: out (T, B, M, D) [Y | y | S];
+        info_all: out (T, B) zero-pivot flags; V_all: out (Tv, B, n+1, N, n+1).
+    """
+    T, N, D = C.shape[0], C.shape[1], C.shape[2]
+    Bsz = C.shape[4]
+    n = A.shape[2]
+    M = Bm.shape[3]
+    n1 = n + 1
+    L = min(LANES, Bsz)
+    nblocks = (Bsz + L - 1) // L
+    for blk in numba.prange(nblocks):
+        b0 = min(blk * L, Bsz - L)  # the last block overlaps the one before (same results)
+        V = np.empty((N, n1, n1, L))
+        VW = np.empty((n1, D, L))
+        Qf = np.empty((N, D, D, L))
+        Sw = np.empty((M, D, L))
+        X = np.empty((M, n1, L))
+        QK = np.empty((D, n1, L))
+        Ab = np.empty((n, n, L))
+        Bb = np.empty((n, M, L))
+        piv_ok = np.empty(L, dtype=np.bool_)
+        Sl = np.empty((M, D))
+        # Views of this block's games (indices into them are provably non-negative,
+        # which lets the compiler drop negative-index handling and vectorize).
+        VTb = VT[b0 : b0 + L]
+        for i in range(N):
+            for r in range(n1):
+                for c in range(n1):
+                    for l in range(L):
+                        V[i, r, c, l] = VTb[l, r, i, c]
+        for t in range(T - 1, -1, -1):
+            Cb = C[t, :, :, :, b0 : b0 + L]
+            At_ = A[t, b0 : b0 + L]
+            Bt_ = Bm[t, b0 : b0 + L]
+            if keep_values and t == T - 1:
+                Vo = V_all[T, b0 : b0 + L]
+                for r in range(n1):
+                    for i in range(N):
+                        for c in range(n1):
+                            for l in range(L):
+                                Vo[l, r, i, c] = V[i, r, c, l]
+            # The block's dynamics with games innermost (only the entries used).
+            for c in range(n):
+                for e in range(a_ptr[c], a_ptr[c + 1]):
+                    k = a_row[e]
+                    for l in range(L):
+                        Ab[k, c, l] = At_[l, k, c]
+            for j in range(M):
+                for e in range(b_ptr[j], b_ptr[j + 1]):
+                    k = b_row[e]
+                    for l in range(L):
+                        Bb[k, j, l] = Bt_[l, k, j]
+            for i in range(N):
+                # VW = V~ W~: x columns V A, the 1 column V's own, u columns V B.
+                for r in range(n1):
+                    for c in range(D):
+                        for l in range(L):
+                            VW[r, c, l] = 0.0
+                    for l in range(L):
+                        VW[r, n, l] = V[i, r, n, l]
+                    for c in range(n):
+                        for e in range(a_ptr[c], a_ptr[c + 1]):
+                            k = a_row[e]
+                            for l in range(L):
+                                VW[r, c, l] += V[i, r, k, l] * Ab[k, c, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                VW[r, n1 + j, l] += V[i, r, k, l] * Bb[k, j, l]
+                # Qf = C + W~' VW: x rows A' VW, the 1 row VW's, u rows B' VW.
+                for r in range(D):
+                    for c in range(D):
+                        for l in range(L):
+                            Qf[i, r, c, l] = Cb[i, r, c, l]
+                for c in range(D):
+                    for l in range(L):
+                        Qf[i, n, c, l] += VW[n, c, l]
+                for r in range(n):
+                    for e in range(a_ptr[r], a_ptr[r + 1]):
+                        k = a_row[e]
+                        for c in range(D):
+                            for l in range(L):
+                                Qf[i, r, c, l] += Ab[k, r, l] * VW[k, c, l]
+                for j in range(M):
+                    for e in range(b_ptr[j], b_ptr[j + 1]):
+                        k = b_row[e]
+                        for c in range(D):
+                            for l in range(L):
+                                Qf[i, n1 + j, c, l] += Bb[k, j, l] * VW[k, c, l]
+            # The coupled systems S [P | a] = [Y | y] (agent i's control rows of Qf~^i):
+            # elimination without pivoting across the block's games at once; a game
+            # whose pivot is small against its row is redone with partial pivoting.
+            Ro = rows_all[t, b0 : b0 + L]
+            for j in range(M):
+                ow = owner[j]
+                for c in range(D):
+                    for l in range(L):
+                        v = Qf[ow, n1 + j, c, l]
+                        Sw[j, c, l] = v
+                        Ro[l, j, c] = v
+            for l in range(L):
+                piv_ok[l] = True
+            for p in range(M):
+                for l in range(L):
+                    d = Sw[p, n1 + p, l]
+                    big = 0.0
+                    for c in range(n1 + p, D):
+                        big = max(big, abs(Sw[p, c, l]))
+                    for q in range(p + 1, M):
+                        big = max(big, abs(Sw[q, n1 + p, l]))
+                    if not abs(d) > 1e-3 * big:
+                        piv_ok[l] = False
+                        Sw[p, n1 + p, l] = 1.0  # keeps this lane finite; it is redone
+                for q in range(p + 1, M):
+                    for l in range(L):
+                        X[0, 0, l] = Sw[q, n1 + p, l] / Sw[p, n1 + p, l]
+                    for c in range(D):
+                        for l in range(L):
+                            Sw[q, c, l] -= X[0, 0, l] * Sw[p, c, l]
+            for p in range(M - 1, -1, -1):
+                for c in range(n1):
+                    for l in range(L):
+                        QK[0, c, l] = Sw[p, c, l]
+                    for q in range(p + 1, M):
+                        for l in range(L):
+                            QK[0, c, l] -= Sw[p, n1 + q, l] * X[q, c, l]
+                    for l in range(L):
+                        X[p, c, l] = QK[0, c, l] / Sw[p, n1 + p, l]
+            Io = info_all[t, b0 : b0 + L]
+            for l in range(L):
+                Io[l] = 0
+                if piv_ok[l]:
+                    continue
+                for j in range(M):
+                    for c in range(D):
+                        Sl[j, c] = Ro[l, j, c]
+                info = 0
+                for p in range(M):
+                    piv = p
+                    best = abs(Sl[p, n1 + p])
+                    for q in range(p + 1, M):
+                        cand = abs(Sl[q, n1 + p])
+                        if cand > best:
+                            best = cand
+                            piv = q
+                    if piv != p:
+                        for c in range(D):
+                            tmp = Sl[p, c]
+                            Sl[p, c] = Sl[piv, c]
+                            Sl[piv, c] = tmp
+                    d = Sl[p, n1 + p]
+                    if d == 0.0:
+                        if info == 0:
+                            info = p + 1
+                        continue
+                    for q in range(p + 1, M):
+                        f = Sl[q, n1 + p] / d
+                        if f != 0.0:
+                            for c in range(D):
+                                Sl[q, c] -= f * Sl[p, c]
+                for p in range(M - 1, -1, -1):
+                    d = Sl[p, n1 + p]
+                    for c in range(n1):
+                        s = Sl[p, c]
+                        for q in range(p + 1, M):
+                            s -= Sl[p, n1 + q] * X[q, c, l]
+                        X[p, c, l] = s / d if d != 0.0 else np.nan
+                Io[l] = info
+            So = sol_all[t, b0 : b0 + L]
+            for j in range(M):
+                for c in range(n1):
+                    for l in range(L):
+                        So[l, j, c] = X[j, c, l]
+            # V~ <- K~' Qf~ K~ with K~ = [[I], [-X]]: QK = Qf~ K~ (its rows of x~ only
+            # on and above the diagonal, the symmetric part is all V~ needs), then V~.
+            for i in range(N):
+                for r in range(D):
+                    c0 = r if r < n1 else 0
+                    for c in range(c0, n1):
+                        for l in range(L):
+                            QK[r, c, l] = Qf[i, r, c, l]
+                    for j in range(M):
+                        for c in range(c0, n1):
+                            for l in range(L):
+                                QK[r, c, l] -= Qf[i, r, n1 + j, l] * X[j, c, l]
+                for r in range(n1):
+                    for c in range(r, n1):
+                        for l in range(L):
+                            V[i, r, c, l] = QK[r, c, l]
+                    for j in range(M):
+                        for c in range(r, n1):
+                            for l in range(L):
+                                V[i, r, c, l] -= X[j, r, l] * QK[n1 + j, c, l]
+                    for c in range(r + 1, n1):
+                        for l in range(L):
+                            V[i, c, r, l] = V[i, r, c, l]
+            if keep_values or t == 0:
+                Vo = V_all[t if keep_values else 0, b0 : b0 + L]
+                for r in range(n1):
+                    for i in range(N):
+                        for c in range(n1):
+                            for l in range(L):
+                                Vo[l, r, i, c] = V[i, r, c, l]
+
+
+def set_threads(threads: int) -> None:
+    """Use ``threads`` of numba's pool (at most its size) in the parallel kernels."""
+    threads = max(1, min(threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
+    if numba.get_num_threads() != threads:
+        numba.set_num_threads(threads)
+
+
+lq_backward = numba.njit(cache=True, parallel=True, nogil=True)(_lq_backward_py)

@@ -1,0 +1,149 @@
+"""The compiled backward pass (numba) against the torch pass it replaces on the CPU.
+
+Both solve the same recursion; they differ only in the order of floating-point
+operations (and the kernel's elimination pivots only where a pivot is small), so every
+output must agree to rounding on random general games: dense A and B, cross and linear
+terms, indefinite couplings, any batch size (the kernel works in blocks of games)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from madg.solve import lq as lq_module
+from madg.solve import solve_game, solve_lq_game
+from madg.solve._kernels import LANES, kernel_available
+from madg.solve.benchmark import crossing_benchmark_game
+from madg.solve.lq import LQGame
+
+pytestmark = pytest.mark.skipif(not kernel_available(), reason="numba kernel unavailable")
+
+
+def random_game(gen: torch.Generator, b: int, T: int, n: int, dims: tuple[int, ...]) -> LQGame:
+    N, M = len(dims), sum(dims)
+    kw = dict(dtype=torch.float64)
+    A = torch.eye(n, **kw) + torch.randn(b, T, n, n, generator=gen, **kw) / n
+    B = torch.randn(b, T, n, M, generator=gen, **kw) / n**0.5
+    X = torch.randn(b, T, N, n, n, generator=gen, **kw)
+    Q = X @ X.mT / n
+    Y = 0.1 * torch.randn(b, T, N, M, M, generator=gen, **kw)
+    R = Y + Y.mT
+    starts = np.cumsum([0, *dims])
+    for i in range(N):
+        s = slice(starts[i], starts[i + 1])
+        W = torch.randn(b, T, dims[i], dims[i], generator=gen, **kw)
+        R[:, :, i, s, s] = W @ W.mT / dims[i] + torch.eye(dims[i], **kw)
+    H = 0.2 * torch.randn(b, T, N, M, n, generator=gen, **kw)
+    XT = torch.randn(b, N, n, n, generator=gen, **kw)
+    return LQGame(
+        A=A,
+        B=B,
+        Q=Q,
+        l=torch.randn(b, T, N, n, generator=gen, **kw),
+        R=R,
+        H=H,
+        r=torch.randn(b, T, N, M, generator=gen, **kw),
+        Q_T=XT @ XT.mT / n + 0.1 * torch.eye(n, **kw),
+        l_T=torch.randn(b, N, n, generator=gen, **kw),
+        control_dims=dims,
+    )
+
+
+def both(game: LQGame, monkeypatch: pytest.MonkeyPatch, **kw: object):
+    fast = solve_lq_game(game, check=False, **kw)
+    with monkeypatch.context() as m:
+        m.setenv("MADG_NO_KERNEL", "1")
+        ref = solve_lq_game(game, check=False, **kw)
+    return fast, ref
+
+
+def assert_close(fast, ref, rtol: float = 1e-9) -> None:
+    for k in ("P", "a", "Z", "zeta", "control_gradient", "own_hessian", "covariance"):
+        f, r = getattr(fast, k), getattr(ref, k)
+        if r is None:
+            assert f is None
+            continue
+        scale = r.abs().max().clamp(min=1.0)
+        assert torch.allclose(f, r, rtol=0, atol=rtol * float(scale)), k
+    assert torch.equal(fast.ok, ref.ok)
+
+
+@pytest.mark.parametrize(
+    ("b", "n", "dims"),
+    [(1, 3, (1,)), (3, 4, (1, 2)), (LANES + 5, 5, (2, 1, 1)), (2 * LANES + 3, 6, (2, 2))],
+)
+@pytest.mark.parametrize("keep_values", [True, False])
+def test_kernel_matches_torch_on_random_games(
+    b: int, n: int, dims: tuple[int, ...], keep_values: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    gen = torch.Generator().manual_seed(b * 100 + n)
+    game = random_game(gen, b, 7, n, dims)
+    fast, ref = both(game, monkeypatch, keep_values=keep_values)
+    assert bool(ref.ok.all())
+    assert_close(fast, ref)
+
+
+def test_kernel_pivots_where_a_leading_pivot_vanishes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A coupled system whose first pivot is exactly zero but which is regular: the
+    kernel's elimination without pivoting would divide by zero; it must redo that game
+    with partial pivoting and agree with torch (LU with pivoting)."""
+    gen = torch.Generator().manual_seed(3)
+    game = random_game(gen, 4, 1, 2, (1, 1))
+    # One step, zero terminal value: S = [R^1 row 1; R^2 row 2]. Game 2 gets S = [[0, 1],
+    # [1, 0]] (regular, zero first pivot); its own-control Hessians are then not positive
+    # definite, so ok is False there in both passes, but the strategies still agree.
+    R = game.R.clone()
+    R[2, 0, 0] = torch.tensor([[0.0, 1.0], [1.0, 5.0]], dtype=torch.float64)
+    R[2, 0, 1] = torch.tensor([[5.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
+    Z = torch.zeros_like(game.Q_T)
+    g2 = LQGame(A=game.A, B=game.B, Q=game.Q, l=game.l, R=R, H=game.H, r=game.r,
+                Q_T=Z, l_T=torch.zeros_like(game.l_T), control_dims=(1, 1))
+    fast, ref = both(g2, monkeypatch)
+    assert torch.isfinite(fast.P).all()
+    assert_close(fast, ref)
+    assert not bool(fast.ok[2]) and bool(fast.ok[[0, 1, 3]].all())
+
+
+def test_kernel_flags_a_singular_coupled_system(monkeypatch: pytest.MonkeyPatch) -> None:
+    gen = torch.Generator().manual_seed(4)
+    game = random_game(gen, 3, 2, 2, (1, 1))
+    R = game.R.clone()
+    R[1, 1, 0] = torch.tensor([[1.0, 1.0], [1.0, 5.0]], dtype=torch.float64)
+    R[1, 1, 1] = torch.tensor([[5.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
+    H = torch.zeros_like(game.H)
+    B = torch.zeros_like(game.B)  # S is R's own rows: [[1, 1], [1, 1]], singular
+    g2 = LQGame(A=game.A, B=B, Q=game.Q, l=game.l, R=R, H=H, r=game.r,
+                Q_T=game.Q_T, l_T=game.l_T, control_dims=(1, 1))
+    fast, ref = both(g2, monkeypatch)
+    assert fast.ok.tolist() == ref.ok.tolist() == [True, False, True]
+    good = torch.tensor([0, 2])
+    for k in ("P", "a"):
+        assert torch.allclose(getattr(fast, k)[good], getattr(ref, k)[good], atol=1e-10)
+
+
+def test_torch_pass_serves_gradients_and_other_dtypes() -> None:
+    """Inputs that need gradients (or float32) take the torch pass, so autograd works."""
+    gen = torch.Generator().manual_seed(5)
+    game = random_game(gen, 2, 3, 3, (1, 1))
+    Q = game.Q.clone().requires_grad_(True)
+    g2 = LQGame(A=game.A, B=game.B, Q=Q, l=game.l, R=game.R, H=game.H, r=game.r,
+                Q_T=game.Q_T, l_T=game.l_T, control_dims=(1, 1))
+    assert not lq_module._use_kernel(g2)
+    sol = solve_lq_game(g2)
+    sol.P.sum().backward()
+    assert Q.grad is not None and torch.isfinite(Q.grad).all()
+    g32 = LQGame(**{k: getattr(game, k).float() for k in ("A", "B", "Q", "l", "R", "H", "r",
+                                                           "Q_T", "l_T")}, control_dims=(1, 1))
+    assert not lq_module._use_kernel(g32)
+    assert lq_module._use_kernel(game)
+
+
+def test_solve_game_is_the_same_with_either_pass(monkeypatch: pytest.MonkeyPatch) -> None:
+    game, x0 = crossing_benchmark_game(agents=2, batch=6, horizon=20)
+    fast = solve_game(game, x0)
+    monkeypatch.setenv("MADG_NO_KERNEL", "1")
+    ref = solve_game(game, x0)
+    assert torch.equal(fast.iterations, ref.iterations)
+    assert torch.allclose(fast.states, ref.states, atol=1e-8)
+    assert torch.allclose(fast.gains, ref.gains, atol=1e-7)
