@@ -56,10 +56,14 @@ def _lq_backward_py(
     a_row: np.ndarray,
     b_ptr: np.ndarray,
     b_row: np.ndarray,
+    c_ptr: np.ndarray,
+    c_idx: np.ndarray,
+    ctrl_start: np.ndarray,
     keep_values: bool,
     sol_all: np.ndarray,
-    rows_all: np.ndarray,
-    info_all: np.ndarray,
+    y_all: np.ndarray,
+    own_all: np.ndarray,
+    ok: np.ndarray,
     V_all: np.ndarray,
 ) -> None:
     """The backward pass (compiled by numba below).
@@ -72,9 +76,14 @@ def _lq_backward_py(
         a_ptr, a_row: the rows k of column c of A that are nonzero in some game and step
             are ``a_row[a_ptr[c]:a_ptr[c + 1]]`` (compressed sparse columns).
         b_ptr, b_row: likewise for Bm.
+        c_ptr, c_idx: agent i's stage entries that may be nonzero, as flat indices
+            r * D + c: ``c_idx[c_ptr[i]:c_ptr[i + 1]]`` (the others are not read).
+        ctrl_start: (N + 1,) agent i's controls are ctrl_start[i]:ctrl_start[i + 1].
         keep_values: write every step's values to V_all (else only step 0's).
-        sol_all: out (T, B, M, n+1) [P | a]; rows_all: out (T, B, M, D) [Y | y | S];
-        info_all: out (T, B) zero-pivot flags; V_all: out (Tv, B, n+1, N, n+1).
+        sol_all: out (T, B, M, n+1) [P | a]; y_all: out (T, B, M) y; own_all: out,
+        zero on entry, (T, B, M, M) the symmetric own-control blocks S^ii; ok: out (B,)
+        False where a coupled system was singular, an S^ii not positive definite or a
+        gain not finite; V_all: out (Tv, B, n+1, N, n+1).
     """
     T, N, D = C.shape[0], C.shape[1], C.shape[2]
     Bsz = C.shape[4]
@@ -95,6 +104,9 @@ def _lq_backward_py(
         Bb = np.empty((n, M, L))
         piv_ok = np.empty(L, dtype=np.bool_)
         Sl = np.empty((M, D))
+        Lc = np.empty((M, M))
+        for l in range(L):
+            ok[b0 + l] = True
         # Views of this block's games (indices into them are provably non-negative,
         # which lets the compiler drop negative-index handling and vectorize).
         VTb = VT[b0 : b0 + L]
@@ -147,7 +159,12 @@ def _lq_backward_py(
                 for r in range(D):
                     for c in range(D):
                         for l in range(L):
-                            Qf[i, r, c, l] = Cb[i, r, c, l]
+                            Qf[i, r, c, l] = 0.0
+                for e in range(c_ptr[i], c_ptr[i + 1]):
+                    r = c_idx[e] // D
+                    c = c_idx[e] - r * D
+                    for l in range(L):
+                        Qf[i, r, c, l] = Cb[i, r, c, l]
                 for c in range(D):
                     for l in range(L):
                         Qf[i, n, c, l] += VW[n, c, l]
@@ -166,14 +183,19 @@ def _lq_backward_py(
             # The coupled systems S [P | a] = [Y | y] (agent i's control rows of Qf~^i):
             # elimination without pivoting across the block's games at once; a game
             # whose pivot is small against its row is redone with partial pivoting.
-            Ro = rows_all[t, b0 : b0 + L]
+            Yo = y_all[t, b0 : b0 + L]
+            Oo = own_all[t, b0 : b0 + L]
             for j in range(M):
                 ow = owner[j]
                 for c in range(D):
                     for l in range(L):
-                        v = Qf[ow, n1 + j, c, l]
-                        Sw[j, c, l] = v
-                        Ro[l, j, c] = v
+                        Sw[j, c, l] = Qf[ow, n1 + j, c, l]
+                for l in range(L):
+                    Yo[l, j] = Qf[ow, n1 + j, n, l]
+                for j2 in range(ctrl_start[ow], ctrl_start[ow + 1]):
+                    for l in range(L):
+                        v = Qf[ow, n1 + j, n1 + j2, l] + Qf[ow, n1 + j2, n1 + j, l]
+                        Oo[l, j, j2] = 0.5 * v
             for l in range(L):
                 piv_ok[l] = True
             for p in range(M):
@@ -202,14 +224,12 @@ def _lq_backward_py(
                             QK[0, c, l] -= Sw[p, n1 + q, l] * X[q, c, l]
                     for l in range(L):
                         X[p, c, l] = QK[0, c, l] / Sw[p, n1 + p, l]
-            Io = info_all[t, b0 : b0 + L]
             for l in range(L):
-                Io[l] = 0
                 if piv_ok[l]:
                     continue
                 for j in range(M):
                     for c in range(D):
-                        Sl[j, c] = Ro[l, j, c]
+                        Sl[j, c] = Qf[owner[j], n1 + j, c, l]
                 info = 0
                 for p in range(M):
                     piv = p
@@ -241,12 +261,36 @@ def _lq_backward_py(
                         for q in range(p + 1, M):
                             s -= Sl[p, n1 + q] * X[q, c, l]
                         X[p, c, l] = s / d if d != 0.0 else np.nan
-                Io[l] = info
+                if info != 0:
+                    ok[b0 + l] = False
             So = sol_all[t, b0 : b0 + L]
             for j in range(M):
                 for c in range(n1):
                     for l in range(L):
                         So[l, j, c] = X[j, c, l]
+            # Every agent's own-control Hessian must be positive definite (Cholesky) and
+            # every gain finite.
+            for l in range(L):
+                good = ok[b0 + l]
+                for j in range(M):
+                    for c in range(n1):
+                        if not np.isfinite(X[j, c, l]):
+                            good = False
+                for i in range(N):
+                    s0 = ctrl_start[i]
+                    for a in range(s0, ctrl_start[i + 1]):
+                        for c in range(s0, a + 1):
+                            v = Oo[l, a, c]
+                            for k in range(s0, c):
+                                v -= Lc[a, k] * Lc[c, k]
+                            if a == c:
+                                if not v > 0.0:
+                                    good = False
+                                    v = 1.0
+                                Lc[a, a] = np.sqrt(v)
+                            else:
+                                Lc[a, c] = v / Lc[c, c]
+                ok[b0 + l] = good
             # V~ <- K~' Qf~ K~ with K~ = [[I], [-X]]: QK = Qf~ K~ (its rows of x~ only
             # on and above the diagonal, the symmetric part is all V~ needs), then V~.
             for i in range(N):
@@ -287,3 +331,16 @@ def set_threads(threads: int) -> None:
 
 
 lq_backward = numba.njit(cache=True, parallel=True, nogil=True)(_lq_backward_py)
+
+
+@numba.njit(cache=True, nogil=True)
+def nonzero_pattern(X: np.ndarray) -> np.ndarray:
+    """(r, c) bool: the entries of the matrices X (S, r, c) nonzero in any of them."""
+    S, R, Cc = X.shape
+    out = np.zeros((R, Cc), dtype=np.bool_)
+    for s in range(S):
+        for r in range(R):
+            for c in range(Cc):
+                if X[s, r, c] != 0.0:
+                    out[r, c] = True
+    return out

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -200,23 +201,52 @@ class _Target:
     """Where a cost's derivatives over z = (x, u) are added, in place: sample-last views
     of a Hessian (D, D, *lead) and of one or two gradients (D, *lead) (a homogeneous
     matrix holds the gradient in its row and its column). With ``shift`` = n, the
-    coordinates k >= n of z sit at k + 1 (the homogeneous layout (x, 1, u))."""
+    coordinates k >= n of z sit at k + 1 (the homogeneous layout (x, 1, u)).
 
-    def __init__(self, hess: Tensor, grads: Sequence[Tensor], shift: int | None) -> None:
-        self.hess, self.grads, self.shift = hess, list(grads), shift
+    ``mask`` (D, D), when given, records every entry written (the expansion's sparsity
+    pattern: the solver zeroes, checks and reads only those entries)."""
+
+    def __init__(
+        self,
+        hess: Tensor,
+        grads: Sequence[Tensor],
+        shift: int | None,
+        mask: np.ndarray | None = None,
+    ) -> None:
+        self.hess, self.grads, self.shift, self.mask = hess, list(grads), shift, mask
 
     def map(self, ins: Sequence[int]) -> list[int]:
         if self.shift is None:
             return list(ins)
         return [k + 1 if k >= self.shift else k for k in ins]
 
+    def touch(self, rows: Sequence[int] | slice, cols: Sequence[int] | slice) -> None:
+        """Record that the Hessian entries rows x cols (homogeneous indices) are written."""
+        if self.mask is None:
+            return
+        if isinstance(rows, slice) and isinstance(cols, slice):
+            self.mask[rows, cols] = True
+            return
+        r = np.arange(self.mask.shape[0])[rows] if isinstance(rows, slice) else np.asarray(rows)
+        c = np.arange(self.mask.shape[1])[cols] if isinstance(cols, slice) else np.asarray(cols)
+        self.mask[np.ix_(r, c)] = True
+
+    def touch_grad(self, idx: Sequence[int] | slice) -> None:
+        """Record that the gradient entries idx (homogeneous indices) are written."""
+        if self.mask is not None and self.shift is not None:
+            self.touch(idx, [self.shift])
+            self.touch([self.shift], idx)
+
     def add_grad(self, v: Tensor, ins: Sequence[int]) -> None:
         idx = self.map(ins)
+        self.touch_grad(idx)
         for g in self.grads:
             _add_at(g, v, idx)
 
     def add_hess(self, v: Tensor, rows: Sequence[int], cols: Sequence[int]) -> None:
-        _add_at(self.hess, v, self.map(rows), self.map(cols))
+        r, c = self.map(rows), self.map(cols)
+        self.touch(r, c)
+        _add_at(self.hess, v, r, c)
 
 
 def _structured_expansion(
@@ -301,6 +331,7 @@ def _structured_expansion(
         for ra, sa in runs:
             for rb, sb in runs:
                 la, lb = sa.stop - sa.start, sb.stop - sb.start
+                target.touch(sa, sb)
                 target.hess[sa, sb] += block[ra : ra + la, rb : rb + lb]
     for k, f in pairs:
         pf: Any = f
@@ -336,11 +367,16 @@ def _structured_expansion(
         # Positions are state coordinates (< n): the same in both layouts.
         ps = slice(p0, p0 + 2)
         hs = target.hess
+        target.touch_grad(ps)
+        target.touch(ps, ps)
         for g in target.grads:
             g[ps] += gd.sum(0)
         hs[ps, ps] += h.sum(0)
         for j, o in enumerate(others):
             os_ = slice(o, o + 2)
+            target.touch_grad(os_)
+            for s_ in ((ps, os_), (os_, ps), (os_, os_)):
+                target.touch(*s_)
             for g in target.grads:
                 g[os_] -= gd[j]
             hs[ps, os_] -= h[j]
@@ -357,18 +393,65 @@ def _stage_storage(x: Tensor, T: int, N: int, D: int) -> Tensor:
     return x.new_zeros(T, N, D, D, x.shape[0]).permute(4, 0, 1, 2, 3)
 
 
+class StageWorkspace:
+    """Stage storage reused by the successive expansions of one solve.
+
+    The dense stage matrices are mostly structural zeros (a feature touches only its own
+    coordinates), so zeroing fresh storage for every expansion (69 MB at 500 two-agent
+    games) costs more than the expansion's own writes. A workspace keeps one buffer,
+    all zero except the entries the last expansion wrote (its pattern), and resets only
+    those before handing out the next (T, N, D, D, B) view, whatever its batch size.
+
+    The view handed out is valid until the next :meth:`take`: an expansion made in a
+    workspace must be used (solved) before the next one is made.
+    """
+
+    def __init__(self) -> None:
+        self._flat: Tensor | None = None
+        self._dirty: tuple[Tensor, Tensor] | None = None
+
+    def take(self, x: Tensor, T: int, N: int, D: int) -> Tensor:
+        """A zeroed (B, T, N, D, D) stage view like :func:`_stage_storage`'s."""
+        b = x.shape[0]
+        numel = T * N * D * D * b
+        flat = self._flat
+        if flat is None or flat.numel() < numel or flat.dtype != x.dtype or (
+            flat.device != x.device
+        ):
+            self._flat = flat = x.new_zeros(numel)
+        elif self._dirty is not None:
+            view, idx = self._dirty
+            view.index_fill_(1, idx, 0.0)
+        self._dirty = None
+        return flat[:numel].view(T, N, D, D, b).permute(4, 0, 1, 2, 3)
+
+    def written(self, C: Tensor, pattern: np.ndarray) -> None:
+        """Record the entries (N, D, D) written into the view C (B, T, N, D, D)."""
+        b, T, N, D = C.shape[0], C.shape[1], C.shape[2], C.shape[3]
+        view = C.permute(1, 2, 3, 4, 0).view(T, N * D * D, b)
+        idx = torch.from_numpy(np.flatnonzero(pattern)).to(C.device)
+        self._dirty = (view, idx)
+
+
 def _quadratize(
-    game: Game, x: Tensor, u: Tensor, convexify: bool
-) -> tuple[Tensor, Tensor, Tensor]:
+    game: Game,
+    x: Tensor,
+    u: Tensor,
+    convexify: bool,
+    workspace: StageWorkspace | None = None,
+) -> tuple[Tensor, Tensor, Tensor, np.ndarray]:
     """Every agent's stage costs as homogeneous matrices C~ (B, T, N, D, D) over
-    z~ = (x, 1, u) (see :func:`madg.solve.lq.homogeneous_stage`) and the terminal
-    Q_T (B, N, n, n), l_T (B, N, n); details in :func:`quadratize_costs`."""
+    z~ = (x, 1, u) (see :func:`madg.solve.lq.homogeneous_stage`), the terminal
+    Q_T (B, N, n, n), l_T (B, N, n) and the pattern (N, D, D) of the entries of C~
+    written (all others are zero); details in :func:`quadratize_costs`."""
     b, T1, n = x.shape
     T = T1 - 1
     M = u.shape[-1]
     N = game.num_agents
     d = n + M
-    C = _stage_storage(x, T, N, d + 1)
+    D = d + 1
+    C = _stage_storage(x, T, N, D) if workspace is None else workspace.take(x, T, N, D)
+    pattern = np.zeros((N, d + 1, d + 1), dtype=bool)
     C_sl = C.permute(2, 3, 4, 1, 0)  # (N, D, D, T, b): coordinates first
     Q_T = x.new_zeros(b, N, n, n)
     l_T = x.new_zeros(b, N, n)
@@ -381,7 +464,7 @@ def _quadratize(
         cost = agent.cost
         p_run = _flat_params(game, i, b, T, time_major=True)
         p_end = _flat_params(game, i, b, 1, offset=T)
-        run = _Target(C_sl[i], (C_sl[i, n], C_sl[i, :, n]), shift=n)
+        run = _Target(C_sl[i], (C_sl[i, n], C_sl[i, :, n]), shift=n, mask=pattern[i])
         end = _Target(Q_T[:, i].permute(1, 2, 0), (l_T[:, i].permute(1, 0),), shift=None)
         if _is_structured(cost):
             _structured_expansion(cost, z[:, :n], z[:, n:], t_run, p_run, convexify, run,
@@ -407,7 +490,7 @@ def _quadratize(
         run.add_grad(g.reshape(T, b, d).permute(2, 0, 1), all_z)
         run.add_hess(h.reshape(T, b, d, d).permute(2, 3, 0, 1), all_z, all_z)
         Q_T[:, i], l_T[:, i] = hT, gT
-    return C, Q_T, l_T
+    return C, Q_T, l_T, pattern
 
 
 def quadratize_costs(
@@ -422,7 +505,7 @@ def quadratize_costs(
     clip of its state block and own-control block. (The solver keeps the expansion in
     homogeneous form, :func:`_quadratize`; this is its (x, u) reading.)
     """
-    Ch, Q_T, l_T = _quadratize(game, x, u, convexify)
+    Ch, Q_T, l_T, _ = _quadratize(game, x, u, convexify)
     n = x.shape[-1]
     D = Ch.shape[-1]
     zi = torch.tensor([k for k in range(D) if k != n], device=x.device)
@@ -451,9 +534,16 @@ def _project_psd(M_: Tensor, floor: float) -> Tensor:
 
 
 def _lq_from_stage(
-    A: Tensor, Bm: Tensor, C: Tensor, Q_T: Tensor, l_T: Tensor, control_dims: tuple[int, ...]
+    A: Tensor,
+    Bm: Tensor,
+    C: Tensor,
+    Q_T: Tensor,
+    l_T: Tensor,
+    control_dims: tuple[int, ...],
+    pattern: np.ndarray | None = None,
 ) -> LQGame:
-    """The LQ game whose stage costs are the homogeneous matrices C (B, T, N, D, D)."""
+    """The LQ game whose stage costs are the homogeneous matrices C (B, T, N, D, D),
+    zero outside ``pattern`` (N, D, D) when one is given."""
     n = A.shape[-1]
     return LQGame.trusted(
         A=A,
@@ -467,11 +557,17 @@ def _lq_from_stage(
         l_T=l_T,
         control_dims=control_dims,
         stage=C,
+        pattern=pattern,
     )
 
 
 def expand_game(
-    game: Game, x: Tensor, u: Tensor, convexify: bool = True, control_floor: float = 0.0
+    game: Game,
+    x: Tensor,
+    u: Tensor,
+    convexify: bool = True,
+    control_floor: float = 0.0,
+    workspace: StageWorkspace | None = None,
 ) -> tuple[LQGame, Tensor]:
     """The LQ game in deviation coordinates (dx, du) around the trajectory (x, u),
     with Hessians made PSD per :func:`quadratize_costs` when ``convexify`` and
@@ -479,18 +575,27 @@ def expand_game(
 
     Returns the LQ game and a (B,) mask of games whose expansion was not finite; those
     games are replaced by a benign placeholder (zero costs, identity control Hessians)
-    so the batch stays finite, and the caller must treat them as failed.
+    so the batch stays finite, and the caller must treat them as failed. With a
+    ``workspace`` the stage matrices live in its buffer (valid until its next use).
     """
     A, Bm = linearize_dynamics(game, x[:, :-1], u)
-    C, Q_T, l_T = _quadratize(game, x, u, convexify)
+    C, Q_T, l_T, pattern = _quadratize(game, x, u, convexify, workspace)
     n, D = x.shape[-1], C.shape[-1]
+    b, T, N = C.shape[0], C.shape[1], C.shape[2]
+    # Every agent's control diagonal is written below (placeholder, control floor).
+    ctrl = np.arange(n + 1, D)
+    pattern[:, ctrl, ctrl] = True
     bad = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
     for p in (A, Bm, Q_T, l_T):
         # NaN and inf survive a sum, so one reduction per tensor finds them.
         bad |= ~torch.isfinite(p.sum(dim=tuple(range(1, p.ndim))))
-    # The stage storage (T, N, D, D, B) reduced over everything but the games: one
-    # contiguous pass.
-    bad |= ~torch.isfinite(C.permute(1, 2, 3, 4, 0).reshape(-1, C.shape[0]).sum(0))
+    # The stage storage (T, N, D, D, B): only the written entries can be non-finite
+    # (the rest are zero), so only those are summed.
+    flat = C.permute(1, 2, 3, 4, 0).view(T, N * D * D, b)
+    idx = torch.from_numpy(np.flatnonzero(pattern)).to(x.device)
+    bad |= ~torch.isfinite(flat.index_select(1, idx).sum((0, 1)))
+    if workspace is not None:
+        workspace.written(C, pattern)
     if bad.any():
         # Placeholder games in place (the storage layout is kept).
         for p in (A, Bm, C, Q_T, l_T):
@@ -501,7 +606,7 @@ def expand_game(
         for i, us in enumerate(game.control_slices):
             for k in range(n + 1 + us.start, n + 1 + us.stop):
                 C[:, :, i, k, k] += control_floor
-    return _lq_from_stage(A, Bm, C, Q_T, l_T, game.control_dims), bad
+    return _lq_from_stage(A, Bm, C, Q_T, l_T, game.control_dims, pattern), bad
 
 
 def shift_regularize(lq: LQGame, mu: Tensor) -> LQGame:
@@ -515,4 +620,8 @@ def shift_regularize(lq: LQGame, mu: Tensor) -> LQGame:
     eye_n = torch.eye(n, dtype=C.dtype, device=C.device)
     C[..., :n, :n] += mu.view(-1, 1, 1, 1, 1) * eye_n
     Q_T = lq.Q_T + mu.view(-1, 1, 1, 1) * eye_n
-    return _lq_from_stage(lq.A, lq.B, C, Q_T, lq.l_T, lq.control_dims)
+    pattern = lq.__dict__.get("_pattern")
+    if pattern is not None:
+        pattern = pattern.copy()
+        pattern[:, np.arange(n), np.arange(n)] = True
+    return _lq_from_stage(lq.A, lq.B, C, Q_T, lq.l_T, lq.control_dims, pattern)

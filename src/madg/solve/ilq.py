@@ -37,7 +37,7 @@ from torch import Tensor
 
 from madg.errors import InvalidValueError, ShapeError
 from madg.game.game import Game
-from madg.solve.approximate import _flat_params, expand_game, shift_regularize
+from madg.solve.approximate import StageWorkspace, _flat_params, expand_game, shift_regularize
 from madg.solve.lq import LQGame, LQSolution, ece_covariance, solve_lq_game
 
 
@@ -194,10 +194,16 @@ def _solve_regularized(
 
 
 def _expand_and_solve(
-    game: Game, x: Tensor, u: Tensor, mu: Tensor, settings: SolverSettings
+    game: Game,
+    x: Tensor,
+    u: Tensor,
+    mu: Tensor,
+    settings: SolverSettings,
+    workspace: StageWorkspace | None = None,
 ) -> tuple[LQSolution, Tensor, Tensor]:
     """LQ expansion at (x, u), its solution, the residual (B,) (inf where the rollout
-    diverged or the game stayed ill-posed) and the regularization shifts used."""
+    diverged or the game stayed ill-posed) and the regularization shifts used (the
+    expansion lives in ``workspace`` until the next call)."""
     bad = ~torch.isfinite(x).flatten(1).all(1)
     bad |= x.abs().flatten(1).amax(1) > settings.divergence_threshold
     bad |= ~torch.isfinite(u).flatten(1).all(1)
@@ -205,7 +211,9 @@ def _expand_and_solve(
         # Keep the arithmetic finite; these games are rejected below.
         x = torch.where(bad[:, None, None], torch.zeros_like(x), x)
         u = torch.where(bad[:, None, None], torch.zeros_like(u), u)
-    lq, nonfinite = expand_game(game, x, u, settings.convexify, settings.control_regularization)
+    lq, nonfinite = expand_game(
+        game, x, u, settings.convexify, settings.control_regularization, workspace
+    )
     bad |= nonfinite
     sol, mu = _solve_regularized(lq, mu, settings)
     bad |= ~sol.ok
@@ -295,6 +303,7 @@ def _line_search_round(
     settings: SolverSettings,
     group: int = 1,
     force: Tensor | None = None,
+    workspace: StageWorkspace | None = None,
 ) -> Tensor:
     """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
     groups of ``group`` candidates per game, longest step first). Accept, per game, the
@@ -307,7 +316,7 @@ def _line_search_round(
     mu_try = torch.where(
         mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
     )
-    csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings)
+    csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
     ok = (cres < it.res[idx]).view(-1, group)
     any_ok = ok.any(1)
     first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
@@ -354,7 +363,9 @@ def solve_game(
     xbar, ubar = _initial_controls(game, x0, warm_start)
     xbar, ubar = xbar.detach(), ubar.detach()
     mu = x0.new_full((b,), settings.state_regularization)
-    sol, res, mu = _expand_and_solve(game, xbar, ubar, mu, settings)
+    # One stage buffer for every expansion of this solve (each is solved before the next).
+    workspace = StageWorkspace()
+    sol, res, mu = _expand_and_solve(game, xbar, ubar, mu, settings, workspace)
     failed = ~torch.isfinite(res)
     iterations = torch.ones(b, dtype=torch.long, device=x0.device)
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
@@ -369,7 +380,9 @@ def solve_game(
             break
         # Full steps for every active game first.
         full = x0.new_ones(idx.numel())
-        rejected = _line_search_round(game, x0, idx, full, state, settings)
+        rejected = _line_search_round(
+            game, x0, idx, full, state, settings, workspace=workspace
+        )
         iterations[idx] += 1
         # Rejected games try the shorter steps 2^-k, k = 1..K, keeping the longest that
         # makes progress: all in one batched call when they are few (a call's fixed cost
@@ -385,7 +398,7 @@ def solve_game(
             alpha = scale.repeat(rejected.numel())
             force = (forced[rejected] < settings.max_forced_steps) if hi == K else None
             still = _line_search_round(
-                game, x0, rep, alpha, state, settings, group=G, force=force
+                game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace
             )
             if force is not None:
                 forced[rejected] += force.long()

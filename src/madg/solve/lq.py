@@ -103,8 +103,12 @@ class LQGame:
         inputs are already checked; the checks cost a pass over every tensor)."""
         obj = object.__new__(cls)
         stage = fields.pop("stage", None)
+        pattern = fields.pop("pattern", None)
         if stage is not None:
             obj.__dict__["_stage"] = stage
+            if pattern is not None:
+                # (N, D, D) bool: the stage matrices are zero outside it.
+                obj.__dict__["_pattern"] = pattern
         for k in ("H", "r"):
             fields.setdefault(k, None)
         for k, v in fields.items():
@@ -121,6 +125,8 @@ class LQGame:
         stage = self.__dict__.get("_stage")
         if stage is not None:
             out.__dict__["_stage"] = stage.index_select(0, index)
+            if "_pattern" in self.__dict__:
+                out.__dict__["_pattern"] = self.__dict__["_pattern"]
         return out
 
     @property
@@ -237,38 +243,25 @@ def solve_lq_game(
         raise InvalidValueError(f"temperature must be >= 0, got {temperature}")
     A, Bm = game.A, game.B
     b, T, n, _ = A.shape
-    M = Bm.shape[-1]
     N = game.num_agents
-    n1, D = n + 1, n + 1 + M
-    dev, dt = A.device, A.dtype
-    owner, block = _block_mask(game.control_dims, dev)
+    n1 = n + 1
     C = homogeneous_stage(game)  # (b, T, N, D, D)
     At, Bt = A.transpose(0, 1), Bm.transpose(0, 1)  # (T, b, ...)
-    sol_all = A.new_empty(T, b, M, n1)  # [P | a]
-    rows_all = A.new_empty(T, b, M, D)  # [Y | y | S]
-    info_all = torch.zeros(T, b, dtype=torch.int32, device=dev)
-    Tv = T + 1 if keep_values else 1
-    V_all = A.new_empty(Tv, b, n1, N, n1)
-
     # V~^i = [[Z, zeta], [zeta', v0]] for all agents side by side: (b, n+1, N, n+1).
     VT = A.new_zeros(b, N, n1, n1)
     VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = game.Q_T, game.l_T, game.l_T
     V = _contiguous(VT.transpose(1, 2))
-    out = (sol_all, rows_all, info_all, V_all)
     if _use_kernel(game):
-        _kernel_backward(C, At, Bt, V, owner, keep_values, *out)
+        pattern = game.__dict__.get("_pattern")
+        sol_all, y_all, own_t, ok, V_all = _kernel_backward(
+            C, At, Bt, V, game.control_dims, keep_values, pattern
+        )
     else:
-        _torch_backward(C, At, Bt, V, owner, keep_values, *out)
+        sol_all, y_all, own_t, ok, V_all = _torch_backward(
+            C, At, Bt, V, game.control_dims, keep_values
+        )
     P_all, a_all = sol_all[..., :n], sol_all[..., n]
-    S_all, y_all = rows_all[..., n1:], rows_all[..., n]
-    # Each agent's own-control Hessian S^{ii} must be positive definite (its Q-function
-    # has a minimum in its own control); the ECE covariance is tau (S^{ii})^{-1}.
-    Sd = torch.where(block, S_all, torch.zeros((), dtype=dt, device=dev))
-    Sd = 0.5 * (Sd + Sd.transpose(-1, -2))  # (T, b, M, M)
-    _, cinfo = torch.linalg.cholesky_ex(Sd)
-    ok = (info_all == 0).all(0) & (cinfo == 0).all(0)
-    ok &= torch.isfinite(P_all).all(-1).all(-1).all(0) & torch.isfinite(a_all).all(-1).all(0)
-    own = Sd.transpose(0, 1)
+    own = own_t.transpose(0, 1)
     cov = ece_covariance(own, temperature) if covariance else None
     # Batch-first views of the time-major results.
     V_bf = V_all.permute(1, 0, 3, 2, 4)  # (b, Tv, N, n+1, n+1)
@@ -308,10 +301,9 @@ def _use_kernel(game: LQGame) -> bool:
     return kernel_available()
 
 
-def _sparse_columns(X: Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """Column pointers and row indices of the entries of X (T, b, r, c) that are
-    nonzero in some game and step."""
-    nz = X.ne(0).flatten(0, 1).any(0).T.numpy()  # (c, r)
+def _sparse_columns(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column pointers and row indices of the True entries of mask (r, c)."""
+    nz = mask.T  # (c, r)
     ptr = np.zeros(nz.shape[0] + 1, dtype=np.int64)
     ptr[1:] = np.cumsum(nz.sum(1))
     return ptr, np.nonzero(nz)[1].astype(np.int64)
@@ -322,40 +314,58 @@ def _kernel_backward(
     At: Tensor,
     Bt: Tensor,
     V: Tensor,
-    owner: Tensor,
+    control_dims: Sequence[int],
     keep_values: bool,
-    sol_all: Tensor,
-    rows_all: Tensor,
-    info_all: Tensor,
-    V_all: Tensor,
-) -> None:
-    """The backward pass in the compiled kernel (:mod:`madg.solve._kernels`), writing
-    the outputs of :func:`_torch_backward` in place."""
-    from madg.solve._kernels import lq_backward, set_threads
+    pattern: np.ndarray | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The backward pass in the compiled kernel (:mod:`madg.solve._kernels`), with the
+    outputs of :func:`_torch_backward`; only the entries in ``pattern`` (N, D, D) of the
+    stage matrices are read (the others are zero)."""
+    from madg.solve._kernels import lq_backward, nonzero_pattern, set_threads
 
+    T, b, n, _ = At.shape
+    M, N = Bt.shape[-1], len(control_dims)
+    n1, D = n + 1, n + 1 + M
     Cs = _contiguous(C.permute(1, 2, 3, 4, 0))  # (T, N, D, D, b), the solver's layout
     At, Bt = _contiguous(At), _contiguous(Bt)
     # Entries of A and B nonzero in some game and step (compressed sparse columns): the
     # products skip the others.
-    a_ptr, a_row = _sparse_columns(At)
-    b_ptr, b_row = _sparse_columns(Bt)
+    a_ptr, a_row = _sparse_columns(nonzero_pattern(At.view(T * b, n, n).numpy()))
+    b_ptr, b_row = _sparse_columns(nonzero_pattern(Bt.view(T * b, n, M).numpy()))
+    if pattern is None:
+        pattern = np.ones((N, D, D), dtype=bool)
+    c_ptr = np.zeros(N + 1, dtype=np.int64)
+    c_ptr[1:] = np.cumsum(pattern.reshape(N, -1).sum(1))
+    c_idx = np.nonzero(pattern.reshape(N, -1))[1].astype(np.int64)
+    owner = np.repeat(np.arange(N, dtype=np.int64), control_dims)
+    ctrl_start = np.concatenate([[0], np.cumsum(control_dims)]).astype(np.int64)
+    sol_all = At.new_empty(T, b, M, n1)
+    y_all = At.new_empty(T, b, M)
+    own = At.new_zeros(T, b, M, M)
+    ok = torch.empty(b, dtype=torch.bool)
+    V_all = At.new_empty(T + 1 if keep_values else 1, b, n1, N, n1)
     set_threads(torch.get_num_threads())
     lq_backward(
         Cs.numpy(),
         At.numpy(),
         Bt.numpy(),
         V.numpy(),
-        owner.numpy(),
+        owner,
         a_ptr,
         a_row,
         b_ptr,
         b_row,
+        c_ptr,
+        c_idx,
+        ctrl_start,
         keep_values,
         sol_all.numpy(),
-        rows_all.numpy(),
-        info_all.numpy(),
+        y_all.numpy(),
+        own.numpy(),
+        ok.numpy(),
         V_all.numpy(),
     )
+    return sol_all, y_all, own, ok, V_all
 
 
 def _torch_backward(
@@ -363,23 +373,26 @@ def _torch_backward(
     At: Tensor,
     Bt: Tensor,
     V: Tensor,
-    owner: Tensor,
+    control_dims: Sequence[int],
     keep_values: bool,
-    sol_all: Tensor,
-    rows_all: Tensor,
-    info_all: Tensor,
-    V_all: Tensor,
-) -> None:
-    """The backward pass in torch: writes [P | a] (T, b, M, n+1), the own-control rows
-    [Y | y | S] (T, b, M, D), the solve's info (T, b) and the values V_all
-    (Tv, b, n+1, N, n+1) (every step's, or step 0's) from the stage matrices C
-    (b, T, N, D, D), At (T, b, n, n), Bt (T, b, n, M) and the terminal values V."""
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The backward pass in torch from the stage matrices C (b, T, N, D, D), At
+    (T, b, n, n), Bt (T, b, n, M) and the terminal values V (b, n+1, N, n+1).
+
+    Returns [P | a] (T, b, M, n+1), y (T, b, M), the symmetric own-control blocks S^ii
+    (T, b, M, M) (block-diagonal), ok (b,) and the values (Tv, b, n+1, N, n+1) (every
+    step's, or step 0's)."""
     T, b, n, _ = At.shape
     M = Bt.shape[-1]
     N = V.shape[2]
     n1, D = n + 1, n + 1 + M
     dev, dt = At.device, At.dtype
+    owner, block = _block_mask(control_dims, dev)
     urows = n1 + torch.arange(M, device=dev)
+    sol_all = At.new_empty(T, b, M, n1)  # [P | a]
+    rows_all = At.new_empty(T, b, M, D)  # [Y | y | S]
+    info_all = torch.zeros(T, b, dtype=torch.int32, device=dev)
+    V_all = At.new_empty(T + 1 if keep_values else 1, b, n1, N, n1)
     # Step t's stage matrices as (b, D_row, N, D_col): read in place from the solver's
     # own storage (T, N, D, D, b), else from a time-major copy.
     Cs = C.permute(1, 2, 3, 4, 0)
@@ -415,3 +428,13 @@ def _torch_backward(
             V_all[t] = V
     if not keep_values:
         V_all[0] = V
+    P_all, a_all = sol_all[..., :n], sol_all[..., n]
+    S_all, y_all = rows_all[..., n1:], rows_all[..., n]
+    # Each agent's own-control Hessian S^{ii} must be positive definite (its Q-function
+    # has a minimum in its own control); the ECE covariance is tau (S^{ii})^{-1}.
+    Sd = torch.where(block, S_all, torch.zeros((), dtype=dt, device=dev))
+    Sd = 0.5 * (Sd + Sd.transpose(-1, -2))  # (T, b, M, M)
+    _, cinfo = torch.linalg.cholesky_ex(Sd)
+    ok = (info_all == 0).all(0) & (cinfo == 0).all(0)
+    ok &= torch.isfinite(P_all).all(-1).all(-1).all(0) & torch.isfinite(a_all).all(-1).all(0)
+    return sol_all, y_all, Sd, ok, V_all
