@@ -147,3 +147,49 @@ def test_solve_game_is_the_same_with_either_pass(monkeypatch: pytest.MonkeyPatch
     assert torch.equal(fast.iterations, ref.iterations)
     assert torch.allclose(fast.states, ref.states, atol=1e-8)
     assert torch.allclose(fast.gains, ref.gains, atol=1e-7)
+
+
+@pytest.mark.parametrize("model", ["unicycle", "double_integrator", "mixed"])
+def test_compiled_rollout_matches_torch(model: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled closed-loop rollout of the built-in models equals the torch one, and
+    a model it does not know (linear dynamics) takes the torch path."""
+    from madg.game.dynamics import DoubleIntegrator, LinearDynamics, Unicycle
+    from madg.solve import ilq
+
+    gen = torch.Generator().manual_seed(6)
+    b, T, N = 5, 9, 3
+    dyn = {
+        "unicycle": [Unicycle(dt=0.1)] * N,
+        "double_integrator": [DoubleIntegrator(dt=0.2)] * N,
+        "mixed": [Unicycle(dt=0.1), DoubleIntegrator(dt=0.05), Unicycle(dt=0.3)],
+    }[model]
+
+    class _Agent:
+        def __init__(self, d: object) -> None:
+            self.dynamics = d
+
+    class _G:
+        agents = [_Agent(d) for d in dyn]
+        state_slices = [slice(4 * i, 4 * i + 4) for i in range(N)]
+        control_slices = [slice(2 * i, 2 * i + 2) for i in range(N)]
+
+        def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+            return torch.cat([d(x[:, s], u[:, c]) for d, s, c in
+                              zip(dyn, self.state_slices, self.control_slices, strict=True)], -1)
+
+    g = _G()
+    x0 = torch.randn(b, 4 * N, generator=gen, dtype=torch.float64)
+    xbar = torch.randn(b, T + 1, 4 * N, generator=gen, dtype=torch.float64)
+    ubar = torch.randn(b, T, 2 * N, generator=gen, dtype=torch.float64)
+    P = 0.1 * torch.randn(b, T, 2 * N, 4 * N, generator=gen, dtype=torch.float64)
+    a = torch.randn(b, T, 2 * N, generator=gen, dtype=torch.float64)
+    alpha = torch.rand(b, generator=gen, dtype=torch.float64)
+    xs, us = ilq._rollout(g, x0, xbar, ubar, P, a, alpha)  # type: ignore[arg-type]
+    monkeypatch.setenv("MADG_NO_KERNEL", "1")
+    xr, ur = ilq._rollout(g, x0, xbar, ubar, P, a, alpha)  # type: ignore[arg-type]
+    assert torch.allclose(xs, xr, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(us, ur, rtol=1e-12, atol=1e-12)
+    monkeypatch.delenv("MADG_NO_KERNEL")
+    g.agents[0] = _Agent(LinearDynamics(torch.eye(4), torch.zeros(4, 2)))
+    ff = torch.zeros(b, T, 2 * N, dtype=torch.float64)
+    assert ilq._compiled_rollout(g, x0, ff, P) is None  # type: ignore[arg-type]

@@ -344,3 +344,62 @@ def nonzero_pattern(X: np.ndarray) -> np.ndarray:
                 if X[s, r, c] != 0.0:
                     out[r, c] = True
     return out
+
+
+DOUBLE_INTEGRATOR, UNICYCLE = 0, 1
+"""Model codes of :func:`rollout_feedback` (the built-in dynamics, forward Euler)."""
+
+
+def _rollout_feedback_py(
+    x0: np.ndarray,
+    ff: np.ndarray,
+    P: np.ndarray,
+    models: np.ndarray,
+    dts: np.ndarray,
+    x_start: np.ndarray,
+    u_start: np.ndarray,
+    xs: np.ndarray,
+    us: np.ndarray,
+) -> None:
+    """Closed-loop rollout u_t = ff_t - P_t x_t of agents with built-in dynamics.
+
+    Args:
+        x0: (B, n) initial states; ff: (B, T, M) feedforward; P: (B, T, M, n) gains.
+        models: (N,) each agent's model code (``DOUBLE_INTEGRATOR`` or ``UNICYCLE``).
+        dts: (N,) their time steps; x_start, u_start: (N,) their first state and
+            control coordinates (4 states and 2 controls each).
+        xs: out (B, T+1, n) states; us: out (B, T, M) controls.
+    """
+    Bsz, T, M = ff.shape
+    n = x0.shape[1]
+    N = models.shape[0]
+    for b in numba.prange(Bsz):
+        x = np.empty(n)
+        for k in range(n):
+            x[k] = x0[b, k]
+            xs[b, 0, k] = x[k]
+        for t in range(T):
+            for j in range(M):
+                s = ff[b, t, j]
+                for k in range(n):
+                    s -= P[b, t, j, k] * x[k]
+                us[b, t, j] = s
+            for i in range(N):
+                o, c, dt = x_start[i], u_start[i], dts[i]
+                a0, a1 = us[b, t, c], us[b, t, c + 1]
+                if models[i] == DOUBLE_INTEGRATOR:
+                    x[o] += dt * x[o + 2]
+                    x[o + 1] += dt * x[o + 3]
+                    x[o + 2] += dt * a0
+                    x[o + 3] += dt * a1
+                else:
+                    v, th = x[o + 2], x[o + 3]
+                    x[o] += dt * (v * np.cos(th))
+                    x[o + 1] += dt * (v * np.sin(th))
+                    x[o + 2] += dt * a0
+                    x[o + 3] += dt * a1
+            for k in range(n):
+                xs[b, t + 1, k] = x[k]
+
+
+rollout_feedback = numba.njit(cache=True, parallel=True, nogil=True)(_rollout_feedback_py)

@@ -32,6 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -230,6 +231,9 @@ def _rollout(
     every step computed at once."""
     T = ubar.shape[1]
     ff = ubar + (P @ xbar[:, :T].unsqueeze(-1)).squeeze(-1) - alpha[:, None, None] * a
+    compiled = _compiled_rollout(game, x0, ff, P)
+    if compiled is not None:
+        return compiled
     x = x0
     xs, us = [x0], []
     for t in range(T):
@@ -239,6 +243,41 @@ def _rollout(
         x = game.step(x, ut)
         xs.append(x)
     return torch.stack(xs, dim=1), torch.stack(us, dim=1)
+
+
+def _compiled_rollout(
+    game: Game, x0: Tensor, ff: Tensor, P: Tensor
+) -> tuple[Tensor, Tensor] | None:
+    """The rollout u_t = ff_t - P_t x_t in the compiled kernel when every agent has a
+    built-in model (double integrator or unicycle) and the tensors are float64 CPU
+    tensors outside autograd; None otherwise (the caller rolls out in torch)."""
+    from madg.game.dynamics import DoubleIntegrator, Unicycle
+    from madg.solve import _kernels
+
+    if x0.device.type != "cpu" or x0.dtype != torch.float64 or not _kernels.kernel_available():
+        return None
+    if torch.is_grad_enabled() and (x0.requires_grad or ff.requires_grad or P.requires_grad):
+        return None
+    codes = {DoubleIntegrator: _kernels.DOUBLE_INTEGRATOR, Unicycle: _kernels.UNICYCLE}
+    models = [codes.get(type(a.dynamics)) for a in game.agents]
+    if any(m is None for m in models):
+        return None
+    b, T, M = ff.shape
+    xs = x0.new_empty(b, T + 1, x0.shape[-1])
+    us = x0.new_empty(b, T, M)
+    _kernels.set_threads(torch.get_num_threads())
+    _kernels.rollout_feedback(
+        x0.contiguous().numpy(),
+        ff.contiguous().numpy(),
+        P.contiguous().numpy(),
+        np.asarray(models, dtype=np.int64),
+        np.asarray([a.dynamics.dt for a in game.agents], dtype=np.float64),  # type: ignore[attr-defined]
+        np.asarray([s.start for s in game.state_slices], dtype=np.int64),
+        np.asarray([s.start for s in game.control_slices], dtype=np.int64),
+        xs.numpy(),
+        us.numpy(),
+    )
+    return xs, us
 
 
 def _initial_controls(
