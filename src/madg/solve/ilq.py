@@ -343,12 +343,14 @@ def _line_search_round(
     group: int = 1,
     force: Tensor | None = None,
     workspace: StageWorkspace | None = None,
-) -> Tensor:
+    force_from: int = 0,
+) -> tuple[Tensor, Tensor]:
     """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
     groups of ``group`` candidates per game, longest step first). Accept, per game, the
-    first candidate that lowers the residual; return the games with none. Games flagged
-    in ``force`` (one flag per game) instead take their lowest-residual finite candidate
-    even without progress (a non-monotone escape from a stall)."""
+    first candidate that lowers the residual; return the games with none and, per game,
+    the candidate taken (-1: none). Games flagged in ``force`` (one flag per game)
+    instead take their lowest-residual finite candidate among those from ``force_from``
+    on, even without progress (a non-monotone escape from a stall)."""
     sub = game.select(idx) if game.batch_size > 1 else game
     xc, uc = _rollout(sub, x0[idx], it.x[idx], it.u[idx], it.P[idx], it.a[idx], alpha)
     mu_try = it.mu[idx] * 0.1
@@ -361,9 +363,10 @@ def _line_search_round(
     first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
     games = idx.view(-1, group)[:, 0]
     if force is not None:
-        cr = cres.view(-1, group)
+        cr = cres.view(-1, group)[:, force_from:]
         best = torch.argmin(cr, dim=1)
         best_res = cr.gather(1, best.unsqueeze(1)).squeeze(1)
+        best = best + force_from
         # A forced step may worsen the residual, but not by more than 10x (no divergence).
         take = force & ~any_ok & (best_res < 10.0 * it.res[games])
         first = torch.where(take, best, first)
@@ -374,7 +377,7 @@ def _line_search_round(
     it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
-    return games[~any_ok]
+    return games[~any_ok], torch.where(any_ok, first, torch.full_like(first, -1))
 
 
 def solve_game(
@@ -409,6 +412,7 @@ def solve_game(
     iterations = torch.ones(b, dtype=torch.long, device=x0.device)
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
     forced = torch.zeros(b, dtype=torch.long, device=x0.device)
+    damped = torch.zeros(b, dtype=torch.bool, device=x0.device)  # last step was < 1
     # The current iterate and its LQ solution, kept per game.
     state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.own_hessian, res, mu)
 
@@ -417,16 +421,34 @@ def solve_game(
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
+        K = settings.max_step_halvings
+        if bool(damped[idx].any()) and idx.numel() * (K + 1) <= _FEW_CANDIDATES:
+            # Few games left, some of which needed a shorter step last time: every step
+            # 1, 2^-1, .., 2^-K in one call (two calls cost twice one call's fixed cost).
+            G = K + 1
+            rep = idx.repeat_interleave(G)
+            scale = 0.5 ** torch.arange(0, K + 1, dtype=x0.dtype, device=x0.device)
+            may_force = forced[idx] < settings.max_forced_steps
+            rejected, pick = _line_search_round(
+                game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
+                force=may_force, workspace=workspace, force_from=1,
+            )
+            iterations[idx] += 1
+            forced[idx] += (may_force & (pick != 0)).long()
+            damped[idx] = pick != 0
+            stalled[rejected] = True
+            continue
         # Full steps for every active game first.
         full = x0.new_ones(idx.numel())
-        rejected = _line_search_round(
+        rejected, _ = _line_search_round(
             game, x0, idx, full, state, settings, workspace=workspace
         )
         iterations[idx] += 1
+        damped[idx] = False
+        damped[rejected] = True
         # Rejected games try the shorter steps 2^-k, k = 1..K, keeping the longest that
         # makes progress: all in one batched call when they are few (a call's fixed cost
         # dominates), else k = 1..3 first (where nearly all accepted steps lie).
-        K = settings.max_step_halvings
         few = rejected.numel() * K <= _FEW_CANDIDATES
         for lo, hi in ((1, K),) if few else ((1, min(3, K)), (4, K)):
             if rejected.numel() == 0 or hi < lo:
@@ -436,7 +458,7 @@ def solve_game(
             scale = 0.5 ** torch.arange(lo, hi + 1, dtype=x0.dtype, device=x0.device)
             alpha = scale.repeat(rejected.numel())
             force = (forced[rejected] < settings.max_forced_steps) if hi == K else None
-            still = _line_search_round(
+            still, _ = _line_search_round(
                 game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace
             )
             if force is not None:
