@@ -403,3 +403,36 @@ def _rollout_feedback_py(
 
 
 rollout_feedback = numba.njit(cache=True, parallel=True, nogil=True)(_rollout_feedback_py)
+
+
+@numba.njit(cache=True, nogil=True)
+def finite_rows(flat: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(b,) bool: whether the rows ``rows`` of flat (T, K, b) are finite in each game
+    (x * 0 is 0 for finite x and NaN for inf or NaN, and NaN survives a sum)."""
+    T, _, b = flat.shape
+    acc = np.zeros(b)
+    for t in range(T):
+        for e in range(rows.shape[0]):
+            row = flat[t, rows[e]]
+            for l in range(b):
+                acc[l] += row[l] * 0.0
+    return acc == 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def scan_time_major(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For matrices X (T, b, k) (time-major, k entries each): (b,) whether each game's
+    are finite, and (k,) which entries are nonzero in some game and step."""
+    T, b, k = X.shape
+    acc = np.zeros(b)
+    nz = np.zeros(k, dtype=np.bool_)
+    for t in range(T):
+        for l in range(b):
+            s = 0.0
+            for e in range(k):
+                v = X[t, l, e]
+                s += v * 0.0
+                if v != 0.0:
+                    nz[e] = True
+            acc[l] += s
+    return acc == 0.0, nz

@@ -561,6 +561,18 @@ def _lq_from_stage(
     )
 
 
+def _compiled(x: Tensor) -> bool:
+    """Whether the compiled helpers serve tensors like x (float64 CPU, no autograd)."""
+    from madg.solve._kernels import kernel_available
+
+    return (
+        x.device.type == "cpu"
+        and x.dtype == torch.float64
+        and not (torch.is_grad_enabled() and x.requires_grad)
+        and kernel_available()
+    )
+
+
 def expand_game(
     game: Game,
     x: Tensor,
@@ -586,14 +598,31 @@ def expand_game(
     ctrl = np.arange(n + 1, D)
     pattern[:, ctrl, ctrl] = True
     bad = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
-    for p in (A, Bm, Q_T, l_T):
+    for p in (Q_T, l_T):
         # NaN and inf survive a sum, so one reduction per tensor finds them.
         bad |= ~torch.isfinite(p.sum(dim=tuple(range(1, p.ndim))))
     # The stage storage (T, N, D, D, B): only the written entries can be non-finite
-    # (the rest are zero), so only those are summed.
+    # (the rest are zero), so only those are checked.
     flat = C.permute(1, 2, 3, 4, 0).view(T, N * D * D, b)
-    idx = torch.from_numpy(np.flatnonzero(pattern)).to(x.device)
-    bad |= ~torch.isfinite(flat.index_select(1, idx).sum((0, 1)))
+    rows = np.flatnonzero(pattern)
+    dyn_patterns = None
+    if _compiled(x):
+        from madg.solve import _kernels
+
+        bad |= ~torch.from_numpy(_kernels.finite_rows(flat.numpy(), rows))
+        # A and B are views of time-major storage (T, B, ...): one pass finds their
+        # non-finite games and their nonzero entries (which the LQ pass skips).
+        dyn_patterns = []
+        for p in (A, Bm):
+            pt = p.transpose(0, 1)
+            fin, nz = _kernels.scan_time_major(pt.reshape(T, b, -1).numpy())
+            bad |= ~torch.from_numpy(fin)
+            dyn_patterns.append(nz.reshape(pt.shape[-2:]))
+    else:
+        for p in (A, Bm):
+            bad |= ~torch.isfinite(p.sum(dim=tuple(range(1, p.ndim))))
+        idx = torch.from_numpy(rows).to(x.device)
+        bad |= ~torch.isfinite(flat.index_select(1, idx).sum((0, 1)))
     if workspace is not None:
         workspace.written(C, pattern)
     if bad.any():
@@ -606,7 +635,11 @@ def expand_game(
         for i, us in enumerate(game.control_slices):
             for k in range(n + 1 + us.start, n + 1 + us.stop):
                 C[:, :, i, k, k] += control_floor
-    return _lq_from_stage(A, Bm, C, Q_T, l_T, game.control_dims, pattern), bad
+    lq = _lq_from_stage(A, Bm, C, Q_T, l_T, game.control_dims, pattern)
+    if dyn_patterns is not None and not bool(bad.any()):
+        # (Placeholder games are zeroed, so the patterns stay valid; recomputed if any.)
+        lq.__dict__["_dyn_patterns"] = tuple(dyn_patterns)
+    return lq, bad
 
 
 def shift_regularize(lq: LQGame, mu: Tensor) -> LQGame:

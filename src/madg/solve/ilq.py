@@ -316,7 +316,8 @@ def _initial_controls(
 
 @dataclass
 class _Iterate:
-    """The current iterate of every game (mutated in place by accepted steps)."""
+    """The current iterate of every game (updated by accepted steps: in place, or by
+    replacing a field when every game takes a step, so read the fields afresh)."""
 
     x: Tensor
     u: Tensor
@@ -351,14 +352,20 @@ def _line_search_round(
     the candidate taken (-1: none). Games flagged in ``force`` (one flag per game)
     instead take their lowest-residual finite candidate among those from ``force_from``
     on, even without progress (a non-monotone escape from a stall)."""
-    sub = game.select(idx) if game.batch_size > 1 else game
-    xc, uc = _rollout(sub, x0[idx], it.x[idx], it.u[idx], it.P[idx], it.a[idx], alpha)
-    mu_try = it.mu[idx] * 0.1
+    # Every game once, in order (idx comes sorted from nonzero): no gathers.
+    whole = group == 1 and idx.numel() == it.x.shape[0]
+    if whole:
+        sub, x0s, xs, us, Ps, As, mu_try = game, x0, it.x, it.u, it.P, it.a, it.mu * 0.1
+    else:
+        sub = game.select(idx) if game.batch_size > 1 else game
+        x0s, xs, us, Ps, As = x0[idx], it.x[idx], it.u[idx], it.P[idx], it.a[idx]
+        mu_try = it.mu[idx] * 0.1
+    xc, uc = _rollout(sub, x0s, xs, us, Ps, As, alpha)
     mu_try = torch.where(
         mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
     )
     csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
-    ok = (cres < it.res[idx]).view(-1, group)
+    ok = (cres < (it.res if whole else it.res[idx])).view(-1, group)
     any_ok = ok.any(1)
     first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
     games = idx.view(-1, group)[:, 0]
@@ -371,13 +378,18 @@ def _line_search_round(
         take = force & ~any_ok & (best_res < 10.0 * it.res[games])
         first = torch.where(take, best, first)
         any_ok = any_ok | take
+    taken = torch.where(any_ok, first, torch.full_like(first, -1))
+    if whole and bool(any_ok.all()):  # every game takes its one candidate
+        it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
+        it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
+        return games[:0], taken
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
     it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
-    return games[~any_ok], torch.where(any_ok, first, torch.full_like(first, -1))
+    return games[~any_ok], taken
 
 
 def solve_game(
@@ -417,7 +429,7 @@ def solve_game(
     state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.own_hessian, res, mu)
 
     for _ in range(settings.max_iterations - 1):
-        active = (res >= settings.tolerance) & ~failed & ~stalled
+        active = (state.res >= settings.tolerance) & ~failed & ~stalled
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break

@@ -125,8 +125,9 @@ class LQGame:
         stage = self.__dict__.get("_stage")
         if stage is not None:
             out.__dict__["_stage"] = stage.index_select(0, index)
-            if "_pattern" in self.__dict__:
-                out.__dict__["_pattern"] = self.__dict__["_pattern"]
+            for k in ("_pattern", "_dyn_patterns"):
+                if k in self.__dict__:
+                    out.__dict__[k] = self.__dict__[k]
         return out
 
     @property
@@ -252,9 +253,15 @@ def solve_lq_game(
     VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = game.Q_T, game.l_T, game.l_T
     V = _contiguous(VT.transpose(1, 2))
     if _use_kernel(game):
-        pattern = game.__dict__.get("_pattern")
         sol_all, y_all, own_t, ok, V_all = _kernel_backward(
-            C, At, Bt, V, game.control_dims, keep_values, pattern
+            C,
+            At,
+            Bt,
+            V,
+            game.control_dims,
+            keep_values,
+            game.__dict__.get("_pattern"),
+            game.__dict__.get("_dyn_patterns"),
         )
     else:
         sol_all, y_all, own_t, ok, V_all = _torch_backward(
@@ -317,10 +324,12 @@ def _kernel_backward(
     control_dims: Sequence[int],
     keep_values: bool,
     pattern: np.ndarray | None = None,
+    dyn_patterns: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The backward pass in the compiled kernel (:mod:`madg.solve._kernels`), with the
     outputs of :func:`_torch_backward`; only the entries in ``pattern`` (N, D, D) of the
-    stage matrices are read (the others are zero)."""
+    stage matrices are read (the others are zero), and of A and B only those in
+    ``dyn_patterns`` (found here when not given)."""
     from madg.solve._kernels import lq_backward, nonzero_pattern, set_threads
 
     T, b, n, _ = At.shape
@@ -330,8 +339,13 @@ def _kernel_backward(
     At, Bt = _contiguous(At), _contiguous(Bt)
     # Entries of A and B nonzero in some game and step (compressed sparse columns): the
     # products skip the others.
-    a_ptr, a_row = _sparse_columns(nonzero_pattern(At.view(T * b, n, n).numpy()))
-    b_ptr, b_row = _sparse_columns(nonzero_pattern(Bt.view(T * b, n, M).numpy()))
+    if dyn_patterns is None:
+        dyn_patterns = (
+            nonzero_pattern(At.view(T * b, n, n).numpy()),
+            nonzero_pattern(Bt.view(T * b, n, M).numpy()),
+        )
+    a_ptr, a_row = _sparse_columns(dyn_patterns[0])
+    b_ptr, b_row = _sparse_columns(dyn_patterns[1])
     if pattern is None:
         pattern = np.ones((N, D, D), dtype=bool)
     c_ptr = np.zeros(N + 1, dtype=np.int64)
