@@ -184,12 +184,16 @@ def test_compiled_rollout_matches_torch(model: str, monkeypatch: pytest.MonkeyPa
     P = 0.1 * torch.randn(b, T, 2 * N, 4 * N, generator=gen, dtype=torch.float64)
     a = torch.randn(b, T, 2 * N, generator=gen, dtype=torch.float64)
     alpha = torch.rand(b, generator=gen, dtype=torch.float64)
+    index = torch.tensor([3, 0, 3, 1])  # games may repeat (several step sizes)
+    steps = torch.tensor([1.0, 0.5, 0.25, 0.125], dtype=torch.float64)
     xs, us = ilq._rollout(g, x0, xbar, ubar, P, a, alpha)  # type: ignore[arg-type]
+    xi, ui = ilq._rollout(g, x0, xbar, ubar, P, a, steps, index)  # type: ignore[arg-type]
     monkeypatch.setenv("MADG_NO_KERNEL", "1")
     xr, ur = ilq._rollout(g, x0, xbar, ubar, P, a, alpha)  # type: ignore[arg-type]
-    assert torch.allclose(xs, xr, rtol=1e-12, atol=1e-12)
-    assert torch.allclose(us, ur, rtol=1e-12, atol=1e-12)
+    xri, uri = ilq._rollout(g, x0, xbar, ubar, P, a, steps, index)  # type: ignore[arg-type]
+    for fast, ref in ((xs, xr), (us, ur), (xi, xri), (ui, uri)):
+        assert torch.allclose(fast, ref, rtol=1e-12, atol=1e-12)
+    assert xi.shape == (4, T + 1, 4 * N)
     monkeypatch.delenv("MADG_NO_KERNEL")
     g.agents[0] = _Agent(LinearDynamics(torch.eye(4), torch.zeros(4, 2)))
-    ff = torch.zeros(b, T, 2 * N, dtype=torch.float64)
-    assert ilq._compiled_rollout(g, x0, ff, P) is None  # type: ignore[arg-type]
+    assert ilq._compiled_rollout(g, x0, xbar, ubar, P, a, alpha, None) is None  # type: ignore[arg-type]

@@ -352,8 +352,12 @@ DOUBLE_INTEGRATOR, UNICYCLE = 0, 1
 
 def _rollout_feedback_py(
     x0: np.ndarray,
-    ff: np.ndarray,
+    xbar: np.ndarray,
+    ubar: np.ndarray,
     P: np.ndarray,
+    a: np.ndarray,
+    alpha: np.ndarray,
+    index: np.ndarray,
     models: np.ndarray,
     dts: np.ndarray,
     x_start: np.ndarray,
@@ -361,32 +365,38 @@ def _rollout_feedback_py(
     xs: np.ndarray,
     us: np.ndarray,
 ) -> None:
-    """Closed-loop rollout u_t = ff_t - P_t x_t of agents with built-in dynamics.
+    """Closed-loop rollouts u_t = u_bar_t - P_t (x_t - x_bar_t) - alpha a_t of agents
+    with built-in dynamics, for the games ``index`` of the nominal arrays.
 
     Args:
-        x0: (B, n) initial states; ff: (B, T, M) feedforward; P: (B, T, M, n) gains.
+        x0: (G, n) initial states; xbar: (G, T+1, n), ubar: (G, T, M) nominals;
+            P: (G, T, M, n) gains; a: (G, T, M) offsets (G games in all).
+        alpha: (K,) step sizes; index: (K,) the game of each rollout.
         models: (N,) each agent's model code (``DOUBLE_INTEGRATOR`` or ``UNICYCLE``).
         dts: (N,) their time steps; x_start, u_start: (N,) their first state and
             control coordinates (4 states and 2 controls each).
-        xs: out (B, T+1, n) states; us: out (B, T, M) controls.
+        xs: out (K, T+1, n) states; us: out (K, T, M) controls.
     """
-    Bsz, T, M = ff.shape
+    K = index.shape[0]
+    T, M = ubar.shape[1], ubar.shape[2]
     n = x0.shape[1]
     N = models.shape[0]
-    for b in numba.prange(Bsz):
+    for q in numba.prange(K):
+        g = index[q]
+        al = alpha[q]
         x = np.empty(n)
         for k in range(n):
-            x[k] = x0[b, k]
-            xs[b, 0, k] = x[k]
+            x[k] = x0[g, k]
+            xs[q, 0, k] = x[k]
         for t in range(T):
             for j in range(M):
-                s = ff[b, t, j]
+                s = ubar[g, t, j] - al * a[g, t, j]
                 for k in range(n):
-                    s -= P[b, t, j, k] * x[k]
-                us[b, t, j] = s
+                    s -= P[g, t, j, k] * (x[k] - xbar[g, t, k])
+                us[q, t, j] = s
             for i in range(N):
                 o, c, dt = x_start[i], u_start[i], dts[i]
-                a0, a1 = us[b, t, c], us[b, t, c + 1]
+                a0, a1 = us[q, t, c], us[q, t, c + 1]
                 if models[i] == DOUBLE_INTEGRATOR:
                     x[o] += dt * x[o + 2]
                     x[o + 1] += dt * x[o + 3]
@@ -399,7 +409,7 @@ def _rollout_feedback_py(
                     x[o + 2] += dt * a0
                     x[o + 3] += dt * a1
             for k in range(n):
-                xs[b, t + 1, k] = x[k]
+                xs[q, t + 1, k] = x[k]
 
 
 rollout_feedback = numba.njit(cache=True, parallel=True, nogil=True)(_rollout_feedback_py)

@@ -224,16 +224,26 @@ def _expand_and_solve(
 
 
 def _rollout(
-    game: Game, x0: Tensor, xbar: Tensor, ubar: Tensor, P: Tensor, a: Tensor, alpha: Tensor
+    game: Game,
+    x0: Tensor,
+    xbar: Tensor,
+    ubar: Tensor,
+    P: Tensor,
+    a: Tensor,
+    alpha: Tensor,
+    index: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Closed-loop rollout of u_t = u_bar_t - P_t (x_t - x_bar_t) - alpha a_t, written as
-    u_t = f_t - P_t x_t with the feedforward f_t = u_bar_t + P_t x_bar_t - alpha a_t of
-    every step computed at once."""
-    T = ubar.shape[1]
-    ff = ubar + (P @ xbar[:, :T].unsqueeze(-1)).squeeze(-1) - alpha[:, None, None] * a
-    compiled = _compiled_rollout(game, x0, ff, P)
+    """Closed-loop rollout of u_t = u_bar_t - P_t (x_t - x_bar_t) - alpha a_t, one per
+    step size in alpha (K,), of the games ``index`` (K,) of x0, xbar, ubar, P and a
+    (every game once when None). In torch it is written u_t = f_t - P_t x_t with the
+    feedforward f_t = u_bar_t + P_t x_bar_t - alpha a_t of every step computed at once."""
+    compiled = _compiled_rollout(game, x0, xbar, ubar, P, a, alpha, index)
     if compiled is not None:
         return compiled
+    if index is not None:
+        x0, xbar, ubar, P, a = x0[index], xbar[index], ubar[index], P[index], a[index]
+    T = ubar.shape[1]
+    ff = ubar + (P @ xbar[:, :T].unsqueeze(-1)).squeeze(-1) - alpha[:, None, None] * a
     x = x0
     xs, us = [x0], []
     for t in range(T):
@@ -246,32 +256,45 @@ def _rollout(
 
 
 def _compiled_rollout(
-    game: Game, x0: Tensor, ff: Tensor, P: Tensor
+    game: Game,
+    x0: Tensor,
+    xbar: Tensor,
+    ubar: Tensor,
+    P: Tensor,
+    a: Tensor,
+    alpha: Tensor,
+    index: Tensor | None,
 ) -> tuple[Tensor, Tensor] | None:
-    """The rollout u_t = ff_t - P_t x_t in the compiled kernel when every agent has a
-    built-in model (double integrator or unicycle) and the tensors are float64 CPU
-    tensors outside autograd; None otherwise (the caller rolls out in torch)."""
+    """:func:`_rollout` in the compiled kernel when every agent has a built-in model
+    (double integrator or unicycle) and the tensors are float64 CPU tensors outside
+    autograd; None otherwise (the caller rolls out in torch)."""
     from madg.game.dynamics import DoubleIntegrator, Unicycle
     from madg.solve import _kernels
 
     if x0.device.type != "cpu" or x0.dtype != torch.float64 or not _kernels.kernel_available():
         return None
-    if torch.is_grad_enabled() and (x0.requires_grad or ff.requires_grad or P.requires_grad):
+    if torch.is_grad_enabled() and any(v.requires_grad for v in (x0, xbar, ubar, P, a, alpha)):
         return None
     codes = {DoubleIntegrator: _kernels.DOUBLE_INTEGRATOR, Unicycle: _kernels.UNICYCLE}
-    models = [codes.get(type(a.dynamics)) for a in game.agents]
+    models = [codes.get(type(ag.dynamics)) for ag in game.agents]
     if any(m is None for m in models):
         return None
-    b, T, M = ff.shape
-    xs = x0.new_empty(b, T + 1, x0.shape[-1])
-    us = x0.new_empty(b, T, M)
+    K, T, M = alpha.shape[0], ubar.shape[1], ubar.shape[2]
+    if index is None:
+        index = torch.arange(K)
+    xs = x0.new_empty(K, T + 1, x0.shape[-1])
+    us = x0.new_empty(K, T, M)
     _kernels.set_threads(torch.get_num_threads())
     _kernels.rollout_feedback(
         x0.contiguous().numpy(),
-        ff.contiguous().numpy(),
+        xbar.contiguous().numpy(),
+        ubar.contiguous().numpy(),
         P.contiguous().numpy(),
+        a.contiguous().numpy(),
+        alpha.contiguous().numpy(),
+        index.to(torch.int64).numpy(),
         np.asarray(models, dtype=np.int64),
-        np.asarray([a.dynamics.dt for a in game.agents], dtype=np.float64),  # type: ignore[attr-defined]
+        np.asarray([ag.dynamics.dt for ag in game.agents], dtype=np.float64),  # type: ignore[attr-defined]
         np.asarray([s.start for s in game.state_slices], dtype=np.int64),
         np.asarray([s.start for s in game.control_slices], dtype=np.int64),
         xs.numpy(),
@@ -355,12 +378,12 @@ def _line_search_round(
     # Every game once, in order (idx comes sorted from nonzero): no gathers.
     whole = group == 1 and idx.numel() == it.x.shape[0]
     if whole:
-        sub, x0s, xs, us, Ps, As, mu_try = game, x0, it.x, it.u, it.P, it.a, it.mu * 0.1
+        sub, mu_try = game, it.mu * 0.1
+        xc, uc = _rollout(game, x0, it.x, it.u, it.P, it.a, alpha)
     else:
         sub = game.select(idx) if game.batch_size > 1 else game
-        x0s, xs, us, Ps, As = x0[idx], it.x[idx], it.u[idx], it.P[idx], it.a[idx]
         mu_try = it.mu[idx] * 0.1
-    xc, uc = _rollout(sub, x0s, xs, us, Ps, As, alpha)
+        xc, uc = _rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
     mu_try = torch.where(
         mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
     )
