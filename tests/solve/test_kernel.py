@@ -197,3 +197,58 @@ def test_compiled_rollout_matches_torch(model: str, monkeypatch: pytest.MonkeyPa
     monkeypatch.delenv("MADG_NO_KERNEL")
     g.agents[0] = _Agent(LinearDynamics(torch.eye(4), torch.zeros(4, 2)))
     assert ilq._compiled_rollout(g, x0, xbar, ubar, P, a, alpha, None) is None  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("convexify", [True, False])
+@pytest.mark.parametrize("terminal", [True, False])
+def test_compiled_expansion_matches_torch(
+    convexify: bool, terminal: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every built-in feature at once, three agents (pairs over two others), close
+    enough that the pairwise Hessians are indefinite (convexify projects them): the
+    compiled expansion writes what the torch expansion writes, and the same pattern."""
+    from tests.solve.test_approximate import FEATURES, _weights, make_game, random_point
+
+    from madg.solve.approximate import _quadratize
+
+    gen = torch.Generator().manual_seed(8)
+    feats = [FEATURES[k] for k in sorted(FEATURES)]
+    game = make_game(feats, _weights(len(feats), gen), terminal=terminal)
+    x, u = random_point(gen)
+    x[..., 4:6] = x[..., 0:2] + 0.3  # agents 0 and 1 close: collision cost active
+    C1, QT1, lT1, pat1 = _quadratize(game, x, u, convexify)
+    monkeypatch.setenv("MADG_NO_KERNEL", "1")
+    C0, QT0, lT0, pat0 = _quadratize(game, x, u, convexify)
+    for fast, ref in ((C1, C0), (QT1, QT0), (lT1, lT0)):
+        torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-12)
+    assert (pat1 == pat0).all()
+    assert float(C0.abs().max()) > 0
+    assert (float(QT0.abs().max()) > 0) == terminal
+
+
+def test_compiled_linearization_matches_torch() -> None:
+    """A and B of mixed built-in models from the compiled kernel equal the torch
+    linearization, the structural pattern covers every nonzero entry, and a non-finite
+    state flags its game."""
+    from tests.solve.test_approximate import FEATURES, _weights, make_game, random_point
+
+    from madg.solve.approximate import _compiled_linearize, linearize_dynamics
+
+    gen = torch.Generator().manual_seed(9)
+    for dyn in ("unicycle", "double_integrator"):
+        from madg.game import DoubleIntegrator, Unicycle
+
+        game = make_game([FEATURES["goal_distance"]], _weights(1, gen),
+                         dynamics=Unicycle if dyn == "unicycle" else DoubleIntegrator)
+        x, u = random_point(gen)
+        x[1, 1, 3] = float("nan")
+        out = _compiled_linearize(game, x)
+        assert out is not None
+        A, Bm, finite, (a_pat, b_pat) = out
+        A0, B0 = linearize_dynamics(game, x[:, :-1], u)
+        ok = torch.tensor([0])
+        torch.testing.assert_close(A[ok], A0[ok], rtol=1e-14, atol=1e-14)
+        torch.testing.assert_close(Bm, B0, rtol=1e-14, atol=1e-14)
+        assert not (A0[ok].ne(0).flatten(0, 1).any(0).numpy() & ~a_pat).any()
+        assert not (B0.ne(0).flatten(0, 1).any(0).numpy() & ~b_pat).any()
+        assert finite.tolist() == ([True, False] if dyn == "unicycle" else [True, True])

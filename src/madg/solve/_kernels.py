@@ -36,7 +36,7 @@ import numpy as np
 if numba.config.THREADING_LAYER == "default":  # type: ignore[attr-defined]
     numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]
 
-LANES = 64
+LANES = 256
 """Games processed side by side (long enough runs for SIMD, short enough to stay in
 cache: a block's work arrays are ~200 KB for two unicycles)."""
 
@@ -446,3 +446,229 @@ def scan_time_major(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                     nz[e] = True
             acc[l] += s
     return acc == 0.0, nz
+
+
+SQUARED, SMOOTH_NORM, INVERSE_DISTANCE, COLLISION = 0, 1, 2, 3
+"""Feature codes of :func:`expand_features` (the built-in feature costs)."""
+
+
+def _expand_features_py(
+    X: np.ndarray,
+    U: np.ndarray,
+    loc_int: np.ndarray,
+    loc_eps: np.ndarray,
+    loc_off: np.ndarray,
+    loc_w: np.ndarray,
+    pair_int: np.ndarray,
+    pair_flt: np.ndarray,
+    pair_w: np.ndarray,
+    pair_rad: np.ndarray,
+    terminal: np.ndarray,
+    convexify: bool,
+    C: np.ndarray,
+    Q_T: np.ndarray,
+    l_T: np.ndarray,
+) -> None:
+    """Gradients and Hessians of built-in feature costs, added into the homogeneous
+    stage matrices (as :func:`madg.solve.approximate._structured_expansion` does).
+
+    Args:
+        X: (B, T+1, n) states; U: (B, T, M) controls.
+        loc_int: (F, 7) local features: agent, code (``SQUARED`` or ``SMOOTH_NORM``), k,
+            then k <= 4 input coordinates of z = (x, u) (controls offset by n).
+        loc_eps: (F,) smoothing of ``SMOOTH_NORM``; loc_off: (B, T+1, F, 4) what the
+            residual subtracts (goal, reference or 0); loc_w: (B, F) weights.
+        pair_int: (P, 4 + J) pairwise features: agent, code (``INVERSE_DISTANCE`` or
+            ``COLLISION``), own position coordinate, J' <= J, then the others' position
+            coordinates; pair_flt: (P, 3) eps, scale, power; pair_w, pair_rad: (B, P)
+            weights and radii.
+        terminal: (N,) whether agent i's state features count at the final step.
+        convexify: project each pair's 2x2 Hessian onto the PSD cone (the local
+            features are convex with non-negative weights; the caller checks).
+        C: (T, N, D, D, B) stage matrices (added into); Q_T (B, N, n, n), l_T (B, N, n)
+            terminal Hessians and gradients (added into).
+    """
+    Bsz, T1, n = X.shape
+    T = T1 - 1
+    F = loc_int.shape[0]
+    P = pair_int.shape[0]
+    # Steps in parallel, games innermost: consecutive games write consecutive entries of
+    # C (its games-innermost layout), and no two steps write the same entry.
+    for t in numba.prange(T1):
+        d = np.empty(4)
+        zi = np.empty(4, dtype=np.int64)
+        g = np.empty(4)
+        h = np.empty((4, 4))
+        last = t == T
+        for b in range(Bsz):
+            for f in range(F):
+                i, code, k = loc_int[f, 0], loc_int[f, 1], loc_int[f, 2]
+                has_u = False
+                for j in range(k):
+                    c = loc_int[f, 3 + j]
+                    if c >= n:
+                        has_u = True
+                if last and (has_u or not terminal[i]):
+                    continue
+                w = loc_w[b, f]
+                for j in range(k):
+                    c = loc_int[f, 3 + j]
+                    v = U[b, t, c - n] if c >= n else X[b, t, c]
+                    d[j] = v - loc_off[b, t, f, j]
+                    zi[j] = c + 1 if c >= n else c  # homogeneous (x, 1, u)
+                if code == SQUARED:
+                    for j in range(k):
+                        g[j] = 2.0 * w * d[j]
+                        for j2 in range(k):
+                            h[j, j2] = 2.0 * w if j == j2 else 0.0
+                else:
+                    s2 = loc_eps[f]
+                    for j in range(k):
+                        s2 += d[j] * d[j]
+                    inv = 1.0 / np.sqrt(s2)
+                    for j in range(k):
+                        g[j] = d[j] * inv
+                    for j in range(k):
+                        for j2 in range(k):
+                            e = 1.0 if j == j2 else 0.0
+                            h[j, j2] = w * inv * (e - g[j] * g[j2])
+                    for j in range(k):
+                        g[j] *= w
+                if last:
+                    for j in range(k):
+                        l_T[b, i, zi[j]] += g[j]
+                        for j2 in range(k):
+                            Q_T[b, i, zi[j], zi[j2]] += h[j, j2]
+                else:
+                    for j in range(k):
+                        C[t, i, zi[j], n, b] += g[j]
+                        C[t, i, n, zi[j], b] += g[j]
+                        for j2 in range(k):
+                            C[t, i, zi[j], zi[j2], b] += h[j, j2]
+            for p in range(P):
+                i, code, p0, J = pair_int[p, 0], pair_int[p, 1], pair_int[p, 2], pair_int[p, 3]
+                if last and not terminal[i]:
+                    continue
+                w = pair_w[b, p]
+                for q in range(J):
+                    o = pair_int[p, 4 + q]
+                    dx = X[b, t, p0] - X[b, t, o]
+                    dy = X[b, t, p0 + 1] - X[b, t, o + 1]
+                    r = np.sqrt(dx * dx + dy * dy + 1e-12)
+                    if code == INVERSE_DISTANCE:
+                        iv = 1.0 / (r + pair_flt[p, 0])
+                        f1 = -iv * iv
+                        f2 = 2.0 * iv * iv * iv
+                    else:
+                        sc, pw = pair_flt[p, 1], pair_flt[p, 2]
+                        raw = sc * (r - 2.0 * pair_rad[b, p]) + 1.0
+                        if raw > 1e-3:
+                            f1 = -pw * sc * raw ** (-pw - 1.0)
+                            f2 = pw * (pw + 1.0) * sc * sc * raw ** (-pw - 2.0)
+                        else:
+                            f1 = 0.0
+                            f2 = 0.0
+                    ir = 1.0 / r
+                    g0 = w * f1 * ir * dx
+                    g1 = w * f1 * ir * dy
+                    al = (f2 - f1 * ir) * ir * ir
+                    h00 = w * (al * dx * dx + f1 * ir)
+                    h01 = w * (al * dx * dy)
+                    h11 = w * (al * dy * dy + f1 * ir)
+                    if convexify:
+                        m = 0.5 * (h00 + h11)
+                        rad = np.sqrt((0.5 * (h00 - h11)) ** 2 + h01 * h01)
+                        lo, hi = m - rad, m + rad
+                        if lo < 0.0:
+                            if hi <= 0.0:
+                                h00 = h01 = h11 = 0.0
+                            else:
+                                sca = hi / max(2.0 * rad, 1e-300)
+                                h00 = sca * (h00 - lo)
+                                h01 = sca * h01
+                                h11 = sca * (h11 - lo)
+                    if last:
+                        l_T[b, i, p0] += g0
+                        l_T[b, i, p0 + 1] += g1
+                        l_T[b, i, o] -= g0
+                        l_T[b, i, o + 1] -= g1
+                        for (ra, rb, sg) in ((p0, p0, 1.0), (p0, o, -1.0), (o, p0, -1.0),
+                                             (o, o, 1.0)):
+                            Q_T[b, i, ra, rb] += sg * h00
+                            Q_T[b, i, ra, rb + 1] += sg * h01
+                            Q_T[b, i, ra + 1, rb] += sg * h01
+                            Q_T[b, i, ra + 1, rb + 1] += sg * h11
+                    else:
+                        C[t, i, p0, n, b] += g0
+                        C[t, i, n, p0, b] += g0
+                        C[t, i, p0 + 1, n, b] += g1
+                        C[t, i, n, p0 + 1, b] += g1
+                        C[t, i, o, n, b] -= g0
+                        C[t, i, n, o, b] -= g0
+                        C[t, i, o + 1, n, b] -= g1
+                        C[t, i, n, o + 1, b] -= g1
+                        for (ra, rb, sg) in ((p0, p0, 1.0), (p0, o, -1.0), (o, p0, -1.0),
+                                             (o, o, 1.0)):
+                            C[t, i, ra, rb, b] += sg * h00
+                            C[t, i, ra, rb + 1, b] += sg * h01
+                            C[t, i, ra + 1, rb, b] += sg * h01
+                            C[t, i, ra + 1, rb + 1, b] += sg * h11
+
+
+expand_features = numba.njit(cache=True, parallel=True, nogil=True)(_expand_features_py)
+
+
+def _linearize_builtin_py(
+    X: np.ndarray,
+    models: np.ndarray,
+    dts: np.ndarray,
+    x_start: np.ndarray,
+    u_start: np.ndarray,
+    A: np.ndarray,
+    Bm: np.ndarray,
+) -> np.ndarray:
+    """Jacobians of the joint dynamics of agents with built-in models (every entry of
+    A (T, B, n, n) and Bm (T, B, n, M) written, time-major) at the states X (B, T+1, n)
+    (the last is not used); returns (B,) whether each game's are finite."""
+    T, Bsz, n = A.shape[0], A.shape[1], A.shape[2]
+    M = Bm.shape[3]
+    N = models.shape[0]
+    acc = np.zeros((T, Bsz))
+    for t in numba.prange(T):
+        for b in range(Bsz):
+            At = A[t, b]
+            Bt = Bm[t, b]
+            for r in range(n):
+                for c in range(n):
+                    At[r, c] = 0.0
+                for c in range(M):
+                    Bt[r, c] = 0.0
+            s = 0.0
+            for i in range(N):
+                o, c, dt = x_start[i], u_start[i], dts[i]
+                for k in range(4):
+                    At[o + k, o + k] = 1.0
+                if models[i] == DOUBLE_INTEGRATOR:
+                    At[o, o + 2] = dt
+                    At[o + 1, o + 3] = dt
+                else:
+                    v, th = X[b, t, o + 2], X[b, t, o + 3]
+                    co, si = np.cos(th) * dt, np.sin(th) * dt
+                    At[o, o + 2] = co
+                    At[o, o + 3] = -v * si
+                    At[o + 1, o + 2] = si
+                    At[o + 1, o + 3] = v * co
+                    s += (co + v * si) * 0.0
+                Bt[o + 2, c] = dt
+                Bt[o + 3, c + 1] = dt
+            acc[t, b] = s
+    out = np.empty(Bsz, dtype=np.bool_)
+    for b in range(Bsz):
+        s = 0.0
+        for t in range(T):
+            s += acc[t, b]
+        out[b] = s == 0.0
+    return out
+
+
+linearize_builtin = numba.njit(cache=True, parallel=True, nogil=True)(_linearize_builtin_py)

@@ -149,6 +149,43 @@ def linearize_dynamics(game: Game, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor
     return A.transpose(0, 1), Bm.transpose(0, 1)
 
 
+def _compiled_linearize(
+    game: Game, x: Tensor
+) -> tuple[Tensor, Tensor, Tensor, tuple[np.ndarray, np.ndarray]] | None:
+    """:func:`linearize_dynamics` at the states x (B, T+1, n) in the compiled kernel when
+    every agent has a built-in model (double integrator or unicycle; their Jacobians do
+    not depend on the control): A, B (batch-first views of time-major storage), (B,)
+    whether each game's are finite, and the entries of A and B that can be nonzero.
+    None where the kernel does not apply."""
+    from madg.game.dynamics import DoubleIntegrator, Unicycle
+    from madg.solve import _kernels as kn
+
+    codes = {DoubleIntegrator: kn.DOUBLE_INTEGRATOR, Unicycle: kn.UNICYCLE}
+    models = [codes.get(type(a.dynamics)) for a in game.agents]
+    if any(m is None for m in models):
+        return None
+    b, T1, n = x.shape
+    M = game.control_dim
+    A, Bm = x.new_empty(T1 - 1, b, n, n), x.new_empty(T1 - 1, b, n, M)
+    a_pat, b_pat = np.zeros((n, n), dtype=bool), np.zeros((n, M), dtype=bool)
+    for m, xs, us in zip(models, game.state_slices, game.control_slices, strict=True):
+        o, c = xs.start, us.start
+        a_pat[np.arange(o, o + 4), np.arange(o, o + 4)] = True
+        a_pat[o : o + 2, o + 2 : o + 4] = True if m == kn.UNICYCLE else np.eye(2, dtype=bool)
+        b_pat[o + 2, c] = b_pat[o + 3, c + 1] = True
+    kn.set_threads(torch.get_num_threads())
+    finite = kn.linearize_builtin(
+        x.contiguous().numpy(),
+        np.asarray(models, dtype=np.int64),
+        np.asarray([a.dynamics.dt for a in game.agents], dtype=np.float64),  # type: ignore[attr-defined]
+        np.asarray([s_.start for s_ in game.state_slices], dtype=np.int64),
+        np.asarray([s_.start for s_ in game.control_slices], dtype=np.int64),
+        A.numpy(),
+        Bm.numpy(),
+    )
+    return A.transpose(0, 1), Bm.transpose(0, 1), torch.from_numpy(finite), (a_pat, b_pat)
+
+
 def _psd2(h: Tensor) -> Tensor:
     """Closed-form projection of symmetric 2x2 matrices (..., 2, 2) onto the PSD cone."""
     a, b, c = h[..., 0, 0], h[..., 0, 1], h[..., 1, 1]
@@ -455,6 +492,8 @@ def _quadratize(
     C_sl = C.permute(2, 3, 4, 1, 0)  # (N, D, D, T, b): coordinates first
     Q_T = x.new_zeros(b, N, n, n)
     l_T = x.new_zeros(b, N, n)
+    if _compiled(x) and _compiled_features(game, x, u, convexify, C, Q_T, l_T, pattern):
+        return C, Q_T, l_T, pattern
     # Samples in time-major order s = t * b + b', matching the storage.
     z = _time_major_samples(torch.cat([x[:, :T], u], dim=-1))
     t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat_interleave(b)
@@ -561,6 +600,125 @@ def _lq_from_stage(
     )
 
 
+def _param_over_time(game: Game, i: int, name: str, b: int, T1: int) -> Tensor:
+    """Agent i's parameter ``name`` as (b, T+1, ...) (time-varying ones sliced, the
+    others repeated over time)."""
+    v = game.params[i][name]
+    if name in game.time_varying:
+        v = v[:, :T1]
+    else:
+        v = v.unsqueeze(1).expand(v.shape[0], T1, *v.shape[1:])
+    return v.expand(b, *v.shape[1:])
+
+
+def _compiled_features(
+    game: Game,
+    x: Tensor,
+    u: Tensor,
+    convexify: bool,
+    C: Tensor,
+    Q_T: Tensor,
+    l_T: Tensor,
+    pattern: np.ndarray,
+) -> bool:
+    """Expand every agent's cost in the compiled kernel when all are built-in feature
+    costs (:mod:`madg.game.costs`) the kernel knows; False (nothing written) otherwise,
+    and the caller expands in torch. The kernel writes what the torch expansion writes,
+    per feature in closed form; the local features must have non-negative weights
+    (they are convex then; the torch path projects other local blocks)."""
+    from madg.game import costs as fc
+    from madg.solve import _kernels as kn
+
+    b, T1, n = x.shape
+    local: list[tuple[list[int], float, Tensor, Tensor]] = []
+    pairs: list[tuple[list[int], tuple[float, float, float], Tensor, Tensor]] = []
+    terminal = []
+    zero4 = x.new_zeros(b, T1, 4)
+    for i, agent in enumerate(game.agents):
+        cost = agent.cost
+        if not isinstance(cost, fc.FeatureCost):
+            return False
+        terminal.append(cost.terminal)
+        w_all = game.params[i]["weights"]
+        for k, feature in enumerate(cost.features):
+            f: Any = feature
+            w = w_all[:, k].expand(b)
+            kind = type(f)  # exact types: a subclass may change the feature
+            if kind in (fc.InverseDistance, fc.Collision):
+                if f.position[1] != f.position[0] + 1 or any(o[1] != o[0] + 1 for o in f.others):
+                    return False
+                if kind is fc.Collision:
+                    code, flt = kn.COLLISION, (0.0, f.scale, f.power)
+                    rad = game.params[i]["radius"].expand(b)
+                else:
+                    code, flt, rad = kn.INVERSE_DISTANCE, (f.eps, 0.0, 0.0), w * 0.0
+                pairs.append(([i, code, f.position[0], len(f.others)] + [o[0] for o in f.others],
+                              flt, w, rad))
+                continue
+            if kind in (fc.GoalDistance, fc.GoalQuadratic):
+                ins, off = list(f.position), _param_over_time(game, i, "goal", b, T1)
+            elif kind is fc.ReferenceTracking:
+                ins, off = list(f.state), _param_over_time(game, i, "reference", b, T1)
+            elif kind in (fc.AccelerationNorm, fc.ControlEffort):
+                ins, off = [n + c for c in f.control], zero4
+            elif kind is fc.Speed:
+                ins, off = list(f.velocity), zero4
+            else:
+                return False
+            if len(ins) > 4 or off.shape[-1] < len(ins):
+                return False
+            if bool((w < 0).any()):
+                # Concave terms need the local block's projection (torch path); the
+                # same game then expands the same way with and without convexify.
+                return False
+            smooth = kind in (fc.GoalDistance, fc.AccelerationNorm)
+            off4 = torch.cat([off[..., : len(ins)], zero4[..., len(ins) :]], dim=-1)
+            local.append(([i, kn.SMOOTH_NORM if smooth else kn.SQUARED, len(ins), *ins],
+                          float(getattr(f, "eps", 0.0)) if smooth else 0.0, off4, w))
+    Jmax = max([len(p[0]) - 4 for p in pairs], default=0)
+    loc_int = np.zeros((len(local), 7), dtype=np.int64)
+    for r, (row, *_rest) in enumerate(local):
+        loc_int[r, : len(row)] = row
+    pair_int = np.zeros((len(pairs), 4 + Jmax), dtype=np.int64)
+    for r, (row, *_rest) in enumerate(pairs):
+        pair_int[r, : len(row)] = row
+
+    def stack(vs: list[Tensor], dim: int, shape: tuple[int, ...]) -> np.ndarray:
+        return (torch.stack(vs, dim=dim).contiguous() if vs else x.new_zeros(shape)).numpy()
+
+    kn.set_threads(torch.get_num_threads())
+    kn.expand_features(
+        x.contiguous().numpy(),
+        u.contiguous().numpy(),
+        loc_int,
+        np.asarray([q[1] for q in local], dtype=np.float64),
+        stack([q[2] for q in local], 2, (b, T1, 0, 4)),
+        stack([q[3] for q in local], 1, (b, 0)),
+        pair_int,
+        np.asarray([q[1] for q in pairs], dtype=np.float64).reshape(len(pairs), 3),
+        stack([q[2] for q in pairs], 1, (b, 0)),
+        stack([q[3] for q in pairs], 1, (b, 0)),
+        np.asarray(terminal, dtype=np.bool_),
+        convexify,
+        C.permute(1, 2, 3, 4, 0).numpy(),
+        Q_T.numpy(),
+        l_T.numpy(),
+    )
+    # The stage entries written (homogeneous indices: controls at k + 1).
+    for row, *_rest in local:
+        i, k = row[0], row[2]
+        zi = [c + 1 if c >= n else c for c in row[3 : 3 + k]]
+        pattern[i][np.ix_(zi, zi)] = True
+        pattern[i][zi, n] = pattern[i][n, zi] = True
+    for row, *_rest in pairs:
+        i, p0 = row[0], row[2]
+        for o in row[4:]:
+            zi = [p0, p0 + 1, o, o + 1]
+            pattern[i][np.ix_(zi, zi)] = True
+            pattern[i][zi, n] = pattern[i][n, zi] = True
+    return True
+
+
 def _compiled(x: Tensor) -> bool:
     """Whether the compiled helpers serve tensors like x (float64 CPU, no autograd)."""
     from madg.solve._kernels import kernel_available
@@ -590,7 +748,11 @@ def expand_game(
     so the batch stays finite, and the caller must treat them as failed. With a
     ``workspace`` the stage matrices live in its buffer (valid until its next use).
     """
-    A, Bm = linearize_dynamics(game, x[:, :-1], u)
+    compiled = _compiled_linearize(game, x) if _compiled(x) else None
+    if compiled is None:
+        A, Bm = linearize_dynamics(game, x[:, :-1], u)
+    else:
+        A, Bm, dyn_finite, dyn_structure = compiled
     C, Q_T, l_T, pattern = _quadratize(game, x, u, convexify, workspace)
     n, D = x.shape[-1], C.shape[-1]
     b, T, N = C.shape[0], C.shape[1], C.shape[2]
@@ -610,14 +772,18 @@ def expand_game(
         from madg.solve import _kernels
 
         bad |= ~torch.from_numpy(_kernels.finite_rows(flat.numpy(), rows))
-        # A and B are views of time-major storage (T, B, ...): one pass finds their
-        # non-finite games and their nonzero entries (which the LQ pass skips).
-        dyn_patterns = []
-        for p in (A, Bm):
-            pt = p.transpose(0, 1)
-            fin, nz = _kernels.scan_time_major(pt.reshape(T, b, -1).numpy())
-            bad |= ~torch.from_numpy(fin)
-            dyn_patterns.append(nz.reshape(pt.shape[-2:]))
+        if compiled is not None:
+            bad |= ~dyn_finite
+            dyn_patterns = list(dyn_structure)
+        else:
+            # A and B are views of time-major storage (T, B, ...): one pass finds their
+            # non-finite games and their nonzero entries (which the LQ pass skips).
+            dyn_patterns = []
+            for p in (A, Bm):
+                pt = p.transpose(0, 1)
+                fin, nz = _kernels.scan_time_major(pt.reshape(T, b, -1).numpy())
+                bad |= ~torch.from_numpy(fin)
+                dyn_patterns.append(nz.reshape(pt.shape[-2:]))
     else:
         for p in (A, Bm):
             bad |= ~torch.isfinite(p.sum(dim=tuple(range(1, p.ndim))))
