@@ -80,8 +80,8 @@ def _lq_backward_py(
             r * D + c: ``c_idx[c_ptr[i]:c_ptr[i + 1]]`` (the others are not read).
         ctrl_start: (N + 1,) agent i's controls are ctrl_start[i]:ctrl_start[i + 1].
         keep_values: write every step's values to V_all (else only step 0's).
-        sol_all: out (T, B, M, n+1) [P | a]; y_all: out (T, B, M) y; own_all: out,
-        zero on entry, (T, B, M, M) the symmetric own-control blocks S^ii; ok: out (B,)
+        sol_all: out (B, T, M, n+1) [P | a]; y_all: out (B, T, M) y; own_all: out,
+        zero on entry, (B, T, M, M) the symmetric own-control blocks S^ii; ok: out (B,)
         False where a coupled system was singular, an S^ii not positive definite or a
         gain not finite; V_all: out (Tv, B, n+1, N, n+1).
     """
@@ -183,8 +183,8 @@ def _lq_backward_py(
             # The coupled systems S [P | a] = [Y | y] (agent i's control rows of Qf~^i):
             # elimination without pivoting across the block's games at once; a game
             # whose pivot is small against its row is redone with partial pivoting.
-            Yo = y_all[t, b0 : b0 + L]
-            Oo = own_all[t, b0 : b0 + L]
+            Yo = y_all[b0 : b0 + L, t]
+            Oo = own_all[b0 : b0 + L, t]
             for j in range(M):
                 ow = owner[j]
                 for c in range(D):
@@ -263,7 +263,7 @@ def _lq_backward_py(
                         X[p, c, l] = s / d if d != 0.0 else np.nan
                 if info != 0:
                     ok[b0 + l] = False
-            So = sol_all[t, b0 : b0 + L]
+            So = sol_all[b0 : b0 + L, t]
             for j in range(M):
                 for c in range(n1):
                     for l in range(L):

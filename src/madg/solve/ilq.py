@@ -286,11 +286,13 @@ def _compiled_rollout(
     us = x0.new_empty(K, T, M)
     _kernels.set_threads(torch.get_num_threads())
     _kernels.rollout_feedback(
-        x0.contiguous().numpy(),
-        xbar.contiguous().numpy(),
-        ubar.contiguous().numpy(),
-        P.contiguous().numpy(),
-        a.contiguous().numpy(),
+        # Views as they are (the gains are views of the LQ solution's [P | a]): the
+        # kernel reads strided arrays, a copy would cost more than the rollout.
+        x0.numpy(),
+        xbar.numpy(),
+        ubar.numpy(),
+        P.numpy(),
+        a.numpy(),
         alpha.contiguous().numpy(),
         index.to(torch.int64).numpy(),
         np.asarray(models, dtype=np.int64),

@@ -353,9 +353,10 @@ def _kernel_backward(
     c_idx = np.nonzero(pattern.reshape(N, -1))[1].astype(np.int64)
     owner = np.repeat(np.arange(N, dtype=np.int64), control_dims)
     ctrl_start = np.concatenate([[0], np.cumsum(control_dims)]).astype(np.int64)
-    sol_all = At.new_empty(T, b, M, n1)
-    y_all = At.new_empty(T, b, M)
-    own = At.new_zeros(T, b, M, M)
+    # Batch-first storage (what the solver keeps), returned as time-major views.
+    sol_all = At.new_empty(b, T, M, n1)
+    y_all = At.new_empty(b, T, M)
+    own = At.new_zeros(b, T, M, M)
     ok = torch.empty(b, dtype=torch.bool)
     V_all = At.new_empty(T + 1 if keep_values else 1, b, n1, N, n1)
     set_threads(torch.get_num_threads())
@@ -379,7 +380,7 @@ def _kernel_backward(
         ok.numpy(),
         V_all.numpy(),
     )
-    return sol_all, y_all, own, ok, V_all
+    return sol_all.transpose(0, 1), y_all.transpose(0, 1), own.transpose(0, 1), ok, V_all
 
 
 def _torch_backward(
