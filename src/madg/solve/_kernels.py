@@ -4,7 +4,7 @@ The torch backward pass (:func:`madg.solve.lq.solve_lq_game`) costs about 15 ten
 calls per time step; on the CPU, with matrices of 13 x 13, their fixed cost dominates
 the arithmetic, and at a large batch the batched products run far below the core's
 speed. This kernel does the same recursion in compiled loops: games in blocks of
-``LANES`` side by side, innermost, so that every multiply-add runs over a contiguous
+:func:`lanes` side by side, innermost, so that every multiply-add runs over a contiguous
 run of games (SIMD), and the products skip the entries of A and B that are zero in
 every game and step (the joint dynamics are block-diagonal over agents, and each
 agent's Jacobians are sparse).
@@ -36,9 +36,14 @@ import numpy as np
 if numba.config.THREADING_LAYER == "default":  # type: ignore[attr-defined]
     numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]
 
-LANES = 256
-"""Games processed side by side (long enough runs for SIMD, short enough to stay in
-cache: a block's work arrays are ~200 KB for two unicycles)."""
+LANES = 64
+"""Most games processed side by side (long enough runs for SIMD)."""
+
+
+def lanes(N: int, D: int) -> int:
+    """Games side by side for N agents with homogeneous size D: as many as keep a block's
+    largest work array (N, D, D, lanes) within ~256 KB of cache, 4 to ``LANES``."""
+    return max(4, min(LANES, 32768 // (N * D * D)))
 
 
 def kernel_available() -> bool:
@@ -60,6 +65,7 @@ def _lq_backward_py(
     c_idx: np.ndarray,
     ctrl_start: np.ndarray,
     keep_values: bool,
+    lanes: int,
     sol_all: np.ndarray,
     y_all: np.ndarray,
     own_all: np.ndarray,
@@ -80,6 +86,7 @@ def _lq_backward_py(
             r * D + c: ``c_idx[c_ptr[i]:c_ptr[i + 1]]`` (the others are not read).
         ctrl_start: (N + 1,) agent i's controls are ctrl_start[i]:ctrl_start[i + 1].
         keep_values: write every step's values to V_all (else only step 0's).
+        lanes: games per block (see :func:`lanes`).
         sol_all: out (B, T, M, n+1) [P | a]; y_all: out (B, T, M) y; own_all: out,
         zero on entry, (B, T, M, M) the symmetric own-control blocks S^ii; ok: out (B,)
         False where a coupled system was singular, an S^ii not positive definite or a
@@ -90,7 +97,7 @@ def _lq_backward_py(
     n = A.shape[2]
     M = Bm.shape[3]
     n1 = n + 1
-    L = min(LANES, Bsz)
+    L = min(lanes, Bsz)
     nblocks = (Bsz + L - 1) // L
     for blk in numba.prange(nblocks):
         b0 = min(blk * L, Bsz - L)  # the last block overlaps the one before (same results)

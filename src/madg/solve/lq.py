@@ -330,7 +330,7 @@ def _kernel_backward(
     outputs of :func:`_torch_backward`; only the entries in ``pattern`` (N, D, D) of the
     stage matrices are read (the others are zero), and of A and B only those in
     ``dyn_patterns`` (found here when not given)."""
-    from madg.solve._kernels import lq_backward, nonzero_pattern, set_threads
+    from madg.solve._kernels import lanes, lq_backward, nonzero_pattern, set_threads
 
     T, b, n, _ = At.shape
     M, N = Bt.shape[-1], len(control_dims)
@@ -374,6 +374,7 @@ def _kernel_backward(
         c_idx,
         ctrl_start,
         keep_values,
+        lanes(N, D),
         sol_all.numpy(),
         y_all.numpy(),
         own.numpy(),
