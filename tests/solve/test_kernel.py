@@ -252,3 +252,17 @@ def test_compiled_linearization_matches_torch() -> None:
         assert not (A0[ok].ne(0).flatten(0, 1).any(0).numpy() & ~a_pat).any()
         assert not (B0.ne(0).flatten(0, 1).any(0).numpy() & ~b_pat).any()
         assert finite.tolist() == ([True, False] if dyn == "unicycle" else [True, True])
+
+
+def test_solves_from_two_threads_agree_with_one() -> None:
+    """numba's thread pool is entered by one Python thread at a time (a lock), so
+    concurrent solves neither crash nor differ from a solve alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    game, x0 = crossing_benchmark_game(agents=2, batch=3, horizon=15)
+    alone = solve_game(game, x0)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(lambda _: solve_game(game, x0), range(4)))
+    for r in results:
+        assert torch.equal(r.states, alone.states)
+        assert torch.equal(r.iterations, alone.iterations)

@@ -27,6 +27,9 @@ compiles the kernel on first use (~15 s) and caches it beside this file.
 from __future__ import annotations
 
 import os
+import threading
+from collections.abc import Callable
+from typing import Any
 
 import numba
 import numpy as np
@@ -38,6 +41,27 @@ if numba.config.THREADING_LAYER == "default":  # type: ignore[attr-defined]
 
 LANES = 64
 """Most games processed side by side (long enough runs for SIMD)."""
+
+
+_LOCK = threading.Lock()
+"""numba's workqueue pool must not be entered from two threads at once."""
+
+
+def _parallel_kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` compiled (parallel loops, cached beside this file), called under
+    :data:`_LOCK`."""
+    return _serialized(numba.njit(cache=True, parallel=True, nogil=True)(fn))
+
+
+def _serialized(kernel: Callable[..., Any]) -> Callable[..., Any]:
+    """The compiled kernel, called under :data:`_LOCK` (Python threads take turns)."""
+
+    def call(*args: Any) -> Any:
+        with _LOCK:
+            return kernel(*args)
+
+    call.__doc__ = kernel.__doc__
+    return call
 
 
 def lanes(N: int, D: int) -> int:
@@ -337,7 +361,7 @@ def set_threads(threads: int) -> None:
         numba.set_num_threads(threads)
 
 
-lq_backward = numba.njit(cache=True, parallel=True, nogil=True)(_lq_backward_py)
+lq_backward = _parallel_kernel(_lq_backward_py)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -419,7 +443,7 @@ def _rollout_feedback_py(
                 xs[q, t + 1, k] = x[k]
 
 
-rollout_feedback = numba.njit(cache=True, parallel=True, nogil=True)(_rollout_feedback_py)
+rollout_feedback = _parallel_kernel(_rollout_feedback_py)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -622,7 +646,7 @@ def _expand_features_py(
                             C[t, i, ra + 1, rb + 1, b] += sg * h11
 
 
-expand_features = numba.njit(cache=True, parallel=True, nogil=True)(_expand_features_py)
+expand_features = _parallel_kernel(_expand_features_py)
 
 
 def _linearize_builtin_py(
@@ -678,4 +702,4 @@ def _linearize_builtin_py(
     return out
 
 
-linearize_builtin = numba.njit(cache=True, parallel=True, nogil=True)(_linearize_builtin_py)
+linearize_builtin = _parallel_kernel(_linearize_builtin_py)
