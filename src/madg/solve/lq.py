@@ -228,7 +228,9 @@ def solve_lq_game(
     z~ = K~ x~ with K~ = [[I, 0], [0, 1], [-P, -a]]. Then Qf~ = C~ + W~'V~W~, its own-
     control rows are [Y | y | S], and V~_t = K~'Qf~K~, which expands to the recursion
     above. The agents' products share W~ and K~, so each is one batched matrix product
-    over all agents, and no step needs a concatenation of value blocks.
+    over all agents, and no step needs a concatenation of value blocks. For float64 CPU
+    tensors outside autograd the same recursion runs in a compiled kernel
+    (:mod:`madg.solve._kernels`; ``MADG_NO_KERNEL=1`` turns it off).
 
     Args:
         game: the LQ game.
