@@ -65,9 +65,11 @@ def _serialized(kernel: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def lanes(N: int, D: int) -> int:
-    """Games side by side for N agents with homogeneous size D: as many as keep a block's
-    largest work array (N, D, D, lanes) within ~256 KB of cache, 4 to ``LANES``."""
-    return max(4, min(LANES, 32768 // (N * D * D)))
+    """Games side by side for N agents with homogeneous size D. Long runs of games beat
+    a block that fits the cache: at 500 games, 4 agents took 540 ms with 13 games a
+    block (the block's work arrays within 256 KB) and 290 ms with 64; 8 agents (100
+    games) 1590 ms with 4 and 700 ms with 64. So ``LANES`` for every size."""
+    return LANES
 
 
 def kernel_available() -> bool:
