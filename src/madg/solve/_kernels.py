@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import threading
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -47,20 +48,33 @@ _LOCK = threading.Lock()
 """numba's workqueue pool must not be entered from two threads at once."""
 
 
+_THREADS = [1]
+"""Threads the kernels use (set by :func:`set_threads`)."""
+
+
 def _parallel_kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """``fn`` compiled (parallel loops, cached beside this file), called under
-    :data:`_LOCK`."""
-    return _serialized(numba.njit(cache=True, parallel=True, nogil=True)(fn))
-
-
-def _serialized(kernel: Callable[..., Any]) -> Callable[..., Any]:
-    """The compiled kernel, called under :data:`_LOCK` (Python threads take turns)."""
+    """``fn`` compiled twice (each on first use, cached beside this file): with its
+    ``prange`` loops run on numba's thread pool when more than one thread is asked for,
+    else as plain loops (the parallel build takes ~4x longer to compile: 19 s against
+    ~5 s for the LQ pass). Both give the same numbers: no loop reduces across
+    iterations. Called under :data:`_LOCK` (Python threads take turns)."""
+    # A copy under another name for the serial build: numba's cache index does not key
+    # on the parallel flag, so the two builds of one function would share cache entries.
+    plain = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_serial",
+                               fn.__defaults__, fn.__closure__)
+    plain.__qualname__ = fn.__qualname__ + "_serial"
+    serial = numba.njit(cache=True, nogil=True)(plain)
+    parallel = numba.njit(cache=True, parallel=True, nogil=True)(fn)
 
     def call(*args: Any) -> Any:
         with _LOCK:
-            return kernel(*args)
+            if _THREADS[0] > 1:
+                if numba.get_num_threads() != _THREADS[0]:
+                    numba.set_num_threads(_THREADS[0])
+                return parallel(*args)
+            return serial(*args)
 
-    call.__doc__ = kernel.__doc__
+    call.__doc__ = fn.__doc__
     return call
 
 
@@ -357,10 +371,8 @@ def _lq_backward_py(
 
 
 def set_threads(threads: int) -> None:
-    """Use ``threads`` of numba's pool (at most its size) in the parallel kernels."""
-    threads = max(1, min(threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
-    if numba.get_num_threads() != threads:
-        numba.set_num_threads(threads)
+    """Use ``threads`` of numba's pool (at most its size) in the kernels (1: serial)."""
+    _THREADS[0] = max(1, min(threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
 
 
 lq_backward = _parallel_kernel(_lq_backward_py)
