@@ -1,13 +1,14 @@
-"""Compiled CPU kernel of the LQ game's backward pass (numba).
+"""Compiled CPU kernels of the solver (numba): the LQ game's backward pass, the
+expansion of the built-in feature costs and dynamics, and closed-loop rollouts.
 
 The torch backward pass (:func:`madg.solve.lq.solve_lq_game`) costs about 15 tensor
 calls per time step; on the CPU, with matrices of 13 x 13, their fixed cost dominates
 the arithmetic, and at a large batch the batched products run far below the core's
-speed. This kernel does the same recursion in compiled loops: games in blocks of
-:func:`lanes` side by side, innermost, so that every multiply-add runs over a contiguous
-run of games (SIMD), and the products skip the entries of A and B that are zero in
-every game and step (the joint dynamics are block-diagonal over agents, and each
-agent's Jacobians are sparse).
+speed. :func:`lq_backward` does the same recursion in compiled loops: games in blocks
+of :func:`lanes` side by side, innermost, so that every multiply-add runs over a
+contiguous run of games (SIMD); the products read only the stage entries the
+expansion wrote and the entries of A and B that can be nonzero (the joint dynamics are
+block-diagonal over agents, and each agent's Jacobians are sparse).
 
 Per game and step, with W~ = [[A, 0, B], [0, 1, 0]] and V~^i agent i's homogeneous
 value (see :func:`madg.solve.lq.solve_lq_game`):
@@ -17,11 +18,12 @@ value (see :func:`madg.solve.lq.solve_lq_game`):
 
 The coupled systems of a block are solved together by Gaussian elimination without
 pivoting; a game whose pivot is small against its row (|d| <= 1e-3 max) is redone with
-partial pivoting, where an exactly zero pivot sets that step's ``info`` (as
-``torch.linalg.solve_ex`` does). The kernel serves float64 CPU tensors outside
-autograd (``MADG_NO_KERNEL=1`` turns it off); the torch pass serves every other case
-(CUDA, gradients, float32) and is the reference the tests compare it with. numba
-compiles the kernel on first use (~15 s) and caches it beside this file.
+partial pivoting, where an exactly zero pivot flags the game (as
+``torch.linalg.solve_ex`` does). The kernels serve float64 CPU tensors outside
+autograd (``MADG_NO_KERNEL=1`` turns them off); the torch code serves every other
+case (CUDA, gradients, float32, user-supplied costs and dynamics) and is the reference
+the tests compare them with. numba compiles each kernel on first use and caches it
+beside this file (docs/solver.md).
 """
 
 from __future__ import annotations
