@@ -7,6 +7,8 @@ terms, indefinite couplings, any batch size (the kernel works in blocks of games
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -97,8 +99,7 @@ def test_kernel_pivots_where_a_leading_pivot_vanishes(monkeypatch: pytest.Monkey
     R[2, 0, 0] = torch.tensor([[0.0, 1.0], [1.0, 5.0]], dtype=torch.float64)
     R[2, 0, 1] = torch.tensor([[5.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
     Z = torch.zeros_like(game.Q_T)
-    g2 = LQGame(A=game.A, B=game.B, Q=game.Q, l=game.l, R=R, H=game.H, r=game.r,
-                Q_T=Z, l_T=torch.zeros_like(game.l_T), control_dims=(1, 1))
+    g2 = replace(game, R=R, Q_T=Z, l_T=torch.zeros_like(game.l_T))
     fast, ref = both(g2, monkeypatch)
     assert torch.isfinite(fast.P).all()
     assert_close(fast, ref)
@@ -113,8 +114,7 @@ def test_kernel_flags_a_singular_coupled_system(monkeypatch: pytest.MonkeyPatch)
     R[1, 1, 1] = torch.tensor([[5.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
     H = torch.zeros_like(game.H)
     B = torch.zeros_like(game.B)  # S is R's own rows: [[1, 1], [1, 1]], singular
-    g2 = LQGame(A=game.A, B=B, Q=game.Q, l=game.l, R=R, H=H, r=game.r,
-                Q_T=game.Q_T, l_T=game.l_T, control_dims=(1, 1))
+    g2 = replace(game, B=B, R=R, H=H)
     fast, ref = both(g2, monkeypatch)
     assert fast.ok.tolist() == ref.ok.tolist() == [True, False, True]
     good = torch.tensor([0, 2])
@@ -127,8 +127,7 @@ def test_torch_pass_serves_gradients_and_other_dtypes() -> None:
     gen = torch.Generator().manual_seed(5)
     game = random_game(gen, 2, 3, 3, (1, 1))
     Q = game.Q.clone().requires_grad_(True)
-    g2 = LQGame(A=game.A, B=game.B, Q=Q, l=game.l, R=game.R, H=game.H, r=game.r,
-                Q_T=game.Q_T, l_T=game.l_T, control_dims=(1, 1))
+    g2 = replace(game, Q=Q)
     assert not lq_module._use_kernel(g2)
     sol = solve_lq_game(g2)
     sol.P.sum().backward()

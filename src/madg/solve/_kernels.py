@@ -5,7 +5,7 @@ The torch backward pass (:func:`madg.solve.lq.solve_lq_game`) costs about 15 ten
 calls per time step; on the CPU, with matrices of 13 x 13, their fixed cost dominates
 the arithmetic, and at a large batch the batched products run far below the core's
 speed. :func:`lq_backward` does the same recursion in compiled loops: games in blocks
-of :func:`lanes` side by side, innermost, so that every multiply-add runs over a
+of :data:`LANES` side by side, innermost, so that every multiply-add runs over a
 contiguous run of games (SIMD); the products read only the stage entries the
 expansion wrote and the entries of A and B that can be nonzero (the joint dynamics are
 block-diagonal over agents, and each agent's Jacobians are sparse).
@@ -36,14 +36,21 @@ from typing import Any
 
 import numba
 import numpy as np
+import torch
 
 # numba's own thread pool: its OpenMP layer would share (and fight over) the OpenMP
 # runtime torch has loaded.
 if numba.config.THREADING_LAYER == "default":  # type: ignore[attr-defined]
     numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]
 
+DOUBLE_INTEGRATOR, UNICYCLE = 0, 1
+"""Model codes of the kernels (the built-in dynamics, forward Euler)."""
+
 LANES = 64
-"""Most games processed side by side (long enough runs for SIMD)."""
+"""Games processed side by side in the LQ pass, for every problem size. Long runs of
+games beat a block that fits the cache: at 500 games, 4 agents took 540 ms a pass with
+13 games a block (the block's work arrays within 256 KB) and 290 ms with 64; 8 agents
+(100 games) 1590 ms with 4 and 700 ms with 64."""
 
 
 _LOCK = threading.Lock()
@@ -80,17 +87,38 @@ def _parallel_kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
     return call
 
 
-def lanes(N: int, D: int) -> int:
-    """Games side by side for N agents with homogeneous size D. Long runs of games beat
-    a block that fits the cache: at 500 games, 4 agents took 540 ms with 13 games a
-    block (the block's work arrays within 256 KB) and 290 ms with 64; 8 agents (100
-    games) 1590 ms with 4 and 700 ms with 64. So ``LANES`` for every size."""
-    return LANES
-
-
 def kernel_available() -> bool:
-    """Whether the compiled backward pass is used (it is unless ``MADG_NO_KERNEL=1``)."""
+    """Whether the compiled kernels are used (they are unless ``MADG_NO_KERNEL=1``)."""
     return os.environ.get("MADG_NO_KERNEL", "") not in ("1", "true", "yes")
+
+
+def serves(*tensors: Any) -> bool:
+    """Whether the kernels serve these tensors (None entries skipped): all float64 on the
+    CPU, none needing gradients, and the kernels not turned off."""
+    ts = [t for t in tensors if t is not None]
+    return (
+        kernel_available()
+        and all(t.device.type == "cpu" and t.dtype == torch.float64 for t in ts)
+        and not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
+    )
+
+
+def builtin_dynamics(game: Any) -> tuple[np.ndarray, ...] | None:
+    """The kernels' description of a game whose agents all have built-in models (exact
+    types: a subclass may change the model): model codes, time steps, first state and
+    first control coordinate per agent (int64/float64 arrays (N,)); None otherwise."""
+    from madg.game.dynamics import DoubleIntegrator, Unicycle
+
+    codes = {DoubleIntegrator: DOUBLE_INTEGRATOR, Unicycle: UNICYCLE}
+    models = [codes.get(type(a.dynamics)) for a in game.agents]
+    if any(m is None for m in models):
+        return None
+    return (
+        np.asarray(models, dtype=np.int64),
+        np.asarray([a.dynamics.dt for a in game.agents], dtype=np.float64),
+        np.asarray([s.start for s in game.state_slices], dtype=np.int64),
+        np.asarray([s.start for s in game.control_slices], dtype=np.int64),
+    )
 
 
 def _lq_backward_py(
@@ -128,7 +156,7 @@ def _lq_backward_py(
             r * D + c: ``c_idx[c_ptr[i]:c_ptr[i + 1]]`` (the others are not read).
         ctrl_start: (N + 1,) agent i's controls are ctrl_start[i]:ctrl_start[i + 1].
         keep_values: write every step's values to V_all (else only step 0's).
-        lanes: games per block (see :func:`lanes`).
+        lanes: games per block (:data:`LANES`).
         sol_all: out (B, T, M, n+1) [P | a]; y_all: out (B, T, M) y; own_all: out,
         zero on entry, (B, T, M, M) the symmetric own-control blocks S^ii; ok: out (B,)
         False where a coupled system was singular, an S^ii not positive definite or a
@@ -391,10 +419,6 @@ def nonzero_pattern(X: np.ndarray) -> np.ndarray:
                 if X[s, r, c] != 0.0:
                     out[r, c] = True
     return out
-
-
-DOUBLE_INTEGRATOR, UNICYCLE = 0, 1
-"""Model codes of :func:`rollout_feedback` (the built-in dynamics, forward Euler)."""
 
 
 def _rollout_feedback_py(

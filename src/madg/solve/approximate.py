@@ -157,13 +157,12 @@ def _compiled_linearize(
     not depend on the control): A, B (batch-first views of time-major storage), (B,)
     whether each game's are finite, and the entries of A and B that can be nonzero.
     None where the kernel does not apply."""
-    from madg.game.dynamics import DoubleIntegrator, Unicycle
     from madg.solve import _kernels as kn
 
-    codes = {DoubleIntegrator: kn.DOUBLE_INTEGRATOR, Unicycle: kn.UNICYCLE}
-    models = [codes.get(type(a.dynamics)) for a in game.agents]
-    if any(m is None for m in models):
+    described = kn.builtin_dynamics(game)
+    if described is None:
         return None
+    models = described[0].tolist()
     b, T1, n = x.shape
     M = game.control_dim
     A, Bm = x.new_empty(T1 - 1, b, n, n), x.new_empty(T1 - 1, b, n, M)
@@ -174,15 +173,7 @@ def _compiled_linearize(
         a_pat[o : o + 2, o + 2 : o + 4] = True if m == kn.UNICYCLE else np.eye(2, dtype=bool)
         b_pat[o + 2, c] = b_pat[o + 3, c + 1] = True
     kn.set_threads(torch.get_num_threads())
-    finite = kn.linearize_builtin(
-        x.contiguous().numpy(),
-        np.asarray(models, dtype=np.int64),
-        np.asarray([a.dynamics.dt for a in game.agents], dtype=np.float64),  # type: ignore[attr-defined]
-        np.asarray([s_.start for s_ in game.state_slices], dtype=np.int64),
-        np.asarray([s_.start for s_ in game.control_slices], dtype=np.int64),
-        A.numpy(),
-        Bm.numpy(),
-    )
+    finite = kn.linearize_builtin(x.contiguous().numpy(), *described, A.numpy(), Bm.numpy())
     return A.transpose(0, 1), Bm.transpose(0, 1), torch.from_numpy(finite), (a_pat, b_pat)
 
 
@@ -721,14 +712,9 @@ def _compiled_features(
 
 def _compiled(x: Tensor) -> bool:
     """Whether the compiled helpers serve tensors like x (float64 CPU, no autograd)."""
-    from madg.solve._kernels import kernel_available
+    from madg.solve._kernels import serves
 
-    return (
-        x.device.type == "cpu"
-        and x.dtype == torch.float64
-        and not (torch.is_grad_enabled() and x.requires_grad)
-        and kernel_available()
-    )
+    return serves(x)
 
 
 def expand_game(

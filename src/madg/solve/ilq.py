@@ -32,7 +32,6 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -268,16 +267,12 @@ def _compiled_rollout(
     """:func:`_rollout` in the compiled kernel when every agent has a built-in model
     (double integrator or unicycle) and the tensors are float64 CPU tensors outside
     autograd; None otherwise (the caller rolls out in torch)."""
-    from madg.game.dynamics import DoubleIntegrator, Unicycle
     from madg.solve import _kernels
 
-    if x0.device.type != "cpu" or x0.dtype != torch.float64 or not _kernels.kernel_available():
+    if not _kernels.serves(x0, xbar, ubar, P, a, alpha):
         return None
-    if torch.is_grad_enabled() and any(v.requires_grad for v in (x0, xbar, ubar, P, a, alpha)):
-        return None
-    codes = {DoubleIntegrator: _kernels.DOUBLE_INTEGRATOR, Unicycle: _kernels.UNICYCLE}
-    models = [codes.get(type(ag.dynamics)) for ag in game.agents]
-    if any(m is None for m in models):
+    models = _kernels.builtin_dynamics(game)
+    if models is None:
         return None
     K, T, M = alpha.shape[0], ubar.shape[1], ubar.shape[2]
     if index is None:
@@ -295,10 +290,7 @@ def _compiled_rollout(
         a.numpy(),
         alpha.contiguous().numpy(),
         index.to(torch.int64).numpy(),
-        np.asarray(models, dtype=np.int64),
-        np.asarray([ag.dynamics.dt for ag in game.agents], dtype=np.float64),  # type: ignore[attr-defined]
-        np.asarray([s.start for s in game.state_slices], dtype=np.int64),
-        np.asarray([s.start for s in game.control_slices], dtype=np.int64),
+        *models,
         xs.numpy(),
         us.numpy(),
     )

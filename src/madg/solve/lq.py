@@ -297,17 +297,9 @@ def solve_lq_game(
 
 def _use_kernel(game: LQGame) -> bool:
     """The compiled backward pass serves float64 CPU tensors outside autograd."""
-    from madg.solve._kernels import kernel_available
+    from madg.solve._kernels import serves
 
-    A = game.A
-    if A.device.type != "cpu" or A.dtype != torch.float64:
-        return False
-    if torch.is_grad_enabled() and any(
-        v is not None and v.requires_grad
-        for v in (A, game.B, game.Q, game.l, game.R, game.Q_T, game.l_T, game.H, game.r)
-    ):
-        return False
-    return kernel_available()
+    return serves(game.A, game.B, game.Q, game.l, game.R, game.Q_T, game.l_T, game.H, game.r)
 
 
 def _sparse_columns(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -332,7 +324,7 @@ def _kernel_backward(
     outputs of :func:`_torch_backward`; only the entries in ``pattern`` (N, D, D) of the
     stage matrices are read (the others are zero), and of A and B only those in
     ``dyn_patterns`` (found here when not given)."""
-    from madg.solve._kernels import lanes, lq_backward, nonzero_pattern, set_threads
+    from madg.solve._kernels import LANES, lq_backward, nonzero_pattern, set_threads
 
     T, b, n, _ = At.shape
     M, N = Bt.shape[-1], len(control_dims)
@@ -376,7 +368,7 @@ def _kernel_backward(
         c_idx,
         ctrl_start,
         keep_values,
-        lanes(N, D),
+        LANES,
         sol_all.numpy(),
         y_all.numpy(),
         own.numpy(),
