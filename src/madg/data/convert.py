@@ -28,8 +28,9 @@ from torch import Tensor
 from madg.data.dataset import Dataset
 from madg.data.generate import split_assignment, with_stats
 from madg.data.io import HDF5_SIGNATURE, atomic_path, open_hdf5
-from madg.data.stats import DYNAMICS, zero_control_rollout
+from madg.data.stats import zero_control_rollout
 from madg.errors import DataError
+from madg.game.dynamics import DYNAMICS
 from madg.game.library import MAXENT_MADG_FEATURES, MAXENT_MADG_WEIGHTS
 
 DEMO_STATE, DEMO_CONTROL = 4, 2

@@ -27,7 +27,7 @@ from torch import Tensor
 
 from madg.data.dataset import SPLIT_NAMES, Dataset
 from madg.errors import DataError
-from madg.game.dynamics import DoubleIntegrator, Unicycle
+from madg.game.dynamics import DYNAMICS
 
 DEFAULT_RADIUS = 0.25
 GOAL_TOLERANCE = 0.5
@@ -36,8 +36,6 @@ HISTOGRAM_EDGES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 3.0, float("inf"))
 """Bin edges (m) of the minimum-distance histogram."""
 
 
-DYNAMICS = {"unicycle": Unicycle, "double_integrator": DoubleIntegrator}
-"""Dynamics models by the names data sets record."""
 
 
 def zero_control_rollout(ds: Dataset) -> Tensor:

@@ -14,10 +14,21 @@ from madg.game.costs import (
     ReferenceTracking,
     Speed,
 )
-from madg.game.dynamics import DoubleIntegrator, Dynamics, LinearDynamics, Unicycle
+from madg.game.dynamics import (
+    DYNAMICS,
+    DoubleIntegrator,
+    Dynamics,
+    LinearDynamics,
+    Unicycle,
+    dynamics_by_name,
+    invert_controls,
+)
 from madg.game.game import Agent, Game
 
 __all__ = [
+    "DYNAMICS",
+    "dynamics_by_name",
+    "invert_controls",
     "AccelerationNorm",
     "Agent",
     "Collision",

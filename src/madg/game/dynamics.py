@@ -13,10 +13,12 @@ uses instead of autograd (the built-in models do).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import ClassVar, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
+
+from madg.errors import DataError
 
 
 @runtime_checkable
@@ -40,6 +42,7 @@ class DoubleIntegrator:
     p+ = p + v dt,  v+ = v + a dt.
     """
 
+    name: ClassVar[str] = "double_integrator"
     dt: float = 0.1
     state_dim: int = 4
     control_dim: int = 2
@@ -63,6 +66,10 @@ class DoubleIntegrator:
         """Planar velocity (..., 2) of states (..., 4)."""
         return x[..., 2:4]
 
+    def invert(self, x: Tensor, x_next: Tensor) -> Tensor:
+        """The control (..., 2) taking x to x_next (exact for this forward Euler model)."""
+        return (x_next[..., 2:4] - x[..., 2:4]) / self.dt
+
 
 @dataclass(frozen=True)
 class Unicycle:
@@ -73,6 +80,7 @@ class Unicycle:
     theta+ = theta + omega dt.
     """
 
+    name: ClassVar[str] = "unicycle"
     dt: float = 0.1
     state_dim: int = 4
     control_dim: int = 2
@@ -102,6 +110,15 @@ class Unicycle:
         v, th = x[..., 2], x[..., 3]
         return torch.stack([v * torch.cos(th), v * torch.sin(th)], dim=-1)
 
+    def invert(self, x: Tensor, x_next: Tensor) -> Tensor:
+        """The control (a, omega) (..., 2) taking x to x_next (exact for this forward
+        Euler model); the heading change is unwrapped to (-pi, pi], so data that stores
+        headings wrapped inverts to the same controls."""
+        dv = x_next[..., 2] - x[..., 2]
+        dth = x_next[..., 3] - x[..., 3]
+        dth = torch.atan2(torch.sin(dth), torch.cos(dth))
+        return torch.stack([dv, dth], dim=-1) / self.dt
+
 
 @dataclass(frozen=True)
 class LinearDynamics:
@@ -128,3 +145,28 @@ class LinearDynamics:
         lead = x.shape[:-1]
         A, B = self.A.to(x), self.B.to(x)
         return A.expand(*lead, *A.shape[-2:]), B.expand(*lead, *B.shape[-2:])
+
+
+#: The built-in models by the names data sets record (the one registry of madg).
+DYNAMICS: dict[str, type[DoubleIntegrator] | type[Unicycle]] = {
+    DoubleIntegrator.name: DoubleIntegrator,
+    Unicycle.name: Unicycle,
+}
+
+
+def dynamics_by_name(name: str, dt: float) -> DoubleIntegrator | Unicycle:
+    """The built-in model called ``name`` with time step dt (DataError if unknown)."""
+    cls = DYNAMICS.get(name)
+    if cls is None:
+        raise DataError(f"dynamics {name!r} are not known (known: {', '.join(sorted(DYNAMICS))})")
+    return cls(dt)
+
+
+def invert_controls(states: Tensor, name: str, dt: float) -> Tensor | None:
+    """Controls (..., T, N, m) that reproduce states (..., T+1, N, n) under the built-in
+    model called ``name`` (exact inversion), or None when ``name`` is not built in.
+    Every caller that needs controls of state-only data goes through this function."""
+    cls = DYNAMICS.get(name)
+    if cls is None:
+        return None
+    return cls(dt).invert(states[..., :-1, :, :], states[..., 1:, :, :])

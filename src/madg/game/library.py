@@ -22,7 +22,7 @@ from madg.game.costs import (
     InverseDistance,
     ReferenceTracking,
 )
-from madg.game.dynamics import DoubleIntegrator, Dynamics, Unicycle
+from madg.game.dynamics import DYNAMICS, Dynamics, Unicycle
 from madg.game.game import Agent, Game
 
 #: MaxEnt-MADG's fixed initial states (x, y, v, theta per agent).
@@ -150,10 +150,9 @@ def navigation_game(
         dynamics: "double_integrator" or "unicycle".
     """
     B, N, _ = goals.shape
-    make = {"double_integrator": DoubleIntegrator, "unicycle": Unicycle}
-    if dynamics not in make:
-        raise InvalidValueError(f"unknown dynamics {dynamics!r}; choose from {sorted(make)}")
-    dyn = [make[dynamics](dt) for _ in range(N)]
+    if dynamics not in DYNAMICS:
+        raise InvalidValueError(f"unknown dynamics {dynamics!r}; choose from {sorted(DYNAMICS)}")
+    dyn = [DYNAMICS[dynamics](dt) for _ in range(N)]
     xs, us, pos = _layout(dyn)
     agents, params = [], []
     for i in range(N):

@@ -18,12 +18,9 @@ import torch
 from torch import Tensor, nn
 
 from madg.errors import DataError
-from madg.game.dynamics import DoubleIntegrator, Dynamics, Unicycle
+from madg.game.dynamics import DYNAMICS, Dynamics
 from madg.learn.config import ModelConfig
 from madg.learn.networks import CostNet, DynamicsNet, EgoPolicy, JointPolicy, relative_states
-
-#: Dynamics models of madg.game the "known" switch and the acceleration loss know.
-KNOWN_DYNAMICS: dict[str, type] = {"double_integrator": DoubleIntegrator, "unicycle": Unicycle}
 
 
 @dataclass(frozen=True)
@@ -70,7 +67,7 @@ STAT_NAMES = (
 
 def known_dynamics(name: str, dt: float) -> Dynamics | None:
     """The madg.game dynamics model called ``name`` (None if unknown)."""
-    cls = KNOWN_DYNAMICS.get(name)
+    cls = DYNAMICS.get(name)
     return None if cls is None else cls(dt)
 
 
@@ -162,7 +159,7 @@ class MADGModel(nn.Module):
             if self.known is None:
                 raise DataError(
                     f"model.dynamics='known' needs data with known dynamics "
-                    f"({', '.join(KNOWN_DYNAMICS)}), the data has {spec.dynamics!r}"
+                    f"({', '.join(DYNAMICS)}), the data has {spec.dynamics!r}"
                 )
             if self.known.state_dim != n or self.known.control_dim != m:
                 raise DataError(

@@ -16,21 +16,9 @@ from torch import Tensor
 
 from madg.data.dataset import Dataset
 from madg.errors import DataError
+from madg.game.dynamics import DYNAMICS, invert_controls
 from madg.learn.config import ModelConfig
-from madg.learn.model import KNOWN_DYNAMICS, ModelSpec
-
-
-def infer_controls(states: Tensor, dynamics: str, dt: float) -> Tensor | None:
-    """Controls (E, T, N, m) that reproduce states (E, T+1, N, n) under a known model
-    (exact inversion of forward Euler), or None for unknown dynamics."""
-    if dynamics == "double_integrator":
-        return (states[:, 1:, :, 2:4] - states[:, :-1, :, 2:4]) / dt
-    if dynamics == "unicycle":
-        dv = states[:, 1:, :, 2] - states[:, :-1, :, 2]
-        dth = states[:, 1:, :, 3] - states[:, :-1, :, 3]
-        dth = torch.atan2(torch.sin(dth), torch.cos(dth))  # headings may be wrapped
-        return torch.stack([dv / dt, dth / dt], dim=-1)
-    return None
+from madg.learn.model import ModelSpec
 
 
 @dataclass(frozen=True)
@@ -108,8 +96,8 @@ def build_spec(train: Dataset, config: ModelConfig) -> ModelSpec:
         raise DataError(f"unknown embedding mode {mode!r}")
     if train.controls is not None:
         controls, m = "recorded", int(train.controls.shape[-1])
-    elif train.dynamics in KNOWN_DYNAMICS:
-        inferred = infer_controls(train.states[:1], train.dynamics, train.dt)
+    elif train.dynamics in DYNAMICS:
+        inferred = invert_controls(train.states[:1], train.dynamics, train.dt)
         assert inferred is not None
         controls, m = "inferred", int(inferred.shape[-1])
     else:
@@ -154,7 +142,7 @@ def prepare(data: Dataset, spec: ModelSpec, train_slots: bool, dtype: torch.dtyp
     if data.controls is not None:
         controls: Tensor | None = data.controls.to(dtype)
     elif spec.controls in ("recorded", "inferred"):
-        controls = infer_controls(states, data.dynamics if data.dynamics != "unknown"
+        controls = invert_controls(states, data.dynamics if data.dynamics != "unknown"
                                   else spec.dynamics, spec.dt)
         if controls is None and spec.controls == "recorded":
             raise DataError("the model was trained with controls; this data has none and "

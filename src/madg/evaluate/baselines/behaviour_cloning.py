@@ -21,32 +21,30 @@ from torch import Tensor, nn
 from madg.data.dataset import Dataset
 from madg.errors import DataError, ShapeError
 from madg.evaluate.protocol import PredictionInfo
-from madg.game.dynamics import DoubleIntegrator, Dynamics, Unicycle
+from madg.game.dynamics import DYNAMICS, Dynamics, dynamics_by_name, invert_controls
 
 
 def dynamics_model(name: str, dt: float) -> Dynamics:
     """The per-agent dynamics model called ``name`` (DataError for unknown dynamics)."""
-    if name == "double_integrator":
-        return DoubleIntegrator(dt)
-    if name == "unicycle":
-        return Unicycle(dt)
-    raise DataError(
-        f"dynamics {name!r} are not known; behaviour cloning rolls out through known "
-        "dynamics (double_integrator or unicycle)"
-    )
+    if name not in DYNAMICS:
+        raise DataError(
+            f"dynamics {name!r} are not known; behaviour cloning rolls out through known "
+            f"dynamics ({', '.join(sorted(DYNAMICS))})"
+        )
+    return dynamics_by_name(name, dt)
 
 
 def inverse_controls(states: Tensor, dynamics: str, dt: float) -> Tensor:
     """Controls (E, T, N, 2) that take states (E, T+1, N, 4) from each step to the next.
 
-    Both built-in models integrate the control into state entries 2, 3 by forward Euler
-    (double integrator: velocity += a dt; unicycle: (v, theta) += (a, omega) dt), so
-    u_t = (x_{t+1}[2:4] - x_t[2:4]) / dt exactly.
+    The model's own exact inversion (madg.game.dynamics.invert_controls).
     """
     dynamics_model(dynamics, dt)
     if states.ndim != 4 or states.shape[-1] != 4:
         raise ShapeError(f"states must be (E, T+1, N, 4), got {tuple(states.shape)}")
-    return (states[:, 1:, :, 2:4] - states[:, :-1, :, 2:4]) / dt
+    controls = invert_controls(states, dynamics, dt)
+    assert controls is not None
+    return controls
 
 
 def history_windows(states: Tensor, history: int) -> Tensor:
