@@ -26,7 +26,8 @@ from madg.game import (
     Speed,
     Unicycle,
 )
-from madg.solve.approximate import batched_gradient_hessian, linearize_dynamics, quadratize_costs
+from madg.solve.derivatives import batched_gradient_hessian
+from madg.solve.expand import linearize_dynamics, quadratize_costs
 
 F64 = torch.float64
 B, T, N, DT = 2, 2, 3, 0.1

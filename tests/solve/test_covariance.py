@@ -13,7 +13,7 @@ import torch
 from madg.game import Agent, Game, LinearDynamics, QuadraticCost
 from madg.game.library import MAXENT_MADG_WEIGHTS, MAXENT_MADG_X0, maxent_madg_game
 from madg.solve import SolverSettings, simulate, solve_game, solve_lq_game
-from madg.solve.approximate import expand_game
+from madg.solve.expand import expand_game
 
 
 def _game_with_cross_terms(make_lq, random_lq, seed, dims, n, T):

@@ -13,10 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from madg.solve import lq as lq_module
-from madg.solve import solve_game, solve_lq_game
-from madg.solve._kernels import LANES, kernel_available
+from madg.solve import kernels, solve_game, solve_lq_game
 from madg.solve.benchmark import crossing_benchmark_game
+from madg.solve.kernels import LANES, kernel_available
 from madg.solve.lq import LQGame
 
 pytestmark = pytest.mark.skipif(not kernel_available(), reason="numba kernel unavailable")
@@ -128,14 +127,14 @@ def test_torch_pass_serves_gradients_and_other_dtypes() -> None:
     game = random_game(gen, 2, 3, 3, (1, 1))
     Q = game.Q.clone().requires_grad_(True)
     g2 = replace(game, Q=Q)
-    assert not lq_module._use_kernel(g2)
+    assert not kernels.serves_game(g2)
     sol = solve_lq_game(g2)
     sol.P.sum().backward()
     assert Q.grad is not None and torch.isfinite(Q.grad).all()
     g32 = LQGame(**{k: getattr(game, k).float() for k in ("A", "B", "Q", "l", "R", "H", "r",
                                                            "Q_T", "l_T")}, control_dims=(1, 1))
-    assert not lq_module._use_kernel(g32)
-    assert lq_module._use_kernel(game)
+    assert not kernels.serves_game(g32)
+    assert kernels.serves_game(game)
 
 
 def test_solve_game_is_the_same_with_either_pass(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -185,17 +184,17 @@ def test_compiled_rollout_matches_torch(model: str, monkeypatch: pytest.MonkeyPa
     alpha = torch.rand(b, generator=gen, dtype=torch.float64)
     index = torch.tensor([3, 0, 3, 1])  # games may repeat (several step sizes)
     steps = torch.tensor([1.0, 0.5, 0.25, 0.125], dtype=torch.float64)
-    xs, us = ilq._rollout(g, x0, xbar, ubar, P, a, alpha)  # type: ignore[arg-type]
-    xi, ui = ilq._rollout(g, x0, xbar, ubar, P, a, steps, index)  # type: ignore[arg-type]
+    xs, us = ilq.rollout(g, x0, xbar, ubar, P, a, alpha)  # type: ignore[arg-type]
+    xi, ui = ilq.rollout(g, x0, xbar, ubar, P, a, steps, index)  # type: ignore[arg-type]
     monkeypatch.setenv("MADG_NO_KERNEL", "1")
-    xr, ur = ilq._rollout(g, x0, xbar, ubar, P, a, alpha)  # type: ignore[arg-type]
-    xri, uri = ilq._rollout(g, x0, xbar, ubar, P, a, steps, index)  # type: ignore[arg-type]
+    xr, ur = ilq.rollout(g, x0, xbar, ubar, P, a, alpha)  # type: ignore[arg-type]
+    xri, uri = ilq.rollout(g, x0, xbar, ubar, P, a, steps, index)  # type: ignore[arg-type]
     for fast, ref in ((xs, xr), (us, ur), (xi, xri), (ui, uri)):
         assert torch.allclose(fast, ref, rtol=1e-12, atol=1e-12)
     assert xi.shape == (4, T + 1, 4 * N)
     monkeypatch.delenv("MADG_NO_KERNEL")
     g.agents[0] = _Agent(LinearDynamics(torch.eye(4), torch.zeros(4, 2)))
-    assert ilq._compiled_rollout(g, x0, xbar, ubar, P, a, alpha, None) is None  # type: ignore[arg-type]
+    assert kernels.rollout(g, x0, xbar, ubar, P, a, alpha, None) is None  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("convexify", [True, False])
@@ -208,16 +207,16 @@ def test_compiled_expansion_matches_torch(
     compiled expansion writes what the torch expansion writes, and the same pattern."""
     from tests.solve.test_approximate import FEATURES, _weights, make_game, random_point
 
-    from madg.solve.approximate import _quadratize
+    from madg.solve.expand import quadratize_stage
 
     gen = torch.Generator().manual_seed(8)
     feats = [FEATURES[k] for k in sorted(FEATURES)]
     game = make_game(feats, _weights(len(feats), gen), terminal=terminal)
     x, u = random_point(gen)
     x[..., 4:6] = x[..., 0:2] + 0.3  # agents 0 and 1 close: collision cost active
-    C1, QT1, lT1, pat1 = _quadratize(game, x, u, convexify)
+    C1, QT1, lT1, pat1 = quadratize_stage(game, x, u, convexify)
     monkeypatch.setenv("MADG_NO_KERNEL", "1")
-    C0, QT0, lT0, pat0 = _quadratize(game, x, u, convexify)
+    C0, QT0, lT0, pat0 = quadratize_stage(game, x, u, convexify)
     for fast, ref in ((C1, C0), (QT1, QT0), (lT1, lT0)):
         torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-12)
     assert (pat1 == pat0).all()
@@ -231,7 +230,7 @@ def test_compiled_linearization_matches_torch() -> None:
     state flags its game."""
     from tests.solve.test_approximate import FEATURES, _weights, make_game, random_point
 
-    from madg.solve.approximate import _compiled_linearize, linearize_dynamics
+    from madg.solve.expand import linearize_dynamics
 
     gen = torch.Generator().manual_seed(9)
     for dyn in ("unicycle", "double_integrator"):
@@ -241,7 +240,7 @@ def test_compiled_linearization_matches_torch() -> None:
                          dynamics=Unicycle if dyn == "unicycle" else DoubleIntegrator)
         x, u = random_point(gen)
         x[1, 1, 3] = float("nan")
-        out = _compiled_linearize(game, x)
+        out = kernels.linearize(game, x)
         assert out is not None
         A, Bm, finite, (a_pat, b_pat) = out
         A0, B0 = linearize_dynamics(game, x[:, :-1], u)

@@ -21,12 +21,27 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from enum import IntEnum
+from typing import ClassVar, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
 
 Params = Mapping[str, Tensor]
+
+
+class FeatureForm(IntEnum):
+    """The closed forms the compiled expansion knows (:mod:`madg.solve.kernels.features`):
+    a built-in feature class declares its own as ``kernel_code``."""
+
+    SQUARED = 0
+    """||z_in - offset||^2 over the feature's inputs."""
+    SMOOTH_NORM = 1
+    """sqrt(||z_in - offset||^2 + eps) over the feature's inputs."""
+    INVERSE_DISTANCE = 2
+    """sum_j 1 / (||p_i - p_j|| + eps)."""
+    COLLISION = 3
+    """sum_j (scale (||p_i - p_j|| - 2 radius) + 1)^-power."""
 
 
 @runtime_checkable
@@ -127,6 +142,9 @@ class _SmoothNormResidual(_SquaredResidual):
 class GoalDistance(_SmoothNormResidual):
     """Smoothed distance to the goal, ``sqrt(||p - g||^2 + eps)``; param ``goal`` (S, 2)."""
 
+    kernel_code: ClassVar[FeatureForm] = FeatureForm.SMOOTH_NORM
+    kernel_offset: ClassVar[str | None] = "goal"
+
     position: tuple[int, int]
     eps: float = 1e-3
     name: str = "goal_distance"
@@ -143,6 +161,9 @@ class GoalDistance(_SmoothNormResidual):
 @dataclass(frozen=True)
 class GoalQuadratic(_SquaredResidual):
     """Squared distance to the goal, ``||p - g||^2``; param ``goal`` (S, 2)."""
+
+    kernel_code: ClassVar[FeatureForm] = FeatureForm.SQUARED
+    kernel_offset: ClassVar[str | None] = "goal"
 
     position: tuple[int, int]
     name: str = "goal_quadratic"
@@ -171,10 +192,17 @@ def _norm(delta: Tensor) -> Tensor:
 class InverseDistance:
     """Sum over the other agents of ``1 / (||p_i - p_j|| + eps)``."""
 
+    kernel_code: ClassVar[FeatureForm] = FeatureForm.INVERSE_DISTANCE
+    kernel_radius: ClassVar[str | None] = None
+
     position: tuple[int, int]
     others: tuple[tuple[int, int], ...]
     eps: float = 1e-6
     name: str = "inverse_distance"
+
+    def kernel_constants(self) -> tuple[float, float, float]:
+        """(eps, scale, power) of the compiled expansion's pairwise form."""
+        return (self.eps, 0.0, 0.0)
 
     def pair(self, delta: Tensor, params: Params) -> Tensor:
         """Per-pair values (S, J) from relative positions delta (S, J, 2)."""
@@ -195,11 +223,19 @@ class Collision:
     """MaxEnt-MADG's collision cost, sum over others of ``(scale d + 1)^-power``,
     ``d = ||p_i - p_j|| - 2 r``; param ``radius`` (S,)."""
 
+    kernel_code: ClassVar[FeatureForm] = FeatureForm.COLLISION
+    kernel_radius: ClassVar[str | None] = "radius"
+    """The parameter holding the radius r (S,)."""
+
     position: tuple[int, int]
     others: tuple[tuple[int, int], ...]
     scale: float = 0.2
     power: float = 10.0
     name: str = "collision"
+
+    def kernel_constants(self) -> tuple[float, float, float]:
+        """(eps, scale, power) of the compiled expansion's pairwise form."""
+        return (0.0, self.scale, self.power)
 
     def pair(self, delta: Tensor, params: Params) -> Tensor:
         """Per-pair values (S, J) from relative positions delta (S, J, 2)."""
@@ -228,6 +264,9 @@ class Collision:
 class AccelerationNorm(_SmoothNormResidual):
     """Smoothed norm of the agent's control, ``sqrt(||u_i||^2 + eps)``; 0 without control."""
 
+    kernel_code: ClassVar[FeatureForm] = FeatureForm.SMOOTH_NORM
+    kernel_offset: ClassVar[str | None] = None
+
     control: tuple[int, ...]
     eps: float = 1e-6
     name: str = "acceleration_norm"
@@ -243,6 +282,9 @@ class AccelerationNorm(_SmoothNormResidual):
 @dataclass(frozen=True)
 class ControlEffort(_SquaredResidual):
     """Squared norm of the agent's control, ``||u_i||^2``; 0 without control."""
+
+    kernel_code: ClassVar[FeatureForm] = FeatureForm.SQUARED
+    kernel_offset: ClassVar[str | None] = None
 
     control: tuple[int, ...]
     name: str = "control_effort"
@@ -260,6 +302,9 @@ class ReferenceTracking(_SquaredResidual):
     """Squared distance of the agent's state to its reference, ``||s_i - ref_i(t)||^2``;
     param ``reference`` (S, n_i), time-varying (the solver slices it at step t)."""
 
+    kernel_code: ClassVar[FeatureForm] = FeatureForm.SQUARED
+    kernel_offset: ClassVar[str | None] = "reference"
+
     state: tuple[int, ...]
     name: str = "reference_tracking"
     convex: bool = True
@@ -274,6 +319,9 @@ class ReferenceTracking(_SquaredResidual):
 @dataclass(frozen=True)
 class Speed(_SquaredResidual):
     """Squared planar speed ``||v||^2`` from explicit velocity indices."""
+
+    kernel_code: ClassVar[FeatureForm] = FeatureForm.SQUARED
+    kernel_offset: ClassVar[str | None] = None
 
     velocity: tuple[int, int]
     name: str = "speed"

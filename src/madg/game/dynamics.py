@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -43,6 +44,8 @@ class DoubleIntegrator:
     """
 
     name: ClassVar[str] = "double_integrator"
+    kernel_code: ClassVar[int] = 0
+    """The compiled kernels' code of this model (:mod:`madg.solve.kernels.dynamics`)."""
     dt: float = 0.1
     state_dim: int = 4
     control_dim: int = 2
@@ -70,6 +73,15 @@ class DoubleIntegrator:
         """The control (..., 2) taking x to x_next (exact for this forward Euler model)."""
         return (x_next[..., 2:4] - x[..., 2:4]) / self.dt
 
+    @staticmethod
+    def jacobian_pattern() -> tuple[np.ndarray, np.ndarray]:
+        """The entries of df/dx (4, 4) and df/du (4, 2) that can be nonzero."""
+        A = np.eye(4, dtype=bool)
+        A[0, 2] = A[1, 3] = True
+        B = np.zeros((4, 2), dtype=bool)
+        B[2, 0] = B[3, 1] = True
+        return A, B
+
 
 @dataclass(frozen=True)
 class Unicycle:
@@ -81,6 +93,8 @@ class Unicycle:
     """
 
     name: ClassVar[str] = "unicycle"
+    kernel_code: ClassVar[int] = 1
+    """The compiled kernels' code of this model (:mod:`madg.solve.kernels.dynamics`)."""
     dt: float = 0.1
     state_dim: int = 4
     control_dim: int = 2
@@ -118,6 +132,15 @@ class Unicycle:
         dth = x_next[..., 3] - x[..., 3]
         dth = torch.atan2(torch.sin(dth), torch.cos(dth))
         return torch.stack([dv, dth], dim=-1) / self.dt
+
+    @staticmethod
+    def jacobian_pattern() -> tuple[np.ndarray, np.ndarray]:
+        """The entries of df/dx (4, 4) and df/du (4, 2) that can be nonzero."""
+        A = np.eye(4, dtype=bool)
+        A[0:2, 2:4] = True
+        B = np.zeros((4, 2), dtype=bool)
+        B[2, 0] = B[3, 1] = True
+        return A, B
 
 
 @dataclass(frozen=True)

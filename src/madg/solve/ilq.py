@@ -29,168 +29,20 @@ each reported per game; they are never returned as silent NaN.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from madg.errors import InvalidValueError, ShapeError
+from madg.errors import ShapeError
 from madg.game.game import Game
-from madg.solve.approximate import StageWorkspace, _flat_params, expand_game, shift_regularize
-from madg.solve.lq import LQGame, LQSolution, ece_covariance, solve_lq_game
+from madg.solve import kernels
+from madg.solve.expand import StageWorkspace, expand_game
+from madg.solve.lq import LQSolution, ece_covariance
+from madg.solve.regularize import solve_regularized
+from madg.solve.solution import GameSolution, SolverSettings, total_costs
 
-
-@dataclass(frozen=True)
-class SolverSettings:
-    """Settings of :func:`solve_game`."""
-
-    max_iterations: int = 50
-    """Most iterations per game (the expansion at the initial nominal counts as one)."""
-    tolerance: float = 1e-3
-    """Converged when the equilibrium residual max_t ||y_t||_inf (the largest gradient of any
-    agent's Q-function in its own control, cost units per control unit) falls below this."""
-    temperature: float = 1.0
-    """ECE temperature tau: covariance tau (S^ii)^-1; 0 gives the deterministic Nash game."""
-    max_forced_steps: int = 40
-    """Times per game a step is taken without progress when no step size makes any (a
-    non-monotone escape, e.g. from a symmetric stand-off); then the game is stalled."""
-    max_step_halvings: int = 8
-    """Shorter steps 2^-1 .. 2^-K tried (in one batched call) when a full step makes no
-    progress; a game with none that does is stalled."""
-    control_regularization: float = 1e-6
-    """Added to the diagonal of each agent's own-control cost Hessian."""
-    state_regularization: float = 0.0
-    """Smallest shift mu of each agent's state Hessian; per game, mu grows tenfold (from
-    1e-3) while an agent's own-control problem is ill-posed and relaxes tenfold after
-    every accepted step (Levenberg-Marquardt)."""
-    convexify: bool = True
-    """Project cost Hessians onto the PSD cone (exact gradients kept): per feature for the
-    built-in feature costs, by an eigenvalue clip for any other cost. Without it the
-    iteration can be drawn to saddle points (agents passing through each other)."""
-    max_regularization_increases: int = 10
-    """Tenfold increases of the shift before a game counts as failed."""
-    divergence_threshold: float = 1e6
-    """A rollout with any |state| above this counts as diverged."""
-
-    def __post_init__(self) -> None:
-        if self.max_iterations < 1:
-            raise InvalidValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
-        if not self.tolerance > 0:
-            raise InvalidValueError(f"tolerance must be > 0, got {self.tolerance}")
-        if self.temperature < 0:
-            raise InvalidValueError(f"temperature must be >= 0, got {self.temperature}")
-        if self.control_regularization <= 0:
-            raise InvalidValueError("control_regularization must be > 0")
-        if self.state_regularization < 0:
-            raise InvalidValueError("state_regularization must be >= 0")
-
-
-@dataclass(frozen=True)
-class GameSolution:
-    """ECE of a batch of games: agent controls u_t ~ N(-P_t x_t - offsets_t, Sigma_t).
-
-    Attributes:
-        states: (B, T+1, n) nominal (mean) joint states.
-        controls: (B, T, M) nominal joint controls.
-        gains: (B, T, M, n) feedback gains P_t.
-        offsets: (B, T, M) offsets in absolute coordinates: u_t = -P_t x_t - offsets_t
-            reproduces the nominal, offsets_t = -(controls_t + P_t states_t).
-        covariances: (B, T, M, M) block-diagonal ECE covariances (per-agent blocks).
-        value_matrices: (B, N, n, n) value Hessians Z^i_0 of the first step (deviation
-            coordinates; :func:`madg.solve.solve_lq_game` gives every step's).
-        value_vectors: (B, N, n) value gradients zeta^i_0 of the first step.
-        costs: (B, N) each agent's total cost along the nominal trajectory.
-        converged: (B,) equilibrium residual below the tolerance.
-        iterations: (B,) iterations used, at most ``max_iterations`` (the expansion at the
-            initial nominal counts as the first; an iteration's line search may try
-            several step sizes).
-        residual: (B,) final equilibrium residual max_t ||y_t||_inf (see the module doc).
-        failed: (B,) the initial nominal could not be expanded (non-finite rollout or
-            ill-posed LQ game); such a game's states may be non-finite, its gains and
-            offsets are zero. Later failures only reject steps (the result is the last
-            good iterate).
-        temperature: the ECE temperature the covariances were computed with.
-    """
-
-    states: Tensor
-    controls: Tensor
-    gains: Tensor
-    offsets: Tensor
-    covariances: Tensor
-    value_matrices: Tensor
-    value_vectors: Tensor
-    costs: Tensor
-    converged: Tensor
-    iterations: Tensor
-    residual: Tensor
-    failed: Tensor
-    temperature: float
-
-    @property
-    def batch_size(self) -> int:
-        return int(self.states.shape[0])
-
-    @property
-    def horizon(self) -> int:
-        return int(self.controls.shape[1])
-
-    def mean_control(self, t: int, x: Tensor) -> Tensor:
-        """Mean control (B, M) of the feedback policy at step t in joint state x (B, n)."""
-        return self.controls[:, t] - (
-            self.gains[:, t] @ (x - self.states[:, t]).unsqueeze(-1)
-        ).squeeze(-1)
-
-    def select(self, index: Tensor) -> GameSolution:
-        """The sub-batch ``index`` of the solution."""
-        kw: dict[str, Any] = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            kw[f.name] = v.index_select(0, index.to(v.device)) if isinstance(v, Tensor) else v
-        return GameSolution(**kw)
-
-
-def total_costs(game: Game, x: Tensor, u: Tensor) -> Tensor:
-    """Each agent's total cost (B, N) along x (B, T+1, n), u (B, T, M)."""
-    b, T1, n = x.shape
-    T = T1 - 1
-    M = u.shape[-1]
-    t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat(b)
-    t_end = torch.full((b,), float(T), device=x.device, dtype=x.dtype)
-    xf, uf = x[:, :T].reshape(b * T, n), u.reshape(b * T, M)
-    out = []
-    for i, agent in enumerate(game.agents):
-        run = agent.cost(xf, uf, t_run, _flat_params(game, i, b, T)).reshape(b, T).sum(1)
-        end = agent.cost(x[:, T], None, t_end, _flat_params(game, i, b, 1, offset=T))
-        out.append(run + end)
-    return torch.stack(out, dim=-1)
-
-
-def _solve_regularized(
-    lq: LQGame, mu: Tensor, settings: SolverSettings
-) -> tuple[LQSolution, Tensor]:
-    """Solve the LQ game with the smallest shift mu_b * 10^k (k = 0, 1, ...) that makes
-    every agent's problem well-posed; returns the solution and the shifts used."""
-    mu = mu.clone()
-    base = lq if bool((mu == 0).all()) else shift_regularize(lq, mu)
-    sol = solve_lq_game(
-        base, settings.temperature, check=False, keep_values=False, covariance=False
-    )
-    for _ in range(settings.max_regularization_increases):
-        bad = torch.nonzero(~sol.ok).flatten()
-        if bad.numel() == 0:
-            break
-        mu[bad] = torch.clamp(mu[bad] * 10.0, min=1e-3)
-        sub = solve_lq_game(
-            shift_regularize(lq.select(bad), mu[bad]),
-            settings.temperature,
-            check=False,
-            keep_values=False,
-            covariance=False,
-        )
-        for k in ("P", "a", "Z", "zeta", "own_hessian", "ok", "control_gradient"):
-            getattr(sol, k)[bad] = getattr(sub, k)
-    return sol, mu
+__all__ = ["GameSolution", "SolverSettings", "solve_game", "total_costs"]
 
 
 def _expand_and_solve(
@@ -215,14 +67,15 @@ def _expand_and_solve(
         game, x, u, settings.convexify, settings.control_regularization, workspace
     )
     bad |= nonfinite
-    sol, mu = _solve_regularized(lq, mu, settings)
+    sol, mu = solve_regularized(lq, mu, settings.temperature,
+                                settings.max_regularization_increases)
     bad |= ~sol.ok
     residual = sol.control_gradient.abs().flatten(1).amax(1)
     residual = torch.where(bad, torch.full_like(residual, float("inf")), residual)
     return sol, residual, mu
 
 
-def _rollout(
+def rollout(
     game: Game,
     x0: Tensor,
     xbar: Tensor,
@@ -236,7 +89,7 @@ def _rollout(
     step size in alpha (K,), of the games ``index`` (K,) of x0, xbar, ubar, P and a
     (every game once when None). In torch it is written u_t = f_t - P_t x_t with the
     feedforward f_t = u_bar_t + P_t x_bar_t - alpha a_t of every step computed at once."""
-    compiled = _compiled_rollout(game, x0, xbar, ubar, P, a, alpha, index)
+    compiled = kernels.rollout(game, x0, xbar, ubar, P, a, alpha, index)
     if compiled is not None:
         return compiled
     if index is not None:
@@ -254,49 +107,6 @@ def _rollout(
     return torch.stack(xs, dim=1), torch.stack(us, dim=1)
 
 
-def _compiled_rollout(
-    game: Game,
-    x0: Tensor,
-    xbar: Tensor,
-    ubar: Tensor,
-    P: Tensor,
-    a: Tensor,
-    alpha: Tensor,
-    index: Tensor | None,
-) -> tuple[Tensor, Tensor] | None:
-    """:func:`_rollout` in the compiled kernel when every agent has a built-in model
-    (double integrator or unicycle) and the tensors are float64 CPU tensors outside
-    autograd; None otherwise (the caller rolls out in torch)."""
-    from madg.solve import _kernels
-
-    if not _kernels.serves(x0, xbar, ubar, P, a, alpha):
-        return None
-    models = _kernels.builtin_dynamics(game)
-    if models is None:
-        return None
-    K, T, M = alpha.shape[0], ubar.shape[1], ubar.shape[2]
-    if index is None:
-        index = torch.arange(K)
-    xs = x0.new_empty(K, T + 1, x0.shape[-1])
-    us = x0.new_empty(K, T, M)
-    _kernels.set_threads(torch.get_num_threads())
-    _kernels.rollout_feedback(
-        # Views as they are (the gains are views of the LQ solution's [P | a]): the
-        # kernel reads strided arrays, a copy would cost more than the rollout.
-        x0.numpy(),
-        xbar.numpy(),
-        ubar.numpy(),
-        P.numpy(),
-        a.numpy(),
-        alpha.contiguous().numpy(),
-        index.to(torch.int64).numpy(),
-        *models,
-        xs.numpy(),
-        us.numpy(),
-    )
-    return xs, us
-
-
 def _initial_controls(
     game: Game, x0: Tensor, warm_start: GameSolution | Tensor | None
 ) -> tuple[Tensor, Tensor]:
@@ -312,7 +122,7 @@ def _initial_controls(
                 f"batch {b}, horizon {T}, M={M}, n={game.state_dim}"
             )
         zeros = x0.new_zeros(b)
-        return _rollout(
+        return rollout(
             game,
             x0,
             ws.states.to(x0),
@@ -373,11 +183,11 @@ def _line_search_round(
     whole = group == 1 and idx.numel() == it.x.shape[0]
     if whole:
         sub, mu_try = game, it.mu * 0.1
-        xc, uc = _rollout(game, x0, it.x, it.u, it.P, it.a, alpha)
+        xc, uc = rollout(game, x0, it.x, it.u, it.P, it.a, alpha)
     else:
         sub = game.select(idx) if game.batch_size > 1 else game
         mu_try = it.mu[idx] * 0.1
-        xc, uc = _rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
+        xc, uc = rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
     mu_try = torch.where(
         mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
     )
@@ -428,6 +238,15 @@ def solve_game(
         The per-game :class:`GameSolution` with convergence flags and iteration counts.
     """
     settings = settings or SolverSettings()
+    # One thread count for every kernel call of this solve (torch's at its start).
+    with kernels.threads(torch.get_num_threads()):
+        return _solve(game, x0, settings, warm_start)
+
+
+def _solve(
+    game: Game, x0: Tensor, settings: SolverSettings, warm_start: GameSolution | Tensor | None
+) -> GameSolution:
+    """:func:`solve_game` with its settings resolved."""
     with torch.no_grad():
         x0 = game.check_state(x0)
     b = x0.shape[0]

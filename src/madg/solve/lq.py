@@ -33,13 +33,14 @@ constants, so the gains are the Nash gains and tau = 0 is the deterministic Nash
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from madg.errors import InvalidValueError, NonFiniteError, ShapeError, SolverError
+from madg.solve import kernels
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,14 @@ class LQGame:
         control_dims: (m_1, ..., m_N), summing to M.
         H: (B, T, N, M, n) control-state cross terms, or None (zero).
         r: (B, T, N, M) control gradients, or None (zero).
+        stage: optional storage of the stage costs as homogeneous matrices C~
+            (B, T, N, D, D), D = n + 1 + M (:func:`homogeneous_stage`), of which Q, l,
+            R, H and r are views; the expansion builds its LQ game this way
+            (:meth:`from_stage`), and the LQ pass then reads it in place.
+        pattern: optional (N, D, D) bool: the entries of ``stage`` that can be nonzero
+            (the compiled pass reads only those); only with ``stage``.
+        dyn_patterns: optional (n, n) and (n, M) bool: the entries of A and B that can
+            be nonzero in some game and step (the compiled pass skips the others).
     """
 
     A: Tensor
@@ -69,6 +78,11 @@ class LQGame:
     control_dims: tuple[int, ...]
     H: Tensor | None = None
     r: Tensor | None = None
+    stage: Tensor | None = field(default=None, repr=False, compare=False)
+    pattern: np.ndarray | None = field(default=None, repr=False, compare=False)
+    dyn_patterns: tuple[np.ndarray, np.ndarray] | None = field(
+        default=None, repr=False, compare=False
+    )
 
     def __post_init__(self) -> None:
         if self.A.ndim != 4 or self.A.shape[-1] != self.A.shape[-2]:
@@ -96,24 +110,63 @@ class LQGame:
                 )
             if not torch.isfinite(v).all():
                 raise NonFiniteError(f"LQGame.{name} contains NaN or inf")
+        if self.stage is not None:
+            D = n + 1 + M
+            if tuple(self.stage.shape) != (b, t, N, D, D):
+                raise ShapeError(f"LQGame.stage must be {(b, t, N, D, D)}, got "
+                                 f"{tuple(self.stage.shape)}")
+            views = {"Q": self.stage[..., :n, :n], "l": self.stage[..., :n, n],
+                     "R": self.stage[..., n + 1 :, n + 1 :], "H": self.stage[..., n + 1 :, :n],
+                     "r": self.stage[..., n + 1 :, n]}
+            for name, view in views.items():
+                v = getattr(self, name)
+                if v is None or v.data_ptr() != view.data_ptr() or v.stride() != view.stride():
+                    raise InvalidValueError(
+                        f"LQGame.{name} is not a view of LQGame.stage; a game with other "
+                        "matrices needs stage=None (and pattern=None)"
+                    )
 
     @classmethod
     def trusted(cls, **fields: object) -> LQGame:
         """Build without the shape and finiteness checks (for solver internals whose
         inputs are already checked; the checks cost a pass over every tensor)."""
         obj = object.__new__(cls)
-        stage = fields.pop("stage", None)
-        pattern = fields.pop("pattern", None)
-        if stage is not None:
-            obj.__dict__["_stage"] = stage
-            if pattern is not None:
-                # (N, D, D) bool: the stage matrices are zero outside it.
-                obj.__dict__["_pattern"] = pattern
-        for k in ("H", "r"):
+        for k in ("H", "r", "stage", "pattern", "dyn_patterns"):
             fields.setdefault(k, None)
         for k, v in fields.items():
             object.__setattr__(obj, k, v)
         return obj
+
+    @classmethod
+    def from_stage(
+        cls,
+        A: Tensor,
+        Bm: Tensor,
+        C: Tensor,
+        Q_T: Tensor,
+        l_T: Tensor,
+        control_dims: tuple[int, ...],
+        pattern: np.ndarray | None = None,
+        dyn_patterns: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> LQGame:
+        """The LQ game (unchecked, :meth:`trusted`) whose stage costs are the homogeneous
+        matrices C (B, T, N, D, D), zero outside ``pattern`` (N, D, D) when one is given."""
+        n = A.shape[-1]
+        return cls.trusted(
+            A=A,
+            B=Bm,
+            Q=C[..., :n, :n],
+            l=C[..., :n, n],
+            R=C[..., n + 1 :, n + 1 :],
+            H=C[..., n + 1 :, :n],
+            r=C[..., n + 1 :, n],
+            Q_T=Q_T,
+            l_T=l_T,
+            control_dims=control_dims,
+            stage=C,
+            pattern=pattern,
+            dyn_patterns=dyn_patterns,
+        )
 
     def select(self, index: Tensor) -> LQGame:
         """The sub-batch ``index`` of games."""
@@ -121,14 +174,11 @@ class LQGame:
         for k in ("A", "B", "Q", "l", "R", "Q_T", "l_T", "H", "r"):
             v = getattr(self, k)
             kw[k] = None if v is None else v.index_select(0, index)
-        out = LQGame.trusted(**kw)
-        stage = self.__dict__.get("_stage")
-        if stage is not None:
-            out.__dict__["_stage"] = stage.index_select(0, index)
-            for k in ("_pattern", "_dyn_patterns"):
-                if k in self.__dict__:
-                    out.__dict__[k] = self.__dict__[k]
-        return out
+        if self.stage is not None:
+            kw["stage"] = self.stage.index_select(0, index)
+            kw["pattern"] = self.pattern
+            kw["dyn_patterns"] = self.dyn_patterns
+        return LQGame.trusted(**kw)
 
     @property
     def horizon(self) -> int:
@@ -169,6 +219,17 @@ class LQSolution:
     control_gradient: Tensor
     own_hessian: Tensor
 
+    def replace_games(self, index: Tensor, other: LQSolution) -> LQSolution:
+        """A new solution: this one with games ``index`` (K,) replaced by the K games of
+        ``other`` (this one is left as it is)."""
+        kw: dict[str, Tensor | None] = {}
+        for f in fields(self):
+            v, w = getattr(self, f.name), getattr(other, f.name)
+            if (v is None) != (w is None):
+                raise InvalidValueError(f"LQSolution.{f.name} is None in only one solution")
+            kw[f.name] = None if v is None else v.index_put((index,), w)
+        return LQSolution(**kw)  # type: ignore[arg-type]
+
 
 def ece_covariance(own_hessian: Tensor, temperature: float) -> Tensor:
     """ECE covariances tau (S^{ii})^{-1} (..., M, M) from block-diagonal own-control
@@ -198,9 +259,8 @@ def homogeneous_stage(game: LQGame) -> Tensor:
     """Each agent's stage cost as one symmetric matrix (B, T, N, D, D) over the
     homogeneous z~ = (x, 1, u), D = n + 1 + M, so that c^i = 1/2 z~'C~ z~:
     C~ = [[Q, l, H'], [l', 0, r'], [H, r, R]]."""
-    cached = game.__dict__.get("_stage")
-    if cached is not None:
-        return cached
+    if game.stage is not None:
+        return game.stage
     Q, l, R = game.Q, game.l, game.R
     n = Q.shape[-1]
     H = game.H if game.H is not None else R.new_zeros(*R.shape[:-1], n)
@@ -230,7 +290,7 @@ def solve_lq_game(
     above. The agents' products share W~ and K~, so each is one batched matrix product
     over all agents, and no step needs a concatenation of value blocks. For float64 CPU
     tensors outside autograd the same recursion runs in a compiled kernel
-    (:mod:`madg.solve._kernels`; ``MADG_NO_KERNEL=1`` turns it off).
+    (:func:`madg.solve.kernels.lq_pass`; ``MADG_NO_KERNEL=1`` turns it off).
 
     Args:
         game: the LQ game.
@@ -254,21 +314,10 @@ def solve_lq_game(
     VT = A.new_zeros(b, N, n1, n1)
     VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = game.Q_T, game.l_T, game.l_T
     V = _contiguous(VT.transpose(1, 2))
-    if _use_kernel(game):
-        sol_all, y_all, own_t, ok, V_all = _kernel_backward(
-            C,
-            At,
-            Bt,
-            V,
-            game.control_dims,
-            keep_values,
-            game.__dict__.get("_pattern"),
-            game.__dict__.get("_dyn_patterns"),
-        )
-    else:
-        sol_all, y_all, own_t, ok, V_all = _torch_backward(
-            C, At, Bt, V, game.control_dims, keep_values
-        )
+    out = kernels.lq_pass(game, C, At, Bt, V, keep_values)
+    if out is None:
+        out = _torch_backward(C, At, Bt, V, game.control_dims, keep_values)
+    sol_all, y_all, own_t, ok, V_all = out
     P_all, a_all = sol_all[..., :n], sol_all[..., n]
     own = own_t.transpose(0, 1)
     cov = ece_covariance(own, temperature) if covariance else None
@@ -293,89 +342,6 @@ def solve_lq_game(
         control_gradient=y_all,
         own_hessian=own,
     )
-
-
-def _use_kernel(game: LQGame) -> bool:
-    """The compiled backward pass serves float64 CPU tensors outside autograd."""
-    from madg.solve._kernels import serves
-
-    return serves(game.A, game.B, game.Q, game.l, game.R, game.Q_T, game.l_T, game.H, game.r)
-
-
-def _sparse_columns(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Column pointers and row indices of the True entries of mask (r, c)."""
-    nz = mask.T  # (c, r)
-    ptr = np.zeros(nz.shape[0] + 1, dtype=np.int64)
-    ptr[1:] = np.cumsum(nz.sum(1))
-    return ptr, np.nonzero(nz)[1].astype(np.int64)
-
-
-def _kernel_backward(
-    C: Tensor,
-    At: Tensor,
-    Bt: Tensor,
-    V: Tensor,
-    control_dims: Sequence[int],
-    keep_values: bool,
-    pattern: np.ndarray | None = None,
-    dyn_patterns: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The backward pass in the compiled kernel (:mod:`madg.solve._kernels`), with the
-    outputs of :func:`_torch_backward`; only the entries in ``pattern`` (N, D, D) of the
-    stage matrices are read (the others are zero), and of A and B only those in
-    ``dyn_patterns`` (found here when not given)."""
-    from madg.solve._kernels import LANES, lq_backward, nonzero_pattern, set_threads
-
-    T, b, n, _ = At.shape
-    M, N = Bt.shape[-1], len(control_dims)
-    n1, D = n + 1, n + 1 + M
-    Cs = _contiguous(C.permute(1, 2, 3, 4, 0))  # (T, N, D, D, b), the solver's layout
-    At, Bt = _contiguous(At), _contiguous(Bt)
-    # Entries of A and B nonzero in some game and step (compressed sparse columns): the
-    # products skip the others.
-    if dyn_patterns is None:
-        dyn_patterns = (
-            nonzero_pattern(At.view(T * b, n, n).numpy()),
-            nonzero_pattern(Bt.view(T * b, n, M).numpy()),
-        )
-    a_ptr, a_row = _sparse_columns(dyn_patterns[0])
-    b_ptr, b_row = _sparse_columns(dyn_patterns[1])
-    if pattern is None:
-        pattern = np.ones((N, D, D), dtype=bool)
-    c_ptr = np.zeros(N + 1, dtype=np.int64)
-    c_ptr[1:] = np.cumsum(pattern.reshape(N, -1).sum(1))
-    c_idx = np.nonzero(pattern.reshape(N, -1))[1].astype(np.int64)
-    owner = np.repeat(np.arange(N, dtype=np.int64), control_dims)
-    ctrl_start = np.concatenate([[0], np.cumsum(control_dims)]).astype(np.int64)
-    # Batch-first storage (what the solver keeps), returned as time-major views.
-    sol_all = At.new_empty(b, T, M, n1)
-    y_all = At.new_empty(b, T, M)
-    own = At.new_zeros(b, T, M, M)
-    ok = torch.empty(b, dtype=torch.bool)
-    V_all = At.new_empty(T + 1 if keep_values else 1, b, n1, N, n1)
-    set_threads(torch.get_num_threads())
-    lq_backward(
-        Cs.numpy(),
-        At.numpy(),
-        Bt.numpy(),
-        V.numpy(),
-        owner,
-        a_ptr,
-        a_row,
-        b_ptr,
-        b_row,
-        c_ptr,
-        c_idx,
-        ctrl_start,
-        keep_values,
-        LANES,
-        sol_all.numpy(),
-        y_all.numpy(),
-        own.numpy(),
-        ok.numpy(),
-        V_all.numpy(),
-    )
-    return sol_all.transpose(0, 1), y_all.transpose(0, 1), own.transpose(0, 1), ok, V_all
 
 
 def _torch_backward(

@@ -1,0 +1,335 @@
+"""The built-in feature costs, compiled: their expansion into the stage matrices
+(:func:`expand_costs`) and the finiteness check of the stage entries written
+(:func:`finite_stage`).
+
+What the kernel needs to know about a feature is declared by the feature's class
+(:mod:`madg.game.costs`): ``kernel_code`` (which closed form), its input coordinates
+(``inputs``), the parameter its residual subtracts (``kernel_offset``), and for the
+pairwise features ``kernel_constants()`` and ``kernel_radius``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+from madg.game.costs import FeatureCost, FeatureForm
+from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
+
+SQUARED, SMOOTH_NORM = int(FeatureForm.SQUARED), int(FeatureForm.SMOOTH_NORM)
+INVERSE_DISTANCE, COLLISION = int(FeatureForm.INVERSE_DISTANCE), int(FeatureForm.COLLISION)
+"""Feature codes of :func:`expand_features` (the built-in feature costs)."""
+
+
+@numba.njit(cache=True, nogil=True)
+def finite_rows(flat: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(b,) bool: whether the rows ``rows`` of flat (T, K, b) are finite in each game
+    (x * 0 is 0 for finite x and NaN for inf or NaN, and NaN survives a sum)."""
+    T, _, b = flat.shape
+    acc = np.zeros(b)
+    for t in range(T):
+        for e in range(rows.shape[0]):
+            row = flat[t, rows[e]]
+            for l in range(b):
+                acc[l] += row[l] * 0.0
+    return acc == 0.0
+
+
+
+def _expand_features_py(
+    X: np.ndarray,
+    U: np.ndarray,
+    loc_int: np.ndarray,
+    loc_eps: np.ndarray,
+    loc_off: np.ndarray,
+    loc_w: np.ndarray,
+    pair_int: np.ndarray,
+    pair_flt: np.ndarray,
+    pair_w: np.ndarray,
+    pair_rad: np.ndarray,
+    terminal: np.ndarray,
+    convexify: bool,
+    C: np.ndarray,
+    Q_T: np.ndarray,
+    l_T: np.ndarray,
+) -> None:
+    """Gradients and Hessians of built-in feature costs, added into the homogeneous
+    stage matrices (as :func:`madg.solve.structured.structured_expansion` does).
+
+    Args:
+        X: (B, T+1, n) states; U: (B, T, M) controls.
+        loc_int: (F, 7) local features: agent, code (``SQUARED`` or ``SMOOTH_NORM``), k,
+            then k <= 4 input coordinates of z = (x, u) (controls offset by n).
+        loc_eps: (F,) smoothing of ``SMOOTH_NORM``; loc_off: (B, T+1, F, 4) what the
+            residual subtracts (goal, reference or 0); loc_w: (B, F) weights.
+        pair_int: (P, 4 + J) pairwise features: agent, code (``INVERSE_DISTANCE`` or
+            ``COLLISION``), own position coordinate, J' <= J, then the others' position
+            coordinates; pair_flt: (P, 3) eps, scale, power; pair_w, pair_rad: (B, P)
+            weights and radii.
+        terminal: (N,) whether agent i's state features count at the final step.
+        convexify: project each pair's 2x2 Hessian onto the PSD cone (the local
+            features are convex with non-negative weights; the caller checks).
+        C: (T, N, D, D, B) stage matrices (added into); Q_T (B, N, n, n), l_T (B, N, n)
+            terminal Hessians and gradients (added into).
+    """
+    Bsz, T1, n = X.shape
+    T = T1 - 1
+    F = loc_int.shape[0]
+    P = pair_int.shape[0]
+    # Steps in parallel, games innermost: consecutive games write consecutive entries of
+    # C (its games-innermost layout), and no two steps write the same entry.
+    for t in numba.prange(T1):
+        d = np.empty(4)
+        zi = np.empty(4, dtype=np.int64)
+        g = np.empty(4)
+        h = np.empty((4, 4))
+        last = t == T
+        for b in range(Bsz):
+            for f in range(F):
+                i, code, k = loc_int[f, 0], loc_int[f, 1], loc_int[f, 2]
+                has_u = False
+                for j in range(k):
+                    c = loc_int[f, 3 + j]
+                    if c >= n:
+                        has_u = True
+                if last and (has_u or not terminal[i]):
+                    continue
+                w = loc_w[b, f]
+                for j in range(k):
+                    c = loc_int[f, 3 + j]
+                    v = U[b, t, c - n] if c >= n else X[b, t, c]
+                    d[j] = v - loc_off[b, t, f, j]
+                    zi[j] = c + 1 if c >= n else c  # homogeneous (x, 1, u)
+                if code == SQUARED:
+                    for j in range(k):
+                        g[j] = 2.0 * w * d[j]
+                        for j2 in range(k):
+                            h[j, j2] = 2.0 * w if j == j2 else 0.0
+                else:
+                    s2 = loc_eps[f]
+                    for j in range(k):
+                        s2 += d[j] * d[j]
+                    inv = 1.0 / np.sqrt(s2)
+                    for j in range(k):
+                        g[j] = d[j] * inv
+                    for j in range(k):
+                        for j2 in range(k):
+                            e = 1.0 if j == j2 else 0.0
+                            h[j, j2] = w * inv * (e - g[j] * g[j2])
+                    for j in range(k):
+                        g[j] *= w
+                if last:
+                    for j in range(k):
+                        l_T[b, i, zi[j]] += g[j]
+                        for j2 in range(k):
+                            Q_T[b, i, zi[j], zi[j2]] += h[j, j2]
+                else:
+                    for j in range(k):
+                        C[t, i, zi[j], n, b] += g[j]
+                        C[t, i, n, zi[j], b] += g[j]
+                        for j2 in range(k):
+                            C[t, i, zi[j], zi[j2], b] += h[j, j2]
+            for p in range(P):
+                i, code, p0, J = pair_int[p, 0], pair_int[p, 1], pair_int[p, 2], pair_int[p, 3]
+                if last and not terminal[i]:
+                    continue
+                w = pair_w[b, p]
+                for q in range(J):
+                    o = pair_int[p, 4 + q]
+                    dx = X[b, t, p0] - X[b, t, o]
+                    dy = X[b, t, p0 + 1] - X[b, t, o + 1]
+                    r = np.sqrt(dx * dx + dy * dy + 1e-12)
+                    if code == INVERSE_DISTANCE:
+                        iv = 1.0 / (r + pair_flt[p, 0])
+                        f1 = -iv * iv
+                        f2 = 2.0 * iv * iv * iv
+                    else:
+                        sc, pw = pair_flt[p, 1], pair_flt[p, 2]
+                        raw = sc * (r - 2.0 * pair_rad[b, p]) + 1.0
+                        if raw > 1e-3:
+                            f1 = -pw * sc * raw ** (-pw - 1.0)
+                            f2 = pw * (pw + 1.0) * sc * sc * raw ** (-pw - 2.0)
+                        else:
+                            f1 = 0.0
+                            f2 = 0.0
+                    ir = 1.0 / r
+                    g0 = w * f1 * ir * dx
+                    g1 = w * f1 * ir * dy
+                    al = (f2 - f1 * ir) * ir * ir
+                    h00 = w * (al * dx * dx + f1 * ir)
+                    h01 = w * (al * dx * dy)
+                    h11 = w * (al * dy * dy + f1 * ir)
+                    if convexify:
+                        m = 0.5 * (h00 + h11)
+                        rad = np.sqrt((0.5 * (h00 - h11)) ** 2 + h01 * h01)
+                        lo, hi = m - rad, m + rad
+                        if lo < 0.0:
+                            if hi <= 0.0:
+                                h00 = h01 = h11 = 0.0
+                            else:
+                                sca = hi / max(2.0 * rad, 1e-300)
+                                h00 = sca * (h00 - lo)
+                                h01 = sca * h01
+                                h11 = sca * (h11 - lo)
+                    if last:
+                        l_T[b, i, p0] += g0
+                        l_T[b, i, p0 + 1] += g1
+                        l_T[b, i, o] -= g0
+                        l_T[b, i, o + 1] -= g1
+                        for (ra, rb, sg) in ((p0, p0, 1.0), (p0, o, -1.0), (o, p0, -1.0),
+                                             (o, o, 1.0)):
+                            Q_T[b, i, ra, rb] += sg * h00
+                            Q_T[b, i, ra, rb + 1] += sg * h01
+                            Q_T[b, i, ra + 1, rb] += sg * h01
+                            Q_T[b, i, ra + 1, rb + 1] += sg * h11
+                    else:
+                        C[t, i, p0, n, b] += g0
+                        C[t, i, n, p0, b] += g0
+                        C[t, i, p0 + 1, n, b] += g1
+                        C[t, i, n, p0 + 1, b] += g1
+                        C[t, i, o, n, b] -= g0
+                        C[t, i, n, o, b] -= g0
+                        C[t, i, o + 1, n, b] -= g1
+                        C[t, i, n, o + 1, b] -= g1
+                        for (ra, rb, sg) in ((p0, p0, 1.0), (p0, o, -1.0), (o, p0, -1.0),
+                                             (o, o, 1.0)):
+                            C[t, i, ra, rb, b] += sg * h00
+                            C[t, i, ra, rb + 1, b] += sg * h01
+                            C[t, i, ra + 1, rb, b] += sg * h01
+                            C[t, i, ra + 1, rb + 1, b] += sg * h11
+
+
+expand_features = parallel_kernel(_expand_features_py)
+
+
+def finite_stage(flat: Tensor, rows: np.ndarray) -> Tensor | None:
+    """(b,) whether the rows ``rows`` of the stage storage flat (T, K, b) are finite in
+    each game; None where the kernels do not serve the tensor."""
+    if not serves(flat):
+        return None
+    return torch.from_numpy(finite_rows(flat.numpy(), rows))
+
+
+def _param_over_time(game: Any, i: int, name: str, b: int, T1: int) -> Tensor:
+    """Agent i's parameter ``name`` as (b, T+1, ...) (time-varying ones sliced, the
+    others repeated over time)."""
+    v = game.params[i][name]
+    if name in game.time_varying:
+        v = v[:, :T1]
+    else:
+        v = v.unsqueeze(1).expand(v.shape[0], T1, *v.shape[1:])
+    return v.expand(b, *v.shape[1:])
+
+
+def _known(feature: object) -> FeatureForm | None:
+    """The kernel's form of a feature whose class declares ``kernel_code`` itself (a
+    subclass, which may change the feature, does not inherit it)."""
+    code = vars(type(feature)).get("kernel_code")
+    return None if code is None else FeatureForm(code)
+
+
+def expand_costs(
+    game: Any,
+    x: Tensor,
+    u: Tensor,
+    convexify: bool,
+    C: Tensor,
+    Q_T: Tensor,
+    l_T: Tensor,
+) -> np.ndarray | None:
+    """Expand every agent's cost in the compiled kernel, adding into the stage storage C
+    (B, T, N, D, D) and the terminal Q_T (B, N, n, n), l_T (B, N, n); returns the
+    pattern (N, D, D) of the stage entries written. None (nothing written) where the
+    kernel does not serve: tensors that are not float64 CPU tensors outside autograd, or
+    a cost that is not a :class:`FeatureCost` of features the kernel knows. The kernel
+    writes what the torch expansion writes, per feature in closed form; the local
+    features must have non-negative weights (they are convex then; the torch path
+    projects other local blocks)."""
+    if not serves(x, u, *(v for p in game.params for v in p.values())):
+        return None
+    b, T1, n = x.shape
+    local: list[tuple[list[int], float, Tensor, Tensor]] = []
+    pairs: list[tuple[list[int], tuple[float, float, float], Tensor, Tensor]] = []
+    terminal = []
+    zero4 = x.new_zeros(b, T1, 4)
+    for i, agent in enumerate(game.agents):
+        cost = agent.cost
+        if not isinstance(cost, FeatureCost):
+            return None
+        terminal.append(cost.terminal)
+        w_all = game.params[i]["weights"]
+        for k, feature in enumerate(cost.features):
+            f: Any = feature
+            w = w_all[:, k].expand(b)
+            form = _known(f)
+            if form is None:
+                return None
+            if form in (FeatureForm.INVERSE_DISTANCE, FeatureForm.COLLISION):
+                if f.position[1] != f.position[0] + 1 or any(o[1] != o[0] + 1 for o in f.others):
+                    return None
+                radius = f.kernel_radius
+                rad = w * 0.0 if radius is None else game.params[i][radius].expand(b)
+                pairs.append(([i, int(form), f.position[0], len(f.others)]
+                              + [o[0] for o in f.others], f.kernel_constants(), w, rad))
+                continue
+            ins = list(f.inputs(n))
+            offset = f.kernel_offset
+            off = zero4 if offset is None else _param_over_time(game, i, offset, b, T1)
+            if len(ins) > 4 or off.shape[-1] < len(ins):
+                return None
+            if bool((w < 0).any()):
+                # Concave terms need the local block's projection (torch path); the
+                # same game then expands the same way with and without convexify.
+                return None
+            smooth = form is FeatureForm.SMOOTH_NORM
+            off4 = torch.cat([off[..., : len(ins)], zero4[..., len(ins) :]], dim=-1)
+            local.append(([i, int(form), len(ins), *ins],
+                          float(f.eps) if smooth else 0.0, off4, w))
+    Jmax = max([len(p[0]) - 4 for p in pairs], default=0)
+    loc_int = np.zeros((len(local), 7), dtype=np.int64)
+    for r, (row, *_rest) in enumerate(local):
+        loc_int[r, : len(row)] = row
+    pair_int = np.zeros((len(pairs), 4 + Jmax), dtype=np.int64)
+    for r, (row, *_rest) in enumerate(pairs):
+        pair_int[r, : len(row)] = row
+
+    def stack(vs: list[Tensor], dim: int, shape: tuple[int, ...]) -> np.ndarray:
+        return (torch.stack(vs, dim=dim).contiguous() if vs else x.new_zeros(shape)).numpy()
+
+    expand_features(
+        x.contiguous().numpy(),
+        u.contiguous().numpy(),
+        loc_int,
+        np.asarray([q[1] for q in local], dtype=np.float64),
+        stack([q[2] for q in local], 2, (b, T1, 0, 4)),
+        stack([q[3] for q in local], 1, (b, 0)),
+        pair_int,
+        np.asarray([q[1] for q in pairs], dtype=np.float64).reshape(len(pairs), 3),
+        stack([q[2] for q in pairs], 1, (b, 0)),
+        stack([q[3] for q in pairs], 1, (b, 0)),
+        np.asarray(terminal, dtype=np.bool_),
+        convexify,
+        C.permute(1, 2, 3, 4, 0).numpy(),
+        Q_T.numpy(),
+        l_T.numpy(),
+        threads=thread_count(),
+    )
+    # The stage entries written (homogeneous indices: controls at k + 1).
+    D = C.shape[-1]
+    pattern = np.zeros((game.num_agents, D, D), dtype=bool)
+    for row, *_rest in local:
+        i, k = row[0], row[2]
+        zi = [c + 1 if c >= n else c for c in row[3 : 3 + k]]
+        pattern[i][np.ix_(zi, zi)] = True
+        pattern[i][zi, n] = pattern[i][n, zi] = True
+    for row, *_rest in pairs:
+        i, p0 = row[0], row[2]
+        for o in row[4:]:
+            zi = [p0, p0 + 1, o, o + 1]
+            pattern[i][np.ix_(zi, zi)] = True
+            pattern[i][zi, n] = pattern[i][n, zi] = True
+    return pattern

@@ -1,0 +1,423 @@
+"""The LQ game's backward pass, compiled (numba), and its adaptor :func:`lq_pass`.
+
+The torch backward pass (:func:`madg.solve.lq.solve_lq_game`) costs about 15 tensor
+calls per time step; on the CPU, with matrices of 13 x 13, their fixed cost dominates
+the arithmetic, and at a large batch the batched products run far below the core's
+speed. :func:`lq_backward` does the same recursion in compiled loops: games in blocks
+of :data:`LANES` side by side, innermost, so that every multiply-add runs over a
+contiguous run of games (SIMD); the products read only the stage entries the
+expansion wrote and the entries of A and B that can be nonzero (the joint dynamics are
+block-diagonal over agents, and each agent's Jacobians are sparse).
+
+Per game and step, with W~ = [[A, 0, B], [0, 1, 0]] and V~^i agent i's homogeneous
+value (see :func:`madg.solve.lq.solve_lq_game`):
+
+    Qf~^i = C~^i + W~'V~^i W~,    S [P | a] = [Y | y] (agent i's control rows of Qf~^i),
+    V~^i <- K~'Qf~^i K~,  K~ = [[I], [-P, -a]].
+
+The coupled systems of a block are solved together by Gaussian elimination without
+pivoting; a game whose pivot is small against its row (|d| <= 1e-3 max) is redone with
+partial pivoting, where an exactly zero pivot flags the game (as
+``torch.linalg.solve_ex`` does).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
+
+if TYPE_CHECKING:
+    from madg.solve.lq import LQGame
+
+LANES = 64
+"""Games processed side by side in the LQ pass, for every problem size. Long runs of
+games beat a block that fits the cache: at 500 games, 4 agents took 540 ms a pass with
+13 games a block (the block's work arrays within 256 KB) and 290 ms with 64; 8 agents
+(100 games) 1590 ms with 4 and 700 ms with 64."""
+
+
+
+def _lq_backward_py(
+    C: np.ndarray,
+    A: np.ndarray,
+    Bm: np.ndarray,
+    VT: np.ndarray,
+    owner: np.ndarray,
+    a_ptr: np.ndarray,
+    a_row: np.ndarray,
+    b_ptr: np.ndarray,
+    b_row: np.ndarray,
+    c_ptr: np.ndarray,
+    c_idx: np.ndarray,
+    ctrl_start: np.ndarray,
+    keep_values: bool,
+    lanes: int,
+    sol_all: np.ndarray,
+    y_all: np.ndarray,
+    own_all: np.ndarray,
+    ok: np.ndarray,
+    V_all: np.ndarray,
+) -> None:
+    """The backward pass (compiled by numba below).
+
+    Args:
+        C: (T, N, D, D, B) homogeneous stage matrices, games innermost.
+        A: (T, B, n, n), Bm: (T, B, n, M) dynamics.
+        VT: (B, n+1, N, n+1) terminal homogeneous values.
+        owner: (M,) agent owning each control coordinate.
+        a_ptr, a_row: the rows k of column c of A that are nonzero in some game and step
+            are ``a_row[a_ptr[c]:a_ptr[c + 1]]`` (compressed sparse columns).
+        b_ptr, b_row: likewise for Bm.
+        c_ptr, c_idx: agent i's stage entries that may be nonzero, as flat indices
+            r * D + c: ``c_idx[c_ptr[i]:c_ptr[i + 1]]`` (the others are not read).
+        ctrl_start: (N + 1,) agent i's controls are ctrl_start[i]:ctrl_start[i + 1].
+        keep_values: write every step's values to V_all (else only step 0's).
+        lanes: games per block (:data:`LANES`).
+        sol_all: out (B, T, M, n+1) [P | a]; y_all: out (B, T, M) y; own_all: out,
+        zero on entry, (B, T, M, M) the symmetric own-control blocks S^ii; ok: out (B,)
+        False where a coupled system was singular, an S^ii not positive definite or a
+        gain not finite; V_all: out (Tv, B, n+1, N, n+1).
+    """
+    T, N, D = C.shape[0], C.shape[1], C.shape[2]
+    Bsz = C.shape[4]
+    n = A.shape[2]
+    M = Bm.shape[3]
+    n1 = n + 1
+    L = min(lanes, Bsz)
+    nblocks = (Bsz + L - 1) // L
+    for blk in numba.prange(nblocks):
+        b0 = min(blk * L, Bsz - L)  # the last block overlaps the one before (same results)
+        V = np.empty((N, n1, n1, L))
+        VW = np.empty((n1, D, L))
+        Qf = np.empty((N, D, D, L))
+        Sw = np.empty((M, D, L))
+        X = np.empty((M, n1, L))
+        QK = np.empty((D, n1, L))
+        Ab = np.empty((n, n, L))
+        Bb = np.empty((n, M, L))
+        piv_ok = np.empty(L, dtype=np.bool_)
+        Sl = np.empty((M, D))
+        Lc = np.empty((M, M))
+        for l in range(L):
+            ok[b0 + l] = True
+        # Views of this block's games (indices into them are provably non-negative,
+        # which lets the compiler drop negative-index handling and vectorize).
+        VTb = VT[b0 : b0 + L]
+        for i in range(N):
+            for r in range(n1):
+                for c in range(n1):
+                    for l in range(L):
+                        V[i, r, c, l] = VTb[l, r, i, c]
+        for t in range(T - 1, -1, -1):
+            Cb = C[t, :, :, :, b0 : b0 + L]
+            At_ = A[t, b0 : b0 + L]
+            Bt_ = Bm[t, b0 : b0 + L]
+            if keep_values and t == T - 1:
+                Vo = V_all[T, b0 : b0 + L]
+                for r in range(n1):
+                    for i in range(N):
+                        for c in range(n1):
+                            for l in range(L):
+                                Vo[l, r, i, c] = V[i, r, c, l]
+            # The block's dynamics with games innermost (only the entries used).
+            for c in range(n):
+                for e in range(a_ptr[c], a_ptr[c + 1]):
+                    k = a_row[e]
+                    for l in range(L):
+                        Ab[k, c, l] = At_[l, k, c]
+            for j in range(M):
+                for e in range(b_ptr[j], b_ptr[j + 1]):
+                    k = b_row[e]
+                    for l in range(L):
+                        Bb[k, j, l] = Bt_[l, k, j]
+            for i in range(N):
+                # VW = V~ W~: x columns V A, the 1 column V's own, u columns V B.
+                for r in range(n1):
+                    for c in range(D):
+                        for l in range(L):
+                            VW[r, c, l] = 0.0
+                    for l in range(L):
+                        VW[r, n, l] = V[i, r, n, l]
+                    for c in range(n):
+                        for e in range(a_ptr[c], a_ptr[c + 1]):
+                            k = a_row[e]
+                            for l in range(L):
+                                VW[r, c, l] += V[i, r, k, l] * Ab[k, c, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                VW[r, n1 + j, l] += V[i, r, k, l] * Bb[k, j, l]
+                # Qf = C + W~' VW: x rows A' VW, the 1 row VW's, u rows B' VW.
+                for r in range(D):
+                    for c in range(D):
+                        for l in range(L):
+                            Qf[i, r, c, l] = 0.0
+                for e in range(c_ptr[i], c_ptr[i + 1]):
+                    r = c_idx[e] // D
+                    c = c_idx[e] - r * D
+                    for l in range(L):
+                        Qf[i, r, c, l] = Cb[i, r, c, l]
+                for c in range(D):
+                    for l in range(L):
+                        Qf[i, n, c, l] += VW[n, c, l]
+                for r in range(n):
+                    for e in range(a_ptr[r], a_ptr[r + 1]):
+                        k = a_row[e]
+                        for c in range(D):
+                            for l in range(L):
+                                Qf[i, r, c, l] += Ab[k, r, l] * VW[k, c, l]
+                for j in range(M):
+                    for e in range(b_ptr[j], b_ptr[j + 1]):
+                        k = b_row[e]
+                        for c in range(D):
+                            for l in range(L):
+                                Qf[i, n1 + j, c, l] += Bb[k, j, l] * VW[k, c, l]
+            # The coupled systems S [P | a] = [Y | y] (agent i's control rows of Qf~^i):
+            # elimination without pivoting across the block's games at once; a game
+            # whose pivot is small against its row is redone with partial pivoting.
+            Yo = y_all[b0 : b0 + L, t]
+            Oo = own_all[b0 : b0 + L, t]
+            for j in range(M):
+                ow = owner[j]
+                for c in range(D):
+                    for l in range(L):
+                        Sw[j, c, l] = Qf[ow, n1 + j, c, l]
+                for l in range(L):
+                    Yo[l, j] = Qf[ow, n1 + j, n, l]
+                for j2 in range(ctrl_start[ow], ctrl_start[ow + 1]):
+                    for l in range(L):
+                        v = Qf[ow, n1 + j, n1 + j2, l] + Qf[ow, n1 + j2, n1 + j, l]
+                        Oo[l, j, j2] = 0.5 * v
+            for l in range(L):
+                piv_ok[l] = True
+            for p in range(M):
+                for l in range(L):
+                    d = Sw[p, n1 + p, l]
+                    big = 0.0
+                    for c in range(n1 + p, D):
+                        big = max(big, abs(Sw[p, c, l]))
+                    for q in range(p + 1, M):
+                        big = max(big, abs(Sw[q, n1 + p, l]))
+                    if not abs(d) > 1e-3 * big:
+                        piv_ok[l] = False
+                        Sw[p, n1 + p, l] = 1.0  # keeps this lane finite; it is redone
+                for q in range(p + 1, M):
+                    for l in range(L):
+                        X[0, 0, l] = Sw[q, n1 + p, l] / Sw[p, n1 + p, l]
+                    for c in range(D):
+                        for l in range(L):
+                            Sw[q, c, l] -= X[0, 0, l] * Sw[p, c, l]
+            for p in range(M - 1, -1, -1):
+                for c in range(n1):
+                    for l in range(L):
+                        QK[0, c, l] = Sw[p, c, l]
+                    for q in range(p + 1, M):
+                        for l in range(L):
+                            QK[0, c, l] -= Sw[p, n1 + q, l] * X[q, c, l]
+                    for l in range(L):
+                        X[p, c, l] = QK[0, c, l] / Sw[p, n1 + p, l]
+            for l in range(L):
+                if piv_ok[l]:
+                    continue
+                for j in range(M):
+                    for c in range(D):
+                        Sl[j, c] = Qf[owner[j], n1 + j, c, l]
+                info = 0
+                for p in range(M):
+                    piv = p
+                    best = abs(Sl[p, n1 + p])
+                    for q in range(p + 1, M):
+                        cand = abs(Sl[q, n1 + p])
+                        if cand > best:
+                            best = cand
+                            piv = q
+                    if piv != p:
+                        for c in range(D):
+                            tmp = Sl[p, c]
+                            Sl[p, c] = Sl[piv, c]
+                            Sl[piv, c] = tmp
+                    d = Sl[p, n1 + p]
+                    if d == 0.0:
+                        if info == 0:
+                            info = p + 1
+                        continue
+                    for q in range(p + 1, M):
+                        f = Sl[q, n1 + p] / d
+                        if f != 0.0:
+                            for c in range(D):
+                                Sl[q, c] -= f * Sl[p, c]
+                for p in range(M - 1, -1, -1):
+                    d = Sl[p, n1 + p]
+                    for c in range(n1):
+                        s = Sl[p, c]
+                        for q in range(p + 1, M):
+                            s -= Sl[p, n1 + q] * X[q, c, l]
+                        X[p, c, l] = s / d if d != 0.0 else np.nan
+                if info != 0:
+                    ok[b0 + l] = False
+            So = sol_all[b0 : b0 + L, t]
+            for j in range(M):
+                for c in range(n1):
+                    for l in range(L):
+                        So[l, j, c] = X[j, c, l]
+            # Every agent's own-control Hessian must be positive definite (Cholesky) and
+            # every gain finite.
+            for l in range(L):
+                good = ok[b0 + l]
+                for j in range(M):
+                    for c in range(n1):
+                        if not np.isfinite(X[j, c, l]):
+                            good = False
+                for i in range(N):
+                    s0 = ctrl_start[i]
+                    for a in range(s0, ctrl_start[i + 1]):
+                        for c in range(s0, a + 1):
+                            v = Oo[l, a, c]
+                            for k in range(s0, c):
+                                v -= Lc[a, k] * Lc[c, k]
+                            if a == c:
+                                if not v > 0.0:
+                                    good = False
+                                    v = 1.0
+                                Lc[a, a] = np.sqrt(v)
+                            else:
+                                Lc[a, c] = v / Lc[c, c]
+                ok[b0 + l] = good
+            # V~ <- K~' Qf~ K~ with K~ = [[I], [-X]]: QK = Qf~ K~ (its rows of x~ only
+            # on and above the diagonal, the symmetric part is all V~ needs), then V~.
+            for i in range(N):
+                for r in range(D):
+                    c0 = r if r < n1 else 0
+                    for c in range(c0, n1):
+                        for l in range(L):
+                            QK[r, c, l] = Qf[i, r, c, l]
+                    for j in range(M):
+                        for c in range(c0, n1):
+                            for l in range(L):
+                                QK[r, c, l] -= Qf[i, r, n1 + j, l] * X[j, c, l]
+                for r in range(n1):
+                    for c in range(r, n1):
+                        for l in range(L):
+                            V[i, r, c, l] = QK[r, c, l]
+                    for j in range(M):
+                        for c in range(r, n1):
+                            for l in range(L):
+                                V[i, r, c, l] -= X[j, r, l] * QK[n1 + j, c, l]
+                    for c in range(r + 1, n1):
+                        for l in range(L):
+                            V[i, c, r, l] = V[i, r, c, l]
+            if keep_values or t == 0:
+                Vo = V_all[t if keep_values else 0, b0 : b0 + L]
+                for r in range(n1):
+                    for i in range(N):
+                        for c in range(n1):
+                            for l in range(L):
+                                Vo[l, r, i, c] = V[i, r, c, l]
+
+
+
+lq_backward = parallel_kernel(_lq_backward_py)
+
+
+@numba.njit(cache=True, nogil=True)
+def nonzero_pattern(X: np.ndarray) -> np.ndarray:
+    """(r, c) bool: the entries of the matrices X (S, r, c) nonzero in any of them."""
+    S, R, Cc = X.shape
+    out = np.zeros((R, Cc), dtype=np.bool_)
+    for s in range(S):
+        for r in range(R):
+            for c in range(Cc):
+                if X[s, r, c] != 0.0:
+                    out[r, c] = True
+    return out
+
+
+def serves_game(game: LQGame) -> bool:
+    """Whether the compiled pass serves this LQ game (float64 CPU tensors outside
+    autograd, kernels not turned off)."""
+    return serves(game.A, game.B, game.Q, game.l, game.R, game.Q_T, game.l_T, game.H, game.r)
+
+
+def sparse_columns(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column pointers and row indices of the True entries of mask (r, c)."""
+    nz = mask.T  # (c, r)
+    ptr = np.zeros(nz.shape[0] + 1, dtype=np.int64)
+    ptr[1:] = np.cumsum(nz.sum(1))
+    return ptr, np.nonzero(nz)[1].astype(np.int64)
+
+
+def _contiguous(v: Tensor) -> Tensor:
+    return v if v.is_contiguous() else v.contiguous()
+
+
+def lq_pass(
+    game: LQGame, C: Tensor, At: Tensor, Bt: Tensor, V: Tensor, keep_values: bool
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None:
+    """The backward pass of ``game`` in the compiled kernel, from its stage matrices C
+    (b, T, N, D, D), At (T, b, n, n), Bt (T, b, n, M) and the terminal values V
+    (b, n+1, N, n+1), with the outputs of the torch pass (:func:`madg.solve.lq.solve_lq_game`); None
+    when the kernel does not serve the game. Only the stage entries in
+    ``game.pattern`` (N, D, D) are read (the others are zero), and of A and B only
+    those in ``game.dyn_patterns`` (found here when not given)."""
+    if not serves_game(game):
+        return None
+    control_dims = game.control_dims
+    T, b, n, _ = At.shape
+    M, N = Bt.shape[-1], len(control_dims)
+    n1, D = n + 1, n + 1 + M
+    Cs = _contiguous(C.permute(1, 2, 3, 4, 0))  # (T, N, D, D, b), the solver's layout
+    At, Bt = _contiguous(At), _contiguous(Bt)
+    # Entries of A and B nonzero in some game and step (compressed sparse columns): the
+    # products skip the others.
+    dyn_patterns = game.dyn_patterns
+    if dyn_patterns is None:
+        dyn_patterns = (
+            nonzero_pattern(At.view(T * b, n, n).numpy()),
+            nonzero_pattern(Bt.view(T * b, n, M).numpy()),
+        )
+    a_ptr, a_row = sparse_columns(dyn_patterns[0])
+    b_ptr, b_row = sparse_columns(dyn_patterns[1])
+    pattern = game.pattern
+    if pattern is None:
+        pattern = np.ones((N, D, D), dtype=bool)
+    c_ptr = np.zeros(N + 1, dtype=np.int64)
+    c_ptr[1:] = np.cumsum(pattern.reshape(N, -1).sum(1))
+    c_idx = np.nonzero(pattern.reshape(N, -1))[1].astype(np.int64)
+    owner = np.repeat(np.arange(N, dtype=np.int64), control_dims)
+    ctrl_start = np.concatenate([[0], np.cumsum(control_dims)]).astype(np.int64)
+    # Batch-first storage (what the solver keeps), returned as time-major views.
+    sol_all = At.new_empty(b, T, M, n1)
+    y_all = At.new_empty(b, T, M)
+    own = At.new_zeros(b, T, M, M)
+    ok = torch.empty(b, dtype=torch.bool)
+    V_all = At.new_empty(T + 1 if keep_values else 1, b, n1, N, n1)
+    lq_backward(
+        Cs.numpy(),
+        At.numpy(),
+        Bt.numpy(),
+        V.numpy(),
+        owner,
+        a_ptr,
+        a_row,
+        b_ptr,
+        b_row,
+        c_ptr,
+        c_idx,
+        ctrl_start,
+        keep_values,
+        LANES,
+        sol_all.numpy(),
+        y_all.numpy(),
+        own.numpy(),
+        ok.numpy(),
+        V_all.numpy(),
+        threads=thread_count(),
+    )
+    return sol_all.transpose(0, 1), y_all.transpose(0, 1), own.transpose(0, 1), ok, V_all

@@ -1,0 +1,97 @@
+"""What every compiled kernel shares: numba's builds, the thread count, the lock.
+
+A kernel is compiled twice (each build on first use, cached beside its source): with
+its ``prange`` loops on numba's thread pool, used when more than one thread is asked
+for, and as plain loops. Both give the same numbers (no loop reduces across
+iterations). The thread count is an argument of every kernel call; the adaptors take it
+from :func:`threads` (a context manager a solve enters once) or, outside one, from
+``torch.get_num_threads()``. No module state changes per call.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import types
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+from typing import Any
+
+import numba
+import torch
+
+# numba's own thread pool: its OpenMP layer would share (and fight over) the OpenMP
+# runtime torch has loaded.
+if numba.config.THREADING_LAYER == "default":  # type: ignore[attr-defined]
+    numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]
+
+LOCK = threading.Lock()
+"""numba's workqueue pool must not be entered from two threads at once."""
+
+_SCOPED_THREADS: ContextVar[int | None] = ContextVar("madg_kernel_threads", default=None)
+"""The thread count of the enclosing :func:`threads` block (None outside one)."""
+
+
+def clamp_threads(count: int) -> int:
+    """``count`` limited to 1 .. the size of numba's pool."""
+    return max(1, min(count, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
+
+
+@contextmanager
+def threads(count: int) -> Iterator[None]:
+    """Run the kernels called inside the block on ``count`` threads (1: serial builds).
+    Scoped to the block and to the calling thread (a context variable)."""
+    token = _SCOPED_THREADS.set(clamp_threads(count))
+    try:
+        yield
+    finally:
+        _SCOPED_THREADS.reset(token)
+
+
+def thread_count() -> int:
+    """Threads for a kernel call: the enclosing :func:`threads` block's, else torch's."""
+    scoped = _SCOPED_THREADS.get()
+    return clamp_threads(torch.get_num_threads()) if scoped is None else scoped
+
+
+def parallel_kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` compiled twice (each on first use, cached beside its source): with its
+    ``prange`` loops run on numba's thread pool, else as plain loops (the parallel build
+    takes ~4x longer to compile: 19 s against ~5 s for the LQ pass). The returned
+    function takes the kernel's arguments and ``threads=`` (keyword); calls take turns
+    under :data:`LOCK`."""
+    # A copy under another name for the serial build: numba's cache index does not key
+    # on the parallel flag, so the two builds of one function would share cache entries.
+    plain = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_serial",
+                               fn.__defaults__, fn.__closure__)
+    plain.__qualname__ = fn.__qualname__ + "_serial"
+    serial = numba.njit(cache=True, nogil=True)(plain)
+    parallel = numba.njit(cache=True, parallel=True, nogil=True)(fn)
+
+    def call(*args: Any, threads: int) -> Any:
+        with LOCK:
+            if threads > 1:
+                if numba.get_num_threads() != threads:
+                    numba.set_num_threads(threads)
+                return parallel(*args)
+            return serial(*args)
+
+    call.__doc__ = fn.__doc__
+    return call
+
+
+def kernel_available() -> bool:
+    """Whether the compiled kernels are used (they are unless ``MADG_NO_KERNEL=1``)."""
+    return os.environ.get("MADG_NO_KERNEL", "") not in ("1", "true", "yes")
+
+
+def serves(*tensors: Any) -> bool:
+    """Whether the kernels serve these tensors (None entries skipped): all float64 on the
+    CPU, none needing gradients, and the kernels not turned off."""
+    ts = [t for t in tensors if t is not None]
+    return (
+        kernel_available()
+        and all(t.device.type == "cpu" and t.dtype == torch.float64 for t in ts)
+        and not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
+    )
