@@ -37,9 +37,14 @@ from madg.data.dataset import TEST, TRAIN, VAL, Dataset
 from madg.data.scenarios import Episodes, Scenario, get_scenario
 from madg.data.stats import quality_stats
 from madg.errors import DataError, MadgError
-from madg.game.game import Game
-from madg.solve.ilq import SolverSettings, solve_game
-from madg.solve.simulate import window_game
+from madg.solve.ilq import SolverSettings
+from madg.solve.simulate import (
+    DrawnNoise,
+    Sampling,
+    policy_rollout,
+    receding_horizon,
+    solve_retrying,
+)
 
 EXECUTION_ONLY = frozenset({"batch_size", "threads"})
 """GenerateSettings fields that do not change the data (not stored in the file)."""
@@ -281,38 +286,6 @@ def split_assignment(seed: int, episodes: int, fractions: Sequence[float]) -> Te
 # ---- simulation ------------------------------------------------------------------------
 
 
-def _sample(mean: Tensor, chol: Tensor | None, eps: Tensor, std: float | None) -> Tensor:
-    """mean (B, M) + L eps (L (B, M, M) Cholesky factor) or + std * eps; else the mean."""
-    if chol is not None:
-        return mean + (chol @ eps.unsqueeze(-1)).squeeze(-1)
-    if std is not None:
-        return mean + std * eps
-    return mean
-
-
-def _cholesky(cov: Tensor) -> Tensor:
-    L, info = torch.linalg.cholesky_ex(cov)
-    return torch.where((info == 0)[..., None, None], L, torch.zeros_like(L))
-
-
-@dataclass(frozen=True)
-class _Noise:
-    """How controls are sampled: ``sampling`` and the pre-drawn noise of the batch."""
-
-    sampling: str
-    std: float
-    eps: Tensor  # (B, T, M)
-    process: Tensor | None  # (B, T, n)
-    process_std: float
-
-
-def _step(game: Game, x: Tensor, u: Tensor, noise: _Noise, t: int) -> Tensor:
-    nxt = game.step(x, u)
-    if noise.process is not None:
-        nxt = nxt + noise.process_std * noise.process[:, t]
-    return nxt
-
-
 @dataclass
 class _Outcome:
     """Per-episode results of one batch (B episodes)."""
@@ -324,85 +297,30 @@ class _Outcome:
     retried: Tensor  # (B,)
 
 
-def _full(ep: Episodes, solver: SolverSettings, retries: int, noise: _Noise,
-          progress: Callable[[], None]) -> _Outcome:
-    """One full-horizon solve per episode (retried on the next warm start with twice the
-    iterations), then a closed-loop rollout of the sampled ECE policy.
-
-    The rollout is :func:`madg.solve.simulate`'s, but with each episode's pre-drawn noise
-    (``simulate`` draws one batch-wide stream, which would tie an episode's numbers to
-    its batch)."""
-    warm = ep.warm_starts
-    sol = solve_game(ep.game, ep.x0, solver, warm_start=warm[0] if warm else None)
-    retried = torch.zeros_like(sol.converged)
-    progress()
-    for r in range(1, retries + 1):
-        bad = torch.nonzero(~sol.converged).flatten()
-        if bad.numel() == 0:
-            break
-        ws = warm[r % len(warm)][bad] if warm else None
-        settings = replace(solver, max_iterations=solver.max_iterations * 2**r)
-        sub = solve_game(ep.game.select(bad), ep.x0[bad], settings, warm_start=ws)
-        retried[bad] = True
-        sol.iterations[bad] += sub.iterations
-        fix, ok = bad[sub.converged], sub.converged
-        for name in ("states", "controls", "gains", "offsets", "covariances", "converged"):
-            getattr(sol, name)[fix] = getattr(sub, name)[ok]
-        progress()
-    chol = _cholesky(sol.covariances) if noise.sampling == "ece" else None
-    std = noise.std if noise.sampling == "isotropic" else None
-    xs, us = [ep.x0], []
-    for t in range(sol.horizon):
-        x = xs[-1]
-        u = _sample(sol.mean_control(t, x), None if chol is None else chol[:, t],
-                    noise.eps[:, t], std)
-        us.append(u)
-        xs.append(_step(ep.game, x, u, noise, t))
-    return _Outcome(torch.stack(xs, 1), torch.stack(us, 1), sol.converged, sol.iterations,
-                    retried)
+def _full(ep: Episodes, solver: SolverSettings, retries: int, sampling: Sampling,
+          noise: DrawnNoise, process_noise: float, progress: Callable[[], None]) -> _Outcome:
+    """One full-horizon solve per episode (retried on the scenario's next warm start with
+    twice the iterations), then a closed-loop rollout of the sampled ECE policy with each
+    episode's pre-drawn noise (a batch-wide stream would tie an episode's numbers to its
+    batch)."""
+    out = solve_retrying(ep.game, ep.x0, solver, retries, ep.warm_starts, on_solve=progress)
+    sol = out.solution
+    states, controls = policy_rollout(ep.game, sol, ep.x0, sampling, noise, process_noise)
+    return _Outcome(states, controls, sol.converged, sol.iterations, out.retried)
 
 
 def _receding(ep: Episodes, steps: int, window: int, solver: SolverSettings, retries: int,
-              noise: _Noise, progress: Callable[[], None]) -> _Outcome:
-    """Receding horizon: at each step a ``window``-step game is solved from the current
-    state (warm started by the previous solution shifted one step) and its first sampled
-    control applied. Games whose solve does not converge are re-solved at once with
-    twice the iterations per retry; a converged solve does not depend on the iteration
-    budget, so this equals re-simulating the episode with the larger budget. An episode
-    counts as converged when all its solves did."""
-    game, b = ep.game, ep.x0.shape[0]
-    # The first solve starts from the scenario's warm start cut to the window.
+              sampling: Sampling, noise: DrawnNoise, process_noise: float,
+              progress: Callable[[], None]) -> _Outcome:
+    """Receding horizon (:func:`madg.solve.simulate.receding_horizon`): the first solve
+    starts from the scenario's warm start cut to the window; unconverged solves are
+    retried at once with twice the iterations per retry."""
     warm = ep.warm_starts[0][:, :window] if ep.warm_starts else None
-    xs, us = [ep.x0], []
-    conv = torch.ones(b, dtype=torch.bool)
-    retried = torch.zeros(b, dtype=torch.bool)
-    iters = torch.zeros(b, dtype=torch.long)
-    std = noise.std if noise.sampling == "isotropic" else None
-    for s in range(steps):
-        x = xs[-1]
-        sol = solve_game(window_game(game, s, window), x, solver, warm_start=warm)
-        ok, controls, cov = sol.converged.clone(), sol.controls.clone(), sol.covariances[:, 0]
-        iters += sol.iterations
-        for r in range(1, retries + 1):
-            bad = torch.nonzero(~ok).flatten()
-            if bad.numel() == 0:
-                break
-            sub = solve_game(window_game(game.select(bad), s, window), x[bad],
-                             replace(solver, max_iterations=solver.max_iterations * 2**r),
-                             warm_start=None if warm is None else warm[bad])
-            retried[bad] = True
-            iters[bad] += sub.iterations
-            fix = bad[sub.converged]
-            controls[fix], cov[fix] = sub.controls[sub.converged], sub.covariances[sub.converged, 0]
-            ok[fix] = True
-        conv &= ok
-        chol = _cholesky(cov) if noise.sampling == "ece" else None
-        u = _sample(controls[:, 0], chol, noise.eps[:, s], std)
-        us.append(u)
-        xs.append(_step(game, x, u, noise, s))
-        warm = torch.cat([controls[:, 1:], controls[:, -1:]], dim=1)
-        progress()
-    return _Outcome(torch.stack(xs, 1), torch.stack(us, 1), conv, iters, retried)
+    roll = receding_horizon(ep.game, ep.x0, steps, window, solver, sampling, noise,
+                            process_noise=process_noise, retries=retries, warm_start=warm,
+                            callback=lambda _s: progress())
+    assert roll.retried is not None
+    return _Outcome(roll.states, roll.controls, roll.converged, roll.iterations, roll.retried)
 
 
 # ---- the run ------------------------------------------------------------------------------
@@ -435,6 +353,9 @@ def _generate(plan: Plan, progress: Progress | None) -> Dataset:
     if s.population is not None:
         identity_w = sc.weights_from_uniform(cfg, identity_uniforms(s.seed, s.population))
     split_all = split_assignment(s.seed, s.episodes, s.split)
+    # ECE: the solver's covariances as they are (it solves at the sampling temperature).
+    sampling = Sampling(covariance_scale=1.0 if plan.sampling == "ece" else None,
+                        std=plan.control_noise if plan.sampling == "isotropic" else None)
     batch = s.batch_size or max(len(episodes), 1)
     chunks = [episodes[i : i + batch] for i in range(0, len(episodes), batch)]
     # Progress units: per chunk, the solve and each retry (full) or each step (receding).
@@ -457,12 +378,13 @@ def _generate(plan: Plan, progress: Progress | None) -> Dataset:
         ep = sc.build(cfg, u, weights, s.window if plan.mode == "receding" else T)
         M, n = ep.game.control_dim, ep.game.state_dim
         eps, proc = episode_noise(s.seed, chunk, T, M, n, s.process_noise > 0)
-        noise = _Noise(plan.sampling, plan.control_noise, eps, proc, s.process_noise)
+        noise = DrawnNoise(eps, proc)
         if plan.mode == "full":
-            out = _full(ep, solver, s.retries, noise, tick)
+            out = _full(ep, solver, s.retries, sampling, noise, s.process_noise, tick)
             tick((c + 1) * per_chunk)  # retries that were not needed
         else:
-            out = _receding(ep, T, s.window, solver, s.retries, noise, tick)
+            out = _receding(ep, T, s.window, solver, s.retries, sampling, noise,
+                            s.process_noise, tick)
         parts.append((chunk, out, ep, ids))
 
     return _assemble(plan, parts, split_all, N)
