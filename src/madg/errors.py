@@ -23,3 +23,7 @@ class SolverError(MadgError, RuntimeError):
 
 class DataError(MadgError, ValueError):
     """A data file or array is missing fields, foreign, truncated or inconsistent."""
+
+
+class InvalidTypeError(MadgError, TypeError):
+    """An argument is of the wrong type (a list where a tensor is needed, say)."""

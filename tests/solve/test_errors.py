@@ -217,3 +217,33 @@ def test_settings_validation():
         SolverSettings(tolerance=0.0)
     with pytest.raises(ValueError, match="temperature"):
         SolverSettings(temperature=-0.1)
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["tolerance", "temperature", "control_regularization", "state_regularization",
+     "divergence_threshold"],
+)
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_settings_refuse_non_finite_values_naming_the_field(name, value):
+    with pytest.raises(NonFiniteError, match=f"SolverSettings.{name} must be finite"):
+        SolverSettings(**{name: value})
+    SolverSettings(**{name: 0.5})  # a finite value of the same field is accepted
+
+
+def test_settings_refuse_negative_counts():
+    from madg.errors import InvalidValueError
+
+    for name in ("max_forced_steps", "max_step_halvings", "max_regularization_increases"):
+        with pytest.raises(InvalidValueError, match=name):
+            SolverSettings(**{name: -1})
+    with pytest.raises(InvalidValueError, match="divergence_threshold"):
+        SolverSettings(divergence_threshold=0.0)
+
+
+def test_bad_types_raise_madg_errors():
+    game, _ = _crossing()
+    with pytest.raises(MadgError, match="torch.Tensor"):
+        game.check_state([0.0] * 8)
+    with pytest.raises(TypeError):  # still a TypeError for callers that catch those
+        game.check_state([0.0] * 8)

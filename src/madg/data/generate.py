@@ -24,7 +24,6 @@ the statistics, never kept.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
@@ -33,13 +32,21 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from madg.data.dataset import TEST, TRAIN, VAL, Dataset
+from madg.data.dataset import Dataset
+from madg.data.randomness import (
+    episode_draws,
+    episode_noise,
+    identity_uniforms,
+    split_assignment,
+    stream_seed,
+)
 from madg.data.scenarios import Episodes, Scenario, get_scenario
 from madg.data.stats import quality_stats
 from madg.errors import DataError, MadgError
 from madg.solve.ilq import SolverSettings
 from madg.solve.simulate import (
     DrawnNoise,
+    Rollout,
     Sampling,
     policy_rollout,
     receding_horizon,
@@ -219,86 +226,11 @@ def resolve(settings: GenerateSettings) -> Plan:
                 shard_range(s.episodes, s.shard))
 
 
-# ---- randomness ----------------------------------------------------------------------
-
-
-def stream_seed(seed: int, stream: str, index: int) -> int:
-    """A 64-bit generator seed for item ``index`` of ``stream`` under ``seed`` (a hash, so
-    neighbouring episodes get unrelated streams)."""
-    h = hashlib.blake2b(f"madg/{stream}/{seed}/{index}".encode(), digest_size=8).digest()
-    return int.from_bytes(h, "little")
-
-
-def _generator(seed: int, stream: str, index: int) -> torch.Generator:
-    return torch.Generator().manual_seed(stream_seed(seed, stream, index))
-
-
-def episode_draws(
-    seed: int, episodes: Sequence[int], draws: int, population: int | None, num_agents: int
-) -> tuple[Tensor, Tensor | None]:
-    """Per-episode uniforms (B, draws) and agent identities (B, N) (distinct identities
-    per episode, uniform over the population) or None."""
-    us, ids = [], []
-    for e in episodes:
-        g = _generator(seed, "episode", e)
-        us.append(torch.rand(draws, generator=g, dtype=torch.float64))
-        if population is not None:
-            ids.append(torch.randperm(population, generator=g)[:num_agents])
-    u = torch.stack(us) if us else torch.zeros(0, draws, dtype=torch.float64)
-    return u, (torch.stack(ids) if population is not None else None)
-
-
-def identity_uniforms(seed: int, population: int, k: int = 3) -> Tensor:
-    """Uniforms (P, k) that fix the weights of each identity of a population."""
-    return torch.stack(
-        [torch.rand(k, generator=_generator(seed, "identity", p), dtype=torch.float64)
-         for p in range(population)]
-    )
-
-
-def episode_noise(
-    seed: int, episodes: Sequence[int], steps: int, controls: int, states: int, process: bool
-) -> tuple[Tensor, Tensor | None]:
-    """Standard normal control noise (B, T, M) and process noise (B, T, n) or None."""
-    eps, proc = [], []
-    for e in episodes:
-        g = _generator(seed, "noise", e)
-        eps.append(torch.randn(steps, controls, generator=g, dtype=torch.float64))
-        if process:
-            proc.append(torch.randn(steps, states, generator=g, dtype=torch.float64))
-    return torch.stack(eps), (torch.stack(proc) if process else None)
-
-
-def split_assignment(seed: int, episodes: int, fractions: Sequence[float]) -> Tensor:
-    """Split (E,) of all episodes of a run: a seeded permutation puts round(f_train E)
-    episodes in train, round(f_val E) in val and the rest in test."""
-    perm = torch.randperm(episodes, generator=_generator(seed, "split", 0))
-    rank = torch.empty_like(perm)
-    rank[perm] = torch.arange(episodes)
-    n_train = round(fractions[0] * episodes)
-    n_val = round(fractions[1] * episodes)
-    split = torch.full((episodes,), TEST, dtype=torch.int64)
-    split[rank < n_train + n_val] = VAL
-    split[rank < n_train] = TRAIN
-    return split
-
-
 # ---- simulation ------------------------------------------------------------------------
 
 
-@dataclass
-class _Outcome:
-    """Per-episode results of one batch (B episodes)."""
-
-    states: Tensor  # (B, T+1, n)
-    controls: Tensor  # (B, T, M)
-    converged: Tensor  # (B,)
-    iterations: Tensor  # (B,)
-    retried: Tensor  # (B,)
-
-
 def _full(ep: Episodes, solver: SolverSettings, retries: int, sampling: Sampling,
-          noise: DrawnNoise, process_noise: float, progress: Callable[[], None]) -> _Outcome:
+          noise: DrawnNoise, process_noise: float, progress: Callable[[], None]) -> Rollout:
     """One full-horizon solve per episode (retried on the scenario's next warm start with
     twice the iterations), then a closed-loop rollout of the sampled ECE policy with each
     episode's pre-drawn noise (a batch-wide stream would tie an episode's numbers to its
@@ -306,21 +238,19 @@ def _full(ep: Episodes, solver: SolverSettings, retries: int, sampling: Sampling
     out = solve_retrying(ep.game, ep.x0, solver, retries, ep.warm_starts, on_solve=progress)
     sol = out.solution
     states, controls = policy_rollout(ep.game, sol, ep.x0, sampling, noise, process_noise)
-    return _Outcome(states, controls, sol.converged, sol.iterations, out.retried)
+    return Rollout(states, controls, sol.converged, sol.iterations, out.retried)
 
 
 def _receding(ep: Episodes, steps: int, window: int, solver: SolverSettings, retries: int,
               sampling: Sampling, noise: DrawnNoise, process_noise: float,
-              progress: Callable[[], None]) -> _Outcome:
+              progress: Callable[[], None]) -> Rollout:
     """Receding horizon (:func:`madg.solve.simulate.receding_horizon`): the first solve
     starts from the scenario's warm start cut to the window; unconverged solves are
     retried at once with twice the iterations per retry."""
     warm = ep.warm_starts[0][:, :window] if ep.warm_starts else None
-    roll = receding_horizon(ep.game, ep.x0, steps, window, solver, sampling, noise,
+    return receding_horizon(ep.game, ep.x0, steps, window, solver, sampling, noise,
                             process_noise=process_noise, retries=retries, warm_start=warm,
                             callback=lambda _s: progress())
-    assert roll.retried is not None
-    return _Outcome(roll.states, roll.controls, roll.converged, roll.iterations, roll.retried)
 
 
 # ---- the run ------------------------------------------------------------------------------
@@ -370,7 +300,7 @@ def _generate(plan: Plan, progress: Progress | None) -> Dataset:
         if progress is not None:
             progress(stage, done, units)
 
-    parts: list[tuple[list[int], _Outcome, Episodes, Tensor | None]] = []
+    parts: list[tuple[list[int], Rollout, Episodes, Tensor | None]] = []
     for c, chunk in enumerate(chunks):
         u, ids = episode_draws(s.seed, chunk, sc.draws(cfg), s.population, N)
         weights = None if ids is None or identity_w is None else identity_w[ids]
@@ -390,7 +320,7 @@ def _generate(plan: Plan, progress: Progress | None) -> Dataset:
     return _assemble(plan, parts, split_all, N)
 
 
-def _assemble(plan: Plan, parts: list[tuple[list[int], _Outcome, Episodes, Tensor | None]],
+def _assemble(plan: Plan, parts: list[tuple[list[int], Rollout, Episodes, Tensor | None]],
               split_all: Tensor, N: int) -> Dataset:
     s, sc, cfg = plan.settings, plan.scenario, plan.config
     states, controls, index, ids_all = [], [], [], []
@@ -401,8 +331,9 @@ def _assemble(plan: Plan, parts: list[tuple[list[int], _Outcome, Episodes, Tenso
         keep = out.converged
         idx = torch.tensor(chunk, dtype=torch.int64)
         dropped += idx[~keep].tolist()
-        retried += int(out.retried.sum())
-        first_try += int((keep & ~out.retried).sum())
+        was_retried = torch.zeros_like(keep) if out.retried is None else out.retried
+        retried += int(was_retried.sum())
+        first_try += int((keep & ~was_retried).sum())
         iterations += int(out.iterations.sum())
         B = len(chunk)
         x, u = out.states[keep], out.controls[keep]

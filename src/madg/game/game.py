@@ -18,7 +18,7 @@ from functools import cached_property
 import torch
 from torch import Tensor
 
-from madg.errors import InvalidValueError, NonFiniteError, ShapeError
+from madg.errors import InvalidTypeError, InvalidValueError, NonFiniteError, ShapeError
 from madg.game.costs import Cost
 from madg.game.dynamics import Dynamics
 
@@ -69,7 +69,7 @@ class Game:
         for i, p in enumerate(self.params):
             for k, v in p.items():
                 if not isinstance(v, Tensor):
-                    raise TypeError(f"params[{i}][{k!r}] must be a torch.Tensor")
+                    raise InvalidTypeError(f"params[{i}][{k!r}] must be a torch.Tensor")
                 if v.ndim == 0:
                     raise ShapeError(f"params[{i}][{k!r}] must be batch-first (B, ...), got 0-d")
                 if not torch.isfinite(v).all():
@@ -175,7 +175,7 @@ class Game:
     def check_state(self, x0: Tensor) -> Tensor:
         """Validate an initial joint state (B, n) or (n,); returns (B, n)."""
         if not isinstance(x0, Tensor):
-            raise TypeError(f"x0 must be a torch.Tensor, got {type(x0).__name__}")
+            raise InvalidTypeError(f"x0 must be a torch.Tensor, got {type(x0).__name__}")
         if x0.ndim == 1:
             x0 = x0.unsqueeze(0)
         if x0.ndim != 2 or x0.shape[-1] != self.state_dim:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from madg.errors import InvalidValueError
 from madg.game.costs import FeatureCost
 from madg.solve.derivatives import hessian_columns
 from madg.solve.regularize import project_psd, project_psd2
@@ -201,7 +202,11 @@ def structured_expansion(
     for k, f in pairs:
         pf: Any = f
         p0 = pf.position[0]
-        assert pf.position[1] == p0 + 1, "pairwise features need (x, y) adjacent"
+        if pf.position[1] != p0 + 1:
+            raise InvalidValueError(
+                f"pairwise feature {pf.name!r} needs adjacent (x, y) position indices, got "
+                f"{tuple(pf.position)}"
+            )
         others = [o[0] for o in pf.others]
         delta = x[:, p0 : p0 + 2].unsqueeze(1) - torch.stack(
             [x[:, o : o + 2] for o in others], dim=1
