@@ -95,3 +95,26 @@ def test_kernel_threads_are_scoped_to_a_block():
     with kernels.threads(1):
         assert kernels.thread_count() == 1
     assert kernels.thread_count() == outside
+
+
+def test_parameters_that_need_gradients_take_the_differentiable_path():
+    """The kernels serve no tensor that needs a gradient, private parameters included:
+    the expansion and the LQ pass then run in torch, and autograd reaches the weights
+    and the states; the numbers equal the compiled path's."""
+    b, horizon = 2, 5
+    x0 = torch.tensor(MAXENT_MADG_X0[2], dtype=F64).unsqueeze(0).repeat(b, 1)
+    game = maxent_madg_game(x0, horizon=horizon)
+    u = 0.1 * torch.ones(b, horizon, game.control_dim, dtype=F64)
+    x = game.rollout(x0, u)
+    fast = solve_lq_game(expand_game(game, x, u)[0], check=False)
+    w = game.params[0]["weights"].clone().requires_grad_(True)
+    g = game.with_params((dict(game.params[0], weights=w), *game.params[1:]))
+    lq, bad = expand_game(g, x, u)
+    assert not bool(bad.any()) and lq.stage is not None and lq.stage.requires_grad
+    sol = solve_lq_game(lq, check=False)
+    torch.testing.assert_close(sol.a.detach(), fast.a, rtol=1e-9, atol=1e-9)
+    sol.a.sum().backward()
+    assert w.grad is not None and bool(torch.isfinite(w.grad).all()) and bool(w.grad.ne(0).any())
+    xr = x.clone().requires_grad_(True)
+    solve_lq_game(expand_game(game, xr, u)[0], check=False).P.sum().backward()
+    assert xr.grad is not None and bool(torch.isfinite(xr.grad).all())

@@ -126,18 +126,18 @@ class Game:
 
     # ---- dynamics -----------------------------------------------------------------
     @cached_property
-    def _shared_dynamics(self) -> Dynamics | None:
+    def shared_dynamics(self) -> Dynamics | None:
         """The one dynamics model of all agents, if they share it (then steps batch)."""
         first = self.agents[0].dynamics
         try:
             same = all(a.dynamics == first for a in self.agents[1:])
-        except Exception:  # tensors in a dataclass compare elementwise
+        except RuntimeError:  # tensors in a dataclass compare elementwise (ambiguous bool)
             same = all(a.dynamics is first for a in self.agents[1:])
         return first if same else None
 
     def step(self, x: Tensor, u: Tensor) -> Tensor:
         """Joint dynamics: x (S, n), u (S, M) -> (S, n)."""
-        shared = self._shared_dynamics
+        shared = self.shared_dynamics
         if shared is not None:
             N = self.num_agents
             lead = x.shape[:-1]

@@ -77,7 +77,7 @@ def linearize_dynamics(game: Game, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor
     Bm = x.new_zeros(T, b, n, M)
     xf, uf = time_major_samples(x), time_major_samples(u)
     Af, Bf = A.view(S, n, n), Bm.view(S, n, M)
-    shared = game._shared_dynamics
+    shared = game.shared_dynamics
     if shared is not None:
         N, ni = game.num_agents, game.state_dims[0]
         Ja, Jb = agent_jacobians(shared, xf.reshape(S * N, ni), uf.reshape(S * N, -1))
