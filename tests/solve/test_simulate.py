@@ -102,3 +102,20 @@ def test_policy_rollout_of_the_mean_is_the_nominal_trajectory():
     assert not torch.allclose(noisy, sol.states)
     with pytest.raises(InvalidValueError, match="not both"):
         Sampling(covariance_scale=1.0, std=1.0)
+
+
+def test_continuing_retries_start_from_the_last_attempt():
+    """With continue_last, retry r is the solve with 2^r times the iterations warm
+    started by the previous attempt's controls (as the oracle continues a game), and a
+    retried game keeps its last attempt even when it did not converge."""
+    game, x0 = crossing_benchmark_game(agents=2, batch=6, horizon=20)
+    few = SolverSettings(max_iterations=2)
+    first = solve_game(game, x0, few)
+    bad = torch.nonzero(~first.converged).flatten()
+    assert bad.numel() > 0
+    out = solve_retrying(game, x0, few, retries=1, continue_last=True)
+    again = solve_game(game.select(bad), x0[bad], replace(few, max_iterations=4),
+                       warm_start=first.controls[bad])
+    assert torch.equal(out.solution.states[bad], again.states)
+    assert torch.equal(out.solution.converged[bad], again.converged)
+    assert torch.equal(out.solution.iterations[bad], first.iterations[bad] + again.iterations)

@@ -257,13 +257,18 @@ def solve_retrying(
     retries: int,
     warm_starts: Sequence[WarmStart] = (),
     on_solve: Callable[[], None] | None = None,
+    *,
+    continue_last: bool = False,
 ) -> RetriedSolve:
     """Solve the games, then re-solve those that did not converge up to ``retries``
     times, retry r with 2^r times the iterations and warm started by
     ``warm_starts[r % len(warm_starts)]`` (the first solve by ``warm_starts[0]``; none:
     zero controls). A converged solve does not depend on the iteration budget, so a
-    retry that converges gives what a solve with the larger budget would have.
-    ``on_solve()`` is called after every solve (for progress display)."""
+    retry that converges gives what a solve with the larger budget would have; a game
+    no retry converges keeps its first solve. With ``continue_last`` each retry instead
+    starts from the previous attempt's nominal controls and every retried game keeps
+    its last attempt, converged or not. ``on_solve()`` is called after every solve (for
+    progress display)."""
     if retries < 0:
         raise InvalidValueError(f"retries must be >= 0, got {retries}")
     sol = solve_game(game, x0, settings, warm_start=warm_starts[0] if warm_starts else None)
@@ -275,13 +280,19 @@ def solve_retrying(
         bad = torch.nonzero(~sol.converged).flatten()
         if bad.numel() == 0:
             break
-        warm = _select_warm(warm_starts[r % len(warm_starts)], bad) if warm_starts else None
+        if continue_last:
+            warm: WarmStart = sol.controls[bad]
+        else:
+            warm = _select_warm(warm_starts[r % len(warm_starts)], bad) if warm_starts else None
         more = replace(settings, max_iterations=settings.max_iterations * 2**r)
         sub = solve_game(game.select(bad), x0[bad], more, warm_start=warm)
         retried = retried.index_fill(0, bad, True)
         iterations = iterations.index_add(0, bad, sub.iterations)
-        ok = torch.nonzero(sub.converged).flatten()
-        sol = sol.replace_games(bad[ok], sub.select(ok))
+        if continue_last:
+            sol = sol.replace_games(bad, sub)
+        else:
+            ok = torch.nonzero(sub.converged).flatten()
+            sol = sol.replace_games(bad[ok], sub.select(ok))
         if on_solve is not None:
             on_solve()
     return RetriedSolve(replace(sol, iterations=iterations), retried)
