@@ -4,109 +4,102 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import tyro
 
 from madg.cli.main import Command
-from madg.errors import MadgError
+from madg.errors import DataError, MadgError
+from madg.learn.config import TrainConfig
 
 
 def _load_dataset(path: Path) -> Any:
-    """A madg data file, read by the data stage's loader (madg.data.io)."""
-    try:
-        from madg.data import io
-    except ModuleNotFoundError as e:
-        if e.name == "madg.data.io":
-            raise MadgError("reading data files needs madg.data.io, which this install "
-                            "lacks") from e
-        raise
+    """A madg data file (madg.data.io)."""
+    from madg.data.io import load
+
     if not Path(path).exists():
         raise FileNotFoundError(f"no data file {path}")
-    load = getattr(io, "load_dataset", None) or io.load
     return load(Path(path))
 
 
 @dataclass(frozen=True)
 class TrainSettings:
-    """Train the paper's model (policy, cost, dynamics, embeddings) on a data set."""
+    """Train the paper's model (policy, cost, dynamics, embeddings) on a data set.
+
+    The training settings are :class:`~madg.learn.config.TrainConfig`'s fields: the
+    top-level ones as ``--epochs``, ``--lr``, ..., the networks' as ``--model.FIELD``
+    and the losses' as ``--loss.FIELD`` (the common ones also as ``--dynamics``,
+    ``--policy``, ``--embedding``, ``--logdet``, ``--rollout-steps`` and ``--w-TERM``).
+    Their defaults are the preset's, then the --config file's; a flag always wins."""
 
     data: tyro.conf.Positional[Path]
     """Data file (train split trains, val split validates)."""
     out: Path
     """Run directory for checkpoints, metrics.csv, settings.json and figures."""
+    train: Annotated[TrainConfig, tyro.conf.arg(name="")] = field(default_factory=TrainConfig)
+    """The training run's settings (written to the run's settings.json)."""
     preset: Literal["default", "prototype", "quick"] = "default"
     """Base configuration: the working model, the paper's prototype (reproduce mode,
     for the maxent-madg data), or a tiny quick one."""
     config: Path | None = None
     """JSON file of settings overriding the preset (keys of TrainConfig; "model" and
-    "loss" may be nested objects)."""
+    "loss" may be nested objects); flags override the file."""
     resume: bool = False
-    """Continue the run in --out from its last checkpoint (its own settings)."""
-    device: str = "cpu"
-    """cpu or cuda (cuda:N)."""
-    seed: int | None = None
-    """Seed (default the preset's, 0)."""
-    epochs: int | None = None
-    """Most epochs."""
-    batch_size: int | None = None
-    """Windows per optimiser step."""
-    lr: float | None = None
-    """Peak learning rate."""
-    dynamics: Literal["learned", "known"] | None = None
-    """DynamicsNet or the data's known dynamics model."""
-    policy: Literal["joint", "ego"] | None = None
-    """Joint PolicyNet (the paper's) or the ego-centric shared one."""
-    logdet: Literal["diagonal", "exact"] | None = None
-    """Log-determinant of the ECE term: product of the diagonal or exact."""
-    embedding: Literal["auto", "episode", "identity", "index"] | None = None
-    """What an embedding belongs to."""
-    rollout_steps: int | None = None
-    """Window length of the multi-step rollout loss (1: one-step)."""
-    w_dynamics: float | None = None
-    """Weight of the dynamics loss."""
-    w_entropy: float | None = None
-    """Weight of the ECE entropy (log-determinant) term."""
-    w_ece: float | None = None
-    """Weight of the ECE cost term."""
-    w_acceleration: float | None = None
-    """Weight of the acceleration loss."""
-    w_embedding: float | None = None
-    """Weight of the embedding loss."""
+    """Continue the run in --out from its last checkpoint (its own settings; only
+    --device may differ)."""
     threads: int | None = None
     """torch CPU threads (default torch's)."""
     progress: bool = True
-    """Show a progress bar with every loss term."""
+    """Show the progress with every loss term (a bar on a terminal, a line per epoch
+    otherwise)."""
     figures: bool = True
     """Write Fig. 4 and Fig. 5 into the run directory."""
 
 
-_MODEL_FLAGS = {"dynamics": "dynamics", "policy": "policy", "embedding": "embedding"}
-_LOSS_FLAGS = {"logdet": "logdet", "rollout_steps": "rollout_steps", "w_dynamics": "dynamics",
-               "w_entropy": "entropy", "w_ece": "ece", "w_acceleration": "acceleration",
-               "w_embedding": "embedding"}
-_TOP_FLAGS = ("seed", "epochs", "batch_size", "lr")
+def _run_config(out: Path) -> TrainConfig | None:
+    """The settings of the run in ``out`` (None when there is no checkpoint)."""
+    from madg.learn.checkpoint import load_checkpoint
+
+    path = Path(out) / "last.pt"
+    if not path.exists():
+        return None
+    try:
+        return TrainConfig.from_dict(load_checkpoint(path)["config"])
+    except MadgError as e:
+        raise DataError(f"corrupt checkpoint {path}: {e}") from e
 
 
-def train_config(s: TrainSettings) -> Any:
-    """The TrainConfig the settings ask for: preset, then --config, then flags."""
+def train_defaults(args: Sequence[str]) -> TrainSettings:
+    """The settings ``args`` are parsed over: the preset, updated by the --config file;
+    with --resume, the run's own settings."""
+    from madg.cli.main import option_flag, option_value
     from madg.learn.config import load_config_file, merge
     from madg.learn.presets import preset
 
-    cfg = preset(s.preset)
-    if s.config is not None:
-        cfg = merge(cfg, load_config_file(s.config))
-    over: dict[str, Any] = {k: getattr(s, k) for k in _TOP_FLAGS if getattr(s, k) is not None}
-    model = {v: getattr(s, k) for k, v in _MODEL_FLAGS.items() if getattr(s, k) is not None}
-    loss = {v: getattr(s, k) for k, v in _LOSS_FLAGS.items() if getattr(s, k) is not None}
-    over["device"] = s.device
-    if model:
-        over["model"] = model
-    if loss:
-        over["loss"] = loss
-    return merge(cfg, over)
+    cfg = preset(option_value(args, "preset") or "default")
+    config = option_value(args, "config")
+    if config is not None:
+        cfg = merge(cfg, load_config_file(Path(config)))
+    out = option_value(args, "out")
+    if option_flag(args, "resume") and out is not None:
+        cfg = _run_config(Path(out)) or cfg
+    return TrainSettings(data=tyro.MISSING, out=tyro.MISSING, train=cfg)
+
+
+def _changed(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Flags (``--epochs``, ``--model.policy-hidden``) of the fields where the
+    settings dataclasses ``a`` and ``b`` differ."""
+    out: list[str] = []
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if dataclasses.is_dataclass(x):
+            out += _changed(x, y, f"{prefix}{f.name}.")
+        elif x != y:
+            out.append(f"--{prefix}{f.name.replace('_', '-')}")
+    return out
 
 
 def run_train(s: TrainSettings) -> int:
@@ -117,16 +110,19 @@ def run_train(s: TrainSettings) -> int:
 
     if s.threads is not None:
         torch.set_num_threads(s.threads)
+    cfg = s.train
     if s.resume:
-        given = [k for k in (*_TOP_FLAGS, *_MODEL_FLAGS, *_LOSS_FLAGS, "config")
-                 if getattr(s, k) is not None]
-        if given or s.preset != "default":
+        own = _run_config(s.out)
+        given = [f"--{k}" for k in ("preset", "config")
+                 if getattr(s, k) != getattr(TrainSettings, k)]
+        if own is not None:
+            given += _changed(replace(cfg, device=own.device), own)
+        if given:
             raise MadgError("--resume continues the run with its own settings; drop "
-                            + ", ".join(f"--{k.replace('_', '-')}" for k in given or ["preset"]))
-    cfg = train_config(s)
+                            + ", ".join(given))
     data = _load_dataset(s.data)
     extra = {"command": {k: (str(v) if isinstance(v, Path) else v)
-                         for k, v in dataclasses.asdict(s).items()}}
+                         for k, v in dataclasses.asdict(s).items() if k != "train"}}
     result = train(data, cfg, s.out, resume=s.resume, progress=s.progress,
                    log=None if s.progress else print, extra_settings=extra)
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 reports
@@ -238,7 +234,7 @@ def run_plot_run(s: PlotRunSettings) -> int:
 
 
 COMMANDS = {
-    "train": Command(settings=TrainSettings, run=run_train,
+    "train": Command(settings=TrainSettings, run=run_train, defaults=train_defaults,
                      help="Train the paper's model (policy, cost, dynamics, embeddings)."),
     "adapt": Command(settings=AdaptSettings, run=run_adapt,
                      help="Fit embeddings for new agents on k steps and predict the rest."),

@@ -1,31 +1,47 @@
 """Entry point of the ``madg`` command.
 
 A command is a frozen settings dataclass (one docstring per field) and a function that
-runs it; tyro turns the dataclass into a typed command line, so the CLI, config files
-and the Python API share one definition. Command modules list theirs in a ``COMMANDS``
-dict and are named in :data:`MODULES`; a name may have two words (``madg bench
-solver``, ``madg plot dataset``).
+runs it. tyro turns the settings of every command into one command line with a
+subcommand per command, so the CLI, config files and the Python API share one
+definition. Command modules list theirs in a ``COMMANDS`` dict (name -> :class:`Command`)
+and are named in :data:`MODULES`; a name may have two words (``madg bench solver``,
+``madg plot dataset``), which become nested subcommands.
+
+A command that reads a config file gives a ``defaults`` function: it builds the default
+settings from the file (before the flags are parsed) and tyro parses the flags over
+them, so a flag given on the command line always wins over the file, even where it
+equals the built-in default.
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
-
+from typing import Annotated, Any, Union
 
 @dataclass(frozen=True)
 class Command:
     """A CLI command: its settings dataclass and the function that runs it."""
 
     settings: type
+    """Frozen dataclass of the command's settings (its fields become the flags)."""
     run: Callable[[Any], Any]
+    """Runs the command on parsed settings; returns the exit status (None: 0)."""
     help: str = ""
+    """One line for ``madg --help`` (default: the first line of ``run``'s docstring)."""
+    defaults: Callable[[Sequence[str]], Any] | None = None
+    """Optional: given the command's arguments, the settings to parse the flags over
+    (required fields ``tyro.MISSING``); reads the config file the arguments name."""
+
+    @property
+    def summary(self) -> str:
+        doc = (self.help or self.run.__doc__ or "").strip().splitlines()
+        return doc[0] if doc else ""
 
 
-#: Modules whose ``COMMANDS`` dicts (name -> function) make up the command line.
+#: Modules whose ``COMMANDS`` dicts (name -> Command) make up the command line.
 MODULES = (
     "madg.cli.solver_commands",
     "madg.cli.data_commands",
@@ -48,17 +64,71 @@ def commands() -> dict[str, Command]:
     return out
 
 
-def _usage(cmds: dict[str, Command]) -> str:
-    lines = [
-        "usage: madg COMMAND [ARGS...]   (madg COMMAND --help for its options)",
-        "",
-        "commands:",
-    ]
-    width = max(len(k) for k in cmds) if cmds else 0
-    for name, cmd in sorted(cmds.items()):
-        doc = (cmd.help or cmd.run.__doc__ or "").strip().splitlines()
-        lines.append(f"  {name.ljust(width)}  {doc[0] if doc else ''}")
-    return "\n".join(lines)
+def option_value(args: Sequence[str], name: str) -> str | None:
+    """The value of ``--name VALUE`` or ``--name=VALUE`` in ``args`` (the last one
+    given; None if absent), for ``defaults`` functions that read a file before the
+    flags are parsed."""
+    flags = {f"--{name}", f"--{name.replace('_', '-')}"}
+    value = None
+    for i, a in enumerate(args):
+        key, eq, rest = a.partition("=")
+        if key in flags:
+            value = rest if eq else (args[i + 1] if i + 1 < len(args) else None)
+    return value
+
+
+def option_flag(args: Sequence[str], name: str) -> bool:
+    """Whether the boolean flag ``--name`` is on in ``args`` (``--no-name`` turns it
+    off; the last one wins)."""
+    dashed = name.replace("_", "-")
+    on = False
+    for a in args:
+        if a == f"--{dashed}":
+            on = True
+        elif a == f"--no-{dashed}":
+            on = False
+    return on
+
+
+def _annotated(name: str, cmd: Command, default: Any) -> Any:
+    import tyro
+
+    extra = {} if default is None else {"default": default}
+    return Annotated[cmd.settings, tyro.conf.subcommand(
+        name, description=cmd.help or cmd.run.__doc__ or "", **extra)]
+
+
+def _cli_type(cmds: dict[str, Command], defaults: dict[str, Any]) -> Any:
+    """The tyro type of the whole command line: a union with one subcommand per
+    command, the two-word names grouped under their first word."""
+    import tyro
+
+    groups: dict[str, dict[str, Command]] = {}
+    for name, cmd in cmds.items():
+        head, _, tail = name.partition(" ")
+        groups.setdefault(head, {})[tail] = cmd
+    members = []
+    for head, group in sorted(groups.items()):
+        if "" in group:
+            if len(group) > 1:
+                raise ValueError(f"command {head!r} is also a group of commands")
+            members.append(_annotated(head, group[""], defaults.get(head)))
+            continue
+        inner = [_annotated(tail, cmd, defaults.get(f"{head} {tail}"))
+                 for tail, cmd in sorted(group.items())]
+        if len(inner) == 1:  # a union needs two members: pad with a hidden None
+            inner.append(Annotated[None, tyro.conf.Suppress])
+        desc = "; ".join(f"{tail}: {cmd.summary.rstrip('.')}"
+                         for tail, cmd in sorted(group.items()))
+        members.append(Annotated[Union.__getitem__(tuple(inner)),
+                                 tyro.conf.subcommand(head, description=desc)])
+    return Union.__getitem__(tuple(members))
+
+
+def _name_of(cmds: dict[str, Command], argv: Sequence[str]) -> str | None:
+    if len(argv) >= 2 and f"{argv[0]} {argv[1]}" in cmds:
+        return f"{argv[0]} {argv[1]}"
+    return argv[0] if argv and argv[0] in cmds else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,25 +139,30 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     cmds = commands()
-    if not argv or argv[0] in ("-h", "--help"):
-        print(_usage(cmds))
-        return 0 if argv else 2
-    name = None
-    if len(argv) >= 2 and f"{argv[0]} {argv[1]}" in cmds:
-        name, rest = f"{argv[0]} {argv[1]}", argv[2:]
-    elif argv[0] in cmds:
-        name, rest = argv[0], argv[1:]
-    if name is None:
-        print(f"madg: unknown command {' '.join(argv[:2])!r}\n\n{_usage(cmds)}", file=sys.stderr)
-        return 2
-    cmd = cmds[name]
-    settings: Any = tyro.cli(
-        cmd.settings, args=rest, prog=f"madg {name}", description=cmd.help or cmd.run.__doc__
-    )
+    by_type = {cmd.settings: name for name, cmd in cmds.items()}
+    if len(by_type) != len(cmds):
+        raise ValueError("two commands share one settings class")
+    name = _name_of(cmds, argv)
+    cli = f"madg {name}" if name else "madg"
     try:
-        result = cmd.run(settings)
+        defaults: dict[str, Any] = {}
+        if name is not None and cmds[name].defaults is not None:
+            rest = argv[len(name.split()):]
+            defaults[name] = cmds[name].defaults(rest)  # type: ignore[misc]
+        if not argv:  # no command: the list of commands, and a failing status
+            try:
+                tyro.cli(_cli_type(cmds, defaults), args=["--help"], prog="madg")
+            except SystemExit:
+                return 2
+        settings = tyro.cli(_cli_type(cmds, defaults), args=argv, prog="madg",
+                            description="madg: maximum-entropy multi-agent dynamic games.")
+        name = by_type[type(settings)]
+        cli = f"madg {name}"
+        result = cmds[name].run(settings)
+    # madg's own errors, and files that are missing, present or locked: one line
+    # (``madg NAME: error: ...``, exit status 1) instead of a traceback.
     except (MadgError, FileExistsError, FileNotFoundError, PermissionError) as e:
-        print(f"madg {name}: error: {e}", file=sys.stderr)
+        print(f"{cli}: error: {e}", file=sys.stderr)
         return 1
     return int(result) if isinstance(result, int) else 0
 

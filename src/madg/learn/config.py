@@ -12,18 +12,28 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
+
+import tyro
 
 from madg.errors import MadgError
 
+
+def _flag(name: str) -> Any:
+    """A short extra command-line name of a field (``madg train --dynamics known`` for
+    ``--model.dynamics known``)."""
+    return tyro.conf.arg(aliases=(name,))
+
+
 Activation = Literal["silu", "softplus", "tanh", "relu"]
+EmbeddingOwner = Literal["auto", "episode", "identity", "index"]
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     """Architecture of the policy, cost and dynamics networks and of the embeddings."""
 
-    policy: Literal["joint", "ego"] = "ego"
+    policy: Annotated[Literal["joint", "ego"], _flag("--policy")] = "ego"
     """PolicyNet variant: "joint" maps the joint state and every embedding to every
     control (the paper's Fig. 1, fixed N); "ego" is one network shared by all agents
     (ego state and embedding, the others relative to it pooled), for any N."""
@@ -51,7 +61,7 @@ class ModelConfig:
     cost_context: Literal["joint", "pooled"] = "joint"
     """CostNet's view of the others: the whole joint state (the paper, fixed N) or the
     others relative to the ego agent, pooled (any N)."""
-    dynamics: Literal["learned", "known"] = "learned"
+    dynamics: Annotated[Literal["learned", "known"], _flag("--dynamics")] = "learned"
     """"learned": DynamicsNet; "known": the data's dynamics model from madg.game
     (double_integrator or unicycle) instead, no parameters."""
     dynamics_hidden: int = 128
@@ -69,7 +79,7 @@ class ModelConfig:
     """LayerNorm after each hidden layer of the policy and dynamics networks."""
     embedding_dim: int = 8
     """Size of each agent's private cost embedding."""
-    embedding: Literal["auto", "episode", "identity", "index"] = "auto"
+    embedding: Annotated[EmbeddingOwner, _flag("--embedding")] = "auto"
     """What an embedding belongs to: each agent of each training episode ("episode"),
     each agent identity of the data's agent_ids ("identity"), each agent index shared
     by all episodes ("index", the paper's prototype); "auto": identity when the data
@@ -92,16 +102,16 @@ class ModelConfig:
 class LossConfig:
     """Weights and options of the loss terms (total = sum of weight * term)."""
 
-    dynamics: float = 1.0
+    dynamics: Annotated[float, _flag("--w-dynamics")] = 1.0
     """Weight of the dynamics loss (paper: 1.0)."""
-    entropy: float = 0.1
+    entropy: Annotated[float, _flag("--w-entropy")] = 0.1
     """Weight of the ECE entropy term, the log-determinant of CostNet's control Hessian
     (paper: 0.1). entropy / ece is the ECE temperature tau."""
-    ece: float = 0.1
+    ece: Annotated[float, _flag("--w-ece")] = 0.1
     """Weight of the ECE cost term (paper: 0.1)."""
-    acceleration: float = 0.1
+    acceleration: Annotated[float, _flag("--w-acceleration")] = 0.1
     """Weight of the acceleration loss (paper: 0.1)."""
-    embedding: float = 0.1
+    embedding: Annotated[float, _flag("--w-embedding")] = 0.1
     """Weight of the embedding loss (||e|| - 1)^2 (paper: 0.1)."""
     correction: float = 1.0
     """Weight (as a multiple of ``ece``) of the Laplace correction term: with 1 the ECE
@@ -114,7 +124,7 @@ class LossConfig:
     correction_scale: float = 1.5
     """The sampler's standard deviation as a multiple of the Laplace one (wider
     proposals see more of the cost)."""
-    logdet: Literal["diagonal", "exact"] = "diagonal"
+    logdet: Annotated[Literal["diagonal", "exact"], _flag("--logdet")] = "diagonal"
     """log det of the Hessian: sum of the log diagonal (fast, the paper's) or of the log
     eigenvalues (exact)."""
     hessian_floor: float = 1e-3
@@ -126,7 +136,7 @@ class LossConfig:
     newton_radius: float = 3.0
     """Trust region (normalised control units: data standard deviations) of the Newton
     step that estimates the cost's minimiser from the policy's control."""
-    rollout_steps: int = 1
+    rollout_steps: Annotated[int, _flag("--rollout-steps")] = 1
     """Length L of the windows: the dynamics loss compares an L-step rollout of policy
     and dynamics with the data (1: one-step prediction)."""
     recorded_dynamics: bool = True
