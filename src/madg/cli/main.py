@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Annotated, Any, Union
 
+
 @dataclass(frozen=True)
 class Command:
     """A CLI command: its settings dataclass and the function that runs it."""
