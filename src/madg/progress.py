@@ -61,7 +61,8 @@ class Progress:
                                                                    completed, info)
         self.every_step = every_step
         self._t0 = time.perf_counter()
-        self._printed: tuple[str, int] | None = None  # (description, tenth) last printed
+        # Off a terminal: the (description, tenth or step) of the last line printed.
+        self._printed = (description, self._mark())
         self._bar: Any = None
         self._task: Any = None
 
@@ -118,12 +119,14 @@ class Progress:
             self._bar.update(self._task, completed=self.completed, total=self.total,
                              description=self.description, info=self.info)
             return
-        tenth = (10 * self.completed // self.total) if self.total else 0
-        if self.every_step:
-            tenth = self.completed
-        if self._printed != (self.description, tenth):
-            self._printed = (self.description, tenth)
+        if self._printed != (self.description, self._mark()):
+            self._printed = (self.description, self._mark())
             self._line(self.line())
+
+    def _mark(self) -> int:
+        if self.every_step:
+            return self.completed
+        return 10 * self.completed // self.total if self.total else 0
 
     def line(self) -> str:
         """The plain line for the current state."""
@@ -157,7 +160,6 @@ def progress(items: Iterable[T] | int, description: str, *, total: int | None = 
         total = len(seq)
     with Progress(description, total, file=file, terminal=terminal, enabled=enabled,
                   every_step=every_step) as p:
-        p.update(0)
         for item in seq:
             yield item
             p.update(advance=1)

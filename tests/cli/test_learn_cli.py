@@ -15,7 +15,7 @@ io = pytest.importorskip("madg.data.io")
 
 @pytest.fixture(scope="module")
 def data_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from learn.conftest import goal_seeking  # tests/learn's synthetic data
+    from madg.testing import goal_seeking
 
     path = tmp_path_factory.mktemp("data") / "goals.h5"
     io.save(goal_seeking(E=12, T=8), path)

@@ -6,11 +6,11 @@ import math
 
 import pytest
 import torch
-from evaluate_fixtures import straight_line_data
 
 from madg.evaluate.baselines import ConstantVelocity, constant_velocity
 from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
 from madg.game.dynamics import Unicycle
+from madg.testing import straight_line_data
 
 
 @pytest.mark.parametrize("dynamics", ["double_integrator", "unicycle"])

@@ -197,9 +197,8 @@ def test_bad_input():
 
 
 def test_prior_goals_lie_ahead_at_the_populations_distance():
-    from evaluate_fixtures import straight_line_data
-
     from madg.evaluate.baselines.mairl import prior_goals
+    from madg.testing import straight_line_data
 
     data = straight_line_data(episodes=8, horizon=20, split=[0, 0, 0, 0, 0, 2, 2, 2])
     k = 5

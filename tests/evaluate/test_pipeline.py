@@ -8,7 +8,6 @@ from concurrent.futures import wait
 
 import pytest
 import torch
-from evaluate_fixtures import straight_line_data
 
 from madg.data.dataset import TRAIN
 from madg.errors import MadgError
@@ -21,6 +20,7 @@ from madg.evaluate.pipeline import (
     _with_training,
 )
 from madg.learn.presets import preset
+from madg.testing import straight_line_data
 
 
 def _fail(msg: str) -> None:

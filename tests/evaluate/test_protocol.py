@@ -6,7 +6,6 @@ import json
 
 import pytest
 import torch
-from evaluate_fixtures import straight_line_data
 
 from madg.errors import DataError, InvalidValueError, NonFiniteError, ShapeError
 from madg.evaluate.baselines import ConstantVelocity
@@ -19,6 +18,7 @@ from madg.evaluate.protocol import (
     one_step_errors,
     predict,
 )
+from madg.testing import straight_line_data
 
 
 class Recorder:

@@ -11,8 +11,7 @@ import torch
 from madg.errors import DataError
 from madg.learn.adapt import adapt, prediction_errors
 from madg.learn.config import LossConfig
-
-from .conftest import goal_seeking
+from madg.testing import goal_seeking
 
 
 def test_fitted_embedding_beats_the_mean_embedding_on_held_out_agents(trained_run) -> None:  # type: ignore[no-untyped-def]

@@ -14,8 +14,7 @@ import torch.multiprocessing as mp
 
 from madg.learn.config import ModelConfig, TrainConfig
 from madg.learn.train import train
-
-from .conftest import goal_seeking
+from madg.testing import goal_seeking
 
 CFG = TrainConfig(
     model=ModelConfig(policy_hidden=16, policy_layers=1, cost_hidden=8, cost_layers=1,

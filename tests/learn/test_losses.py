@@ -22,8 +22,7 @@ from madg.learn.losses import (
 from madg.learn.model import MADGModel
 from madg.learn.networks import FunctionCost, FunctionPolicy
 from madg.learn.windows import Batch, gather, window_starts
-
-from .conftest import batch_of, goal_seeking, small_model
+from madg.testing import batch_of, goal_seeking, small_model
 
 GROUPS = ("policy", "cost", "dynamics_net", "embeddings")
 

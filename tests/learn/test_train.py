@@ -17,8 +17,7 @@ from madg.learn.checkpoint import load_checkpoint, load_run
 from madg.learn.config import LossConfig, ModelConfig, TrainConfig
 from madg.learn.train import read_metrics_csv, train
 from madg.learn.windows import prepare
-
-from .conftest import goal_seeking
+from madg.testing import goal_seeking
 
 TRAIN = importlib.import_module("madg.learn.train")
 

@@ -59,33 +59,27 @@ class GenerateCommand(GenerateSettings):
     overwrite: bool = False
     """Replace an existing output file."""
     quiet: bool = False
-    """No progress bar and no summary."""
+    """No progress (a bar on a terminal, a line per stage otherwise) and no summary."""
 
 
 def run_generate(s: GenerateCommand) -> int:
     """Generate a data set (scenario, ECE sampling, split, statistics) into an HDF5 file."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
     from madg.data.generate import generate, resolve
     from madg.data.io import check_output, save
     from madg.data.stats import format_stats
+    from madg.progress import Progress
 
     plan = resolve(s)  # impossible settings fail before any work
     check_output(s.out, s.overwrite)
     t0 = time.perf_counter()
-    if s.quiet:
-        ds = generate(s)
-    else:
-        with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
-                      TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
-                      transient=False) as bar:
-            task = bar.add_task(f"{s.scenario}: {len(plan.episodes)} episodes", total=None)
+    head = f"{s.scenario}, {len(plan.episodes)} episodes"
+    # A bar on a terminal; otherwise a line per stage and at each tenth of the work.
+    with Progress(head, enabled=not s.quiet) as bar:
 
-            def progress(stage: str, done: int, total: int) -> None:
-                bar.update(task, completed=done, total=total,
-                           description=f"{s.scenario}, {len(plan.episodes)} episodes: {stage}")
+        def progress(stage: str, done: int, total: int) -> None:
+            bar.update(done, total=total, description=f"{head}: {stage}")
 
-            ds = generate(s, progress)
+        ds = generate(s, progress)
     seconds = time.perf_counter() - t0
     save(ds, s.out, overwrite=s.overwrite)
     _write_settings(s.out, "generate", s, {"resolved": plan.as_json()})

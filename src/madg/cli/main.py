@@ -15,6 +15,7 @@ equals the built-in default.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import sys
 from collections.abc import Callable, Sequence
@@ -132,38 +133,44 @@ def _name_of(cmds: dict[str, Command], argv: Sequence[str]) -> str | None:
     return argv[0] if argv and argv[0] in cmds else None
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run ``madg``; returns the exit status."""
+def parse(argv: Sequence[str], cmds: dict[str, Command] | None = None) -> tuple[str, Any]:
+    """The command ``argv`` names and its parsed settings (tyro exits on a bad flag or
+    ``--help``); a command's ``defaults`` (its config file) are applied first."""
     import tyro
 
+    cmds = commands() if cmds is None else cmds
+    by_type = {cmd.settings: name for name, cmd in cmds.items()}
+    if len(by_type) != len(cmds):
+        raise ValueError("two commands share one settings class")
+    defaults: dict[str, Any] = {}
+    name = _name_of(cmds, argv)
+    if name is not None:
+        make = cmds[name].defaults
+        if make is not None:
+            defaults[name] = make(list(argv[len(name.split()):]))
+    settings = tyro.cli(_cli_type(cmds, defaults), args=list(argv), prog="madg",
+                        description="madg: maximum-entropy multi-agent dynamic games.")
+    return by_type[type(settings)], settings
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``madg``; returns the exit status."""
     from madg.errors import MadgError
 
     argv = list(sys.argv[1:] if argv is None else argv)
     cmds = commands()
-    by_type = {cmd.settings: name for name, cmd in cmds.items()}
-    if len(by_type) != len(cmds):
-        raise ValueError("two commands share one settings class")
+    if not argv:  # no command: the list of commands, and a failing status
+        with contextlib.suppress(SystemExit):
+            parse(["--help"], cmds)
+        return 2
     name = _name_of(cmds, argv)
-    cli = f"madg {name}" if name else "madg"
     try:
-        defaults: dict[str, Any] = {}
-        if name is not None and cmds[name].defaults is not None:
-            rest = argv[len(name.split()):]
-            defaults[name] = cmds[name].defaults(rest)  # type: ignore[misc]
-        if not argv:  # no command: the list of commands, and a failing status
-            try:
-                tyro.cli(_cli_type(cmds, defaults), args=["--help"], prog="madg")
-            except SystemExit:
-                return 2
-        settings = tyro.cli(_cli_type(cmds, defaults), args=argv, prog="madg",
-                            description="madg: maximum-entropy multi-agent dynamic games.")
-        name = by_type[type(settings)]
-        cli = f"madg {name}"
+        name, settings = parse(argv, cmds)
         result = cmds[name].run(settings)
     # madg's own errors, and files that are missing, present or locked: one line
     # (``madg NAME: error: ...``, exit status 1) instead of a traceback.
     except (MadgError, FileExistsError, FileNotFoundError, PermissionError) as e:
-        print(f"{cli}: error: {e}", file=sys.stderr)
+        print(f"madg{' ' + name if name else ''}: error: {e}", file=sys.stderr)
         return 1
     return int(result) if isinstance(result, int) else 0
 

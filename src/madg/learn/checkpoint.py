@@ -12,7 +12,10 @@ best validation epoch), predictions.pt (Fig. 5's data) and the figures.
 
 from __future__ import annotations
 
+import csv
+import io
 import json
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -28,6 +31,7 @@ from madg.learn.model import STAT_NAMES, MADGModel, ModelSpec
 FORMAT = "madg-learn-checkpoint"
 VERSION = 1
 REQUIRED = ("format", "version", "config", "spec", "model", "epoch")
+METRICS_FILE = "metrics.csv"
 
 
 def atomic_write_bytes(path: Path, write: Any) -> None:
@@ -44,6 +48,29 @@ def atomic_write_bytes(path: Path, write: Any) -> None:
 
 def write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, lambda p: Path(p).write_text(json.dumps(obj, indent=2) + "\n"))
+
+
+def write_metrics_csv(path: Path, history: list[dict[str, float]]) -> None:
+    """Write the per-epoch history as metrics.csv (atomically; columns in first-seen order)."""
+    if not history:
+        return
+    cols: list[str] = []
+    for row in history:
+        cols += [c for c in row if c not in cols]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols)
+    w.writeheader()
+    for row in history:
+        w.writerow({c: row.get(c, "") for c in cols})
+    text = buf.getvalue()
+    atomic_write_bytes(path, lambda p: Path(p).write_text(text))
+
+
+def read_metrics_csv(path: Path) -> list[dict[str, float]]:
+    """The rows of a run's metrics.csv as floats."""
+    with open(path, newline="") as f:
+        return [{k: float(v) if v != "" else math.nan for k, v in row.items()}
+                for row in csv.DictReader(f)]
 
 
 def save_checkpoint(path: Path, state: Mapping[str, Any]) -> None:

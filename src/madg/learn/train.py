@@ -12,8 +12,6 @@ step k (val_ade, val_fde: mean and final position error). The best epoch by
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import time
 from collections.abc import Callable
@@ -35,17 +33,23 @@ from madg.learn.adapt import (
     predict,
 )
 from madg.learn.checkpoint import (
+    METRICS_FILE,
     atomic_write_bytes,
     load_checkpoint,
+    read_metrics_csv,
     save_checkpoint,
     write_json,
+    write_metrics_csv,
 )
 from madg.learn.config import LossConfig, TrainConfig
 from madg.learn.losses import compute_losses
 from madg.learn.model import MADGModel, ModelSpec, compute_stats
 from madg.learn.windows import Batch, Episodes, build_spec, gather, prepare, window_starts
+from madg.progress import Progress
 
-METRICS_FILE = "metrics.csv"
+__all__ = ["METRICS_FILE", "PREDICTIONS_FILE", "SETTINGS_FILE", "TrainResult",
+           "read_metrics_csv", "train", "write_metrics_csv"]
+
 SETTINGS_FILE = "settings.json"
 PREDICTIONS_FILE = "predictions.pt"
 
@@ -206,61 +210,11 @@ def validate(model: MADGModel, episodes: Episodes, emb: Tensor, config: TrainCon
     return metrics, emb
 
 
-class _Progress:
-    """A rich progress bar with every loss term (or nothing)."""
-
-    def __init__(self, enabled: bool, epochs: int, start: int) -> None:
-        self.enabled = enabled
-        if not enabled:
-            return
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.bar = Progress(
-            TextColumn("[bold]epoch {task.fields[epoch]}"), BarColumn(),
-            TextColumn("{task.fields[info]}"),
-            TimeElapsedColumn(), transient=False,
-        )
-        self.bar.start()
-        self.task = self.bar.add_task("train", total=epochs, completed=start,
-                                      epoch=f"{start}/{epochs}", info="")
-
-    def update(self, epoch: int, epochs: int, info: str, advance: bool = False) -> None:
-        if self.enabled:
-            self.bar.update(self.task, epoch=f"{epoch}/{epochs}", info=info,
-                            advance=1 if advance else 0)
-
-    def stop(self) -> None:
-        if self.enabled:
-            self.bar.stop()
-
-
 def _short(metrics: dict[str, float], prefix: str) -> str:
     names = {"total": "tot", "dynamics": "dyn", "acceleration": "acc", "embedding": "emb",
              "ece": "ece", "entropy": "ent", "ade": "ade"}
     return " ".join(f"{v}={metrics[prefix + k]:.3g}" for k, v in names.items()
                     if prefix + k in metrics)
-
-
-def write_metrics_csv(path: Path, history: list[dict[str, float]]) -> None:
-    if not history:
-        return
-    cols: list[str] = []
-    for row in history:
-        cols += [c for c in row if c not in cols]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=cols)
-    w.writeheader()
-    for row in history:
-        w.writerow({c: row.get(c, "") for c in cols})
-    text = buf.getvalue()
-    atomic_write_bytes(path, lambda p: Path(p).write_text(text))
-
-
-def read_metrics_csv(path: Path) -> list[dict[str, float]]:
-    """The rows of a run's metrics.csv as floats."""
-    with open(path, newline="") as f:
-        return [{k: float(v) if v != "" else math.nan for k, v in row.items()}
-                for row in csv.DictReader(f)]
 
 
 def _improved(value: float, best: float, min_delta: float) -> bool:
@@ -291,7 +245,8 @@ def train(
             ``resume`` is impossible).
         resume: continue the run in ``run_dir`` from its last.pt (identical to a run
             that was never interrupted).
-        progress: show a rich progress bar.
+        progress: show the progress (a rich bar on a terminal, a line per epoch
+            otherwise).
         log: called with one line per epoch.
         extra_settings: written into settings.json beside the config.
 
@@ -408,7 +363,9 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
         save_checkpoint(run_dir / "last.pt", state(0))  # a good state exists from the start
     D.barrier(info)
 
-    bar = _Progress(show, config.epochs, start_epoch)
+    # A bar on a terminal; otherwise a line per epoch.
+    bar = Progress("train", config.epochs, completed=start_epoch, enabled=show,
+                   every_step=True)
     stopped = "max_epochs"
     metric = config.early_stopping_metric
     try:
@@ -452,8 +409,7 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
                 for k, v in {"total": total, **terms, **mets}.items():
                     sums[k] = sums.get(k, 0.0) + v.detach()
                 if show and (b % 10 == 0 or b == nb - 1):
-                    bar.update(epoch + 1, config.epochs, _short(
-                        {k: float(v) / (b + 1) for k, v in sums.items()}, ""))
+                    bar.update(info=_short({k: float(v) / (b + 1) for k, v in sums.items()}, ""))
             t_pass = time.perf_counter() - t_epoch
             keys = sorted(sums)
             vec = D.all_reduce_mean(torch.stack([sums[k].to(dtype) for k in keys]) / nb, info)
@@ -486,7 +442,7 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
                 write_metrics_csv(run_dir / METRICS_FILE, history)
             line = (f"epoch {epoch + 1}/{config.epochs} {row['seconds']:.1f}s | train "
                     f"{_short(row, 'train_')} | val {_short(row, 'val_')}")
-            bar.update(epoch + 1, config.epochs, line.split("| ", 1)[1], advance=True)
+            bar.update(epoch + 1, info=line.split("| ", 1)[1])
             if log is not None:
                 log(line)
             stop = config.patience > 0 and bad_epochs >= config.patience
