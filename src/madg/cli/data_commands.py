@@ -302,9 +302,11 @@ class PlotDatasetSettings:
 def run_plot_dataset(s: PlotDatasetSettings) -> int:
     """Draw the paper's Fig. 2 (one episode) and Fig. 3 (all episodes) and an animated GIF."""
     from madg.data.io import load, write_json
-    from madg.errors import MadgError
+    from madg.errors import InvalidValueError, MadgError
     from madg.plotting.data import plot_dataset
 
+    if s.max_episodes is not None and s.max_episodes < 1:
+        raise InvalidValueError(f"max_episodes must be >= 1, got {s.max_episodes}")
     ds = load(s.path)
     out = s.out if s.out is not None else s.path.with_name(s.path.stem + "_figures")
     if out.exists() and not out.is_dir():

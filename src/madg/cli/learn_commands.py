@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from madg.cli.main import Command
-from madg.errors import DataError, MadgError
+from madg.errors import DataError, InvalidValueError, MadgError
 from madg.learn.config import TrainConfig
 
 
@@ -109,6 +109,8 @@ def run_train(s: TrainSettings) -> int:
     from madg.learn.train import train
 
     if s.threads is not None:
+        if s.threads < 1:
+            raise InvalidValueError(f"threads must be >= 1, got {s.threads}")
         torch.set_num_threads(s.threads)
     cfg = s.train
     if s.resume:

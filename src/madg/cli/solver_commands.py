@@ -41,12 +41,13 @@ def bench_solver(s: BenchSolverSettings) -> int:
     """Benchmark the batched iterative-LQ ECE solver."""
     import torch
 
-    from madg.errors import MadgError
+    from madg.errors import InvalidValueError, MadgError
     from madg.solve.benchmark import run_solver_benchmark
     from madg.solve.ilq import SolverSettings
 
-    if s.agents < 2 or s.batch < 1 or s.horizon < 1 or s.runs < 1:
-        raise MadgError("agents must be >= 2 and batch, horizon, runs >= 1")
+    if s.agents < 2 or s.batch < 1 or s.horizon < 1 or s.runs < 1 or s.threads < 0:
+        raise InvalidValueError("agents must be >= 2, batch, horizon, runs >= 1 and "
+                                "threads >= 0")
     if s.device.startswith("cuda") and not torch.cuda.is_available():
         raise MadgError(f"device {s.device!r} requested but CUDA is not available")
     if s.threads > 0:

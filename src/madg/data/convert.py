@@ -29,7 +29,7 @@ from madg.data.dataset import Dataset
 from madg.data.generate import split_assignment, with_stats
 from madg.data.io import HDF5_SIGNATURE, atomic_path, open_hdf5
 from madg.data.stats import zero_control_rollout
-from madg.errors import DataError
+from madg.errors import DataError, InvalidValueError
 from madg.game.dynamics import DYNAMICS
 from madg.game.library import MAXENT_MADG_FEATURES, MAXENT_MADG_WEIGHTS
 
@@ -37,9 +37,18 @@ DEMO_STATE, DEMO_CONTROL = 4, 2
 """The demo_data layout's state and control size per agent (unicycles)."""
 
 
+def _check_options(split: Sequence[float], radius: float) -> None:
+    """InvalidValueError for import options no data set can have (checked whether or
+    not the file brings its own split)."""
+    if len(split) != 3 or min(split) < 0 or abs(sum(split) - 1) > 1e-6:
+        raise InvalidValueError(f"split must be three fractions >= 0 that sum to 1, got "
+                                f"{tuple(split)}")
+    if not radius > 0:
+        raise InvalidValueError(f"radius must be > 0, got {radius}")
+
+
 def _split(seed: int, episodes: int, fractions: Sequence[float]) -> Tensor:
-    if len(fractions) != 3 or min(fractions) < 0 or abs(sum(fractions) - 1) > 1e-6:
-        raise DataError(f"split must be three fractions >= 0 that sum to 1, got {tuple(fractions)}")
+    _check_options(fractions, 1.0)
     return split_assignment(seed, episodes, fractions)
 
 
@@ -64,6 +73,7 @@ def import_demo_data(
         radius: agent radius, for the statistics.
     """
     path = Path(path)
+    _check_options(split, radius)
     with open_hdf5(path) as f:
         if "demo_data" not in f or not isinstance(f["demo_data"], h5py.Dataset):
             raise DataError(f"{path}: no 'demo_data' dataset (not the prior work's layout)")
@@ -159,6 +169,7 @@ def import_arrays(
         radius: agent radius, for the statistics.
     """
     path = Path(path)
+    _check_options(split, radius)
     if not path.exists():
         raise DataError(f"{path}: no such file")
     try:

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError
+from madg.errors import DataError, InvalidValueError
 from madg.learn.config import LossConfig
 from madg.learn.losses import compute_losses
 from madg.learn.model import MADGModel
@@ -73,7 +73,7 @@ def initial_embeddings(model: MADGModel, slots: Tensor, init: str = "mean") -> T
     table = model.embeddings.weight.detach()
     fill = table.mean(0) if init == "mean" else torch.zeros_like(table[0])
     if init not in ("mean", "zeros"):
-        raise ValueError(f"unknown embedding init {init!r}; choose 'mean' or 'zeros'")
+        raise InvalidValueError(f"unknown embedding init {init!r}; choose 'mean' or 'zeros'")
     emb = fill.expand(*slots.shape, -1).clone()
     known = slots >= 0
     if known.any():
@@ -89,7 +89,7 @@ def adaptation_loss(loss: LossConfig, terms: str = "all") -> LossConfig:
     if terms == "all":
         return loss
     if terms != "prediction":
-        raise ValueError(f"unknown adaptation terms {terms!r}; choose 'prediction' or 'all'")
+        raise InvalidValueError(f"unknown adaptation terms {terms!r}; choose 'prediction' or 'all'")
     return replace(loss, ece=0.0, entropy=0.0)
 
 
@@ -112,6 +112,9 @@ def fit_embeddings(
     With ``restarts`` R > 0 the fit also starts from R random rows of the embedding
     table (seeded), all in one batch, and each episode keeps the start whose fit
     predicts its observed steps best."""
+    if steps < 0 or not lr > 0:
+        raise InvalidValueError(f"need steps >= 0 and lr > 0 for the embedding fit, got "
+                                f"steps {steps}, lr {lr}")
     emb = init.detach().clone()
     if steps == 0 or not bool(mask.any()):
         return emb, emb.new_zeros(0)

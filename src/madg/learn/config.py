@@ -8,7 +8,11 @@ recorded in ``docs/model.md``; the loss weights are the paper's (Sec. V).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import numbers
+import types
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -16,13 +20,50 @@ from typing import Annotated, Any, Literal, TypeVar
 
 import tyro
 
-from madg.errors import MadgError
+from madg.errors import InvalidValueError, MadgError
 
 
 def _flag(name: str) -> Any:
     """A short extra command-line name of a field (``madg train --dynamics known`` for
     ``--model.dynamics known``)."""
     return tyro.conf.arg(aliases=(name,))
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _accepts(t: Any, value: Any) -> bool:
+    """Whether ``value`` is of the settings type ``t`` (a Literal, a scalar, a union of
+    them, a dataclass); int is accepted where float is asked for, bool never as a
+    number."""
+    origin = typing.get_origin(t)
+    if origin is Literal:
+        return value in typing.get_args(t)
+    if origin in (typing.Union, types.UnionType):
+        return any(_accepts(a, value) for a in typing.get_args(t))
+    if t is type(None):
+        return value is None
+    if t is float:
+        return isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if t is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    return isinstance(value, t) if isinstance(t, type) else True
+
+
+def check_types(obj: Any, prefix: str = "") -> None:
+    """InvalidValueError naming the first field of the settings dataclass ``obj`` whose
+    value is not of its declared type (a choice not offered, a string for a number),
+    as a config file can give."""
+    for f in fields(obj):
+        cls: type = type(obj)
+        t, value = _hints(cls)[f.name], getattr(obj, f.name)
+        if not _accepts(t, value):
+            choices = typing.get_args(t) if typing.get_origin(t) is Literal else None
+            want = ("one of " + ", ".join(map(repr, choices)) if choices
+                    else getattr(t, "__name__", str(t)))
+            raise InvalidValueError(f"{prefix}{f.name} must be {want}, got {value!r}")
 
 
 Activation = Literal["silu", "softplus", "tanh", "relu"]
@@ -89,6 +130,9 @@ class ModelConfig:
     control); otherwise taken from the data."""
 
     def __post_init__(self) -> None:
+        check_types(self, "model.")
+        if self.control_dim is not None and self.control_dim < 1:
+            raise InvalidValueError(f"model.control_dim must be >= 1, got {self.control_dim}")
         for name in ("policy_hidden", "cost_hidden", "dynamics_hidden", "embedding_dim"):
             if getattr(self, name) < 1:
                 raise MadgError(f"model.{name} must be >= 1, got {getattr(self, name)}")
@@ -143,6 +187,7 @@ class LossConfig:
     """Also train DynamicsNet on the recorded controls (when the data has them)."""
 
     def __post_init__(self) -> None:
+        check_types(self, "loss.")
         for name in ("dynamics", "entropy", "ece", "acceleration", "embedding"):
             if getattr(self, name) < 0:
                 raise MadgError(f"loss.{name} weight must be >= 0, got {getattr(self, name)}")
@@ -226,6 +271,7 @@ class TrainConfig:
     """Held-out episodes written to predictions.pt for Fig. 5."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.epochs < 1:
             raise MadgError(f"epochs must be >= 1, got {self.epochs}")
         if self.batch_size < 1:

@@ -22,6 +22,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
+from madg.errors import InvalidValueError
 from madg.game.costs import Params
 from madg.game.game import Agent, Game
 from madg.learn.model import MADGModel
@@ -41,12 +42,12 @@ class LearnedCost:
     def __init__(self, model: MADGModel, agent: int, num_agents: int | None = None,
                  terminal: str = "zero_control") -> None:
         if terminal not in ("zero_control", "none"):
-            raise ValueError(f"terminal must be 'zero_control' or 'none', got {terminal!r}")
+            raise InvalidValueError(f"terminal must be 'zero_control' or 'none', got {terminal!r}")
         self.model, self.agent, self.terminal = model, agent, terminal
         self.num_agents = model.spec.num_agents if num_agents is None else num_agents
         model.check_agents(self.num_agents)
         if not 0 <= agent < self.num_agents:
-            raise ValueError(f"agent {agent} out of range for {self.num_agents} agents")
+            raise InvalidValueError(f"agent {agent} out of range for {self.num_agents} agents")
 
     def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:
         model, i, N = self.model, self.agent, self.num_agents
@@ -112,10 +113,11 @@ def learned_game(
     elif dynamics == "known":
         known = known_dynamics(model.spec.dynamics, model.spec.dt)
         if known is None:
-            raise ValueError(f"the model's data has no known dynamics ({model.spec.dynamics!r})")
+            raise InvalidValueError(
+                f"the model's data has no known dynamics ({model.spec.dynamics!r})")
         dyn = known  # type: ignore[assignment]
     else:
-        raise ValueError(f"dynamics must be 'model' or 'known', got {dynamics!r}")
+        raise InvalidValueError(f"dynamics must be 'model' or 'known', got {dynamics!r}")
     agents = tuple(
         Agent(dynamics=dyn, cost=LearnedCost(model, i, N, terminal), name=f"agent{i}")
         for i in range(N)

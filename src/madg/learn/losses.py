@@ -46,6 +46,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from madg.errors import InvalidValueError, ShapeError
 from madg.learn.config import TERMS, LossConfig
 from madg.learn.model import MADGModel
 from madg.learn.windows import Batch
@@ -169,7 +170,7 @@ def newton_step(grad: Tensor, hessian: Tensor, mode: str = "diagonal", radius: f
         lam, V = torch.linalg.eigh(0.5 * (hessian + hessian.transpose(-1, -2)))
         g, h = (V.transpose(-1, -2) @ grad.unsqueeze(-1)).squeeze(-1), lam
     else:
-        raise ValueError(f"unknown log-det mode {mode!r}; choose 'diagonal' or 'exact'")
+        raise InvalidValueError(f"unknown log-det mode {mode!r}; choose 'diagonal' or 'exact'")
     inside = (h > 0) & (g.abs() <= radius * h)
     h_in = torch.where(inside, h, torch.ones_like(h))
     step = torch.where(inside, -g / h_in, -radius * torch.sign(g))
@@ -208,9 +209,9 @@ def curvatures(hessian: Tensor, mode: str = "diagonal") -> Tensor:
         return hessian
     if mode == "exact":
         if hessian.ndim < 2 or hessian.shape[-1] != hessian.shape[-2]:
-            raise ValueError("the exact log det needs full Hessians (..., m, m)")
+            raise ShapeError("the exact log det needs full Hessians (..., m, m)")
         return torch.linalg.eigvalsh(0.5 * (hessian + hessian.transpose(-1, -2)))
-    raise ValueError(f"unknown log-det mode {mode!r}; choose 'diagonal' or 'exact'")
+    raise InvalidValueError(f"unknown log-det mode {mode!r}; choose 'diagonal' or 'exact'")
 
 
 def log_det(hessian: Tensor, mode: str = "diagonal", floor: float = 1e-3,

@@ -22,6 +22,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from madg.errors import InvalidValueError
 from madg.learn.config import Activation
 
 
@@ -50,7 +51,7 @@ def activation_with_derivatives(name: str, z: Tensor) -> tuple[Tensor, Tensor, T
         d1 = (z > 0).to(z.dtype)
         d2 = torch.zeros_like(z)
     else:
-        raise ValueError(f"unknown activation {name!r}")
+        raise InvalidValueError(f"unknown activation {name!r}")
     return a, d1, d2
 
 
@@ -116,7 +117,7 @@ class Pool(nn.Module):
             self.query = nn.Linear(query_dim, hidden)
             self.key = nn.Linear(hidden, hidden)
         elif mode not in ("mean", "max"):
-            raise ValueError(f"unknown pooling {mode!r}")
+            raise InvalidValueError(f"unknown pooling {mode!r}")
 
     def forward(self, feats: Tensor, ego: Tensor) -> Tensor:
         if feats.shape[-2] == 0:
@@ -245,7 +246,7 @@ class CostNet(nn.Module):
             self.pool = Pool(pooling, hidden, n + d)
             ctx_dim = n + hidden + d
         else:
-            raise ValueError(f"unknown cost context {context!r}")
+            raise InvalidValueError(f"unknown cost context {context!r}")
         self.f: ControlMLP | None = None
         if form == "mlp":
             self.f = ControlMLP(ctx_dim, m, hidden, layers, activation)
@@ -273,7 +274,7 @@ class CostNet(nn.Module):
             self.register_buffer("tril_rows", rows[order], persistent=False)
             self.register_buffer("tril_cols", cols[order], persistent=False)
         else:
-            raise ValueError(f"unknown cost form {form!r}; choose 'quadratic' or 'mlp'")
+            raise InvalidValueError(f"unknown cost form {form!r}; choose 'quadratic' or 'mlp'")
 
     p_min = 1e-3
 
@@ -323,7 +324,7 @@ class CostNet(nn.Module):
         full (S, m, m), at normalised controls u (S, m); every output is differentiable
         in the parameters and in (ctx, u)."""
         if hessian not in ("diagonal", "full"):
-            raise ValueError(f"hessian must be 'diagonal' or 'full', got {hessian!r}")
+            raise InvalidValueError(f"hessian must be 'diagonal' or 'full', got {hessian!r}")
         full = hessian == "full"
         m = self.m
         eye = torch.eye(m, dtype=u.dtype, device=u.device)
