@@ -142,3 +142,48 @@ def test_progress_lines_when_stdout_is_not_a_terminal(tmp_path: Path) -> None:
     assert [ln.split()[1] for ln in epochs] == ["1/3", "2/3", "3/3"], tr.stdout
     assert all("val " in ln and "ade=" in ln for ln in epochs)
     assert tr.stdout.splitlines()[-1].startswith("trained 3 epochs")
+
+
+@pytest.mark.parametrize(
+    ("config", "needle"),
+    [
+        ({"model": {"pooling": "sum"}}, "model.pooling must be one of 'mean', 'max'"),
+        ({"epochs": "five"}, "epochs must be int, got 'five'"),
+        ({"loss": {"logdet": "x"}}, "loss.logdet must be one of"),
+        ({"dtype": "float16"}, "dtype must be one of"),
+        ({"model": {"control_dim": 0}}, "model.control_dim must be >= 1"),
+        ({"lr": True}, "lr must be float"),
+    ],
+)
+def test_bad_config_values_are_one_line_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                               config: dict[str, object], needle: str) -> None:
+    assert main([*TRAIN, "--config", _cfg(tmp_path, config)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+
+
+def test_bad_settings_of_the_commands_are_one_line_errors(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from madg.data import io
+    from madg.testing import goal_seeking
+
+    data = tmp_path / "g.h5"
+    io.save(goal_seeking(E=6, T=6), data)
+    assert main(["export", str(data), "--out", str(tmp_path / "g.npz")]) == 0
+    cases = [
+        (["train", str(data), "--out", str(tmp_path / "r"), "--threads", "0"],
+         "threads must be >= 1"),
+        (["import", str(tmp_path / "g.npz"), "--out", str(tmp_path / "i.h5"), "--split", "0.5",
+          "0.5", "0.5"], "split must be three fractions"),
+        (["import", str(tmp_path / "g.npz"), "--out", str(tmp_path / "i.h5"), "--radius", "-1"],
+         "radius must be > 0"),
+        (["plot", "dataset", str(data), "--out", str(tmp_path / "f"), "--max-episodes", "0"],
+         "max_episodes must be >= 1"),
+        (["bench", "solver", "--threads", "-2"], "threads >= 0"),
+    ]
+    capsys.readouterr()
+    for argv, needle in cases:
+        assert main(argv) == 1, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], (argv, err)
+        assert err[0].startswith(f"madg {argv[0]}")

@@ -44,6 +44,13 @@ def test_train_adapt_plot_commands(data_file: Path, tmp_path: Path,
     assert main(["train", str(data_file), "--out", str(run), "--resume", "--no-progress"]) == 0
     assert main(["train", str(data_file), "--out", str(run), "--resume", "--epochs", "5"]) == 1
     assert "--resume continues the run" in capsys.readouterr().err
+    # a flag that repeats the run's own setting changes nothing and is accepted; a
+    # config file or another preset is not
+    assert main(["train", str(data_file), "--out", str(run), "--resume", "--epochs", "2",
+                 "--dynamics", "known", "--no-progress", "--no-figures"]) == 0
+    assert main(["train", str(data_file), "--out", str(run), "--resume", "--config",
+                 str(cfg)]) == 1
+    assert "drop --config" in capsys.readouterr().err
     # an existing run is not overwritten
     assert main(["train", str(data_file), "--out", str(run), "--no-progress"]) == 1
     assert "exists" in capsys.readouterr().err

@@ -87,3 +87,12 @@ def test_adaptation_rejects_data_that_does_not_fit(trained_run) -> None:  # type
         adapt(res.model, replace(held, dt=0.2))
     assert prediction_errors(held.states, held.states, 3)["ade"] == 0.0
     assert LossConfig().weights["correction"] == LossConfig().ece
+
+
+def test_impossible_fit_settings_raise_madg_errors(trained_run) -> None:
+    from madg.errors import InvalidValueError
+
+    data, result, _ = trained_run
+    for steps, lr in ((-1, 0.05), (5, 0.0), (5, -1.0)):
+        with pytest.raises(InvalidValueError, match="steps >= 0 and lr > 0"):
+            adapt(result.model, data.split_subset("test"), observed=4, steps=steps, lr=lr)
