@@ -8,10 +8,11 @@ import json
 import os
 import subprocess
 import sys
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import pytest
+import tyro
 
 from madg.cli.main import commands, main, option_flag, option_value, parse
 from madg.learn.config import LossConfig, ModelConfig, TrainConfig
@@ -187,3 +188,34 @@ def test_bad_settings_of_the_commands_are_one_line_errors(
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], (argv, err)
         assert err[0].startswith(f"madg {argv[0]}")
+
+
+@dataclass(frozen=True)
+class _Toy:
+    """A toy command with a config file."""
+
+    path: tyro.conf.Positional[Path]
+    """A required positional."""
+    count: int = 3
+    """A number."""
+    name: str = "a"
+    """A name."""
+    config: Path | None = None
+    """JSON file of settings; flags win over it."""
+
+
+def test_config_defaults_let_explicit_flags_win(tmp_path: Path) -> None:
+    import json as json_
+
+    from madg.cli.main import Command, config_defaults
+
+    def load(p: Path) -> dict[str, object]:
+        return json_.loads(p.read_text())
+
+    cmds = {"toy": Command(_Toy, lambda s: 0, defaults=config_defaults(_Toy, load))}
+    cfg = _cfg(tmp_path, {"count": 7, "name": "b"})
+    assert parse(["toy", "p", "--config", cfg], cmds)[1] == _Toy(Path("p"), 7, "b", Path(cfg))
+    assert parse(["toy", "p", "--config", cfg, "--count", "3"], cmds)[1].count == 3
+    assert parse(["toy", "p"], cmds)[1] == _Toy(Path("p"))
+    with pytest.raises(SystemExit):  # the positional stays required
+        parse(["toy", "--config", cfg], cmds)

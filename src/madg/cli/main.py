@@ -16,10 +16,12 @@ equals the built-in default.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Any, Union
 
 
@@ -92,6 +94,27 @@ def option_flag(args: Sequence[str], name: str) -> bool:
     return on
 
 
+def config_defaults(settings: type, load: Callable[[Path], Mapping[str, Any]],
+                    option: str = "config") -> Callable[[Sequence[str]], Any]:
+    """A :attr:`Command.defaults` for settings with a ``--config FILE`` option: the
+    file's values (``load(path)``: field name -> value) over the dataclass's defaults,
+    required fields left to the command line. The command's ``run`` must then not
+    apply the file again."""
+
+    def defaults(args: Sequence[str]) -> Any:
+        import tyro
+
+        path = option_value(args, option)
+        values: dict[str, Any] = {} if path is None else {**load(Path(path)), option: Path(path)}
+        for f in dataclasses.fields(settings):
+            if (f.name not in values and f.default is dataclasses.MISSING
+                    and f.default_factory is dataclasses.MISSING):
+                values[f.name] = tyro.MISSING
+        return settings(**values)
+
+    return defaults
+
+
 def _annotated(name: str, cmd: Command, default: Any) -> Any:
     import tyro
 
@@ -124,6 +147,8 @@ def _cli_type(cmds: dict[str, Command], defaults: dict[str, Any]) -> Any:
                          for tail, cmd in sorted(group.items()))
         members.append(Annotated[Union.__getitem__(tuple(inner)),
                                  tyro.conf.subcommand(head, description=desc)])
+    if len(members) == 1:
+        members.append(Annotated[None, tyro.conf.Suppress])
     return Union.__getitem__(tuple(members))
 
 
