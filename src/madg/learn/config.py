@@ -8,22 +8,73 @@ recorded in ``docs/model.md``; the loss weights are the paper's (Sec. V).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import numbers
+import types
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
-from madg.errors import MadgError
+import tyro
+
+from madg.errors import InvalidValueError, MadgError
+
+
+def _flag(name: str) -> Any:
+    """A short extra command-line name of a field (``madg train --dynamics known`` for
+    ``--model.dynamics known``)."""
+    return tyro.conf.arg(aliases=(name,))
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _accepts(t: Any, value: Any) -> bool:
+    """Whether ``value`` is of the settings type ``t`` (a Literal, a scalar, a union of
+    them, a dataclass); int is accepted where float is asked for, bool never as a
+    number."""
+    origin = typing.get_origin(t)
+    if origin is Literal:
+        return value in typing.get_args(t)
+    if origin in (typing.Union, types.UnionType):
+        return any(_accepts(a, value) for a in typing.get_args(t))
+    if t is type(None):
+        return value is None
+    if t is float:
+        return isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if t is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    return isinstance(value, t) if isinstance(t, type) else True
+
+
+def check_types(obj: Any, prefix: str = "") -> None:
+    """InvalidValueError naming the first field of the settings dataclass ``obj`` whose
+    value is not of its declared type (a choice not offered, a string for a number),
+    as a config file can give."""
+    for f in fields(obj):
+        cls: type = type(obj)
+        t, value = _hints(cls)[f.name], getattr(obj, f.name)
+        if not _accepts(t, value):
+            choices = typing.get_args(t) if typing.get_origin(t) is Literal else None
+            want = ("one of " + ", ".join(map(repr, choices)) if choices
+                    else getattr(t, "__name__", str(t)))
+            raise InvalidValueError(f"{prefix}{f.name} must be {want}, got {value!r}")
+
 
 Activation = Literal["silu", "softplus", "tanh", "relu"]
+EmbeddingOwner = Literal["auto", "episode", "identity", "index"]
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     """Architecture of the policy, cost and dynamics networks and of the embeddings."""
 
-    policy: Literal["joint", "ego"] = "ego"
+    policy: Annotated[Literal["joint", "ego"], _flag("--policy")] = "ego"
     """PolicyNet variant: "joint" maps the joint state and every embedding to every
     control (the paper's Fig. 1, fixed N); "ego" is one network shared by all agents
     (ego state and embedding, the others relative to it pooled), for any N."""
@@ -51,7 +102,7 @@ class ModelConfig:
     cost_context: Literal["joint", "pooled"] = "joint"
     """CostNet's view of the others: the whole joint state (the paper, fixed N) or the
     others relative to the ego agent, pooled (any N)."""
-    dynamics: Literal["learned", "known"] = "learned"
+    dynamics: Annotated[Literal["learned", "known"], _flag("--dynamics")] = "learned"
     """"learned": DynamicsNet; "known": the data's dynamics model from madg.game
     (double_integrator or unicycle) instead, no parameters."""
     dynamics_hidden: int = 128
@@ -69,7 +120,7 @@ class ModelConfig:
     """LayerNorm after each hidden layer of the policy and dynamics networks."""
     embedding_dim: int = 8
     """Size of each agent's private cost embedding."""
-    embedding: Literal["auto", "episode", "identity", "index"] = "auto"
+    embedding: Annotated[EmbeddingOwner, _flag("--embedding")] = "auto"
     """What an embedding belongs to: each agent of each training episode ("episode"),
     each agent identity of the data's agent_ids ("identity"), each agent index shared
     by all episodes ("index", the paper's prototype); "auto": identity when the data
@@ -79,6 +130,9 @@ class ModelConfig:
     control); otherwise taken from the data."""
 
     def __post_init__(self) -> None:
+        check_types(self, "model.")
+        if self.control_dim is not None and self.control_dim < 1:
+            raise InvalidValueError(f"model.control_dim must be >= 1, got {self.control_dim}")
         for name in ("policy_hidden", "cost_hidden", "dynamics_hidden", "embedding_dim"):
             if getattr(self, name) < 1:
                 raise MadgError(f"model.{name} must be >= 1, got {getattr(self, name)}")
@@ -92,16 +146,16 @@ class ModelConfig:
 class LossConfig:
     """Weights and options of the loss terms (total = sum of weight * term)."""
 
-    dynamics: float = 1.0
+    dynamics: Annotated[float, _flag("--w-dynamics")] = 1.0
     """Weight of the dynamics loss (paper: 1.0)."""
-    entropy: float = 0.1
+    entropy: Annotated[float, _flag("--w-entropy")] = 0.1
     """Weight of the ECE entropy term, the log-determinant of CostNet's control Hessian
     (paper: 0.1). entropy / ece is the ECE temperature tau."""
-    ece: float = 0.1
+    ece: Annotated[float, _flag("--w-ece")] = 0.1
     """Weight of the ECE cost term (paper: 0.1)."""
-    acceleration: float = 0.1
+    acceleration: Annotated[float, _flag("--w-acceleration")] = 0.1
     """Weight of the acceleration loss (paper: 0.1)."""
-    embedding: float = 0.1
+    embedding: Annotated[float, _flag("--w-embedding")] = 0.1
     """Weight of the embedding loss (||e|| - 1)^2 (paper: 0.1)."""
     correction: float = 1.0
     """Weight (as a multiple of ``ece``) of the Laplace correction term: with 1 the ECE
@@ -114,7 +168,7 @@ class LossConfig:
     correction_scale: float = 1.5
     """The sampler's standard deviation as a multiple of the Laplace one (wider
     proposals see more of the cost)."""
-    logdet: Literal["diagonal", "exact"] = "diagonal"
+    logdet: Annotated[Literal["diagonal", "exact"], _flag("--logdet")] = "diagonal"
     """log det of the Hessian: sum of the log diagonal (fast, the paper's) or of the log
     eigenvalues (exact)."""
     hessian_floor: float = 1e-3
@@ -126,13 +180,14 @@ class LossConfig:
     newton_radius: float = 3.0
     """Trust region (normalised control units: data standard deviations) of the Newton
     step that estimates the cost's minimiser from the policy's control."""
-    rollout_steps: int = 1
+    rollout_steps: Annotated[int, _flag("--rollout-steps")] = 1
     """Length L of the windows: the dynamics loss compares an L-step rollout of policy
     and dynamics with the data (1: one-step prediction)."""
     recorded_dynamics: bool = True
     """Also train DynamicsNet on the recorded controls (when the data has them)."""
 
     def __post_init__(self) -> None:
+        check_types(self, "loss.")
         for name in ("dynamics", "entropy", "ece", "acceleration", "embedding"):
             if getattr(self, name) < 0:
                 raise MadgError(f"loss.{name} weight must be >= 0, got {getattr(self, name)}")
@@ -216,6 +271,7 @@ class TrainConfig:
     """Held-out episodes written to predictions.pt for Fig. 5."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.epochs < 1:
             raise MadgError(f"epochs must be >= 1, got {self.epochs}")
         if self.batch_size < 1:
