@@ -1,0 +1,220 @@
+"""Recurrent behaviour cloning: a policy that encodes the whole observed prefix of all
+agents and outputs each agent's control, rolled out through the known dynamics.
+
+The policy is the scene encoder of :mod:`scene_encoder` (a GRU over each agent's
+positions and velocities since step 0, max-pooled messages from the other agents)
+followed by an MLP head: u_t^i = head(c_t^i). It is trained by teacher forcing on whole
+training episodes (every step t of every agent, the mean squared error of the
+standardised controls), where the targets are the data's controls, or the controls
+that reproduce the recorded next states (exact inversion, :func:`invert_controls`).
+Where the dynamics are unknown the policy outputs the state increment x_{t+1} - x_t
+instead and the rollout adds it up. Predictions roll the policy out from step k in
+closed loop: the GRU continues from its state after the observed steps, fed the
+policy's own rolled-out states.
+
+Unlike the MLP baseline (:mod:`behaviour_cloning`, last 4 states) it sees the whole
+prefix, and it is early-stopped on the validation split's rollout ADE at the
+evaluation's k, as madg's model is. Random rotations of training scenes about the
+origin (augmentation, see :mod:`scene_encoder`). Defaults were tuned on the crossing
+data set of generator seed 7 (not the study's seed 0), train/val splits only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from madg.data.dataset import Dataset
+from madg.errors import DataError, ShapeError
+from madg.evaluate.baselines.scene_encoder import (
+    Scales,
+    SceneEncoder,
+    TrainingHistory,
+    mlp,
+    planar_velocity,
+    rotate_controls,
+    rotate_states,
+    train_early_stopped,
+)
+from madg.evaluate.protocol import PredictionInfo, check_observed
+from madg.game.dynamics import DYNAMICS, dynamics_by_name, invert_controls
+
+
+@dataclass(frozen=True)
+class RecurrentBCSettings:
+    """Settings of :func:`train_recurrent_bc`."""
+
+    observed: int = 10
+    """k of the validation rollouts that early stopping watches (the evaluation's k)."""
+    hidden: int = 64
+    """GRU hidden size."""
+    pool: int = 64
+    """Size of the pooled interaction message."""
+    head: tuple[int, ...] = (64,)
+    """Hidden widths of the control head."""
+    epochs: int = 150
+    """Most training epochs (passes over the training episodes)."""
+    patience: int = 15
+    """Stop after this many epochs without a better validation ADE."""
+    batch_size: int = 64
+    """Episodes per Adam step (every step of each is a sample)."""
+    lr: float = 3e-3
+    """Adam learning rate (cosine-decayed over ``epochs`` to 5 % of it)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    rollout_weight: float = 0.0
+    """Weight of a multi-step loss: the ADE (m) of the policy's own closed-loop rollout
+    from step k through the dynamics (differentiable), beside the control loss (0: pure
+    behaviour cloning)."""
+    rollout_horizon: int | None = None
+    """Steps of that rollout (None: to the end of the episode)."""
+    rotate: bool = True
+    """Rotate each training scene by a random angle about the origin (augmentation)."""
+    seed: int = 0
+    """Seed of the initialisation, the batches and the rotations."""
+
+    def __post_init__(self) -> None:
+        if self.observed < 1 or self.hidden < 1 or self.pool < 1:
+            raise ValueError("observed, hidden and pool must be >= 1")
+        if self.epochs < 0 or self.patience < 1 or self.batch_size < 1:
+            raise ValueError("epochs must be >= 0, patience and batch_size >= 1")
+
+
+class RecurrentPolicy(nn.Module):
+    """``forward(positions, velocities (B, L, N, 2), hidden)``: standardised controls
+    (B, L, N, m) of every step and the encoder's hidden state."""
+
+    target_scale: Tensor
+
+    def __init__(self, num_agents: int, scales: Scales, target_scale: Tensor,
+                 hidden: int = 64, pool: int = 64, head: tuple[int, ...] = (64,)) -> None:
+        super().__init__()
+        self.encoder = SceneEncoder(num_agents, scales, hidden, pool)
+        self.head = mlp(self.encoder.context_size, head, int(target_scale.numel()))
+        self.register_buffer("target_scale", target_scale)
+
+    def forward(self, positions: Tensor, velocities: Tensor, hidden: Tensor | None = None
+                ) -> tuple[Tensor, Tensor]:
+        ctx, hidden = self.encoder(positions, velocities, hidden)
+        return self.head(ctx), hidden
+
+
+def policy_targets(data: Dataset) -> Tensor:
+    """Targets (E, T, N, m) of every step: the data's controls, else the exact inverse
+    controls of known dynamics, else the state increments x_{t+1} - x_t."""
+    if data.controls is not None:
+        return data.controls
+    u = invert_controls(data.states, data.dynamics, data.dt)
+    return u if u is not None else data.states[:, 1:] - data.states[:, :-1]
+
+
+@dataclass(frozen=True)
+class RecurrentBC:
+    """A trained recurrent policy; calling it is the protocol's predictor.
+
+    Attributes:
+        network: the policy (float32, eval mode).
+        dynamics: the dynamics the rollouts step through ("unknown": increments).
+        dt: time step (s).
+        num_agents: N it was trained for.
+        settings: its training settings.
+        history: the training run (losses, validation ADE, best epoch, seconds).
+    """
+
+    network: RecurrentPolicy
+    dynamics: str
+    dt: float
+    num_agents: int
+    settings: RecurrentBCSettings
+    history: TrainingHistory
+
+    @torch.no_grad()
+    def rollout(self, observed: Tensor, steps: int) -> Tensor:
+        """States (E, steps, N, n) after observed states (E, k+1, N, n)."""
+        if observed.ndim != 4 or observed.shape[2] != self.num_agents:
+            raise ShapeError(f"the policy was trained for {self.num_agents} agents; got "
+                             f"observed states {tuple(observed.shape)}")
+        p = next(self.network.parameters())
+        out = closed_loop(self.network, observed.to(p), steps, self.dynamics, self.dt)
+        return out.to(observed.dtype)
+
+    def __call__(self, observed: Tensor, info: PredictionInfo) -> Tensor:
+        if self.dynamics not in DYNAMICS and observed.shape[1] < 2:
+            raise ShapeError("unknown dynamics need two observed steps for a velocity")
+        return self.rollout(observed, info.steps)
+
+
+def closed_loop(network: RecurrentPolicy, observed: Tensor, steps: int, dynamics: str,
+                dt: float) -> Tensor:
+    """The policy's closed-loop rollout: states (E, steps, N, n) after observed states
+    (E, k+1, N, n) (differentiable; the GRU continues from the observed prefix)."""
+    f = dynamics_by_name(dynamics, dt) if dynamics in DYNAMICS else None
+    scale = network.target_scale
+    v = planar_velocity(observed, dynamics, dt)
+    u, hidden = network(observed[..., :2], v, None)
+    x = observed[:, -1]
+    out = []
+    for s in range(steps):
+        step = u[:, -1] * scale
+        prev, x = x, (f(x, step) if f is not None else x + step)
+        out.append(x)
+        if s + 1 < steps:
+            # The pair (prev, x) gives the backward-difference velocity of unknown
+            # dynamics; known dynamics read it from x alone.
+            pair = torch.stack([prev, x], dim=1)
+            v = planar_velocity(pair, dynamics, dt)[:, 1:]
+            u, hidden = network(pair[:, 1:, :, :2], v, hidden)
+    return torch.stack(out, dim=1)
+
+
+def train_recurrent_bc(data: Dataset, settings: RecurrentBCSettings | None = None,
+                       progress: bool = False) -> RecurrentBC:
+    """Fit the recurrent policy on the train split of ``data``, early-stopped on the
+    validation split's rollout ADE at k = ``settings.observed``; deterministic for a
+    seed."""
+    settings = settings or RecurrentBCSettings()
+    check_observed(settings.observed, data.horizon)
+    train, val = data.split_subset("train"), data.split_subset("val")
+    if train.num_episodes == 0 or val.num_episodes == 0:
+        raise DataError(f"behaviour cloning needs train and val episodes; got "
+                        f"{train.num_episodes} and {val.num_episodes}")
+    states = train.states.float()
+    targets = policy_targets(train).float()
+    scale = targets.pow(2).flatten(0, 2).mean(0).sqrt().clamp(min=1e-6)  # (m,) RMS
+    dyn, dt, k = data.dynamics, float(data.dt), settings.observed
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(settings.seed)
+        net = RecurrentPolicy(data.num_agents, Scales.fit(train), scale, settings.hidden,
+                              settings.pool, settings.head)
+    gen = torch.Generator().manual_seed(settings.seed + 1)
+    horizon = min(settings.rollout_horizon or data.horizon - k, data.horizon - k)
+    val_obs = val.states[:, : k + 1].float()
+    val_target = val.states[:, k + 1 :, :, :2].float()
+
+    def step(index: Tensor) -> Tensor:
+        x, u = states[index], targets[index]
+        if settings.rotate:
+            angle = 2 * torch.pi * torch.rand(x.shape[0], generator=gen)
+            x, u = rotate_states(x, angle, dyn), rotate_controls(u, angle, dyn)
+        xs = x[:, :-1]
+        pred, _ = net(xs[..., :2], planar_velocity(xs, dyn, dt))
+        loss = (pred - u / scale).pow(2).mean()
+        if settings.rollout_weight > 0:
+            roll = closed_loop(net, x[:, : k + 1], horizon, dyn, dt)[..., :2]
+            err = (roll - x[:, k + 1 : k + 1 + horizon, :, :2]).pow(2).sum(-1)
+            loss = loss + settings.rollout_weight * err.add(1e-9).sqrt().mean()
+        return loss
+
+    def validate() -> float:
+        with torch.no_grad():
+            pred = closed_loop(net, val_obs, data.horizon - k, dyn, dt)
+        return float((pred[..., :2] - val_target).norm(dim=-1).mean())
+
+    history = train_early_stopped(
+        net, step, validate, train.num_episodes, settings.epochs, settings.patience,
+        settings.batch_size, settings.lr, settings.weight_decay, settings.seed, progress,
+        description="recurrent behaviour cloning")
+    return RecurrentBC(network=net, dynamics=dyn, dt=dt, num_agents=data.num_agents,
+                       settings=settings, history=history)
