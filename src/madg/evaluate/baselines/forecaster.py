@@ -57,11 +57,11 @@ class ForecasterSettings:
     """K: joint futures predicted (1: deterministic; > 1 winner-takes-all)."""
     mode_weight: float = 0.1
     """Weight of the cross-entropy that ranks the modes (K > 1)."""
-    epochs: int = 150
+    epochs: int = 60
     """Most training epochs (passes over the training episodes)."""
-    patience: int = 15
+    patience: int = 10
     """Stop after this many epochs without a better validation ADE."""
-    batch_size: int = 32
+    batch_size: int = 64
     """Episodes per Adam step."""
     lr: float = 3e-3
     """Adam learning rate (cosine-decayed over ``epochs`` to 5 % of it)."""
