@@ -30,7 +30,8 @@ def test_overfits_a_tiny_data_set(with_controls: bool):
                        dt=data.dt, dynamics=data.dynamics, scenario=data.scenario)
     k = 4
     bc = train_recurrent_bc(data, RecurrentBCSettings(
-        observed=k, epochs=300, patience=300, batch_size=4, lr=5e-3, **SMALL))
+        observed=k, epochs=300, patience=300, batch_size=4, lr=5e-3, rollout_weight=0.0,
+        **SMALL))
     ev = evaluate_predictor(bc, data, EvaluationSettings(observed=k, split="train"))
     cv = evaluate_predictor(ConstantVelocity(), data,
                             EvaluationSettings(observed=k, split="train"))
