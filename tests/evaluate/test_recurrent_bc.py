@@ -75,3 +75,19 @@ def test_needs_a_validation_split():
                      dynamics=data.dynamics, scenario="feedback")
     with pytest.raises(DataError):
         train_recurrent_bc(no_val, RecurrentBCSettings(observed=4, epochs=1))
+
+
+def test_the_encoder_continues_a_split_prefix_exactly():
+    # Training encodes steps 0..k once and continues from the hidden state; that must
+    # equal one pass over the whole sequence (what a rollout's GRU state relies on).
+    from madg.evaluate.baselines.recurrent_bc import RecurrentPolicy
+    from madg.evaluate.baselines.scene_encoder import Scales
+
+    torch.manual_seed(0)
+    net = RecurrentPolicy(2, Scales(2.0, 1.0), torch.ones(2), hidden=16, pool=8)
+    x = feedback_data(episodes=20, horizon=16).states[:3].float()
+    p, v = x[..., :2], x[..., 2:]
+    whole, _ = net(p, v)
+    first, h = net(p[:, :5], v[:, :5])
+    rest, _ = net(p[:, 5:], v[:, 5:], h)
+    torch.testing.assert_close(torch.cat([first, rest], 1), whole)

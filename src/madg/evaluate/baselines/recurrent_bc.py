@@ -151,14 +151,20 @@ def closed_loop(network: RecurrentPolicy, observed: Tensor, steps: int, dynamics
                 dt: float) -> Tensor:
     """The policy's closed-loop rollout: states (E, steps, N, n) after observed states
     (E, k+1, N, n) (differentiable; the GRU continues from the observed prefix)."""
-    f = dynamics_by_name(dynamics, dt) if dynamics in DYNAMICS else None
-    scale = network.target_scale
     v = planar_velocity(observed, dynamics, dt)
     u, hidden = network(observed[..., :2], v, None)
-    x = observed[:, -1]
+    return continue_rollout(network, observed[:, -1], u[:, -1], hidden, steps, dynamics, dt)
+
+
+def continue_rollout(network: RecurrentPolicy, x: Tensor, u: Tensor, hidden: Tensor,
+                     steps: int, dynamics: str, dt: float) -> Tensor:
+    """States (E, steps, N, n) after state x (E, N, n), given the policy's standardised
+    output u (E, N, m) at x and the encoder's hidden state after it."""
+    f = dynamics_by_name(dynamics, dt) if dynamics in DYNAMICS else None
+    scale = network.target_scale
     out = []
     for s in range(steps):
-        step = u[:, -1] * scale
+        step = u * scale
         prev, x = x, (f(x, step) if f is not None else x + step)
         out.append(x)
         if s + 1 < steps:
@@ -166,7 +172,8 @@ def closed_loop(network: RecurrentPolicy, observed: Tensor, steps: int, dynamics
             # dynamics; known dynamics read it from x alone.
             pair = torch.stack([prev, x], dim=1)
             v = planar_velocity(pair, dynamics, dt)[:, 1:]
-            u, hidden = network(pair[:, 1:, :, :2], v, hidden)
+            out_u, hidden = network(pair[:, 1:, :, :2], v, hidden)
+            u = out_u[:, -1]
     return torch.stack(out, dim=1)
 
 
@@ -200,10 +207,16 @@ def train_recurrent_bc(data: Dataset, settings: RecurrentBCSettings | None = Non
             angle = 2 * torch.pi * torch.rand(x.shape[0], generator=gen)
             x, u = rotate_states(x, angle, dyn), rotate_controls(u, angle, dyn)
         xs = x[:, :-1]
-        pred, _ = net(xs[..., :2], planar_velocity(xs, dyn, dt))
-        loss = (pred - u / scale).pow(2).mean()
+        pos, vel = xs[..., :2], planar_velocity(xs, dyn, dt)
+        # Steps 0..k once, shared by the teacher-forced pass and the rollout from k.
+        head, hidden_k = net(pos[:, : k + 1], vel[:, : k + 1])
+        parts = [head]
+        if k + 1 < xs.shape[1]:
+            parts.append(net(pos[:, k + 1 :], vel[:, k + 1 :], hidden_k)[0])
+        loss = (torch.cat(parts, dim=1) - u / scale).pow(2).mean()
         if settings.rollout_weight > 0:
-            roll = closed_loop(net, x[:, : k + 1], horizon, dyn, dt)[..., :2]
+            roll = continue_rollout(net, x[:, k], head[:, -1], hidden_k, horizon, dyn,
+                                    dt)[..., :2]
             err = (roll - x[:, k + 1 : k + 1 + horizon, :, :2]).pow(2).sum(-1)
             loss = loss + settings.rollout_weight * err.add(1e-9).sqrt().mean()
         return loss

@@ -113,6 +113,7 @@ class SceneEncoder(nn.Module):
     """
 
     onehot: Tensor
+    pairs: Tensor
 
     def __init__(self, num_agents: int, scales: Scales, hidden: int = 64,
                  pool: int = 64) -> None:
@@ -127,6 +128,9 @@ class SceneEncoder(nn.Module):
         self.hidden_size = hidden
         self.pool_size = pool
         self.register_buffer("onehot", torch.eye(num_agents))
+        pairs = [(i, j) for i in range(num_agents) for j in range(num_agents) if j != i]
+        self.register_buffer("pairs", torch.tensor(pairs, dtype=torch.long).reshape(-1, 2),
+                             persistent=False)
 
     @property
     def context_size(self) -> int:
@@ -142,12 +146,12 @@ class SceneEncoder(nn.Module):
         out, hidden = self.gru(seq, hidden)
         h = out.reshape(B, N, L, -1).permute(0, 2, 1, 3)  # (B, L, N, H)
         if N > 1:
-            rel = torch.cat([p.unsqueeze(2) - p.unsqueeze(3), v.unsqueeze(2) - v.unsqueeze(3)],
-                            dim=-1)  # (B, L, i, j, 4): agent j relative to ego i
-            msg = self.message(torch.cat([h.unsqueeze(2).expand(-1, -1, N, -1, -1), rel], -1))
-            eye = torch.eye(N, dtype=torch.bool, device=msg.device)
-            msg = msg.masked_fill(eye[:, :, None], -math.inf)
-            pooled = msg.amax(dim=3)  # (B, L, N, P)
+            # Ordered pairs (i, j != i), ego-major: the messages of agent j to ego i.
+            ego, other = self.pairs[:, 0], self.pairs[:, 1]
+            rel = torch.cat([p[:, :, other] - p[:, :, ego], v[:, :, other] - v[:, :, ego]],
+                            dim=-1)  # (B, L, N (N-1), 4)
+            msg = self.message(torch.cat([h[:, :, other], rel], dim=-1))
+            pooled = msg.reshape(B, L, N, N - 1, -1).amax(dim=3)  # (B, L, N, P)
         else:
             pooled = h.new_zeros(B, L, N, self.pool_size)
         onehot = self.onehot.to(h).expand(B, L, N, N)
