@@ -35,14 +35,10 @@ from madg.data.io import load_dataset
 from madg.evaluate import sampling
 from madg.evaluate import statistics as S
 from madg.evaluate.baselines import BCSettings, ConstantVelocity, train_behaviour_cloning
-from madg.evaluate.baselines.forecaster import ForecasterSettings, train_forecaster
-from madg.evaluate.baselines.least_squares import select_window
-from madg.evaluate.baselines.recurrent_bc import RecurrentBCSettings, train_recurrent_bc
+from madg.evaluate.baselines.fitting import PREDICTION_BASELINES, fit_baseline
 from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
 
-METHODS = ("constant_velocity", "behaviour_cloning", "cv_least_squares",
-           "ca_least_squares", "recurrent_bc_tf", "recurrent_bc", "forecaster",
-           "forecaster_k5")
+METHODS = ("constant_velocity", "behaviour_cloning", *PREDICTION_BASELINES)
 
 
 def fit(name: str, data: Dataset, k: int, seed: int, progress: bool) -> tuple[Any, dict]:
@@ -51,27 +47,9 @@ def fit(name: str, data: Dataset, k: int, seed: int, progress: bool) -> tuple[An
         return ConstantVelocity(), {}
     if name == "behaviour_cloning":
         return train_behaviour_cloning(data, BCSettings(seed=seed)), {}
-    if name in ("cv_least_squares", "ca_least_squares"):
-        sel = select_window(data, 1 if name.startswith("cv") else 2, k)
-        return sel.predictor, {"chosen": sel.predictor.name,
-                               "val_ade": dict(zip([c.name for c in sel.candidates],
-                                                   sel.val_ade, strict=True))}
-    if name.startswith("recurrent_bc"):
-        weight = 0.0 if name.endswith("_tf") else 1.0  # teacher forcing only
-        bc = train_recurrent_bc(data, RecurrentBCSettings(observed=k, rollout_weight=weight,
-                                                          seed=seed), progress)
-        return bc, _history(bc.history)
-    if name.startswith("forecaster"):
-        modes = 5 if name.endswith("k5") else 1
-        fc = train_forecaster(data, ForecasterSettings(observed=k, modes=modes, seed=seed),
-                              progress)
-        return fc, _history(fc.history)
-    raise SystemExit(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
-
-
-def _history(h: Any) -> dict:
-    return {"epochs": len(h.val_ade), "best_epoch": h.best_epoch,
-            "best_val_ade": h.best_val_ade}
+    fitted = fit_baseline(name, data, k, seed, progress=progress)
+    keep = ("best_epoch", "best_val_ade", "epochs_run", "window", "anchored", "val_ade")
+    return fitted.predictor, {key: v for key, v in fitted.settings.items() if key in keep}
 
 
 def timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
