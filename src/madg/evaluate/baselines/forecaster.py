@@ -59,8 +59,10 @@ class ForecasterSettings:
     """Weight of the cross-entropy that ranks the modes (K > 1)."""
     epochs: int = 60
     """Most training epochs (passes over the training episodes)."""
-    patience: int = 10
-    """Stop after this many epochs without a better validation ADE."""
+    patience: int = 20
+    """Stop after this many epochs without a better validation ADE (the 49 validation
+    episodes of the crossing make the ADE noisy: patience 10 stopped seeds 1 and 2 at
+    epochs 22-24, 0.03-0.04 m worse than seed 0's 60 epochs)."""
     batch_size: int = 64
     """Episodes per Adam step."""
     lr: float = 3e-3
