@@ -7,7 +7,6 @@ import math
 
 import pytest
 import torch
-from evaluate_fixtures import straight_line_data
 
 from madg.data.dataset import Dataset
 from madg.evaluate.baselines.least_squares import (
@@ -18,6 +17,7 @@ from madg.evaluate.baselines.least_squares import (
 )
 from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
 from madg.game.dynamics import DoubleIntegrator
+from madg.testing import straight_line_data
 
 F64 = torch.float64
 
