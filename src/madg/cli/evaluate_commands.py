@@ -8,7 +8,7 @@ from pathlib import Path
 import tyro
 
 from madg.cli.main import Command
-from madg.evaluate.pipeline import StudySettings
+from madg.evaluate.study.settings import StudySettings
 
 
 @dataclass(frozen=True)
@@ -22,7 +22,7 @@ class RunSettings(StudySettings):
 
 def run(s: RunSettings) -> int:
     """Generate data, train madg's model and the baselines, evaluate, write report/."""
-    from madg.evaluate.pipeline import load_study_config, run_study
+    from madg.evaluate.study import load_study_config, run_study
 
     study = StudySettings(**{f.name: getattr(s, f.name) for f in fields(StudySettings)})
     if s.config is not None:
@@ -70,32 +70,28 @@ def evaluate(s: EvaluateSettings) -> int:
         EvaluationSettings,
         check_model_data,
         check_observed,
-        evaluate_predictions,
         evaluate_predictor,
-        select_split,
     )
-    from madg.learn.adapt import adapt
     from madg.learn.checkpoint import load_run
+    from madg.learn.predictor import MADGPredictor
 
     data = io.load(s.data)
     run_ = load_run(s.run_dir)
     check_model_data(run_.model, data, s.run_dir, s.data)
     check_observed(s.observed, data.horizon)
-    idx = select_split(data, s.split)
-    sub = data.subset(idx)
     ev_s = EvaluationSettings(observed=s.observed, split=s.split)
-    ad = adapt(run_.model, sub, observed=s.observed, steps=s.adapt_steps,
-               loss=run_.config.loss, seed=s.seed)
     k = s.observed
-    evs = [evaluate_predictions(ad.predicted[:, k + 1 :].to(sub.states), sub, k, ev_s, "madg"),
-           evaluate_predictions(ad.predicted_initial[:, k + 1 :].to(sub.states), sub, k, ev_s,
-                                "madg (mean embedding)")]
+    madg = MADGPredictor(run_.model, loss=run_.config.loss, steps=s.adapt_steps, seed=s.seed)
+    evs = [evaluate_predictor(madg, data, ev_s, "madg"),
+           evaluate_predictor(replace(madg, embeddings="initial"), data, ev_s,
+                              "madg (mean embedding)")]
     if s.baselines:
         evs.append(evaluate_predictor(ConstantVelocity(), data, ev_s, "constant_velocity"))
-        try:
+        if data.generation is not None:
             evs.append(evaluate_predictor(Oracle(data), data, ev_s, "oracle"))
-        except Exception as e:  # noqa: BLE001 - the oracle needs known true costs
-            Console(stderr=True).print(f"oracle skipped: {e}")
+        else:  # the oracle needs the game that generated the data
+            Console(stderr=True).print(f"oracle skipped: no game is known for "
+                                       f"{data.scenario!r} data")
     table = Table(title=f"madg evaluate ({s.split} split, k = {k})")
     for col in ("method", "ADE", "FDE", "collision", "goal reach"):
         table.add_column(col)

@@ -11,12 +11,15 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
 from madg.errors import DataError
+
+if TYPE_CHECKING:
+    from madg.data.spec import GenerationSpec
 
 TRAIN, VAL, TEST = 0, 1, 2
 SPLIT_NAMES = {"train": TRAIN, "val": VAL, "test": TEST}
@@ -134,9 +137,62 @@ class Dataset:
 
     def split_subset(self, name: str) -> Dataset:
         """The episodes of split ``name`` ("train", "val" or "test")."""
-        if name not in SPLIT_NAMES:
-            raise DataError(f"unknown split {name!r}; choose from {sorted(SPLIT_NAMES)}")
-        return self.subset(self.split == SPLIT_NAMES[name])
+        return self.subset(self.split == split_value(name))
+
+    @property
+    def generation(self) -> GenerationSpec | None:
+        """How the data were generated (:mod:`madg.data.spec`), None for data of no
+        known scenario."""
+        from madg.data.spec import generation_spec
+
+        return generation_spec(self)
+
+    def with_split(self, name: str) -> Dataset:
+        """The same episodes, all in split ``name``."""
+        return replace(self, split=torch.full_like(self.split, split_value(name)))
+
+    def concat(self, other: Dataset) -> Dataset:
+        """This data set's episodes followed by ``other``'s (same agents, steps, sizes
+        and parameters; controls and agent identities are kept where both have them).
+        Scenario, settings and statistics are this data set's; episode indices are
+        dropped (the episodes come from two runs)."""
+        mine = (self.num_agents, self.horizon, self.state_dim, sorted(self.params))
+        theirs = (other.num_agents, other.horizon, other.state_dim, sorted(other.params))
+        if mine != theirs:
+            raise DataError(f"cannot join data sets of (agents, steps, state size, parameters) "
+                            f"{mine} and {theirs}")
+        ctrl = None
+        if self.controls is not None and other.controls is not None:
+            ctrl = torch.cat([self.controls, other.controls])
+        ids = None
+        if self.agent_ids is not None and other.agent_ids is not None:
+            ids = torch.cat([self.agent_ids, other.agent_ids])
+        return replace(
+            self,
+            states=torch.cat([self.states, other.states]),
+            controls=ctrl,
+            params={k: torch.cat([v, other.params[k]]) for k, v in self.params.items()},
+            split=torch.cat([self.split, other.split]),
+            agent_ids=ids,
+            episode_index=None,
+        )
+
+    def limit_split(self, name: str, n: int, seed: int) -> Dataset:
+        """Only ``n`` episodes of split ``name`` (a seeded choice), the other splits
+        unchanged, episodes in their order."""
+        value = split_value(name)
+        chosen = torch.nonzero(self.split == value).flatten()
+        g = torch.Generator().manual_seed(seed)
+        keep = chosen[torch.randperm(chosen.numel(), generator=g)[: min(n, chosen.numel())]]
+        others = torch.nonzero(self.split != value).flatten()
+        return self.subset(torch.sort(torch.cat([keep, others])).values)
+
+
+def split_value(name: str) -> int:
+    """The split value of ``name`` ("train", "val" or "test"); DataError otherwise."""
+    if name not in SPLIT_NAMES:
+        raise DataError(f"unknown split {name!r}; choose from {sorted(SPLIT_NAMES)}")
+    return SPLIT_NAMES[name]
 
 
 def _shape(x: object) -> str:

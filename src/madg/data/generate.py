@@ -35,6 +35,7 @@ from torch import Tensor
 
 from madg.data.dataset import TEST, TRAIN, VAL, Dataset
 from madg.data.scenarios import Episodes, Scenario, get_scenario
+from madg.data.spec import SPEC_KEY, GenerationSpec
 from madg.data.stats import quality_stats
 from madg.errors import DataError, MadgError
 from madg.game.game import Game
@@ -139,7 +140,13 @@ class Plan:
         s.update(mode=self.mode, temperature=self.temperature, sampling=self.sampling,
                  control_noise=self.control_noise)
         cfg = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()}
-        return {"generate": s, "scenario": cfg}
+        return {"generate": s, "scenario": cfg, SPEC_KEY: self.spec().as_json()}
+
+    def spec(self) -> GenerationSpec:
+        """The typed record of this generation stored with the data (madg.data.spec)."""
+        window = self.settings.window if self.mode == "receding" else None
+        return GenerationSpec(self.scenario.name, self.config, self.mode, window,
+                              self.sampling, self.temperature, self.control_noise)
 
 
 def parse_shard(shard: str | None) -> tuple[int, int]:

@@ -27,12 +27,20 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
-from madg.errors import MadgError
+from madg.data.scenario_configs import (
+    CircleConfig,
+    CrossingConfig,
+    MaxEntConfig,
+    NavigationCosts,
+    Range,
+    check_config,
+)
+from madg.errors import DataError, MadgError
 from madg.game.game import Game
 from madg.game.library import (
     MAXENT_MADG_FEATURES,
@@ -43,7 +51,29 @@ from madg.game.library import (
     navigation_game,
 )
 
-Range = tuple[float, float]
+if TYPE_CHECKING:
+    from madg.data.dataset import Dataset
+    from madg.data.spec import GenerationSpec
+
+__all__ = [
+    "SCENARIOS",
+    "CircleConfig",
+    "CrossingConfig",
+    "Episodes",
+    "MaxEntConfig",
+    "NavigationCosts",
+    "Range",
+    "Scenario",
+    "check_config",
+    "circle",
+    "crossing",
+    "data_game",
+    "detour_paths",
+    "get_scenario",
+    "maxent_madg",
+    "maxent_reference",
+    "path_controls",
+]
 
 
 @dataclass(frozen=True)
@@ -64,117 +94,6 @@ class Episodes:
     x0: Tensor
     params: dict[str, Tensor]
     warm_starts: tuple[Tensor, ...] = ()
-
-
-# ---- configurations --------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class NavigationCosts:
-    """The navigation scenarios' shared settings: the paper's costs with private weights
-    drawn per agent, ``w_goal sqrt(||p - g||^2 + 1e-3) + w_inv sum_j 1 / (||p_i - p_j||
-    + 1e-6) + w_acc sqrt(||a||^2 + 1e-6) + control_effort ||a||^2``, and the episode
-    length."""
-
-    horizon: int = 60
-    """Steps per episode."""
-    dt: float = 0.1
-    """Time step (s)."""
-    goal_weight: Range = (0.75, 1.5)
-    """Range of the private weight of the goal distance."""
-    inverse_distance_weight: Range = (1.0, 3.0)
-    """Range of the private weight of the inverse distance (summed over the others)."""
-    acceleration_weight: Range = (0.02, 0.1)
-    """Range of the private weight of the acceleration norm."""
-    control_effort: float = 0.4
-    """Fixed weight of the quadratic control effort ||a||^2 (all agents; it keeps the
-    ECE covariance bounded and the solver's Newton steps well posed)."""
-    radius: float = 0.25
-    """Agent radius (m), for the statistics: a collision is a distance below 2 radius."""
-    warm_start_duration: float = 4.0
-    """Duration (s) of the warm start's rest-to-rest motion to the goal."""
-    detour: float = 0.6
-    """Lateral amplitude (m) of the warm start's avoiding detour (solver initial guess)."""
-
-
-@dataclass(frozen=True)
-class CrossingConfig(NavigationCosts):
-    """Two double-integrator agents whose paths cross (the ``crossing`` scenario).
-
-    Geometry: a crossing point c uniform in [-crossing_region, crossing_region]^2;
-    agent 0 heads in a uniform direction e_0, agent 1 in e_1 at ``crossing_angle`` from
-    it (either side); each path has a length L_i in ``path_length`` and reaches c at the
-    fraction f_i = 1/2 +- ``timing_jitter`` of its length, start s_i = c - f_i L_i e_i
-    and goal g_i = c + (1 - f_i) L_i e_i. Moving at a common pace both agents would
-    reach c at nearly the same time, so most episodes need avoidance.
-    Costs per agent: ``w_goal sqrt(||p - g||^2 + 1e-3) + w_inv / (||p_i - p_j|| + 1e-6)
-    + w_acc sqrt(||a||^2 + 1e-6) + control_effort ||a||^2`` (:class:`NavigationCosts`).
-    """
-
-    path_length: Range = (6.0, 8.0)
-    """Range of each agent's straight start-goal distance (m)."""
-    crossing_angle: Range = (60.0, 120.0)
-    """Range of the angle between the two paths (degrees)."""
-    crossing_region: float = 0.5
-    """Half-width of the square the crossing point is drawn from (m)."""
-    timing_jitter: float = 0.1
-    """Each agent reaches the crossing point at 1/2 +- this fraction of its path."""
-    initial_speed: Range = (0.0, 0.5)
-    """Range of the initial speed along the path (m/s); 0 starts at rest."""
-    num_agents: int = 2
-    """Number of agents (the crossing has exactly two)."""
-
-
-@dataclass(frozen=True)
-class CircleConfig(NavigationCosts):
-    """N double integrators on a circle, each heading for the opposite point.
-
-    Agent k starts at angle phi_0 + 2 pi k / N (+- ``angle_jitter``) on a circle of
-    radius R in ``circle_radius`` and its goal is the opposite point (+- ``goal_jitter``
-    per coordinate); costs and weight ranges as in :class:`CrossingConfig`, the inverse
-    distance summed over all other agents.
-    """
-
-    num_agents: int = 4
-    """Number of agents (2 to 16)."""
-    circle_radius: Range = (3.0, 4.0)
-    """Range of the circle's radius (m)."""
-    angle_jitter: float = 0.1
-    """Each start angle is moved by up to this (rad)."""
-    goal_jitter: float = 0.25
-    """Each goal coordinate is moved by up to this (m)."""
-    detour: float = 0.8
-    """Lateral amplitude (m) of the warm start's swerve (all to the right, a roundabout)."""
-
-
-@dataclass(frozen=True)
-class MaxEntConfig:
-    """The prior work's unicycle crossing (notes Sec. 3).
-
-    Agent i tracks the zero-control rollout of its initial state (a straight line at
-    constant speed): ``c_i = w1 ||s_i - ref_i(t)||^2 + w2 ||u_i||^2 + w3 (0.2 d + 1)^-10``,
-    d = ||p_i - p_j|| - 2 radius, with the prior work's weights ([1, 1, 8 | 0.5, 0.5, 10]
-    for two agents). By default every episode starts from the prior work's fixed initial
-    state (agent 1 east from (-4, 0), agent 2 north from (0, -4), 1.33 m/s); with
-    ``random_initial`` each position, speed and heading is perturbed uniformly.
-    """
-
-    num_agents: int = 2
-    """Number of agents: 2 or 3 (the prior work's two variants)."""
-    horizon: int = 60
-    """Simulated steps."""
-    dt: float = 0.1
-    """Time step (s)."""
-    radius: float = 0.25
-    """Agent radius r in the collision cost (m)."""
-    random_initial: bool = False
-    """Perturb the fixed initial state per episode (otherwise all episodes share it)."""
-    position_jitter: float = 0.5
-    """With random_initial: each start coordinate moves by up to this (m)."""
-    speed_jitter: float = 0.2
-    """With random_initial: each initial speed changes by up to this (m/s)."""
-    heading_jitter: float = 0.2
-    """With random_initial: each initial heading turns by up to this (rad)."""
 
 
 # ---- helpers -------------------------------------------------------------------------
@@ -377,6 +296,8 @@ class Scenario:
             temperature) or "isotropic" (N(0, control_noise^2 I) around the mean).
         control_noise: default standard deviation of isotropic control noise.
         population: whether agent identities with fixed weights are supported.
+        game: ``game(scenario, spec, data, episodes, horizon, weights, goals) -> Game``,
+            the game of episodes of a data set it generated (see :meth:`game_for`).
     """
 
     name: str
@@ -385,6 +306,7 @@ class Scenario:
     draws: Callable[[Any], int]
     dynamics: str
     weight_names: Callable[[Any], tuple[str, ...]]
+    game: Callable[..., Game]
     mode: str = "full"
     temperature: float = 0.2
     sampling: str = "ece"
@@ -415,46 +337,79 @@ class Scenario:
         """Weights (..., K) of identities from uniforms (..., 3) (population scenarios)."""
         return _paper_weights(u, cfg)
 
+    def game_for(
+        self,
+        data: Dataset,
+        episodes: Tensor | None = None,
+        horizon: int | None = None,
+        weights: Tensor | None = None,
+        goals: Tensor | None = None,
+    ) -> Game:
+        """The game that generated ``episodes`` (default all) of ``data`` (made by this
+        scenario, as its generation spec says), batch E, horizon ``horizon`` (default
+        the episode length T), with time-varying parameters indexed from the episode's
+        step 0 and long enough for any window within the episode.
 
-def check_config(name: str, cfg: Any) -> None:
-    """Raise MadgError naming the first impossible parameter of a configuration."""
-    for f in fields(cfg):
-        v = getattr(cfg, f.name)
-        if isinstance(v, tuple):
-            if len(v) != 2 or not v[0] <= v[1]:
-                raise MadgError(f"{name}: {f.name} must be a range (low, high) with low <= "
-                                f"high, got {v}")
-            if f.name != "crossing_angle" and v[0] < 0:
-                raise MadgError(f"{name}: {f.name} must be >= 0, got {v}")
-        elif isinstance(v, bool):
-            continue
-        elif isinstance(v, int | float) and v < 0:
-            raise MadgError(f"{name}: {f.name} must be >= 0, got {v}")
-    if cfg.horizon < 1:
-        raise MadgError(f"{name}: horizon must be >= 1, got {cfg.horizon}")
-    if not cfg.dt > 0:
-        raise MadgError(f"{name}: dt must be > 0, got {cfg.dt}")
-    if isinstance(cfg, CrossingConfig):
-        if cfg.num_agents != 2:
-            raise MadgError(f"crossing: the crossing has 2 agents, got {cfg.num_agents}; "
-                            "use the circle scenario for more")
-        if not (cfg.crossing_angle[0] > 0 and cfg.crossing_angle[1] < 180):
-            raise MadgError(f"crossing: crossing_angle must lie in (0, 180) degrees, got "
-                            f"{cfg.crossing_angle}")
-        if cfg.timing_jitter >= 0.5:
-            raise MadgError(f"crossing: timing_jitter must be < 0.5, got {cfg.timing_jitter}")
-        if cfg.path_length[0] <= 0:
-            raise MadgError(f"crossing: path_length must be > 0, got {cfg.path_length}")
-    if isinstance(cfg, CircleConfig):
-        if not 2 <= cfg.num_agents <= 16:
-            raise MadgError(f"circle: num_agents must be 2 to 16, got {cfg.num_agents}")
-        if cfg.circle_radius[0] <= 0:
-            raise MadgError(f"circle: circle_radius must be > 0, got {cfg.circle_radius}")
-    if isinstance(cfg, MaxEntConfig) and cfg.num_agents not in MAXENT_MADG_X0:
-        raise MadgError(
-            f"maxent-madg: num_agents must be one of {sorted(MAXENT_MADG_X0)} (the prior "
-            f"work's variants), got {cfg.num_agents}"
+        ``weights`` (E, N, K) and ``goals`` (E, N, 2) replace the data's true
+        parameters. Raises DataError where the data's game is not known."""
+        from madg.data.spec import generation_spec
+
+        spec = generation_spec(data)
+        if spec is None or spec.scenario != self.name:
+            raise DataError(f"no game is known for scenario {data.scenario!r} from the "
+                            f"{self.name!r} scenario")
+        index = torch.arange(data.num_episodes) if episodes is None else episodes
+        T = data.horizon if horizon is None else horizon
+        w = data.params.get("weights") if weights is None else weights
+        if w is None:
+            raise DataError(f"the {data.scenario!r} data set has no weights: its game is unknown")
+        if weights is None:
+            w = w[index]
+        return self.game(self, spec, data, index, T, w, goals)
+
+
+def data_game(
+    data: Dataset,
+    episodes: Tensor | None = None,
+    horizon: int | None = None,
+    weights: Tensor | None = None,
+    goals: Tensor | None = None,
+) -> Game:
+    """The game of a data set, from the scenario that generated it
+    (:meth:`Scenario.game_for`); DataError for data of no known scenario."""
+    if data.scenario not in SCENARIOS:
+        raise DataError(
+            f"no game is known for scenario {data.scenario!r}; the games of "
+            f"{', '.join(sorted(SCENARIOS))} data sets are"
         )
+    return SCENARIOS[data.scenario].game_for(data, episodes, horizon, weights, goals)
+
+
+def _navigation_game(scenario: Scenario, spec: GenerationSpec, data: Dataset, index: Tensor,
+                     T: int, w: Tensor, goals: Tensor | None) -> Game:
+    """The navigation scenarios' game (the paper's costs, the fixed control effort)."""
+    if goals is None and "goal" in data.params:
+        goals = data.params["goal"][index]
+    if goals is None:
+        raise DataError(f"no game is known for {scenario.name!r} data without per-agent "
+                        "'goal' parameters")
+    w, goals = w.to(data.states), goals.to(data.states)
+    if int(w.shape[-1]) == 4:  # a per-agent control-effort weight stored with the others
+        game = navigation_game(goals, w[..., :3], horizon=T, dt=data.dt,
+                               dynamics=scenario.dynamics, control_effort=1.0)
+        return game.with_params([{**p, "weights": w[:, i]} for i, p in enumerate(game.params)])
+    return navigation_game(goals, w, horizon=T, dt=data.dt, dynamics=scenario.dynamics,
+                           control_effort=spec.control_effort)
+
+
+def _maxent_game(scenario: Scenario, spec: GenerationSpec, data: Dataset, index: Tensor,
+                 T: int, w: Tensor, goals: Tensor | None) -> Game:
+    """The prior work's game: references from each episode's initial state, covering
+    the episode plus one re-planning window."""
+    x0 = data.states[index, 0].reshape(index.numel(), -1)
+    ref = maxent_reference(x0, data.horizon + (spec.window or 0), data.dt)
+    return maxent_madg_game(x0, w.to(x0), horizon=T, dt=data.dt, radius=spec.radius,
+                            reference=ref)
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -465,6 +420,7 @@ SCENARIOS: dict[str, Scenario] = {
         draws=lambda cfg: 17,
         dynamics="double_integrator",
         weight_names=lambda cfg: PAPER_FEATURES,
+        game=_navigation_game,
     ),
     "circle": Scenario(
         name="circle",
@@ -473,6 +429,7 @@ SCENARIOS: dict[str, Scenario] = {
         draws=lambda cfg: 2 + 6 * cfg.num_agents,
         dynamics="double_integrator",
         weight_names=lambda cfg: PAPER_FEATURES,
+        game=_navigation_game,
     ),
     "maxent-madg": Scenario(
         name="maxent-madg",
@@ -481,6 +438,7 @@ SCENARIOS: dict[str, Scenario] = {
         draws=lambda cfg: 4 * cfg.num_agents,
         dynamics="unicycle",
         weight_names=lambda cfg: MAXENT_MADG_FEATURES,
+        game=_maxent_game,
         mode="receding",
         temperature=1.0,
         sampling="isotropic",

@@ -52,6 +52,7 @@ class PredictionInfo:
             oracle, can find their private parameters).
         controls: (E, k, N, m) the controls of steps 0..k-1, or None if not recorded.
         settings: the data set's generating settings.
+        agent_ids: (E, N) the agents' identities, or None (anonymous agents).
     """
 
     observed: int
@@ -62,6 +63,7 @@ class PredictionInfo:
     episodes: Tensor
     controls: Tensor | None = None
     settings: Mapping[str, Any] = field(default_factory=dict)
+    agent_ids: Tensor | None = None
 
 
 class Predictor(Protocol):
@@ -91,13 +93,13 @@ class EvaluationSettings:
 
     def __post_init__(self) -> None:
         if self.split not in (*SPLIT_NAMES, "all"):
-            raise ValueError(f"unknown split {self.split!r}; choose train, val, test or all")
+            raise InvalidValueError(f"unknown split {self.split!r}; choose train, val, test or all")
         if self.radius is not None and not self.radius >= 0:
-            raise ValueError(f"radius must be >= 0, got {self.radius}")
+            raise InvalidValueError(f"radius must be >= 0, got {self.radius}")
         if not self.goal_threshold > 0:
-            raise ValueError(f"goal_threshold must be > 0, got {self.goal_threshold}")
+            raise InvalidValueError(f"goal_threshold must be > 0, got {self.goal_threshold}")
         if self.bins < 1 or (self.batch_size is not None and self.batch_size < 1):
-            raise ValueError("bins and batch_size must be >= 1")
+            raise InvalidValueError("bins and batch_size must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -215,6 +217,7 @@ def observe(data: Dataset, observed: int, episodes: Tensor | None = None) -> tup
         episodes=index,
         controls=controls,
         settings=data.settings,
+        agent_ids=None if data.agent_ids is None else data.agent_ids[index],
     )
     return data.states[index, : observed + 1], info
 
@@ -245,25 +248,16 @@ def predict(
     return torch.cat(parts, dim=0)
 
 
-def find_setting(settings: Mapping[str, Any], *names: str, default: Any = None) -> Any:
-    """The first of ``names`` in a data set's settings, searched breadth first through
-    nested dicts (generation settings nest, e.g. {"generate": {...}, "scenario": {...}})."""
-    queue = [settings]
-    while queue:
-        s = queue.pop(0)
-        for k in names:
-            if k in s:
-                return s[k]
-        queue += [v for v in s.values() if isinstance(v, Mapping)]
-    return default
-
-
 def collision_radius(data: Dataset, radius: float | None = None) -> float:
-    """The radius to count collisions with: ``radius``, else the data's settings'
-    "radius", else 0.25."""
+    """The radius to count collisions with: ``radius``, else the generating scenario's
+    (:mod:`madg.data.spec`), else the data's settings' "radius" (imported data record
+    the one they were given), else 0.25."""
     if radius is not None:
         return float(radius)
-    r = find_setting(data.settings, "radius")
+    spec = data.generation
+    if spec is not None:
+        return spec.radius
+    r = data.settings.get("radius")
     return float(r) if isinstance(r, int | float) and not isinstance(r, bool) else DEFAULT_RADIUS
 
 

@@ -181,11 +181,14 @@ def _prefix_error(model: MADGModel, batch: Batch, emb: Tensor, ep: Tensor, E: in
 
 
 @torch.no_grad()
-def predict(model: MADGModel, states: Tensor, embeddings: Tensor, observed: int) -> Tensor:
-    """(E, T+1, N, n): the data for steps 0..observed, then the model's mean rollout
-    from step ``observed`` with embeddings (E, N, d)."""
-    T = states.shape[1] - 1
-    roll, _ = model.rollout(states[:, observed], embeddings, T - observed)
+def predict(model: MADGModel, states: Tensor, embeddings: Tensor, observed: int,
+            ahead: int | None = None) -> Tensor:
+    """(E, observed + ahead + 1, N, n): the data for steps 0..observed, then the model's
+    mean rollout of ``ahead`` steps (default to the end of ``states``, T - observed) from
+    step ``observed`` with embeddings (E, N, d)."""
+    if ahead is None:
+        ahead = states.shape[1] - 1 - observed
+    roll, _ = model.rollout(states[:, observed], embeddings, ahead)
     return torch.cat([states[:, :observed], roll], dim=1)
 
 
@@ -218,6 +221,26 @@ def adapt(
                         f"(episodes have {data.horizon} steps)")
     p = next(model.parameters())
     episodes = prepare(data, model.spec, False, p.dtype, p.device)
+    return adapt_episodes(model, episodes, observed, data.horizon - observed, steps, lr, loss,
+                          init, refit_known, terms, restarts, seed)
+
+
+def adapt_episodes(
+    model: MADGModel,
+    episodes: Episodes,
+    observed: int,
+    ahead: int,
+    steps: int = 100,
+    lr: float = 0.05,
+    loss: LossConfig | None = None,
+    init: str = "mean",
+    refit_known: bool = False,
+    terms: str = "all",
+    restarts: int = 0,
+    seed: int = 0,
+) -> Adaptation:
+    """:func:`adapt` on prepared episodes whose steps 0..``observed`` are all it reads
+    (they may end there): fit the embeddings, predict ``ahead`` steps from step k."""
     init_emb = initial_embeddings(model, episodes.slots, init)
     mask = torch.ones_like(episodes.slots, dtype=torch.bool) if refit_known else episodes.slots < 0
     emb, history = fit_embeddings(model, episodes, init_emb, mask,
@@ -228,8 +251,8 @@ def adapt(
         initial=init_emb,
         fitted=mask,
         observed=observed,
-        predicted=predict(model, episodes.states, emb, observed),
-        predicted_initial=predict(model, episodes.states, init_emb, observed),
+        predicted=predict(model, episodes.states, emb, observed, ahead),
+        predicted_initial=predict(model, episodes.states, init_emb, observed, ahead),
         states=episodes.states,
         losses=history,
     )

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError, ShapeError
+from madg.errors import DataError, InvalidValueError, ShapeError
 from madg.evaluate.protocol import PredictionInfo
 from madg.game.dynamics import DYNAMICS, Dynamics, dynamics_by_name, invert_controls
 
@@ -122,7 +122,7 @@ class BCSettings:
 
     def __post_init__(self) -> None:
         if self.history < 1 or self.steps < 0 or self.batch_size < 1:
-            raise ValueError("history and batch_size must be >= 1 and steps >= 0")
+            raise InvalidValueError("history and batch_size must be >= 1 and steps >= 0")
 
 
 @dataclass(frozen=True)

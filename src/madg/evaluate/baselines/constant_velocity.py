@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from madg.errors import ShapeError
+from madg.errors import InvalidValueError, ShapeError
 from madg.evaluate.protocol import PredictionInfo
 
 
@@ -44,7 +44,7 @@ def constant_velocity(
             f"{tuple(observed.shape)}"
         )
     if history < 1 or steps < 1:
-        raise ValueError(f"history and steps must be >= 1, got {history}, {steps}")
+        raise InvalidValueError(f"history and steps must be >= 1, got {history}, {steps}")
     h = min(history, observed.shape[1] - 1)
     pos = list(position)
     last = observed[:, -1]  # (E, N, n)

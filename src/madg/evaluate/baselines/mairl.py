@@ -43,7 +43,7 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError, MadgError, ShapeError
+from madg.errors import DataError, InvalidValueError, MadgError, ShapeError
 from madg.evaluate.baselines.behaviour_cloning import inverse_controls
 from madg.evaluate.baselines.oracle import (
     continue_game,
@@ -209,9 +209,10 @@ class RolloutSettings:
 
     def __post_init__(self) -> None:
         if self.mode not in ("receding", "closed_loop"):
-            raise ValueError(f"unknown rollout mode {self.mode!r}; choose receding or closed_loop")
+            raise InvalidValueError(
+                f"unknown rollout mode {self.mode!r}; choose receding or closed_loop")
         if self.rollouts < 1 or self.window < 1:
-            raise ValueError("rollouts and window must be >= 1")
+            raise InvalidValueError("rollouts and window must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -244,9 +245,10 @@ class MAIRLSettings:
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or not self.step_size >= 0 or not self.feature_scale > 0:
-            raise ValueError("iterations, step_size must be >= 0 and feature_scale > 0")
+            raise InvalidValueError("iterations, step_size must be >= 0 and feature_scale > 0")
         if self.schedule not in ("in_turn", "simultaneous"):
-            raise ValueError(f"unknown schedule {self.schedule!r}; choose in_turn or simultaneous")
+            raise InvalidValueError(
+                f"unknown schedule {self.schedule!r}; choose in_turn or simultaneous")
 
 
 @dataclass(frozen=True)
@@ -297,8 +299,9 @@ class _Sampler:
         if s.mode == "closed_loop":
             H = s.horizon or game.horizon
             if self.steps > H:
-                raise ValueError(f"closed-loop horizon {H} is shorter than the demonstrations "
-                                 f"({self.steps} steps)")
+                raise InvalidValueError(
+                    f"closed-loop horizon {H} is shorter than the demonstrations "
+                    f"({self.steps} steps)")
             plan = replace(game, horizon=H)
             sol = solve_game(plan, self.x0, s.solver, warm_start=self.warm)
             self.warm = sol.controls
@@ -525,7 +528,7 @@ class MAIRLPredictor:
 
     def __post_init__(self) -> None:
         if self.goals not in ("learn", "prior", "true"):
-            raise ValueError(f"unknown goals {self.goals!r}; choose learn, prior or true")
+            raise InvalidValueError(f"unknown goals {self.goals!r}; choose learn, prior or true")
 
     def __call__(self, observed: Tensor, info: PredictionInfo) -> Tensor:
         E, k1, N, n = observed.shape

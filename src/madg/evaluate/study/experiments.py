@@ -1,0 +1,260 @@
+"""The study's experiments, each an independent job returning its :class:`Results`:
+madg's model (and its prototype preset and ablation variants) trained at one seed and
+evaluated on held-out agents, one baseline at one seed, MA-IRL's weight recovery, and
+the data sets they run on.
+
+Every evaluation goes through the protocol's one path,
+:func:`madg.evaluate.protocol.evaluate_predictor`, with madg's model behind the same
+predictor interface as the baselines (:class:`madg.learn.predictor.MADGPredictor`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from madg.data.dataset import TEST, TRAIN, Dataset
+from madg.errors import DataError, InvalidValueError, MadgError
+from madg.evaluate.study.results import Results, RunKey
+from madg.evaluate.study.settings import StudySettings
+
+
+def generate_job(gs: Any) -> Dataset:
+    """A data set of the study (an ablation's own or extra episodes)."""
+    from madg.data.generate import generate
+
+    return generate(gs)
+
+
+def study_data(s: StudySettings, out: Path) -> Dataset:
+    """Generate the study's data set and save it under ``out/data``."""
+    from madg.data import io
+    from madg.data.generate import GenerateSettings, generate
+
+    gs = GenerateSettings(scenario=s.scenario, episodes=s.episodes, seed=s.seed,
+                          agents=s.agents)
+    data = generate(gs)
+    if int((data.split == TEST).sum()) == 0:
+        raise DataError("the study's data set has an empty test split; use more episodes")
+    (out / "data").mkdir(exist_ok=True)
+    io.save(data, out / "data" / f"{s.scenario}.h5", overwrite=True)
+    return data
+
+
+def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
+             full: bool) -> Results:
+    """Train with seed ``s.seed + key.seed``, fit the held-out agents' embeddings online
+    and evaluate; ``full`` adds the probe, the one-step error, the learned cost in the
+    solver, the in-sample setting and (first seed) the adaptation curve."""
+    from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor, observe, select_split
+    from madg.learn.predictor import MADGPredictor
+    from madg.learn.train import train
+
+    res = Results()
+    method = key.label
+    seed = s.seed + key.seed
+    run_dir = out / "runs" / f"{method.replace(':', '-')}-seed{seed}"
+    t = time.perf_counter()
+    tr = train(data, replace(cfg, seed=seed), run_dir)
+    res.add(method, "train_seconds", time.perf_counter() - t)
+    res.add(method, "epochs", tr.epochs)
+    ev_settings = EvaluationSettings(observed=s.observed)
+    predictor = MADGPredictor(tr.model, loss=cfg.loss, steps=s.adapt_steps, seed=seed)
+    initial = replace(predictor, embeddings="initial")
+    ev = evaluate_predictor(predictor, data, ev_settings, method)
+    res.record(method, ev)
+    ev0 = evaluate_predictor(initial, data, ev_settings, f"{method} (mean embedding)")
+    res.add(method, "ade_mean_embedding", ev0.ade)
+    if ev0.ade > 0:
+        res.add(method, "adaptation_gain", 1.0 - ev.ade / ev0.ade)
+    if not full:
+        return res
+    res.record(f"{method} (mean embedding)", ev0)
+    k = s.observed
+    test = data.subset(select_split(data, "test"))
+    embeddings = predictor.fit(*observe(test, k)).embeddings.detach()
+    _probe(tr.model, data, test, embeddings, res, method)
+    res.add(method, "one_step_velocity_error", _one_step_model_error(tr.model, test, embeddings,
+                                                                     k))
+    _learned_cost(tr.model, test, embeddings, k, res, method)
+    _in_sample(tr.model, data, s, res, method)
+    if key.seed == 0:  # the adaptation curve: error against k (a curve per k)
+        curve = []
+        for kk in s.adaptation_ks:
+            if not 1 <= kk < data.horizon:
+                continue
+            at_k = EvaluationSettings(observed=kk)
+            e2 = evaluate_predictor(predictor, data, at_k)
+            e0 = evaluate_predictor(initial, data, at_k)
+            curve.append((kk, e2.ade, e0.ade))
+        res.curves.setdefault(method, {})["adaptation_k"] = [[float(c) for c in row]
+                                                             for row in curve]
+    return res
+
+
+def _probe(model: Any, data: Dataset, test: Dataset, embeddings: torch.Tensor, res: Results,
+           method: str) -> None:
+    """Embedding probe: fit on the training agents' learned embeddings, score on the
+    held-out agents' fitted ones."""
+    from madg.evaluate import metrics as M
+
+    learned = _training_embeddings(model, data)
+    if learned is None:
+        return
+    emb_tr, idx_tr = learned
+    for name in ("goal", "weights"):
+        if name in data.params:
+            try:
+                probe = M.linear_probe(emb_tr, data.params[name][idx_tr].to(emb_tr),
+                                       embeddings.to(emb_tr), test.params[name].to(emb_tr),
+                                       ridge=1e-3)
+                res.add(method, f"probe_r2_{name}", float(probe.mean_r2))
+            except MadgError as e:
+                res.notes.append(f"probe {name} skipped: {e}")
+
+
+def _learned_cost(model: Any, test: Dataset, embeddings: torch.Tensor, k: int, res: Results,
+                  method: str) -> None:
+    """The learned cost in madg's solver (held-out agents, fitted embeddings)."""
+    from madg.evaluate.protocol import (
+        EvaluationSettings,
+        evaluate_predictions,
+        learned_cost_predictions,
+    )
+
+    name = f"{method} (learned cost in solver)"
+    t = time.perf_counter()
+    try:
+        pred = learned_cost_predictions(model, test, embeddings, k)
+    except MadgError as e:
+        res.notes.append(f"learned cost in the solver skipped: {e}")
+        return
+    res.record(name, evaluate_predictions(pred, test, k, EvaluationSettings(observed=k), name,
+                                          time.perf_counter() - t))
+
+
+def _one_step_model_error(model: Any, data: Dataset, embeddings: torch.Tensor, k: int
+                          ) -> float:
+    """Mean planar-velocity error (m/s) of one-step predictions x_{t+1} from the true x_t,
+    t = k..T-1 (held-out agents with their fitted embeddings), in one batched call."""
+    from madg.evaluate import metrics as M
+    from madg.evaluate.protocol import planar_velocity
+
+    p = next(model.parameters())
+    E, T = data.num_episodes, data.horizon
+    x = data.states[:, k:T]  # (E, T-k, N, n)
+    flat = x.reshape(E * (T - k), *x.shape[2:]).to(p)
+    emb = embeddings.detach().to(p).repeat_interleave(T - k, dim=0)
+    with torch.no_grad():
+        nxt, _ = model.rollout(flat, emb, 1)
+    pred = nxt[:, -1].reshape(x.shape).to(data.states)
+    return float(M.position_errors(planar_velocity(data, pred),
+                                   planar_velocity(data, data.states[:, k + 1 :])).mean())
+
+
+def _training_embeddings(model: Any, data: Dataset) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The learned embeddings (E_train, N, d) of the training episodes, if per episode."""
+    table = getattr(model, "embeddings", None)
+    if table is None:
+        return None
+    weight = table.weight if hasattr(table, "weight") else table
+    idx = torch.nonzero(data.split == TRAIN).flatten()
+    E, N = idx.numel(), data.num_agents
+    if weight.shape[0] != E * N:
+        return None  # identity or index embeddings: no per-episode ground truth
+    return weight.detach().reshape(E, N, -1).double(), idx
+
+
+def _in_sample(model: Any, data: Dataset, s: StudySettings, res: Results, method: str) -> None:
+    """Training episodes rolled out from step k with their learned embeddings."""
+    from madg.evaluate.protocol import EvaluationSettings, evaluate_predictions
+    from madg.learn.adapt import predict
+
+    learned = _training_embeddings(model, data)
+    if learned is None:
+        return
+    emb, idx = learned
+    train = data.subset(idx)
+    p = next(model.parameters())
+    with torch.no_grad():
+        pred = predict(model, train.states.to(p), emb.to(p), s.observed)
+    ev = evaluate_predictions(pred[:, s.observed + 1 :].to(train.states), train, s.observed,
+                              EvaluationSettings(observed=s.observed, split="train"))
+    res.add(method, "ade_in_sample", ev.ade)
+    res.add(method, "fde_in_sample", ev.fde)
+
+
+def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
+    """Evaluate one baseline (seed ``s.seed + key.seed`` where it trains) on the test
+    split."""
+    from madg.evaluate.baselines import (
+        BCSettings,
+        ConstantVelocity,
+        MAIRLPredictor,
+        MAIRLSettings,
+        Oracle,
+        RolloutSettings,
+        train_behaviour_cloning,
+    )
+    from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor, one_step_errors
+
+    res = Results()
+    name = key.method
+    ev_settings = EvaluationSettings(observed=s.observed)
+    if name == "constant_velocity":
+        predictor: Any = ConstantVelocity()
+    elif name == "behaviour_cloning":
+        predictor = train_behaviour_cloning(
+            data, BCSettings(seed=s.seed + key.seed, steps=200 if s.quick else 1500))
+    elif name == "oracle":
+        predictor = Oracle(data)
+    elif name == "mairl_goal":
+        predictor = MAIRLPredictor(data, settings=MAIRLSettings(
+            iterations=3 if s.quick else 12, schedule="simultaneous",
+            rollout=RolloutSettings(mode="closed_loop", rollouts=10, control_noise=None)))
+    else:
+        raise InvalidValueError(f"unknown baseline {name!r}")
+    res.record(name, evaluate_predictor(predictor, data, ev_settings, name))
+    if name in ("constant_velocity", "behaviour_cloning"):
+        res.add(name, "one_step_velocity_error", float(one_step_errors(
+            predictor, data, "test", start=s.observed, quantity="velocity").mean()))
+    return res
+
+
+def mairl_job(s: StudySettings) -> Results:
+    """MA-IRL on the prior work's data set: recovered against true weights (cosine)."""
+    from madg.data.generate import GenerateSettings, generate
+    from madg.evaluate import metrics as M
+    from madg.evaluate.baselines import MAIRLSettings, RolloutSettings, mairl
+    from madg.evaluate.baselines.mairl import dataset_demonstrations, dataset_game_builder
+
+    res = Results()
+    t = time.perf_counter()
+    # Demonstrations and model rollouts alike sample the closed-loop ECE policy of one
+    # 60-step solve with the prior work's N(0, I) control noise (its receding re-plans
+    # cost ~40 s an MA-IRL iteration here; benchmarks/bench_mairl.py measures both modes;
+    # demonstrations from re-plans with closed-loop model rollouts are a misspecified
+    # model, which recovers agent 0's weights at cosine ~0.6 only).
+    demos_ds = generate(GenerateSettings(scenario="maxent-madg", episodes=s.mairl_demos,
+                                         seed=s.seed, mode="full"))
+    demos = dataset_demonstrations(demos_ds)
+    N = demos_ds.num_agents
+    make_game = dataset_game_builder(demos_ds, horizon=demos_ds.horizon)
+    true_w = demos_ds.params["weights"][0]  # (N, 3)
+    result = mairl(demos, make_game, torch.ones(1, N, 3, dtype=demos_ds.states.dtype),
+                   MAIRLSettings(iterations=s.mairl_iterations, schedule="in_turn",
+                                 rollout=RolloutSettings(mode="closed_loop", rollouts=20,
+                                                         control_noise=1.0),
+                                 seed=s.seed + 1))
+    cos = M.cosine_similarity(result.weights[0], true_w.to(result.weights))
+    for i in range(N):
+        res.add("mairl", f"cosine_agent{i}", float(cos[i]))
+        res.values.setdefault("mairl", {})[f"weights_agent{i}"] = [
+            float(v) for v in result.weights[0, i]]
+    res.add("mairl", "runtime_s", result.runtime_s)
+    res.stages["MA-IRL weight recovery"] = time.perf_counter() - t
+    return res

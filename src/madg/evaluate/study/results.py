@@ -1,0 +1,94 @@
+"""The study's results: what each job measured, keyed by a frozen :class:`RunKey`, and
+their merge into per-method, per-metric values over seeds."""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class RunKey:
+    """What a job of the study computes: one method (and variant) at one seed.
+
+    Attributes:
+        method: "madg", "prototype", a baseline's name or "mairl".
+        variant: the ablation variant of madg's model (a name in ABLATIONS), or None.
+        seed: the seed's index i (the seed itself is the study's seed + i).
+    """
+
+    method: str
+    variant: str | None = None
+    seed: int = 0
+
+    @property
+    def label(self) -> str:
+        """The method's name in the report ("ablation:<variant>" for a variant)."""
+        return self.method if self.variant is None else f"ablation:{self.variant}"
+
+
+@dataclass(frozen=True)
+class DataKey:
+    """A job making an ablation variant's extra data set."""
+
+    variant: str
+
+
+@dataclass
+class Results:
+    """Per method, per metric, the values over seeds (filled as the study runs)."""
+
+    values: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    curves: dict[str, dict[str, list[list[float]]]] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    stages: dict[str, float] = field(default_factory=dict)
+    """Wall-clock seconds of each stage of the study."""
+
+    def merge(self, other: Results) -> None:
+        """Append another job's values, curves, notes and stage times."""
+        for method, ms in other.values.items():
+            for metric, vals in ms.items():
+                self.values.setdefault(method, {}).setdefault(metric, []).extend(vals)
+        for method, cs in other.curves.items():
+            for name, curves in cs.items():
+                self.curves.setdefault(method, {}).setdefault(name, []).extend(curves)
+        self.notes.extend(other.notes)
+        self.stages.update(other.stages)
+
+    def add(self, method: str, metric: str, value: float | None) -> None:
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            return
+        self.values.setdefault(method, {}).setdefault(metric, []).append(float(value))
+
+    def add_curve(self, method: str, name: str, curve: Sequence[float]) -> None:
+        self.curves.setdefault(method, {}).setdefault(name, []).append([float(v) for v in curve])
+
+    def summary(self, method: str, metric: str) -> tuple[float, float, int] | None:
+        vals = self.values.get(method, {}).get(metric)
+        if not vals:
+            return None
+        sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
+        return statistics.fmean(vals), sd, len(vals)
+
+    def rows(self) -> list[dict[str, Any]]:
+        out = []
+        for method, ms in self.values.items():
+            for metric, vals in ms.items():
+                s = self.summary(method, metric)
+                assert s is not None
+                out.append({"method": method, "metric": metric, "mean": s[0], "std": s[1],
+                            "seeds": s[2], "values": vals})
+        return out
+
+    def record(self, method: str, ev: Any) -> None:
+        """The protocol metrics of an Evaluation, as rows of ``method``."""
+        m = ev.metrics()
+        for k in ("ade", "fde", "collision_rate", "goal_reach_rate", "min_distance_w1"):
+            self.add(method, k, m.get(k))
+        for i, v in enumerate(m.get("ade_per_agent", [])):
+            self.add(method, f"ade_agent{i}", v)
+        self.add(method, "data_collision_rate", m.get("data_collision_rate"))
+        self.add_curve(method, "error_by_horizon", m.get("error_by_horizon", []))

@@ -1,0 +1,153 @@
+"""The study's schedule: which jobs run, in which order their results are merged, and
+the run from data set to report (:func:`run_study`)."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from madg.data.dataset import Dataset
+from madg.evaluate.study import experiments as X
+from madg.evaluate.study.jobs import Job, JobProgress, Runner, make_runner
+from madg.evaluate.study.report import figures, write_report
+from madg.evaluate.study.results import DataKey, Results, RunKey
+from madg.evaluate.study.settings import (
+    ABLATIONS,
+    StudySettings,
+    ablation_config,
+    generate_settings,
+    train_configs,
+    train_count,
+)
+
+#: Baselines trained at every seed (the others are deterministic: one run).
+SEEDED_BASELINES = ("behaviour_cloning", "prototype")
+
+
+def report_order(s: StudySettings) -> list[RunKey]:
+    """Every job's key, in the order their results are merged (the report's order of
+    methods): MA-IRL, madg's model, the baselines, the ablation variants; seeds in
+    order."""
+    keys = [RunKey("mairl")] if s.mairl else []
+    keys += [RunKey("madg", seed=i) for i in range(s.seeds)]
+    for name in dict.fromkeys(s.baselines):
+        keys += [RunKey(name, seed=i)
+                 for i in range(s.seeds if name in SEEDED_BASELINES else 1)]
+    for name in s.ablations:
+        keys += [RunKey("madg", name, i) for i in range(s.seeds)]
+    return keys
+
+
+def _own_data(s: StudySettings, name: str) -> Any | None:
+    """The generation settings of an ablation's own (or extra) episodes, or None when
+    it trains on (a part of) the study's data set."""
+    ov = ABLATIONS[name][1]
+    if "agents" in ov:
+        return generate_settings(s, agents=int(ov["agents"]),
+                                 scenario=str(ov.get("scenario", s.scenario)))
+    if int(ov.get("train_episodes", 0)) > s.episodes:
+        return generate_settings(s, episodes=int(ov["train_episodes"]) - train_count(s),
+                                 seed=s.seed + 100_003)
+    return None
+
+
+def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Path:
+    """Run the whole study and write the report; returns the report directory.
+
+    Every training run (per method, variant and seed), baseline and extra data set is an
+    independent job (:mod:`madg.evaluate.study.jobs`): on an embedded Dask cluster with
+    ``workers`` > 1, on the cluster at ``scheduler``, else in this process; their results
+    are merged in :func:`report_order`, so the report does not depend on where or when a
+    job ran."""
+    s = settings.resolved()
+    out = Path(s.out)
+    if out.exists() and any(out.iterdir()):
+        if not s.overwrite:
+            raise FileExistsError(f"{out} exists and is not empty; pass --overwrite to replace it")
+        for sub in ("runs", "figures", "data"):
+            shutil.rmtree(out / sub, ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "figures").mkdir(exist_ok=True)
+    t0 = time.perf_counter()
+    torch.manual_seed(s.seed)
+    runner = make_runner(s.worker_count(), s.scheduler)
+    try:
+        data, t_data, results = _run_jobs(s, out, runner, t0)
+    except BaseException:
+        runner.close(abort=True)
+        raise
+    runner.close()
+    res = Results()
+    res.stages["study data set"] = t_data
+    for key in report_order(s):
+        if key in results:
+            res.merge(results[key])
+    seconds = time.perf_counter() - t0
+    res.stages["all jobs (wall)"] = seconds
+    main_runs = sorted((out / "runs").glob("madg-seed*"))
+    figures(data, out, res, main_runs[:1])
+    write_report(s, out, res, seconds, data)
+    log(f"madg run: report written to {out} in {seconds:.0f} s")
+    return out
+
+
+def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
+              ) -> tuple[Dataset, float, dict[RunKey, Results]]:
+    """Submit every job of the study and run them to the end; returns the study's data
+    set, the seconds until it was ready and each job's results."""
+    cfgs = train_configs(s)
+    results: dict[RunKey, Results] = {}
+    with JobProgress() as progress:
+
+        def submit(key: RunKey | DataKey, fn: Callable[..., Any], *args: Any) -> None:
+            runner.submit(Job(key, fn, args))
+            progress.added()
+
+        def trainings(d: Dataset, cfg: Any, method: str, variant: str | None = None,
+                      full: bool = False) -> None:
+            for i in range(s.seeds):
+                key = RunKey(method, variant, i)
+                submit(key, X.madg_job, d, s, out, cfg, key, full)
+
+        # Jobs needing no study data first, so the workers start while it is generated.
+        if s.mairl:
+            submit(RunKey("mairl"), X.mairl_job, s)
+        for name in s.ablations:
+            gs = _own_data(s, name)
+            if gs is not None:
+                submit(DataKey(name), X.generate_job, gs)
+        progress.stage("generating the study's data set")
+        data = X.study_data(s, out)
+        t_data = time.perf_counter() - t0
+        trainings(data, cfgs["main"], "madg", full=True)
+        for name in dict.fromkeys(s.baselines):
+            if name == "prototype":
+                trainings(data, cfgs["prototype"], "prototype")
+                continue
+            for i in range(s.seeds if name in SEEDED_BASELINES else 1):
+                key = RunKey(name, seed=i)
+                submit(key, X.baseline_job, data, s, key)
+        for name in s.ablations:
+            cfg, n_train = ablation_config(cfgs["ablation"], ABLATIONS[name][1])
+            if _own_data(s, name) is not None:
+                continue  # submitted when its own data set is ready
+            abl = data.limit_split("train", n_train, s.seed + 7919) if n_train else data
+            trainings(abl, cfg, "madg", name)
+        progress.stage(f"running {progress.total} jobs ({runner.description})")
+        for job, value, seconds in runner.completed():
+            progress.finished(job, seconds)
+            if isinstance(job.key, RunKey):
+                results[job.key] = value
+                continue
+            # An extra data set is ready: train its ablation on it.
+            name = job.key.variant
+            cfg, _ = ablation_config(cfgs["ablation"], ABLATIONS[name][1])
+            own = "agents" in ABLATIONS[name][1]
+            d = value if own else data.concat(value.with_split("train"))
+            trainings(d, cfg, "madg", name)
+    return data, t_data, results

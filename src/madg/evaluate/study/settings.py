@@ -1,0 +1,215 @@
+"""The study's settings (``madg run``), its ablation variants and the training
+configurations derived from them."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+from madg.errors import InvalidValueError, MadgError
+
+#: Ablation variants of the default study: name -> (description, TrainConfig overrides).
+ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
+    "no_ece": ("ECE loss off", {"loss.ece": 0.0}),
+    "no_entropy": ("entropy (log-det) term off", {"loss.entropy": 0.0}),
+    "no_acceleration": ("acceleration loss off", {"loss.acceleration": 0.0}),
+    "no_embedding_loss": ("embedding loss off", {"loss.embedding": 0.0}),
+    "no_dynamics": ("dynamics loss off", {"loss.dynamics": 0.0}),
+    "exact_logdet": ("exact log-determinant", {"loss.logdet": "exact"}),
+    "known_dynamics": ("known dynamics instead of DynamicsNet", {"model.dynamics": "known"}),
+    "embedding_2": ("embedding size 2", {"model.embedding_dim": 2}),
+    "embedding_16": ("embedding size 16", {"model.embedding_dim": 16}),
+    "episodes_50": ("50 training episodes", {"train_episodes": 50}),
+    "episodes_100": ("100 training episodes", {"train_episodes": 100}),
+    "episodes_2000": ("2000 training episodes (1600 more, same test split)",
+                      {"train_episodes": 2000}),
+    # The crossing has two agents by construction; agent counts are compared on the
+    # circle scenario (same costs and weight ranges), each with its own data set.
+    "circle_2": ("circle scenario, 2 agents (own data set)", {"scenario": "circle", "agents": 2}),
+    "circle_3": ("circle scenario, 3 agents (own data set)", {"scenario": "circle", "agents": 3}),
+}
+
+DEFAULT_ABLATIONS = tuple(ABLATIONS)
+
+#: Baselines a study can evaluate (``prototype`` is the paper's preset, trained).
+BASELINES = ("constant_velocity", "behaviour_cloning", "oracle", "prototype", "mairl_goal")
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """Settings of ``madg run`` (a config file given with ``--config`` overrides these)."""
+
+    out: Path = Path("report")
+    """Report directory (the data set and runs go below it)."""
+    seed: int = 0
+    """Seed of the data set; model seeds are seed, seed+1, ..."""
+    seeds: int = 3
+    """Seeds per trained method and ablation (mean and standard deviation over them)."""
+    scenario: str = "crossing"
+    """Scenario of the study's data set."""
+    episodes: int = 500
+    """Episodes of the study's data set (split 80/10/10 by episode)."""
+    agents: int | None = None
+    """Agents per episode (None: the scenario's default)."""
+    observed: int = 10
+    """k: steps observed before predicting the rest (held-out agents' embeddings are fitted
+    on them)."""
+    preset: str = "default"
+    """Training preset of madg's model (madg.learn.presets)."""
+    epochs: int = 40
+    """Most epochs of each main training run (early stopping may end it sooner)."""
+    ablation_epochs: int = 8
+    """Most epochs of each ablation's training run."""
+    patience: int = 8
+    """Early-stopping patience (epochs without a better validation ADE) of the main
+    runs; the validation split alone decides, the best epoch's weights are kept."""
+    ablations: tuple[str, ...] = DEFAULT_ABLATIONS
+    """Ablation variants (names in madg.evaluate.study.ABLATIONS)."""
+    adapt_steps: int = 150
+    """Adam steps fitting a held-out agent's embedding."""
+    adaptation_ks: tuple[int, ...] = (2, 5, 10, 20, 30)
+    """Observed lengths k of the online-adaptation curve (error against k)."""
+    baselines: tuple[str, ...] = ("constant_velocity", "behaviour_cloning", "oracle", "prototype")
+    """Baselines evaluated on the study's data set."""
+    mairl: bool = True
+    """Run MA-IRL on the prior work's maxent-madg demonstrations (weight recovery)."""
+    mairl_demos: int = 200
+    """Demonstrations of the MA-IRL weight-recovery experiment."""
+    mairl_iterations: int = 40
+    """MA-IRL iterations (the prior work's schedule: agents updated in turn)."""
+    quick: bool = False
+    """A reduced study for smoke tests (tiny data, networks and budgets)."""
+    overwrite: bool = False
+    """Replace an existing report directory's contents."""
+    device: str = "cpu"
+    """Torch device of training."""
+    workers: int = 0
+    """Worker processes of the embedded Dask cluster running the study's independent
+    jobs (trainings, data sets, baselines) side by side, one torch thread each; 0: one
+    per CPU core (quick studies: 1), 1: all jobs in this process, no cluster."""
+    scheduler: str | None = None
+    """Address of an existing Dask scheduler (e.g. tcp://10.0.0.5:8786) to send the
+    jobs to instead of the embedded cluster; its workers need madg installed and must
+    see the report directory (a shared file system)."""
+
+    def __post_init__(self) -> None:
+        if self.seeds < 1 or self.episodes < 10:
+            raise InvalidValueError("a study needs seeds >= 1 and episodes >= 10")
+        if self.workers < 0:
+            raise InvalidValueError(f"workers must be >= 0, got {self.workers}")
+        unknown = [a for a in self.ablations if a not in ABLATIONS]
+        if unknown:
+            raise InvalidValueError(f"unknown ablations {unknown}; choose from {sorted(ABLATIONS)}")
+        bad = [b for b in self.baselines if b not in BASELINES]
+        if bad:
+            raise InvalidValueError(f"unknown baselines {bad}; choose from {list(BASELINES)}")
+
+    def resolved(self) -> StudySettings:
+        """The settings actually run (``quick`` shrinks every budget)."""
+        if not self.quick:
+            return self
+        return replace(
+            self,
+            seeds=1,
+            episodes=min(self.episodes, 40),
+            epochs=min(self.epochs, 2),
+            ablation_epochs=min(self.ablation_epochs, 1),
+            ablations=self.ablations[:1],
+            adapt_steps=min(self.adapt_steps, 10),
+            adaptation_ks=tuple(k for k in self.adaptation_ks if k <= 10)[:2] or (5,),
+            mairl_demos=min(self.mairl_demos, 6),
+            mairl_iterations=min(self.mairl_iterations, 3),
+            preset="quick" if self.preset == "default" else self.preset,
+            workers=self.workers or 1,
+        )
+
+    def worker_count(self) -> int:
+        """Worker processes of the embedded cluster (1: the jobs run in this process)."""
+        return self.workers or max(1, os.cpu_count() or 1)
+
+
+def load_study_config(path: Path) -> dict[str, Any]:
+    """Overrides of :class:`StudySettings` from a JSON or TOML file."""
+    if not path.is_file():
+        raise MadgError(f"config file {path} does not exist")
+    text = path.read_text()
+    try:
+        if path.suffix == ".toml":
+            import tomllib
+
+            data = tomllib.loads(text)
+        else:
+            data = json.loads(text)
+    except Exception as e:  # noqa: BLE001 - any parse error is the file's
+        raise MadgError(f"cannot parse config file {path}: {e}") from None
+    if not isinstance(data, dict):
+        raise MadgError(f"config file {path} must hold a table/object of settings")
+    names = {f.name for f in fields(StudySettings)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise MadgError(f"config file {path}: unknown settings {unknown}")
+    out = dict(data)
+    for k in ("ablations", "adaptation_ks", "baselines"):
+        if k in out:
+            out[k] = tuple(out[k])
+    if "out" in out:
+        out["out"] = Path(out["out"])
+    return out
+
+
+# ---- what the settings imply -------------------------------------------------------------
+def generate_settings(s: StudySettings, **overrides: Any) -> Any:
+    """The generation settings of the study's data set, with ``overrides``."""
+    from madg.data.generate import GenerateSettings
+
+    kw: dict[str, Any] = {"scenario": s.scenario, "episodes": s.episodes, "seed": s.seed,
+                          "agents": s.agents}
+    kw.update(overrides)
+    return GenerateSettings(**kw)
+
+
+def train_count(s: StudySettings) -> int:
+    """Training episodes of the study's data set (its 80 % split)."""
+    from madg.data.dataset import TRAIN
+    from madg.data.generate import split_assignment
+
+    return int((split_assignment(s.seed, s.episodes, (0.8, 0.1, 0.1)) == TRAIN).sum())
+
+
+def train_configs(s: StudySettings) -> dict[str, Any]:
+    """The training configurations: "main" (madg's model), "ablation" (the base every
+    variant changes) and "prototype" (the paper's preset)."""
+    from madg.learn.presets import preset
+
+    base = preset(s.preset)
+    main = replace(base, epochs=min(base.epochs, s.epochs), device=s.device,
+                   val_observed=s.observed, patience=min(base.patience, s.patience)
+                   if base.patience else 0)
+    abl = replace(main, epochs=min(base.epochs, s.ablation_epochs))
+    # The prototype's batches of 60 transitions make its epochs ~10x slower than the
+    # model's; the study gives it 10 (its preset trains 100).
+    proto = replace(preset("prototype"), epochs=min(s.epochs, 10), device=s.device,
+                    val_observed=s.observed)
+    if s.quick:
+        proto = replace(proto, epochs=1)
+    return {"main": main, "ablation": abl, "prototype": proto}
+
+
+def ablation_config(cfg: Any, overrides: Mapping[str, Any]) -> tuple[Any, int | None]:
+    """An ablation's training configuration and its number of training episodes (None:
+    the study's)."""
+    from madg.learn.config import merge
+
+    n_train = overrides.get("train_episodes")
+    # Data-set overrides (training episodes, agents) are the study's business.
+    rest = {k: v for k, v in overrides.items()
+            if k not in ("train_episodes", "agents", "scenario")}
+    nested: dict[str, Any] = {}
+    for k, v in rest.items():
+        head, _, tail = k.partition(".")
+        nested.setdefault(head, {})[tail] = v
+    return (merge(cfg, nested) if nested else cfg), n_train
