@@ -33,3 +33,36 @@ def test_run_rejects_unknown_config_keys(tmp_path: Path) -> None:
     cfg = tmp_path / "study.json"
     cfg.write_text(json.dumps({"not_a_setting": 1}))
     assert main(["run", "--config", str(cfg), "--out", str(tmp_path / "r")]) == 1
+
+
+@pytest.mark.slow
+def test_run_sends_the_jobs_to_an_existing_dask_scheduler(tmp_path: Path) -> None:
+    from distributed import Client, LocalCluster
+
+    args = ["run", "--quick", "--no-mairl", "--ablations", "--baselines", "constant_velocity",
+            "oracle"]
+    assert main([*args, "--out", str(tmp_path / "here")]) == 0
+    with LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        assert main([*args, "--scheduler", cluster.scheduler_address,
+                     "--out", str(tmp_path / "there")]) == 0
+        done = client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.task_prefixes))
+    assert done >= 1  # the jobs ran on that cluster
+
+    def numbers(out: Path) -> list[object]:
+        rows = json.loads((out / "metrics.json").read_text())["rows"]
+        return [(r["method"], r["metric"], r["values"]) for r in rows]
+
+    here, there = numbers(tmp_path / "here"), numbers(tmp_path / "there")
+    assert {r[0] for r in here} == {"constant_velocity", "oracle"} and here == there
+
+
+def test_run_reports_an_unreachable_scheduler_in_one_line(tmp_path: Path, capsys) -> None:
+    import dask
+
+    out = tmp_path / "r"
+    with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
+        assert main(["run", "--quick", "--scheduler", "tcp://127.0.0.1:9", "--out",
+                     str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Dask cluster" in err[0]

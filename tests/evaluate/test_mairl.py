@@ -199,7 +199,7 @@ def test_bad_input():
 def test_prior_goals_lie_ahead_at_the_populations_distance():
     from evaluate_fixtures import straight_line_data
 
-    from madg.evaluate.baselines.mairl import prior_goals
+    from madg.evaluate.baselines import prior_goals
 
     data = straight_line_data(episodes=8, horizon=20, split=[0, 0, 0, 0, 0, 2, 2, 2])
     k = 5

@@ -11,14 +11,16 @@ from madg.evaluate.baselines.behaviour_cloning import (
 from madg.evaluate.baselines.constant_velocity import ConstantVelocity, constant_velocity
 from madg.evaluate.baselines.mairl import (
     Demonstrations,
-    MAIRLPredictor,
     MAIRLResult,
     MAIRLSettings,
     RolloutSettings,
-    dataset_demonstrations,
-    dataset_game_builder,
     feature_counts,
     mairl,
+)
+from madg.evaluate.baselines.mairl_predictor import (
+    MAIRLPredictor,
+    dataset_demonstrations,
+    dataset_game_builder,
     prior_goals,
 )
 from madg.evaluate.baselines.oracle import Oracle, OracleSettings, continue_game, scenario_game

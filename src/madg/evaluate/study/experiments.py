@@ -229,8 +229,13 @@ def mairl_job(s: StudySettings) -> Results:
     """MA-IRL on the prior work's data set: recovered against true weights (cosine)."""
     from madg.data.generate import GenerateSettings, generate
     from madg.evaluate import metrics as M
-    from madg.evaluate.baselines import MAIRLSettings, RolloutSettings, mairl
-    from madg.evaluate.baselines.mairl import dataset_demonstrations, dataset_game_builder
+    from madg.evaluate.baselines import (
+        MAIRLSettings,
+        RolloutSettings,
+        dataset_demonstrations,
+        dataset_game_builder,
+        mairl,
+    )
 
     res = Results()
     t = time.perf_counter()

@@ -125,7 +125,7 @@ class DaskRunner:
                 self.client = Client(self.cluster)
                 self.description = f"{workers} worker{'s' if workers > 1 else ''}"
             else:
-                self.client = Client(address, timeout=30)
+                self.client = Client(address)  # waits distributed.comm.timeouts.connect
                 n = len(self.client.scheduler_info().get("workers", {}))
                 self.description = f"{n} workers at {address}"
         except OSError as e:
