@@ -11,10 +11,11 @@ A predictor is any callable
 
     predict(observed (E, k+1, N, n), info: PredictionInfo) -> (E, T-k, N, n)
 
-so the baselines of :mod:`madg.evaluate.baselines` and a learned model plug in alike;
-predictions made elsewhere (e.g. the online adaptation of :mod:`madg.learn`, which
-returns whole (E, T+1, N, n) trajectories) are scored with :func:`evaluate_predictions`
-on their steps k+1..T.
+so the baselines of :mod:`madg.evaluate.baselines` and madg's trained model
+(:class:`madg.learn.predictor.MADGPredictor`, which fits the new agents' embeddings on
+steps 0..k) plug in alike and are scored by one path, :func:`evaluate_predictor`;
+predictions made elsewhere (the learned cost in the solver, in-sample rollouts) are
+scored with :func:`evaluate_predictions` on their steps k+1..T.
 """
 
 from __future__ import annotations
