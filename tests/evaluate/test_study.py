@@ -99,15 +99,23 @@ def test_dask_workers_run_jobs_elsewhere_with_one_thread_and_abort_stops_them():
         got = {job.key.method: value for job, value, _ in runner.completed()}
         assert got["pid"] != os.getpid()
         assert got["threads"] == 1  # as the former pool's workers
+        runner.submit(Job(RunKey("fail"), _fail, ("in a worker",)))
+        with pytest.raises(MadgError, match="job fail \\(seed 0\\) failed: in a worker$"):
+            list(runner.completed())
         runner.submit(Job(RunKey("crash", seed=1), _crash, ("in a worker\nsecond line",)))
         with pytest.raises(JobError, match="crash \\(seed 1\\) failed: RuntimeError: in a "
                                            "worker$"):
             list(runner.completed())
+        pids = list(runner.client.run(os.getpid).values())
         runner.submit(Job(RunKey("long"), _sleep_pid, (60.0,)))
     finally:
         t = time.perf_counter()
         runner.close(abort=True)
     assert time.perf_counter() - t < 30  # did not wait for the 60 s job
+    assert len(pids) == 2
+    for pid in pids:  # the workers are gone, not left behind
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
 
 
 def _tiny(out: Path, **kw: object) -> StudySettings:

@@ -31,6 +31,9 @@ given (the paper's "blind spot"). The same likelihood's gradient in g_i is
 computed by autodiff on the demonstrations and on the same rollouts; the goal moves by
 -eta^g_k times it divided by sigma_i = E_demo[sum_t ||dc_i/dg_i||] (a dimensionless step
 of at most 2), with eta^g_k = eta^g_0 / (1 + 0.1 k) in metres.
+
+The demonstrations and game of a data set, and MA-IRL as a predictor of the protocol,
+are in :mod:`madg.evaluate.baselines.mairl_predictor`.
 """
 
 from __future__ import annotations

@@ -119,9 +119,13 @@ class DaskRunner:
         self.cluster: Any = None
         try:
             if address is None:
+                # No dashboard; the scheduler's small HTTP server (health checks) on a
+                # free local port rather than 8787, which another cluster may hold.
                 self.cluster = LocalCluster(n_workers=workers, processes=True,
                                             threads_per_worker=1, dashboard_address=None,
-                                            silence_logs=quiet, memory_limit=0)
+                                            silence_logs=quiet, memory_limit=0,
+                                            scheduler_kwargs={"dashboard_address":
+                                                              "127.0.0.1:0"})
                 self.client = Client(self.cluster)
                 self.description = f"{workers} worker{'s' if workers > 1 else ''}"
             else:
