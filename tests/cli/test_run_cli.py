@@ -54,7 +54,8 @@ def test_run_sends_the_jobs_to_an_existing_dask_scheduler(tmp_path: Path) -> Non
         return [(r["method"], r["metric"], r["values"]) for r in rows]
 
     here, there = numbers(tmp_path / "here"), numbers(tmp_path / "there")
-    assert {r[0] for r in here} == {"constant_velocity", "oracle"} and here == there
+    assert {r[0] for r in here} >= {"madg", "constant_velocity", "oracle"}
+    assert here == there
 
 
 def test_run_reports_an_unreachable_scheduler_in_one_line(tmp_path: Path, capsys) -> None:

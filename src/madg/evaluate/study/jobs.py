@@ -131,7 +131,7 @@ class DaskRunner:
             else:
                 self.client = Client(address)  # waits distributed.comm.timeouts.connect
                 n = len(self.client.scheduler_info().get("workers", {}))
-                self.description = f"{n} workers at {address}"
+                self.description = f"{n} worker{'s' if n != 1 else ''} at {address}"
         except OSError as e:
             self._shutdown()
             raise MadgError(f"cannot start or reach the Dask cluster: {e}") from None
