@@ -42,8 +42,9 @@ def test_run_sends_the_jobs_to_an_existing_dask_scheduler(tmp_path: Path) -> Non
     args = ["run", "--quick", "--no-mairl", "--ablations", "--baselines", "constant_velocity",
             "oracle"]
     assert main([*args, "--out", str(tmp_path / "here")]) == 0
-    with LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
-                      dashboard_address=None) as cluster, Client(cluster) as client:
+    with LocalCluster(n_workers=1, processes=True, threads_per_worker=1, dashboard_address=None,
+                      scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster, \
+            Client(cluster) as client:
         assert main([*args, "--scheduler", cluster.scheduler_address,
                      "--out", str(tmp_path / "there")]) == 0
         done = client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.task_prefixes))
@@ -51,7 +52,8 @@ def test_run_sends_the_jobs_to_an_existing_dask_scheduler(tmp_path: Path) -> Non
 
     def numbers(out: Path) -> list[object]:
         rows = json.loads((out / "metrics.json").read_text())["rows"]
-        return [(r["method"], r["metric"], r["values"]) for r in rows]
+        return [(r["method"], r["metric"], r["values"]) for r in rows
+                if r["metric"] not in ("train_seconds", "runtime_s")]  # timings aside
 
     here, there = numbers(tmp_path / "here"), numbers(tmp_path / "there")
     assert {r[0] for r in here} >= {"madg", "constant_velocity", "oracle"}
