@@ -45,7 +45,7 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import Tensor
 
-from madg.errors import DataError, InvalidValueError, MadgError, ShapeError
+from madg.errors import DataError, InvalidValueError, ShapeError
 from madg.game.game import Game
 from madg.solve.ilq import SolverSettings, solve_game
 from madg.solve.simulate import simulate, simulate_receding
@@ -149,7 +149,7 @@ def feature_counts(
         cost = agent.cost
         values = getattr(cost, "feature_values", None)
         if values is None:
-            raise MadgError(f"MA-IRL needs agents with feature costs; agent {i} has "
+            raise InvalidValueError(f"MA-IRL needs agents with feature costs; agent {i} has "
                             f"{type(cost).__name__}")
         p_run = _params_over_time(game, i, S, torch.arange(T))
         p_end = _params_over_time(game, i, S, torch.tensor([T]))
@@ -169,7 +169,8 @@ def feature_counts(
                 grads.append(g_run.sum(1) + g_end)
                 norms.append(g_run.norm(dim=-1).sum(1) + g_end.norm(dim=-1))
     if goal_gradient and len(grads) != len(counts):
-        raise MadgError("learning goals needs every agent's cost to take a 'goal' parameter")
+        raise InvalidValueError(
+            "learning goals needs every agent's cost to take a 'goal' parameter")
     return FeatureCounts(
         counts=torch.stack(counts, dim=1),
         goal_gradient=torch.stack(grads, dim=1) if grads else None,
@@ -342,7 +343,7 @@ def mairl(
         raise ShapeError(f"initial_weights must be (B={B}, N={N}, K), got {tuple(w.shape)}")
     for i, agent in enumerate(probe.agents):
         if not hasattr(agent.cost, "feature_values"):
-            raise MadgError(f"MA-IRL needs agents with feature costs; agent {i} has "
+            raise InvalidValueError(f"MA-IRL needs agents with feature costs; agent {i} has "
                             f"{type(agent.cost).__name__}")
     names = tuple(getattr(probe.agents[0].cost, "names", ()))
     learn = torch.tensor([nm not in settings.fixed_features for nm in names], device=w.device)

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import json
 import os
+import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from madg.errors import InvalidValueError, MadgError
+from madg.errors import InvalidValueError
 
 #: Ablation variants of the default study: name -> (description, TrainConfig overrides).
 ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -135,23 +136,18 @@ class StudySettings:
 def load_study_config(path: Path) -> dict[str, Any]:
     """Overrides of :class:`StudySettings` from a JSON or TOML file."""
     if not path.is_file():
-        raise MadgError(f"config file {path} does not exist")
+        raise InvalidValueError(f"config file {path} does not exist")
     text = path.read_text()
     try:
-        if path.suffix == ".toml":
-            import tomllib
-
-            data = tomllib.loads(text)
-        else:
-            data = json.loads(text)
-    except Exception as e:  # noqa: BLE001 - any parse error is the file's
-        raise MadgError(f"cannot parse config file {path}: {e}") from None
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise InvalidValueError(f"cannot parse config file {path}: {e}") from None
     if not isinstance(data, dict):
-        raise MadgError(f"config file {path} must hold a table/object of settings")
+        raise InvalidValueError(f"config file {path} must hold a table/object of settings")
     names = {f.name for f in fields(StudySettings)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise MadgError(f"config file {path}: unknown settings {unknown}")
+        raise InvalidValueError(f"config file {path}: unknown settings {unknown}")
     out = dict(data)
     for k in ("ablations", "adaptation_ks", "baselines"):
         if k in out:
