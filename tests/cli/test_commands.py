@@ -219,3 +219,15 @@ def test_config_defaults_let_explicit_flags_win(tmp_path: Path) -> None:
     assert parse(["toy", "p"], cmds)[1] == _Toy(Path("p"))
     with pytest.raises(SystemExit):  # the positional stays required
         parse(["toy", "--config", cfg], cmds)
+
+
+def test_run_explicit_flag_beats_the_config_file_even_at_the_default(tmp_path: Path) -> None:
+    from madg.evaluate.study import StudySettings
+
+    default = StudySettings().episodes
+    cfg = tmp_path / "study.json"
+    cfg.write_text(json.dumps({"episodes": 40, "seeds": 2}))
+    _, s = parse(["run", "--config", str(cfg)])
+    assert (s.episodes, s.seeds) == (40, 2)
+    _, s = parse(["run", "--config", str(cfg), "--episodes", str(default)])
+    assert s.episodes == default and s.seeds == 2

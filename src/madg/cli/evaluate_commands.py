@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import tyro
 
-from madg.cli.main import Command
-from madg.evaluate.study.settings import StudySettings
+from madg.cli.main import Command, config_defaults
+from madg.evaluate.study.settings import StudySettings, load_study_config
 
 
 @dataclass(frozen=True)
@@ -22,17 +22,11 @@ class RunSettings(StudySettings):
 
 def run(s: RunSettings) -> int:
     """Generate data, train madg's model and the baselines, evaluate, write report/."""
-    from madg.evaluate.study import load_study_config, run_study
+    from madg.evaluate.study import run_study
 
-    study = StudySettings(**{f.name: getattr(s, f.name) for f in fields(StudySettings)})
-    if s.config is not None:
-        file = load_study_config(s.config)
-        defaults = StudySettings()
-        # Command-line values that differ from the defaults win over the file.
-        merged = {k: v for k, v in file.items()
-                  if getattr(study, k) == getattr(defaults, k)}
-        study = replace(study, **merged)
-    run_study(study)
+    # The config file supplied the defaults the flags were parsed over (see COMMANDS),
+    # so a flag given explicitly wins, even when it equals the built-in default.
+    run_study(StudySettings(**{f.name: getattr(s, f.name) for f in fields(StudySettings)}))
     return 0
 
 
@@ -108,6 +102,6 @@ def evaluate(s: EvaluateSettings) -> int:
 
 
 COMMANDS = {
-    "run": Command(RunSettings, run),
+    "run": Command(RunSettings, run, defaults=config_defaults(RunSettings, load_study_config)),
     "evaluate": Command(EvaluateSettings, evaluate),
 }
