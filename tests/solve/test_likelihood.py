@@ -41,7 +41,7 @@ def lq_game(rng, state_dims=(2, 2), control_dims=(1, 1), horizon=6, requires_gra
         R[cs[i] : cs[i + 1], cs[i] : cs[i + 1]] = W @ W.T + np.eye(control_dims[i])
         H = 0.1 * rng.standard_normal((M, n))
         q, r = rng.standard_normal(n), rng.standard_normal(M)
-        ts = {k: _t(v).requires_grad_(requires_grad) for k, v in
+        ts = {k: _t(v).clone().requires_grad_(requires_grad) for k, v in
               dict(Q=Q, R=R, q=q, H=H, r=r, Q_T=2 * Q, q_T=q).items()}
         mats.append(ts)
         agents.append(Agent(LinearDynamics(_t(As[i]), _t(Bs[i])), QuadraticCost(**ts)))

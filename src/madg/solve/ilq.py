@@ -428,6 +428,12 @@ def solve_game(
         The per-game :class:`GameSolution` with convergence flags and iteration counts.
     """
     settings = settings or SolverSettings()
+    # [inverse] Inputs that need gradients: implicit differentiation of the equilibrium.
+    from madg.solve.implicit import needs_gradient, solve_game_differentiable
+
+    if needs_gradient(game, x0):
+        return solve_game_differentiable(game, x0, settings, warm_start)
+    # [/inverse]
     with torch.no_grad():
         x0 = game.check_state(x0)
     b = x0.shape[0]
