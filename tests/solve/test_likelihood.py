@@ -253,3 +253,20 @@ def test_bad_input_is_one_line_errors():
     xn[0, 3, 0] = float("nan")
     with pytest.raises(MadgError):
         equilibrium_log_likelihood(game, xn, None)
+
+
+@pytest.mark.parametrize("convexify", [True, False])
+def test_differentiable_expansion_equals_the_solver_expansion(convexify):
+    """The out-of-place expansion is the forward solver's (same projection, same floor)."""
+    from madg.solve.approximate import expand_game
+    from madg.solve.differentiable import differentiable_expansion
+
+    game, x0 = _navigation(b=3)
+    u = 0.5 * torch.randn(3, game.horizon, 4, dtype=torch.float64)
+    x = game.rollout(x0, u)
+    settings = SolverSettings(convexify=convexify)
+    ref, _ = expand_game(game, x, u, convexify, settings.control_regularization)
+    mine, bad = differentiable_expansion(game, x, u, settings)
+    assert not bool(bad.any())
+    for k in ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T"):
+        torch.testing.assert_close(getattr(mine, k), getattr(ref, k), rtol=1e-10, atol=1e-10)

@@ -7,17 +7,17 @@ costs are detached, and float64 CPU tensors outside autograd take compiled kerne
 equilibrium likelihood and the implicit gradient of :func:`madg.solve.solve_game` need the
 same LQ game as a function autograd can differentiate, so this module
 
-* reuses the solver's expansion (:func:`madg.solve.approximate.expand_game`) on its torch
-  path for the agents whose costs it differentiates in closed form (feature costs whose
-  every feature has closed-form derivatives: all of :mod:`madg.game.costs`), and dynamics
-  with closed-form ``jacobians``: those derivatives are torch expressions of the
-  trajectory and the parameters, so autograd differentiates through them, and the
-  per-feature PSD projection is the forward solver's own;
-* re-expands every other cost (a network, a :class:`madg.game.QuadraticCost`, a feature
-  without closed-form derivatives) and every other dynamics model by reverse-over-reverse
-  autodiff with ``create_graph=True``, with the forward solver's projection of such costs
-  (an eigenvalue clip of the state block and of the own-control block, only where a block
-  is indefinite) and the same control floor.
+* expands feature costs whose every feature has closed-form derivatives (all of
+  :mod:`madg.game.costs`) per feature in closed form, as the solver does, with the
+  solver's per-feature PSD projection (the local block only where a local feature is not
+  convex or has a negative weight; each pair's 2x2 Hessian in closed form), written out
+  of place: the solver's in-place writes into its stage storage would cost a copy of
+  that storage per write in the backward pass;
+* expands every other cost (a network, a :class:`madg.game.QuadraticCost`, a feature
+  without closed-form derivatives) and every dynamics model without closed-form
+  ``jacobians`` by reverse-over-reverse autodiff with ``create_graph=True``, with the
+  forward solver's projection of such costs (an eigenvalue clip of the state block and
+  of the own-control block, only where a block is indefinite) and the same control floor.
 
 A feature cost with a feature lacking closed-form derivatives is therefore projected as a
 whole (state block, own-control block) rather than per feature; for convex costs the two
@@ -34,11 +34,8 @@ import torch
 from torch import Tensor
 
 from madg.game.game import Game
-
-# The one solver internal used here (expand_game; rename at merges).
-from madg.solve.approximate import expand_game
 from madg.solve.ilq import SolverSettings
-from madg.solve.lq import LQGame, LQSolution, solve_lq_game
+from madg.solve.lq import LQGame, LQSolution, homogeneous_stage, solve_lq_game
 
 
 def _closed_form_cost(cost: object) -> bool:
@@ -185,60 +182,147 @@ def _generic_cost_blocks(
     }
 
 
+def _psd2(h: Tensor) -> Tensor:
+    """Closed-form projection of symmetric 2x2 matrices onto the PSD cone (the forward
+    solver's per-pair projection), out of place."""
+    a, b, c = h[..., 0, 0], h[..., 0, 1], h[..., 1, 1]
+    m = 0.5 * (a + c)
+    rad = torch.sqrt((0.5 * (a - c)) ** 2 + b * b)
+    lo, hi = m - rad, m + rad
+    eye = torch.eye(2, dtype=h.dtype, device=h.device)
+    top = (hi / torch.clamp(2 * rad, min=1e-300))[..., None, None] * (h - lo[..., None, None] * eye)
+    out = torch.where((hi <= 0)[..., None, None], torch.zeros_like(h), top)
+    return torch.where((lo >= 0)[..., None, None], h, out)
+
+
+def _selector(ins: list[int], d: int, like: Tensor) -> Tensor:
+    """(k, d) rows of the identity: v (.., k) @ E scatters v into coordinates ins."""
+    E = like.new_zeros(len(ins), d)
+    E[torch.arange(len(ins)), torch.tensor(ins)] = 1.0
+    return E
+
+
+def _feature_blocks(
+    cost: Any, x: Tensor, u: Tensor | None, t: Tensor, params: dict[str, Tensor],
+    convexify: bool,
+) -> tuple[Tensor, Tensor]:
+    """Gradient (S, d) and Hessian (S, d, d) over z = (x, u) (d = n, or n + M with a
+    control) of a feature cost whose features have closed-form derivatives, out of place
+    (autograd-friendly), projected per feature as the forward solver does: the local
+    block where some local feature is not convex (or its weight negative), each pair's
+    2x2 Hessian in closed form."""
+    n = x.shape[-1]
+    z = x if u is None else torch.cat([x, u], dim=-1)
+    d = z.shape[-1]
+    w = params["weights"]
+    g = z.new_zeros(z.shape[0], d)
+    h = z.new_zeros(z.shape[0], d, d)
+    if u is None and not cost.terminal:
+        return g, h
+    local = [(k, f) for k, f in enumerate(cost.features) if hasattr(f, "inputs")]
+    pairs = [(k, f) for k, f in enumerate(cost.features) if not hasattr(f, "inputs")]
+    if u is None:
+        local = [(k, f) for k, f in local if all(c < n for c in f.inputs(n))]
+    if local:
+        coords = sorted({c for _, f in local for c in f.inputs(n)})
+        pos = {c: j for j, c in enumerate(coords)}
+        convex = all(getattr(f, "convex", False) for _, f in local) and bool(
+            (w[:, [k for k, _ in local]] >= 0).all()
+        )
+        xx, uu = z[:, :n], (None if u is None else z[:, n:])
+        Ec = _selector(coords, d, z)
+        block = z.new_zeros(z.shape[0], len(coords), len(coords))
+        for k, f in local:
+            gk, hk = f.derivatives(xx, uu, t, params)
+            El = _selector([pos[c] for c in f.inputs(n)], len(coords), z)
+            g = g + (w[:, k, None] * gk) @ El @ Ec
+            block = block + El.T @ (w[:, k, None, None] * hk) @ El
+        if convexify and not convex:
+            block = project_psd(block)
+        h = h + Ec.T @ block @ Ec
+    for k, f in pairs:
+        p0 = f.position[0]
+        others = [o[0] for o in f.others]
+        delta = x[:, p0 : p0 + 2].unsqueeze(1) - torch.stack(
+            [x[:, o : o + 2] for o in others], dim=1
+        )
+        gd, hd = f.pair_derivatives(delta, params)
+        gd = w[:, k, None, None] * gd
+        hd = w[:, k, None, None, None] * hd
+        if convexify:
+            hd = _psd2(hd)
+        Ep = _selector([p0, p0 + 1], d, z)
+        for j, o in enumerate(others):
+            # d/dp_i = gd, d/dp_j = -gd; Hessian [[h, -h], [-h, h]].
+            Ed = Ep - _selector([o, o + 1], d, z)
+            g = g + gd[:, j] @ Ed
+            h = h + Ed.T @ hd[:, j] @ Ed
+    return g, h
+
+
+def _structured_blocks(
+    game: Game, i: int, x: Tensor, u: Tensor, convexify: bool, control_floor: float
+) -> dict[str, Tensor]:
+    """Agent i's expansion blocks (as :func:`_generic_cost_blocks`) of a closed-form
+    feature cost."""
+    b, T1, n = x.shape
+    T = T1 - 1
+    M = u.shape[-1]
+    cost: Any = game.agents[i].cost
+    xf = x[:, :T].reshape(b * T, n)
+    t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat(b)
+    t_end = torch.full((b,), float(T), device=x.device, dtype=x.dtype)
+    p_run, p_end = _flat(game, i, b, T), _flat(game, i, b, 1, offset=T)
+    g, h = _feature_blocks(cost, xf, u.reshape(b * T, M), t_run, p_run, convexify)
+    gT, hT = _feature_blocks(cost, x[:, T], None, t_end, p_end, convexify)
+    us = game.control_slices[i]
+    floor = torch.zeros(M, dtype=x.dtype, device=x.device)
+    floor[us] = control_floor
+    R = h[:, n:, n:] + torch.diag(floor)
+    return {
+        "Q": h[:, :n, :n].reshape(b, T, n, n),
+        "l": g[:, :n].reshape(b, T, n),
+        "R": R.reshape(b, T, M, M),
+        "H": h[:, n:, :n].reshape(b, T, M, n),
+        "r": g[:, n:].reshape(b, T, M),
+        "Q_T": hT,
+        "l_T": gT,
+    }
+
+
 def differentiable_expansion(
     game: Game, x: Tensor, u: Tensor, settings: SolverSettings | None = None
 ) -> tuple[LQGame, Tensor]:
     """The LQ game in deviation coordinates around (x (B, T+1, n), u (B, T, M)) with the
     forward solver's convexification and control floor (``settings``), differentiable in
-    x, u and every parameter of the game (module docstring). Returns the LQ game and a
-    (B,) mask of games whose expansion is not finite (those hold placeholders)."""
+    x, u and every parameter of the game (module docstring). Written out of place (the
+    solver's in-place writes into its stage storage cost a copy of that storage per write
+    in the backward pass). Returns the LQ game and a (B,) mask of games whose expansion
+    is not finite (those hold placeholders)."""
     settings = settings or SolverSettings()
     T = x.shape[1] - 1
-    generic = [not _closed_form_cost(a.cost) for a in game.agents]
-    jac_free = any(getattr(a.dynamics, "jacobians", None) is None for a in game.agents)
     with torch.enable_grad():
-        # An input that needs gradients keeps the solver's expansion on its torch path.
-        xg = x if x.requires_grad else x.detach().requires_grad_(True)
-        base, bad = expand_game(
-            game, xg, u, settings.convexify, settings.control_regularization
-        )
-        if not (any(generic) or jac_free):
-            return base, bad
-        A, Bm = base.A, base.B
-        if jac_free:
-            A, Bm = _dynamics_jacobians(game, x[:, :T], u)
+        A, Bm = _dynamics_jacobians(game, x[:, :T], u)
         fields: dict[str, list[Tensor]] = {k: [] for k in ("Q", "l", "R", "H", "r", "Q_T", "l_T")}
-        zeros_H = base.Q.new_zeros(*base.R.shape[:-1], base.Q.shape[-1])
-        zeros_r = base.R.new_zeros(base.R.shape[:-1])
-        for i in range(game.num_agents):
-            if generic[i]:
-                blocks = _generic_cost_blocks(
-                    game, i, x, u, settings.convexify, settings.control_regularization
-                )
-            else:
-                H = base.H if base.H is not None else zeros_H
-                r = base.r if base.r is not None else zeros_r
-                blocks = {
-                    "Q": base.Q[:, :, i], "l": base.l[:, :, i], "R": base.R[:, :, i],
-                    "H": H[:, :, i], "r": r[:, :, i], "Q_T": base.Q_T[:, i],
-                    "l_T": base.l_T[:, i],
-                }
+        for i, agent in enumerate(game.agents):
+            expand = _structured_blocks if _closed_form_cost(agent.cost) else _generic_cost_blocks
+            blocks = expand(game, i, x, u, settings.convexify, settings.control_regularization)
             for k, v in blocks.items():
                 fields[k].append(v)
         stacked = {k: torch.stack(v, dim=-3 if k in ("Q", "R", "H", "Q_T") else -2)
                    for k, v in fields.items()}
-    nonfinite = bad.clone()
+    nonfinite = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
     for v in (A, Bm, *stacked.values()):
         nonfinite |= ~torch.isfinite(v.detach().flatten(1)).all(1)
-    keep = ~nonfinite
-    out: dict[str, Tensor] = {}
-    for k, v in (("A", A), ("B", Bm), *stacked.items()):
-        mask = keep.view(-1, *([1] * (v.ndim - 1)))
-        out[k] = torch.where(mask, v, torch.zeros_like(v))
-    eye = torch.eye(out["R"].shape[-1], dtype=x.dtype, device=x.device)
-    out["R"] = out["R"] + (~keep).to(x.dtype).view(-1, 1, 1, 1, 1) * eye
-    lq = LQGame.trusted(control_dims=game.control_dims, **out)
-    return lq, nonfinite
+    out: dict[str, Tensor] = {"A": A, "B": Bm, **stacked}
+    if bool(nonfinite.any()):
+        keep = ~nonfinite
+        for k, v in list(out.items()):
+            mask = keep.view(-1, *([1] * (v.ndim - 1)))
+            out[k] = torch.where(mask, v, torch.zeros_like(v))
+        eye = torch.eye(out["R"].shape[-1], dtype=x.dtype, device=x.device)
+        out["R"] = out["R"] + (~keep).to(x.dtype).view(-1, 1, 1, 1, 1) * eye
+    return LQGame.trusted(control_dims=game.control_dims, **out), nonfinite
 
 
 def shift_states(lq: LQGame, mu: Tensor) -> LQGame:
@@ -267,6 +351,73 @@ class RegularizedLQ:
     solution: LQSolution
     shift: Tensor
     ok: Tensor
+
+
+def solve_lq_autograd(lq: LQGame) -> LQSolution:
+    """:func:`madg.solve.solve_lq_game` (``keep_values=False``, no covariance) written for
+    reverse-mode autodiff: the same homogeneous recursion (``madg/solve/lq.py``), with
+    each step's results kept in lists and stacked once, where the solver writes them into
+    preallocated buffers (whose backward copies the whole buffer once per step: O(T^2))."""
+    A, Bm = lq.A, lq.B
+    b, T, n, _ = A.shape
+    N, M = lq.num_agents, int(Bm.shape[-1])
+    n1, D = n + 1, n + 1 + M
+    dev, dt = A.device, A.dtype
+    owner = torch.repeat_interleave(
+        torch.arange(N, device=dev), torch.tensor(lq.control_dims, device=dev)
+    )
+    block = owner.unsqueeze(0) == owner.unsqueeze(1)
+    C = homogeneous_stage(lq)  # (b, T, N, D, D)
+    # Steps by unbind (its backward stacks once; indexing would copy per step).
+    Ct = C.permute(1, 0, 3, 2, 4).unbind(0)  # T x (b, D_row, N, D_col)
+    V = A.new_zeros(b, N, n1, n1)
+    V = torch.cat([torch.cat([lq.Q_T, lq.l_T.unsqueeze(-1)], -1),
+                   torch.cat([lq.l_T.unsqueeze(-2), V[..., :1, :1]], -1)], -2)
+    V = V.transpose(1, 2)  # (b, n+1, N, n+1)
+    top = torch.cat([A, A.new_zeros(b, T, n, 1), Bm], -1)
+    last = A.new_zeros(b, T, 1, D)
+    last[..., 0, n] = 1.0
+    W = torch.cat([top, last], -2).transpose(0, 1).unbind(0)  # T x (b, n+1, D)
+    eye1 = torch.eye(n1, dtype=dt, device=dev).expand(b, n1, n1)
+    urows = n1 + torch.arange(M, device=dev)
+    gather = (((urows * N + owner) * D).unsqueeze(1) + torch.arange(D, device=dev)).flatten()
+    sols, rows_l, infos = [], [], []
+    for t in range(T - 1, -1, -1):
+        Wt = W[t]
+        G = torch.bmm(Wt.mT, V.reshape(b, n1, N * n1)).view(b, D * N, n1)
+        Qf = torch.bmm(G, Wt).view(b, D, N, D) + Ct[t]
+        rows = Qf.reshape(b, D * N * D).index_select(1, gather).view(b, M, D)
+        sol, info = torch.linalg.solve_ex(rows[..., n1:], rows[..., :n1])
+        K = torch.cat([eye1, -sol], dim=-2)
+        QK = torch.bmm(Qf.reshape(b, D * N, D), K).view(b, D, N * n1)
+        V = torch.bmm(K.mT, QK).view(b, n1, N, n1)
+        V = 0.5 * (V + V.permute(0, 3, 2, 1))
+        sols.append(sol)
+        rows_l.append(rows)
+        infos.append(info)
+    sol_all = torch.stack(sols[::-1], 1)  # (b, T, M, n+1)
+    rows_all = torch.stack(rows_l[::-1], 1)  # (b, T, M, D)
+    info_all = torch.stack(infos[::-1], 1)
+    P, a = sol_all[..., :n], sol_all[..., n]
+    S, y = rows_all[..., n1:], rows_all[..., n]
+    own = torch.where(block, S, torch.zeros((), dtype=dt, device=dev))
+    own = 0.5 * (own + own.transpose(-1, -2))
+    with torch.no_grad():
+        _, cinfo = torch.linalg.cholesky_ex(own)
+        ok = (info_all == 0).all(1) & (cinfo == 0).all(1)
+        ok &= torch.isfinite(P).flatten(1).all(1) & torch.isfinite(a).flatten(1).all(1)
+    Vb = V.permute(0, 2, 1, 3)  # (b, N, n+1, n+1)
+    return LQSolution(
+        P=P, a=a, Z=Vb[:, None, :, :n, :n], zeta=Vb[:, None, :, :n, n], covariance=None,
+        ok=ok, control_gradient=y, own_hessian=own,
+    )
+
+
+def _needs_graph(lq: LQGame) -> bool:
+    return torch.is_grad_enabled() and any(
+        v is not None and v.requires_grad
+        for v in (lq.A, lq.B, lq.Q, lq.l, lq.R, lq.Q_T, lq.l_T, lq.H, lq.r)
+    )
 
 
 def _detached(lq: LQGame) -> LQGame:
@@ -302,5 +453,8 @@ def solve_regularized(
                     covariance=False,
                 ).ok
     shifted = lq if bool((mu == 0).all()) else shift_states(lq, mu)
-    sol = solve_lq_game(shifted, tau, check=False, keep_values=False, covariance=False)
+    if _needs_graph(shifted):
+        sol = solve_lq_autograd(shifted)
+    else:
+        sol = solve_lq_game(shifted, tau, check=False, keep_values=False, covariance=False)
     return RegularizedLQ(solution=sol, shift=mu, ok=sol.ok)

@@ -1,0 +1,122 @@
+"""The known-features inverse game of a data set made by a known scenario: its game
+builder, prior and observations, and per-(episode, agent) estimates beside the truth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from madg.data.dataset import TRAIN, Dataset
+from madg.errors import DataError, InvalidValueError
+from madg.evaluate import metrics as M
+from madg.evaluate.baselines.oracle import scenario_game
+from madg.inverse.fit import GameBuilder, InverseResult, InverseSettings, fit_private_parameters
+
+#: Scenarios whose games madg rebuilds from per-agent goals and weights.
+KNOWN_SCENARIOS = ("crossing", "circle")
+
+
+def check_known(data: Dataset) -> None:
+    """Raise DataError unless the data set was made by a scenario with known features."""
+    if data.scenario not in KNOWN_SCENARIOS or "goal" not in data.params or (
+        "weights" not in data.params
+    ):
+        raise DataError(
+            f"the {data.scenario!r} data set has no known scenario with goals and weights "
+            f"(known: {', '.join(KNOWN_SCENARIOS)}); for such data the learned model "
+            "(madg train) is the way"
+        )
+    if data.dynamics not in ("double_integrator", "unicycle"):
+        raise DataError(f"known-features inverse games need built-in dynamics, got "
+                        f"{data.dynamics!r}")
+
+
+def builder_for(data: Dataset) -> GameBuilder:
+    """``builder(weights (B, N, K), goals (B, N, 2)) -> Game`` of the data set's scenario."""
+    check_known(data)
+
+    def build(weights: Tensor, goals: Tensor) -> object:
+        index = torch.zeros(weights.shape[0], dtype=torch.long)
+        return scenario_game(data, index, weights=weights, goals=goals)
+
+    return build  # type: ignore[return-value]
+
+
+def prior_weights(data: Dataset) -> Tensor:
+    """(N, K) prior mean of the weights: the training split's mean (all episodes if none)."""
+    w = data.params["weights"]
+    train = data.split == TRAIN
+    return (w[train] if bool(train.any()) else w).mean(0)
+
+
+def observations(
+    data: Dataset,
+    episodes: Tensor,
+    observed: int,
+    positions: bool = False,
+    noise: float = 0.0,
+    missing: float = 0.0,
+    seed: int = 0,
+) -> Tensor:
+    """Observations (E, k+1, N, d) of steps 0..k of ``episodes``: full states (d = n) or
+    positions (d = 2), with Gaussian noise of std ``noise`` and a fraction ``missing`` of
+    (step >= 2, agent) entries set to NaN (missing)."""
+    if not 1 <= observed <= data.horizon:
+        raise InvalidValueError(f"--observed must satisfy 1 <= k <= T={data.horizon}, got "
+                                f"{observed}")
+    x = data.states[episodes, : observed + 1].clone()
+    if positions:
+        x = x[..., :2]
+    g = torch.Generator().manual_seed(seed)
+    if noise > 0:
+        x = x + noise * torch.randn(x.shape, generator=g, dtype=x.dtype)
+    if missing > 0:
+        drop = torch.rand(x.shape[:3], generator=g) < missing
+        drop[:, :2] = False
+        x[drop] = float("nan")
+    return x
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """Estimates against the truth, per (episode, agent).
+
+    Attributes:
+        goal_error: (E, N) distance (m) between estimated and true goals.
+        weight_cosine: (E, N) cosine between estimated and true weights.
+        weight_ratio: (E, N, K) estimated / true weights.
+    """
+
+    goal_error: Tensor
+    weight_cosine: Tensor
+    weight_ratio: Tensor
+
+
+def recovery(result: InverseResult, data: Dataset, episodes: Tensor) -> Recovery:
+    """Compare a fit with the data's true goals and weights."""
+    g, w = data.params["goal"][episodes], data.params["weights"][episodes]
+    return Recovery(
+        goal_error=(result.goals - g).norm(dim=-1),
+        weight_cosine=M.cosine_similarity(result.weights, w),
+        weight_ratio=result.weights / w,
+    )
+
+
+def fit_dataset(
+    data: Dataset,
+    episodes: Tensor,
+    observed: Tensor,
+    settings: InverseSettings | None = None,
+) -> InverseResult:
+    """Fit the private parameters of ``episodes`` of a known-scenario data set from
+    observations (E, k+1, N, d) of them (see :func:`observations`)."""
+    check_known(data)
+    if observed.shape[0] != episodes.numel() or observed.shape[2] != data.num_agents:
+        raise InvalidValueError(
+            f"observations must be (E={episodes.numel()}, k+1, N={data.num_agents}, d), "
+            f"got {tuple(observed.shape)}"
+        )
+    return fit_private_parameters(builder_for(data), observed, data.dt, data.dynamics,
+                                  prior_weights(data), settings)
