@@ -31,6 +31,7 @@ MODULES = (
     "madg.cli.data_commands",
     "madg.cli.learn_commands",
     "madg.cli.evaluate_commands",
+    "madg.cli.infer_commands",  # [inverse] madg infer
 )
 
 

@@ -34,7 +34,8 @@ from torch import Tensor
 
 from madg.errors import InvalidValueError, NonFiniteError, ShapeError
 from madg.game.game import Game
-from madg.solve.ilq import GameSolution, SolverSettings, solve_game
+from madg.solve.ilq import GameSolution, SolverSettings
+from madg.solve.implicit import AdjointSettings, solve_game_differentiable
 from madg.solve.likelihood import equilibrium_log_likelihood
 from madg.solve.simulate import window_game
 
@@ -50,7 +51,7 @@ class InverseSettings:
 
     loss: str = "auto"
     """"likelihood", "path" or "auto" (the likelihood when full states are observed with
-    no step missing and k = T, else the path distance)."""
+    no step missing, so the controls are recoverable; else the path distance)."""
     starts: int = 4
     """Starts per episode (goal guesses at ``start_distances`` ahead of the last position)."""
     start_distances: tuple[float, ...] = (0.5, 2.0, 4.0, 6.0)
@@ -66,6 +67,9 @@ class InverseSettings:
     """Standard deviation of the Gaussian prior on each log-weight around the prior mean."""
     temperature: float = 0.2
     """ECE temperature of the likelihood (the data's)."""
+    adjoint_iterations: int = 3
+    """Adjoint iterations of the path loss's implicit gradient (a few suffice for descent;
+    the exact gradient needs more, see :class:`madg.solve.implicit.AdjointSettings`)."""
     solver: SolverSettings = field(
         default_factory=lambda: SolverSettings(tolerance=1e-6, max_iterations=50)
     )
@@ -203,7 +207,7 @@ def fit_private_parameters(
     kind, observed = _check_observations(obs, n, N, T)
     loss_kind = settings.loss
     if loss_kind == "auto":
-        full = kind == "states" and bool(observed.all()) and k == T
+        full = kind == "states" and bool(observed.all())
         loss_kind = "likelihood" if full else "path"
     if loss_kind == "likelihood" and (kind != "states" or not bool(observed.all())):
         raise InvalidValueError(
@@ -249,7 +253,10 @@ def fit_private_parameters(
             )
             nll = -lik.per_game / (k * N)
             return nll + prior / (k * N), lik.ok, None
-        sol = solve_game(game, x0, settings.solver, warm_start=warm)
+        sol = solve_game_differentiable(
+            game, x0, settings.solver, warm_start=warm,
+            adjoint=AdjointSettings(iterations=settings.adjoint_iterations, policies=False),
+        )
         pred = sol.states[:, :k1].reshape(B, k1, N, n)
         d = obs_b.shape[-1]
         resid = torch.where(mask_b.unsqueeze(-1), pred[..., :d] - obs_b.nan_to_num(0.0),
