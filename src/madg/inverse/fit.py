@@ -8,9 +8,11 @@ stay fixed and fix the cost's scale against the temperature). Two losses:
 * ``likelihood`` (full states observed, no step missing): the negative equilibrium
   log-likelihood of the demonstrated controls (recovered by inverting the dynamics) under
   the ECE of the game's LQ approximation around the observed prefix
-  (:func:`madg.solve.likelihood.equilibrium_log_likelihood`), on the game truncated to
-  the observed k steps (when k < T the truncation biases the plan: the agents plan over
-  T steps, the truncated game over k);
+  (:func:`madg.solve.likelihood.equilibrium_log_likelihood`) of the full-horizon game;
+  for a prefix (k < T) the trajectory is completed by the current estimates' equilibrium
+  mean path from x_k (a fixed nominal, refreshed every few steps) and only steps < k are
+  scored (a truncated k-step game would misread the plan: the goal distance's gradient
+  has unit length, so a short horizon cannot tell how far the goal is);
 * ``path`` (positions only, missing steps, or any k): the squared distance between the
   observed coordinates and the equilibrium mean path of the full game from the observed
   initial state, divided by the noise variance (Li et al., AAMAS 2023), with gradients
@@ -34,9 +36,9 @@ from torch import Tensor
 
 from madg.errors import InvalidValueError, NonFiniteError, ShapeError
 from madg.game.game import Game
-from madg.solve.ilq import GameSolution, SolverSettings
+from madg.solve.ilq import GameSolution, SolverSettings, solve_game
 from madg.solve.implicit import AdjointSettings, solve_game_differentiable
-from madg.solve.likelihood import equilibrium_log_likelihood
+from madg.solve.likelihood import demonstration_controls, equilibrium_log_likelihood
 from madg.solve.simulate import window_game
 
 #: builds the batch of B games from weights (B, N, K) and goals (B, N, 2).
@@ -67,6 +69,9 @@ class InverseSettings:
     """Standard deviation of the Gaussian prior on each log-weight around the prior mean."""
     temperature: float = 0.2
     """ECE temperature of the likelihood (the data's)."""
+    refresh: int = 5
+    """Adam steps between refreshes of the likelihood's completion of a prefix (k < T) by
+    the current estimates' equilibrium mean path from x_k."""
     adjoint_iterations: int = 3
     """Adjoint iterations of the path loss's implicit gradient (a few suffice for descent;
     the exact gradient needs more, see :class:`madg.solve.implicit.AdjointSettings`)."""
@@ -167,6 +172,10 @@ def _goal_guesses(obs: Tensor, observed: Tensor, distances: list[float]) -> Tens
     return p_last.unsqueeze(1) + d * heading.unsqueeze(1)
 
 
+def _detached(game: Game) -> Game:
+    return game.with_params([{k: v.detach() for k, v in p.items()} for p in game.params])
+
+
 def _prior(logw: Tensor, mean_log: Tensor, scale: float, free: Tensor) -> Tensor:
     """(B,) the weak prior's negative log-density on the free log-weights."""
     z = (logw - mean_log) / scale
@@ -247,11 +256,26 @@ def fit_private_parameters(
         prior = _prior(lw, mean_log, settings.prior_scale, free)
         if loss_kind == "likelihood":
             states = obs_b.reshape(B, k1, -1)
-            sub = window_game(game, 0, k) if k < game.horizon else game
+            controls = None
+            if k < game.horizon:
+                # Complete the prefix with the current estimates' equilibrium mean path from
+                # x_k (a fixed nominal, refreshed every few steps): the full-horizon game is
+                # expanded around the completed trajectory, only steps < k are scored.
+                if cont[0] is None or step[0] % settings.refresh == 0:
+                    with torch.no_grad():
+                        rest = window_game(_detached(game), k, game.horizon - k)
+                        cont[0] = solve_game(rest, states[:, k], settings.solver,
+                                             warm_start=cont[0])
+                cs = cont[0]
+                assert cs is not None
+                prefix_u = demonstration_controls(window_game(game, 0, k), states)
+                controls = torch.cat([prefix_u, cs.controls], 1)
+                states = torch.cat([states, cs.states[:, 1:]], 1)
             lik = equilibrium_log_likelihood(
-                sub, states, None, temperature=settings.temperature, settings=settings.solver
+                game, states, controls, temperature=settings.temperature,
+                settings=settings.solver,
             )
-            nll = -lik.per_game / (k * N)
+            nll = -lik.log_prob[:, :k].sum((1, 2)) / (k * N)
             return nll + prior / (k * N), lik.ok, None
         sol = solve_game_differentiable(
             game, x0, settings.solver, warm_start=warm,
@@ -265,7 +289,10 @@ def fit_private_parameters(
         return (fit + prior) / count, sol.converged & ~sol.failed, sol
 
     losses = torch.full((B,), float("inf"), dtype=obs.dtype)
-    for _ in range(settings.steps):
+    cont: list[GameSolution | None] = [None]
+    step = [0]
+    for it in range(settings.steps):
+        step[0] = it
         opt.zero_grad()
         loss, ok, sol = loss_of(goal, logw)
         loss.sum().backward()
@@ -280,6 +307,7 @@ def fit_private_parameters(
         if sol is not None:
             warm = GameSolution(**{f: (getattr(sol, f).detach() if isinstance(
                 getattr(sol, f), Tensor) else getattr(sol, f)) for f in sol.__dataclass_fields__})
+    step[0] = 0  # a fresh completion at the final estimates
     with torch.no_grad():
         loss, ok, _ = loss_of(goal, logw)
         losses = torch.where(ok & torch.isfinite(loss), loss, torch.full_like(loss, math.inf))
