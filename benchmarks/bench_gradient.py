@@ -25,6 +25,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--policies", action="store_true", help="also differentiate the gains")
+    ap.add_argument("--adjoint-iterations", type=int, default=30)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     game, x0 = crossing_benchmark_game(batch=a.batch)
@@ -40,7 +41,8 @@ def main() -> None:
         g = game.with_params([{**game.params[0], "weights": w}, *game.params[1:]])
         t = time.perf_counter()
         dsol = solve_game_differentiable(g, x, settings,
-                                         adjoint=AdjointSettings(policies=a.policies))
+                                         adjoint=AdjointSettings(iterations=a.adjoint_iterations,
+                                                                 policies=a.policies))
         dfwd.append(time.perf_counter() - t)
         t = time.perf_counter()
         dsol.states.sum().backward()
@@ -48,6 +50,7 @@ def main() -> None:
         its.append(int(sol.iterations.median()))
     out = {
         "batch": a.batch, "threads": a.threads, "policies": a.policies,
+        "adjoint_iterations": a.adjoint_iterations,
         "forward_s": statistics.median(fwd),
         "differentiable_forward_s": statistics.median(dfwd),
         "backward_s": statistics.median(bwd),

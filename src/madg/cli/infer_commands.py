@@ -38,6 +38,9 @@ class InferSettings:
     """Adam steps per fit."""
     learning_rate: float = 0.05
     """Adam step size."""
+    goal_prior: bool = True
+    """A weak prior on each goal's distance from the start from the scenario's geometry
+    (the crossing's path_length range), where the data name one."""
     seed: int = 0
     """Seed of the observation noise and missing steps."""
     json: bool = False
@@ -61,9 +64,16 @@ def infer(s: InferSettings) -> int:
     check_observed(s.observed, data.horizon)  # DataError: one line
     index = select_split(data, s.split)
     tau = find_setting(data.settings, "temperature", default=0.2)
+    lengths = find_setting(data.settings, "path_length")
+    distance_prior = None
+    if s.goal_prior and isinstance(lengths, list | tuple) and len(lengths) == 2:
+        lo, hi = float(lengths[0]), float(lengths[1])
+        # The scenario's start-goal distances are uniform on [lo, hi].
+        distance_prior = (0.5 * (lo + hi), max((hi - lo) / 12**0.5, 0.1))
     settings = InverseSettings(loss=s.loss, starts=s.starts, steps=s.steps,
                                learning_rate=s.learning_rate,
-                               noise=max(s.noise, 0.05), temperature=float(tau))
+                               noise=max(s.noise, 0.05), temperature=float(tau),
+                               goal_distance_prior=distance_prior)
     t0 = time.perf_counter()
     obs = observations(data, index, s.observed, positions=s.positions, noise=s.noise,
                        missing=s.missing, seed=s.seed)

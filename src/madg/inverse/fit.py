@@ -69,6 +69,10 @@ class InverseSettings:
     """Standard deviation of the Gaussian prior on each log-weight around the prior mean."""
     temperature: float = 0.2
     """ECE temperature of the likelihood (the data's)."""
+    goal_distance_prior: tuple[float, float] | None = None
+    """(mean, standard deviation) in metres of a Gaussian prior on each goal's distance from
+    the agent's initial position (a scenario's known geometry, e.g. the crossing's path
+    lengths); None: no prior on goals (their distance is weakly identified early)."""
     refresh: int = 5
     """Adam steps between refreshes of the likelihood's completion of a prefix (k < T) by
     the current estimates' equilibrium mean path from x_k."""
@@ -254,6 +258,10 @@ def fit_private_parameters(
     def loss_of(goal: Tensor, lw: Tensor) -> tuple[Tensor, Tensor, GameSolution | None]:
         game = builder(weights_of(lw), goal)
         prior = _prior(lw, mean_log, settings.prior_scale, free)
+        if settings.goal_distance_prior is not None:
+            mu, sd = settings.goal_distance_prior
+            dist = (goal - obs_b[:, 0, :, :2]).norm(dim=-1)
+            prior = prior + 0.5 * (((dist - mu) / sd) ** 2).sum(-1)
         if loss_kind == "likelihood":
             states = obs_b.reshape(B, k1, -1)
             controls = None
