@@ -21,11 +21,12 @@ def main() -> None:
     ap.add_argument("--positions", action="store_true")
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--no-goal-prior", action="store_true")
+    ap.add_argument("--starts", type=int, default=4)
     a = ap.parse_args()
     for k in a.ks:
         buf = io.StringIO()
         args = ["infer", a.data, "--observed", str(k), "--split", "test", "--json",
-                "--steps", str(a.steps)]
+                "--steps", str(a.steps), "--starts", str(a.starts)]
         if a.positions:
             args.append("--positions")
         if a.no_goal_prior:
