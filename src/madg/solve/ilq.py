@@ -238,6 +238,11 @@ def solve_game(
         The per-game :class:`GameSolution` with convergence flags and iteration counts.
     """
     settings = settings or SolverSettings()
+    # Inputs that need gradients: implicit differentiation of the equilibrium.
+    from madg.solve.implicit import needs_gradient, solve_game_differentiable
+
+    if needs_gradient(game, x0):
+        return solve_game_differentiable(game, x0, settings, warm_start)
     # One thread count for every kernel call of this solve (torch's at its start).
     with kernels.threads(torch.get_num_threads()):
         return _solve(game, x0, settings, warm_start)
