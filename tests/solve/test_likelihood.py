@@ -258,7 +258,7 @@ def test_bad_input_is_one_line_errors():
 @pytest.mark.parametrize("convexify", [True, False])
 def test_differentiable_expansion_equals_the_solver_expansion(convexify):
     """The out-of-place expansion is the forward solver's (same projection, same floor)."""
-    from madg.solve.approximate import expand_game
+    from madg.solve.expand import expand_game
 
     from madg.solve.differentiable import differentiable_expansion
 
