@@ -1,0 +1,193 @@
+"""Prediction by solving the learned game (issue 12, part 3).
+
+For the new agents of each episode: fit their embeddings on the observed steps 0..k by
+the equilibrium likelihood (networks frozen, all episodes at once: each embedding only
+affects its own episode and Adam is per coordinate, so this equals fitting them one by
+one), starting from the mean training embedding; then solve the learned game from x_k
+with :func:`madg.solve.ilq.solve_game` (the full remaining horizon T - k, or a receding
+horizon as an option); the mean equilibrium is the prediction.
+
+The fitting game: the observed prefix is continued by a zero-control rollout of
+``pad`` steps (default: to the end of the episode) so that the game expanded around it
+has the agents' horizon; only the observed steps' controls are scored. With learned
+dynamics and no recorded controls the prefix's latent controls are fitted alongside
+(with the dynamics loss).
+
+:class:`GamePredictor` satisfies the evaluation protocol's ``Predictor``:
+``predict(observed (E, k+1, N, n), info) -> (E, T-k, N, n)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from madg.data.dataset import Dataset
+from madg.errors import DataError
+from madg.evaluate.protocol import PredictionInfo
+from madg.game.dynamics import invert_controls
+from madg.learn.game_likelihood import game_log_likelihood
+from madg.learn.game_train import GameModel, LearnedDynamics
+from madg.learn.losses import embedding_loss
+from madg.solve.ilq import GameSolution, SolverSettings, solve_game
+
+
+@dataclass(frozen=True)
+class GamePredictorSettings:
+    """Settings of :class:`GamePredictor`."""
+
+    fit_steps: int = 40
+    """Adam steps fitting the new agents' embeddings."""
+    fit_lr: float = 0.05
+    """Adam learning rate of the fit."""
+    embedding_weight: float = 0.1
+    """Weight of the embedding loss in the fit (as in training)."""
+    pad: int | None = None
+    """Zero-control steps continuing the prefix in the fitting game (None: to T)."""
+    receding: int | None = None
+    """Re-solve every this many steps (None: one solve of the whole remaining horizon)."""
+    window: int | None = None
+    """Horizon of each receding solve (None: the remaining steps)."""
+    solver: SolverSettings = field(
+        default_factory=lambda: SolverSettings(max_iterations=30, tolerance=1e-3))
+    """Settings of the learned-game solves."""
+
+
+@dataclass
+class PredictionReport:
+    """Diagnostics of the last call: solves that did not converge, fit losses."""
+
+    not_converged: int = 0
+    solves: int = 0
+    fit_losses: list[float] = field(default_factory=list)
+
+
+class GamePredictor:
+    """Predict by fitting embeddings on steps 0..k and solving the learned game.
+
+    Args:
+        model: the trained learned game.
+        settings: prediction settings.
+        data: the evaluated data set, for its goals in the goal-conditioned mode (found
+            by ``info.episodes``).
+    """
+
+    def __init__(self, model: GameModel, settings: GamePredictorSettings | None = None,
+                 data: Dataset | None = None) -> None:
+        self.model = model
+        self.settings = settings or GamePredictorSettings()
+        self.data = data
+        self.report = PredictionReport()
+
+    def _goals(self, info: PredictionInfo) -> Tensor | None:
+        if not self.model.cost.spec.goal_conditioned:
+            return None
+        if self.data is None or "goal" not in self.data.params:
+            raise DataError("the goal-conditioned learned game needs the data's goals: pass "
+                            "data= to GamePredictor")
+        return self.data.params["goal"][info.episodes].float()
+
+    def fit_embeddings(self, observed: Tensor, info: PredictionInfo,
+                       goals: Tensor | None = None) -> Tensor:
+        """Embeddings (E, N, d) of the agents of observed states (E, k+1, N, n)."""
+        model, s = self.model, self.settings
+        E, k1, N, n = observed.shape
+        k = k1 - 1
+        x = observed.float()
+        dyn = model.dynamics
+        controls = info.controls
+        latent = None
+        if controls is None:
+            controls = invert_controls(observed, info.dynamics, info.dt)
+        if controls is not None and model.learned_dynamics:
+            controls = controls if controls.shape[-1] == model.control_dim else None
+        if controls is None:
+            if not model.learned_dynamics:
+                raise DataError(f"no controls for the observed steps and dynamics "
+                                f"{info.dynamics!r} that cannot be inverted")
+            latent = torch.zeros(E, k, N, model.control_dim, requires_grad=True)
+        pad = info.steps if s.pad is None else min(s.pad, info.steps)
+        with torch.no_grad():  # the zero-control continuation of the prefix
+            xs = [x[:, -1]]
+            zero = x.new_zeros(E, N, model.control_dim)
+            for _ in range(pad):
+                xs.append(dyn(xs[-1], zero))
+            tail = torch.stack(xs[1:], dim=1) if pad else x[:, :0]
+        xfit = torch.cat([x, tail], dim=1)
+        e = model.mean_embedding().expand(E, N, -1).clone().requires_grad_(True)
+        params = [e] + ([latent] if latent is not None else [])
+        opt = torch.optim.Adam(params, lr=s.fit_lr)
+        cost = model.cost
+        frozen = [p.requires_grad for p in cost.parameters()]
+        for p in cost.parameters():
+            p.requires_grad_(False)
+        dparams = list(dyn.parameters()) if isinstance(dyn, LearnedDynamics) else []
+        dfrozen = [p.requires_grad for p in dparams]
+        for p in dparams:
+            p.requires_grad_(False)
+        self.report.fit_losses = []
+        try:
+            for _ in range(s.fit_steps):
+                u_obs = latent if latent is not None else controls.float()  # type: ignore[union-attr]
+                u = torch.cat([u_obs, x.new_zeros(E, pad, N, model.control_dim)], dim=1)
+                lik = game_log_likelihood(cost, dyn.jacobians,  # type: ignore[attr-defined]
+                                          xfit, u, e, goals, model.settings.temperature)
+                lp = lik.log_prob[:, :k]
+                count = max(int(lik.ok.sum()) * k * N, 1)
+                loss = -lp.sum() / count + s.embedding_weight * embedding_loss(e)[0]
+                if latent is not None and isinstance(dyn, LearnedDynamics):
+                    pred = dyn(x[:, :-1], latent)
+                    loss = loss + (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()
+                if not torch.isfinite(loss):
+                    break
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                self.report.fit_losses.append(float(loss))
+        finally:
+            for p, f in zip(cost.parameters(), frozen, strict=True):
+                p.requires_grad_(f)
+            for p, f in zip(dparams, dfrozen, strict=True):
+                p.requires_grad_(f)
+        return e.detach()
+
+    def solve(self, x0: Tensor, embeddings: Tensor, horizon: int,
+              goals: Tensor | None = None) -> GameSolution:
+        """The learned game's equilibrium from joint states x0 (E, N, n)."""
+        E, N, n = x0.shape
+        game = self.model.game(embeddings, horizon, goals)
+        sol = solve_game(game, x0.reshape(E, N * n).to(torch.float64), self.settings.solver)
+        self.report.solves += 1
+        self.report.not_converged += int((~sol.converged).sum())
+        return sol
+
+    def predict_from(self, observed: Tensor, embeddings: Tensor, steps: int,
+                     goals: Tensor | None = None) -> Tensor:
+        """Mean equilibrium states (E, steps, N, n) after the last observed state."""
+        E, _, N, n = observed.shape
+        s = self.settings
+        x0 = observed[:, -1].to(torch.float64)
+        if s.receding is None:
+            sol = self.solve(x0, embeddings, steps, goals)
+            return sol.states[:, 1:].reshape(E, steps, N, n)
+        out: list[Tensor] = []
+        x = x0
+        done = 0
+        while done < steps:
+            horizon = steps - done if s.window is None else min(s.window, steps - done)
+            sol = self.solve(x, embeddings, horizon, goals)
+            take = min(s.receding, horizon)
+            part = sol.states[:, 1 : take + 1].reshape(E, take, N, n)
+            out.append(part)
+            x = part[:, -1]
+            done += take
+        return torch.cat(out, dim=1)
+
+    def __call__(self, observed: Tensor, info: PredictionInfo) -> Tensor:
+        self.report = PredictionReport()
+        goals = self._goals(info)
+        e = self.fit_embeddings(observed, info, goals)
+        pred = self.predict_from(observed, e, info.steps, goals)
+        return pred.to(observed.dtype)

@@ -1,0 +1,437 @@
+"""Training the learned game cost through the equilibrium (issue 12, part 2).
+
+The cost networks (:class:`madg.learn.game_cost.GameCostNet`) and one private embedding
+per (training episode, agent) are trained by the equilibrium likelihood of the
+demonstrations (:func:`madg.learn.game_likelihood.game_log_likelihood`), batched over
+episode windows, plus the paper's embedding loss (||e|| - 1)^2 (weight 0.1):
+
+    loss = -mean_{games ok, t, i} log p_{t,i} / m + w_emb mean (||e|| - 1)^2
+           [+ w_dyn dynamics loss, learned dynamics only].
+
+Dynamics: the data's built-in model (``dynamics_by_name``) when it names one, with the
+demonstrated controls, or for state-only data the controls that reproduce the states
+(``invert_controls``); otherwise (``"unknown"`` dynamics) a :class:`LearnedDynamics`
+network is the game's dynamics, trained by the one-step dynamics loss, and the controls
+are latent (one learnable control per episode, step and agent, of ``control_dim``
+entries) shared by the dynamics loss and the likelihood. So state-only data trains with
+no hand-written configuration.
+
+Windows: by default each window is a whole episode (the data's games are full-horizon
+games, so the expansion's horizon is the agents'); ``window`` L < T cuts episodes into
+windows of L steps whose game ends with the window (a shorter horizon than the agents').
+
+Games whose LQ expansion is ill-posed even after the regularising shift are skipped for
+that step (counted per epoch). A non-finite loss or gradient skips the step (counted);
+an epoch whose parameters end non-finite, or whose batches were mostly non-finite, is
+replayed once from the last good state with a smaller step (``recovery_lr_factor``),
+and said so, before training stops with a NonFiniteError.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from madg.data.dataset import Dataset
+from madg.errors import DataError, NonFiniteError
+from madg.game.dynamics import DYNAMICS, Dynamics, dynamics_by_name, invert_controls
+from madg.game.game import Agent, Game
+from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
+from madg.learn.game_likelihood import Jacobians, game_log_likelihood
+from madg.learn.losses import embedding_loss
+
+
+@dataclass(frozen=True)
+class GameTrainSettings:
+    """Settings of :func:`train_game_cost`."""
+
+    epochs: int = 30
+    """Passes over the training windows."""
+    batch_size: int = 50
+    """Windows per Adam step."""
+    lr: float = 3e-3
+    """Adam learning rate of the networks (cosine-decayed to 10 %)."""
+    embedding_lr: float = 3e-2
+    """Adam learning rate of the embeddings (each row only sees its own windows)."""
+    embedding_dim: int = 8
+    """d: size of each agent's private embedding."""
+    hidden: int = 32
+    """Hidden width of the cost networks."""
+    layers: int = 2
+    """Hidden layers of the cost networks."""
+    activation: str = "silu"
+    """Smooth activation of the cost networks."""
+    temperature: float = 1.0
+    """ECE temperature tau of the likelihood (fixes the cost's scale: the gauge)."""
+    embedding_weight: float = 0.1
+    """Weight of the paper's embedding loss."""
+    goal_conditioned: bool = False
+    """Give the data's goals to the cost as an input (needs ``params["goal"]``)."""
+    terminal: bool = False
+    """Learn a terminal cost as well."""
+    window: int | None = None
+    """Steps per training window; None: whole episodes."""
+    dynamics: str = "auto"
+    """"auto" (the data's built-in model if it names one, else learned), "known" or
+    "learned"."""
+    control_dim: int | None = None
+    """Latent control size for learned dynamics without recorded controls (None: the
+    recorded size, else half the state size)."""
+    dynamics_weight: float = 1.0
+    """Weight of the one-step dynamics loss (learned dynamics)."""
+    dynamics_hidden: int = 64
+    """Hidden width of the learned dynamics network (two layers)."""
+    clip: float = 1.0
+    """Global gradient-norm clipping."""
+    seed: int = 0
+    """Seed of the initialisation and the batch order."""
+    recovery_lr_factor: float = 0.3
+    """The step is multiplied by this when an epoch is replayed after a non-finite state."""
+    max_recoveries: int = 1
+    """Replays before training stops with a NonFiniteError."""
+
+    def __post_init__(self) -> None:
+        if self.epochs < 0 or self.batch_size < 1:
+            raise ValueError("epochs must be >= 0 and batch_size >= 1")
+        if self.dynamics not in ("auto", "known", "learned"):
+            raise ValueError(f"dynamics must be auto, known or learned, got {self.dynamics!r}")
+        if self.window is not None and self.window < 1:
+            raise ValueError("window must be >= 1")
+        if not self.temperature > 0:
+            raise ValueError("temperature must be > 0")
+
+
+class LearnedDynamics(nn.Module):
+    """Per-agent learned dynamics x' = x + sigma_dx * MLP((x - mu)/sigma, u/sigma_u), a
+    madg ``Dynamics`` (shared by all agents; Jacobians by autograd, differentiable)."""
+
+    x_mean: Tensor
+    x_std: Tensor
+    dx_std: Tensor
+    u_std: Tensor
+
+    def __init__(self, n: int, m: int, dt: float, hidden: int = 64) -> None:
+        super().__init__()
+        self._n, self._m, self.dt = n, m, dt
+        self.position_indices = (0, 1)
+        self.net = nn.Sequential(nn.Linear(n + m, hidden), nn.SiLU(), nn.Linear(hidden, hidden),
+                                 nn.SiLU(), nn.Linear(hidden, n))
+        for k, v in (("x_mean", torch.zeros(n)), ("x_std", torch.ones(n)),
+                     ("dx_std", torch.ones(n)), ("u_std", torch.ones(m))):
+            self.register_buffer(k, v)
+
+    @property
+    def state_dim(self) -> int:
+        return self._n
+
+    @property
+    def control_dim(self) -> int:
+        return self._m
+
+    @torch.no_grad()
+    def fit_normalisation(self, states: Tensor) -> None:
+        n = self._n
+        s = states.reshape(-1, n).to(self.x_mean)
+        self.x_mean.copy_(s.mean(0))
+        self.x_std.copy_(s.std(0).clamp(min=1e-3))
+        dx = (states[:, 1:] - states[:, :-1]).reshape(-1, n).to(self.x_mean)
+        self.dx_std.copy_(dx.std(0).clamp(min=1e-4))
+
+    def forward(self, x: Tensor, u: Tensor) -> Tensor:
+        dtype = self.x_mean.dtype
+        xx, uu = x.to(dtype), u.to(dtype)
+        z = torch.cat([(xx - self.x_mean) / self.x_std, uu / self.u_std], dim=-1)
+        return (xx + self.dx_std * self.net(z)).to(x.dtype)
+
+    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """df/dx (S, n, n) and df/du (S, n, m), differentiable (create_graph) when the
+        parameters require gradients."""
+        with torch.enable_grad():
+            xx = x.detach().requires_grad_(True) if not x.requires_grad else x
+            uu = u.detach().requires_grad_(True) if not u.requires_grad else u
+            y = self(xx, uu)
+            build = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+            rows = [torch.autograd.grad(y[:, k].sum(), (xx, uu), create_graph=build,
+                                        retain_graph=True) for k in range(self._n)]
+        A = torch.stack([r[0] for r in rows], dim=1)
+        B = torch.stack([r[1] for r in rows], dim=1)
+        return A, B
+
+
+@dataclass(frozen=True)
+class EpochMetrics:
+    """One epoch: means over its steps."""
+
+    epoch: int
+    nll: float
+    """-log p per agent, step and control entry (nats)."""
+    embedding: float
+    dynamics: float
+    skipped_games: int
+    """Windows whose LQ expansion stayed ill-posed (skipped in that step)."""
+    nonfinite_steps: int
+    lr: float
+    seconds: float
+    recovered: bool = False
+
+
+@dataclass
+class GameModel:
+    """A trained learned game: the cost networks, the dynamics and the embeddings of
+    the training agents.
+
+    Attributes:
+        cost: the shared cost networks.
+        dynamics: the per-agent dynamics of the game (built-in model or learned).
+        dynamics_name: the data's dynamics name ("unknown" for learned dynamics).
+        dt: time step.
+        embeddings: (E_train, N, d) embeddings of the training agents.
+        settings: the training settings.
+        history: per-epoch metrics.
+    """
+
+    cost: GameCostNet
+    dynamics: Dynamics
+    dynamics_name: str
+    dt: float
+    embeddings: Tensor
+    settings: GameTrainSettings
+    history: list[EpochMetrics] = field(default_factory=list)
+
+    @property
+    def learned_dynamics(self) -> bool:
+        return isinstance(self.dynamics, LearnedDynamics)
+
+    @property
+    def control_dim(self) -> int:
+        return int(self.dynamics.control_dim)
+
+    def jacobians(self) -> Jacobians:
+        return self.dynamics.jacobians  # type: ignore[attr-defined,no-any-return]
+
+    def mean_embedding(self) -> Tensor:
+        """(d,) the mean training embedding (the start of a new agent's fit)."""
+        return self.embeddings.reshape(-1, self.embeddings.shape[-1]).mean(0)
+
+    def game(self, embeddings: Tensor, horizon: int, goals: Tensor | None = None) -> Game:
+        """The learned game of B episodes with embeddings (B, N, d) (and goals (B, N, 2)
+        in the goal-conditioned mode), any N."""
+        B, N, _ = embeddings.shape
+        agents = tuple(Agent(dynamics=self.dynamics, cost=GameCost(self.cost, i, N),
+                             name=f"agent{i}") for i in range(N))
+        params = []
+        for i in range(N):
+            p = {"embedding": embeddings[:, i].detach().to(torch.float64)}
+            if goals is not None:
+                p["goal"] = goals[:, i].detach().to(torch.float64)
+            params.append(p)
+        return Game(agents=agents, horizon=horizon, dt=self.dt, params=tuple(params))
+
+
+def resolve_dynamics(data: Dataset, settings: GameTrainSettings) -> str:
+    """"known" or "learned" for this data."""
+    if settings.dynamics == "known" and data.dynamics not in DYNAMICS:
+        raise DataError(f"dynamics 'known' asked for, but the data's dynamics {data.dynamics!r} "
+                        f"are not built in ({', '.join(sorted(DYNAMICS))})")
+    if settings.dynamics == "auto":
+        return "known" if data.dynamics in DYNAMICS else "learned"
+    return settings.dynamics
+
+
+def demonstrated_controls(data: Dataset) -> Tensor | None:
+    """The recorded controls, else those inverted from a built-in model, else None."""
+    if data.controls is not None:
+        return data.controls
+    return invert_controls(data.states, data.dynamics, data.dt)
+
+
+def _windows(E: int, T: int, L: int | None) -> Tensor:
+    """(W, 3) windows (episode, start, length)."""
+    if L is None or L >= T:
+        return torch.stack([torch.arange(E), torch.zeros(E, dtype=torch.long),
+                            torch.full((E,), T)], dim=1)
+    starts = list(range(0, T - L + 1, L))
+    rows = [(e, s, L) for e in range(E) for s in starts]
+    return torch.tensor(rows, dtype=torch.long)
+
+
+def _cosine(epoch: int, epochs: int) -> float:
+    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * epoch / max(epochs, 1)))
+
+
+def train_game_cost(
+    data: Dataset,
+    settings: GameTrainSettings | None = None,
+    split: str = "train",
+    log: Callable[[str], None] | None = None,
+) -> GameModel:
+    """Train the learned game cost on the ``split`` episodes of ``data``; same seed,
+    same numbers."""
+    s = settings or GameTrainSettings()
+    train = data.split_subset(split) if split != "all" else data
+    if train.num_episodes == 0:
+        raise DataError(f"the {split} split is empty: nothing to train the game cost on")
+    E, T, N, n = train.num_episodes, train.horizon, train.num_agents, train.state_dim
+    states = train.states.float()
+    goals = None
+    if s.goal_conditioned:
+        if "goal" not in train.params:
+            raise DataError("goal_conditioned training needs the data's goals (params['goal'])")
+        goals = train.params["goal"].float()
+    mode = resolve_dynamics(train, s)
+    controls = demonstrated_controls(train) if mode == "known" else train.controls
+    gen = torch.Generator().manual_seed(s.seed)
+    with torch.random.fork_rng():
+        torch.manual_seed(s.seed)
+        if mode == "known":
+            assert controls is not None
+            dyn: Dynamics = dynamics_by_name(train.dynamics, train.dt)
+            m = int(controls.shape[-1])
+            latent = None
+        else:
+            m = int(controls.shape[-1]) if controls is not None else (
+                s.control_dim or max(1, n // 2))
+            ld = LearnedDynamics(n, m, train.dt, s.dynamics_hidden)
+            ld.fit_normalisation(states)
+            dyn = ld
+            latent = None
+            if controls is None:  # latent controls, learned with the dynamics
+                latent = nn.Parameter(0.1 * torch.randn(E, T, N, m, generator=gen))
+        spec = GameCostSpec(state_dim=n, control_dim=m, embedding_dim=s.embedding_dim,
+                            hidden=s.hidden, layers=s.layers, activation=s.activation,
+                            goal_conditioned=s.goal_conditioned, terminal=s.terminal)
+        net = GameCostNet(spec)
+    ctrl_stats = controls.float() if controls is not None else torch.ones(1, m)
+    net.fit_normalisation(states, ctrl_stats, goals)
+    emb = torch.randn(E, N, s.embedding_dim, generator=gen)
+    emb = nn.Parameter(emb / emb.norm(dim=-1, keepdim=True))
+
+    groups = [{"params": list(net.parameters()), "lr": s.lr},
+              {"params": [emb], "lr": s.embedding_lr}]
+    if isinstance(dyn, LearnedDynamics):
+        groups.append({"params": list(dyn.parameters()), "lr": s.lr})
+    if latent is not None:
+        groups.append({"params": [latent], "lr": s.embedding_lr})
+    opt = torch.optim.Adam(groups)
+    base_lrs = [g["lr"] for g in groups]
+    params = [p for g in groups for p in g["params"]]
+
+    windows = _windows(E, T, s.window)
+    W = windows.shape[0]
+    model = GameModel(cost=net, dynamics=dyn, dynamics_name=train.dynamics if mode == "known"
+                      else "unknown", dt=float(train.dt), embeddings=emb.data, settings=s)
+
+    def batch_loss(idx: Tensor) -> tuple[Tensor, dict[str, float], int]:
+        ep, st, L = windows[idx, 0], windows[idx, 1], int(windows[idx[0], 2])
+        steps = st.unsqueeze(1) + torch.arange(L + 1)
+        x = states[ep.unsqueeze(1), steps]  # (b, L+1, N, n)
+        if latent is not None:
+            u = latent[ep.unsqueeze(1), steps[:, :-1]]
+        else:
+            assert controls is not None
+            u = controls[ep.unsqueeze(1), steps[:, :-1]].float()
+        e = emb[ep]
+        g = None if goals is None else goals[ep]
+        lik = game_log_likelihood(net, dyn.jacobians, x, u, e, g,  # type: ignore[attr-defined]
+                                  s.temperature)
+        ok = lik.ok
+        count = int(ok.sum()) * L * N * m
+        nll = -lik.log_prob.sum() / max(count, 1)
+        emb_l, _ = embedding_loss(e)
+        loss = nll + s.embedding_weight * emb_l
+        dyn_l = torch.zeros(())
+        if isinstance(dyn, LearnedDynamics):
+            pred = dyn(x[:, :-1], u)
+            dyn_l = (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()
+            loss = loss + s.dynamics_weight * dyn_l
+        return loss, {"nll": float(nll), "embedding": float(emb_l),
+                      "dynamics": float(dyn_l)}, int((~ok).sum())
+
+    good_state = _snapshot(net, dyn, emb, latent, opt)
+    recoveries = 0
+    lr_scale = 1.0
+    epoch = 0
+    while epoch < s.epochs:
+        start = time.perf_counter()
+        for g_, base in zip(opt.param_groups, base_lrs, strict=True):
+            g_["lr"] = base * _cosine(epoch, s.epochs) * lr_scale
+        order = torch.randperm(W, generator=torch.Generator().manual_seed(s.seed * 1000 + epoch))
+        sums = {"nll": 0.0, "embedding": 0.0, "dynamics": 0.0}
+        steps_done = skipped = nonfinite = 0
+        for chunk in torch.split(order, s.batch_size):
+            loss, parts, bad = batch_loss(chunk)
+            skipped += bad
+            if not torch.isfinite(loss):
+                nonfinite += 1
+                continue
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gn = torch.nn.utils.clip_grad_norm_(params, s.clip)
+            if not torch.isfinite(gn):
+                nonfinite += 1
+                continue
+            opt.step()
+            steps_done += 1
+            for k in sums:
+                sums[k] += parts[k]
+        finite = all(bool(torch.isfinite(p).all()) for p in params)
+        if not finite or nonfinite > max(steps_done, 1):
+            if recoveries >= s.max_recoveries:
+                raise NonFiniteError(
+                    f"game-cost training: non-finite loss or parameters in epoch {epoch} "
+                    f"({nonfinite} steps) after {recoveries} recovery from the last good state")
+            recoveries += 1
+            lr_scale *= s.recovery_lr_factor
+            _restore(good_state, net, dyn, emb, latent, opt)
+            if log:
+                log(f"epoch {epoch}: non-finite state ({nonfinite} steps); recovered from the "
+                    f"last good state, step x{lr_scale:g}")
+            continue
+        good_state = _snapshot(net, dyn, emb, latent, opt)
+        k = max(steps_done, 1)
+        m_ = EpochMetrics(epoch=epoch, nll=sums["nll"] / k, embedding=sums["embedding"] / k,
+                          dynamics=sums["dynamics"] / k, skipped_games=skipped,
+                          nonfinite_steps=nonfinite, lr=opt.param_groups[0]["lr"],
+                          seconds=time.perf_counter() - start, recovered=recoveries > 0)
+        model.history.append(m_)
+        if log:
+            log(f"epoch {epoch + 1}/{s.epochs}: nll {m_.nll:.4f} emb {m_.embedding:.4f} "
+                f"dyn {m_.dynamics:.4f} skipped {skipped} nonfinite {nonfinite} "
+                f"{m_.seconds:.1f} s")
+        epoch += 1
+    model.embeddings = emb.detach().clone()
+    return model
+
+
+def _snapshot(net: nn.Module, dyn: object, emb: Tensor, latent: Tensor | None,
+              opt: torch.optim.Optimizer) -> dict[str, object]:
+    return {
+        "net": copy.deepcopy(net.state_dict()),
+        "dyn": copy.deepcopy(dyn.state_dict()) if isinstance(dyn, nn.Module) else None,
+        "emb": emb.detach().clone(),
+        "latent": None if latent is None else latent.detach().clone(),
+        "opt": copy.deepcopy(opt.state_dict()),
+    }
+
+
+def _restore(state: dict[str, object], net: nn.Module, dyn: object, emb: Tensor,
+             latent: Tensor | None, opt: torch.optim.Optimizer) -> None:
+    net.load_state_dict(state["net"])  # type: ignore[arg-type]
+    if isinstance(dyn, nn.Module):
+        dyn.load_state_dict(state["dyn"])  # type: ignore[arg-type]
+    with torch.no_grad():
+        emb.copy_(state["emb"])  # type: ignore[arg-type]
+        if latent is not None:
+            latent.copy_(state["latent"])  # type: ignore[arg-type]
+    opt.load_state_dict(state["opt"])  # type: ignore[arg-type]
+
+
+def settings_dict(s: GameTrainSettings) -> dict[str, object]:
+    """The settings as a JSON-serialisable dict (to write next to outputs)."""
+    return asdict(s)
