@@ -32,6 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from madg.data.crossing_many import crossing_draws, crossing_many
 from madg.errors import MadgError
 from madg.game.game import Game
 from madg.game.library import (
@@ -122,7 +123,7 @@ class CrossingConfig(NavigationCosts):
     initial_speed: Range = (0.0, 0.5)
     """Range of the initial speed along the path (m/s); 0 starts at rest."""
     num_agents: int = 2
-    """Number of agents (the crossing has exactly two)."""
+    """Number of agents, 2 to 8 (three or more: :mod:`madg.data.crossing_many`)."""
 
 
 @dataclass(frozen=True)
@@ -435,9 +436,8 @@ def check_config(name: str, cfg: Any) -> None:
     if not cfg.dt > 0:
         raise MadgError(f"{name}: dt must be > 0, got {cfg.dt}")
     if isinstance(cfg, CrossingConfig):
-        if cfg.num_agents != 2:
-            raise MadgError(f"crossing: the crossing has 2 agents, got {cfg.num_agents}; "
-                            "use the circle scenario for more")
+        if not 2 <= cfg.num_agents <= 8:
+            raise MadgError(f"crossing: num_agents must be 2 to 8, got {cfg.num_agents}")
         if not (cfg.crossing_angle[0] > 0 and cfg.crossing_angle[1] < 180):
             raise MadgError(f"crossing: crossing_angle must lie in (0, 180) degrees, got "
                             f"{cfg.crossing_angle}")
@@ -461,8 +461,9 @@ SCENARIOS: dict[str, Scenario] = {
     "crossing": Scenario(
         name="crossing",
         config_type=CrossingConfig,
-        build=lambda cfg, u, weights=None, window=10: crossing(cfg, u, weights),
-        draws=lambda cfg: 17,
+        build=lambda cfg, u, weights=None, window=10: (
+            crossing(cfg, u, weights) if cfg.num_agents == 2 else crossing_many(cfg, u, weights)),
+        draws=lambda cfg: 17 if cfg.num_agents == 2 else crossing_draws(cfg.num_agents),
         dynamics="double_integrator",
         weight_names=lambda cfg: PAPER_FEATURES,
     ),

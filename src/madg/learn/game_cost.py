@@ -387,3 +387,34 @@ class GameCost:
         us = None if u is None else u.to(dtype).reshape(S, N, -1)
         # Only agent i's row is used: every agent's row is computed with e_i, cheap at N <= 4.
         return net.value(xs, us, e, gs)[:, i].to(x.dtype)
+
+    @torch.no_grad()
+    def quadratize(self, x: Tensor, u: Tensor | None, t: Tensor,
+                   params: Params) -> tuple[Tensor, Tensor]:
+        """Gradient (S, D) and Hessian (S, D, D) of this cost over z = (x, u) joint (D =
+        N n + N m; over x alone at the terminal step), from the networks' exact
+        forward-mode expansion; the solver uses it in place of autodiff."""
+        net, i, N = self.net, self.agent, self.num_agents
+        dtype = net.state_mean.dtype
+        S = x.shape[0]
+        xs = x.to(dtype).reshape(S, N, -1)
+        n = xs.shape[-1]
+        e = params["embedding"].to(dtype).unsqueeze(1).expand(S, N, -1)
+        goal = params.get("goal")
+        gs = None if goal is None else goal.to(dtype).unsqueeze(1).expand(S, N, -1)
+        us = None if u is None else u.to(dtype).reshape(S, N, -1)
+        ex = net.expansion(xs, us, e, gs)
+        gx, hx = ex.state_gradient[:, i], ex.state_hessian[:, i]
+        if us is None:
+            return gx.to(x.dtype), hx.to(x.dtype)
+        assert ex.control_gradient is not None
+        m = us.shape[-1]
+        D = N * n + N * m
+        g = gx.new_zeros(S, D)
+        h = gx.new_zeros(S, D, D)
+        g[:, : N * n] = gx
+        h[:, : N * n, : N * n] = hx
+        c = slice(N * n + i * m, N * n + (i + 1) * m)
+        g[:, c] = ex.control_gradient[:, i]
+        h[:, c, c] = ex.control_hessian[:, i]
+        return g.to(x.dtype), h.to(x.dtype)

@@ -145,7 +145,7 @@ class GamePredictor:
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-                self.report.fit_losses.append(float(loss))
+                self.report.fit_losses.append(float(loss.detach()))
         finally:
             for p, f in zip(cost.parameters(), frozen, strict=True):
                 p.requires_grad_(f)

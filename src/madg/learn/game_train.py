@@ -350,8 +350,8 @@ def train_game_cost(
             pred = dyn(x[:, :-1], u)
             dyn_l = (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()
             loss = loss + s.dynamics_weight * dyn_l
-        return loss, {"nll": float(nll), "embedding": float(emb_l),
-                      "dynamics": float(dyn_l)}, int((~ok).sum())
+        return loss, {"nll": float(nll.detach()), "embedding": float(emb_l.detach()),
+                      "dynamics": float(dyn_l.detach())}, int((~ok).sum())
 
     good_state = _snapshot(net, dyn, emb, latent, opt)
     recoveries = 0

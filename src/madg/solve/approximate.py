@@ -508,8 +508,13 @@ def _quadratize(
         def end_cost(w: Tensor, cost: Any = cost, p: dict[str, Tensor] = p_end) -> Tensor:
             return cost(w, None, t_end, p)
 
-        g, h = batched_gradient_hessian(run_cost, z)
-        gT, hT = batched_gradient_hessian(end_cost, xT)
+        quadratize = getattr(cost, "quadratize", None)
+        if quadratize is not None:  # the cost's own exact expansion (e.g. a learned cost)
+            g, h = quadratize(z[:, :n], z[:, n:], t_run, p_run)
+            gT, hT = quadratize(xT, None, t_end, p_end)
+        else:
+            g, h = batched_gradient_hessian(run_cost, z)
+            gT, hT = batched_gradient_hessian(end_cost, xT)
         if convexify:
             us = game.control_slices[i]
             own = slice(n + us.start, n + us.stop)

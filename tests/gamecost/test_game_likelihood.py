@@ -1,0 +1,69 @@
+"""The equilibrium likelihood of the learned game: closed form, gradient flow."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from madg.game.dynamics import DoubleIntegrator
+from madg.learn.game_cost import GameCostNet, GameCostSpec
+from madg.learn.game_likelihood import game_log_likelihood
+from madg.learn.game_train import LearnedDynamics
+
+
+def test_one_step_likelihood_is_the_closed_form_gaussian() -> None:
+    """Horizon 1, one agent, no terminal cost: the ECE policy is N(0, tau R^-1) (the cost
+    is 1/2 u'Ru plus terms without u), so the likelihood is that Gaussian's density."""
+    net = GameCostNet(GameCostSpec()).double()
+    with torch.no_grad():
+        net.control_head.weight.normal_()
+        net.control_std.copy_(torch.tensor([0.7, 1.3]))
+    B, tau = 5, 0.5
+    x = torch.randn(B, 2, 1, 4)
+    u = torch.randn(B, 1, 1, 2)
+    e = torch.randn(B, 1, 8)
+    lik = game_log_likelihood(net, DoubleIntegrator(0.1).jacobians, x, u, e, temperature=tau)
+    R = net.control_matrix(e[:, 0]) / torch.outer(net.control_std, net.control_std)
+    dist = torch.distributions.MultivariateNormal(torch.zeros(2, dtype=torch.float64),
+                                                  covariance_matrix=tau * torch.linalg.inv(R))
+    torch.testing.assert_close(lik.log_prob[:, 0, 0], dist.log_prob(u[:, 0, 0]))
+    assert bool(lik.ok.all())
+    # negative control: a larger control is less likely
+    lik2 = game_log_likelihood(net, DoubleIntegrator(0.1).jacobians, x, 3 * u, e, temperature=tau)
+    assert bool((lik2.log_prob < lik.log_prob).all())
+    assert math.isfinite(float(lik.log_prob.detach().sum()))
+
+
+def test_every_parameter_gets_a_gradient_and_a_detached_cost_none() -> None:
+    net = GameCostNet(GameCostSpec(terminal=True))
+    dyn = LearnedDynamics(4, 2, 0.1)
+    B, T, N = 3, 6, 2
+    x, u = torch.randn(B, T + 1, N, 4), torch.randn(B, T, N, 2)
+    e = torch.randn(B, N, 8, requires_grad=True)
+    lik = game_log_likelihood(net, dyn.jacobians, x, u, e)
+    lik.log_prob.sum().backward()
+    for name, p in [*net.named_parameters(), *dyn.named_parameters()]:
+        if name in ("self_net.out.bias", "pair_net.out.bias", "terminal_net.out.bias",
+                    "net.4.bias"):
+            continue  # constant offsets: the cost's and the dynamics' (only its Jacobians enter)
+        assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
+    assert e.grad is not None and float(e.grad.abs().sum()) > 0
+    # negative control: a detached cost passes no gradient to its parameters
+    net.zero_grad()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    e2 = e.detach()
+    lik = game_log_likelihood(net, DoubleIntegrator(0.1).jacobians, x, u, e2)
+    assert not lik.log_prob.requires_grad
+    assert all(p.grad is None or float(p.grad.abs().sum()) == 0 for p in net.parameters())
+
+
+def test_likelihood_is_invariant_to_the_batch() -> None:
+    """A batch of episodes gives each episode's likelihood alone."""
+    net = GameCostNet(GameCostSpec())
+    dyn = DoubleIntegrator(0.1)
+    x, u, e = torch.randn(4, 9, 2, 4), torch.randn(4, 8, 2, 2), torch.randn(4, 2, 8)
+    whole = game_log_likelihood(net, dyn.jacobians, x, u, e).log_prob
+    one = game_log_likelihood(net, dyn.jacobians, x[2:3], u[2:3], e[2:3]).log_prob
+    torch.testing.assert_close(whole[2:3], one, rtol=1e-4, atol=1e-5)
