@@ -19,6 +19,8 @@ dynamics and no recorded controls the prefix's latent controls are fitted alongs
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -64,6 +66,20 @@ class PredictionReport:
     fit_losses: list[float] = field(default_factory=list)
 
 
+@contextmanager
+def _frozen(*modules: object) -> Iterator[None]:
+    """Parameters of the given modules without gradients for the duration."""
+    params = [p for m in modules if isinstance(m, torch.nn.Module) for p in m.parameters()]
+    flags = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, f in zip(params, flags, strict=True):
+            p.requires_grad_(f)
+
+
 class GamePredictor:
     """Predict by fitting embeddings on steps 0..k and solving the learned game.
 
@@ -107,7 +123,7 @@ class GamePredictor:
             if not model.learned_dynamics:
                 raise DataError(f"no controls for the observed steps and dynamics "
                                 f"{info.dynamics!r} that cannot be inverted")
-            latent = torch.zeros(E, k, N, model.control_dim, requires_grad=True)
+            latent = torch.zeros(E, k, N, model.control_dim, dtype=x.dtype, requires_grad=True)
         pad = info.steps if s.pad is None else min(s.pad, info.steps)
         with torch.no_grad():  # the zero-control continuation of the prefix
             xs = [x[:, -1]]
@@ -120,15 +136,8 @@ class GamePredictor:
         params = [e] + ([latent] if latent is not None else [])
         opt = torch.optim.Adam(params, lr=s.fit_lr)
         cost = model.cost
-        frozen = [p.requires_grad for p in cost.parameters()]
-        for p in cost.parameters():
-            p.requires_grad_(False)
-        dparams = list(dyn.parameters()) if isinstance(dyn, LearnedDynamics) else []
-        dfrozen = [p.requires_grad for p in dparams]
-        for p in dparams:
-            p.requires_grad_(False)
         self.report.fit_losses = []
-        try:
+        with _frozen(cost, dyn):
             for _ in range(s.fit_steps):
                 u_obs = latent if latent is not None else controls.float()  # type: ignore[union-attr]
                 u = torch.cat([u_obs, x.new_zeros(E, pad, N, model.control_dim)], dim=1)
@@ -146,11 +155,6 @@ class GamePredictor:
                 loss.backward()
                 opt.step()
                 self.report.fit_losses.append(float(loss.detach()))
-        finally:
-            for p, f in zip(cost.parameters(), frozen, strict=True):
-                p.requires_grad_(f)
-            for p, f in zip(dparams, dfrozen, strict=True):
-                p.requires_grad_(f)
         return e.detach()
 
     def solve(self, x0: Tensor, embeddings: Tensor, horizon: int,
@@ -158,7 +162,8 @@ class GamePredictor:
         """The learned game's equilibrium from joint states x0 (E, N, n)."""
         E, N, n = x0.shape
         game = self.model.game(embeddings, horizon, goals)
-        sol = solve_game(game, x0.reshape(E, N * n).to(torch.float64), self.settings.solver)
+        with _frozen(self.model.cost, self.model.dynamics):
+            sol = solve_game(game, x0.reshape(E, N * n).to(torch.float64), self.settings.solver)
         self.report.solves += 1
         self.report.not_converged += int((~sol.converged).sum())
         return sol

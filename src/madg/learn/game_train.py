@@ -297,19 +297,20 @@ def train_game_cost(
         else:
             m = int(controls.shape[-1]) if controls is not None else (
                 s.control_dim or max(1, n // 2))
-            ld = LearnedDynamics(n, m, train.dt, s.dynamics_hidden)
+            ld = LearnedDynamics(n, m, train.dt, s.dynamics_hidden).float()
             ld.fit_normalisation(states)
             dyn = ld
             latent = None
             if controls is None:  # latent controls, learned with the dynamics
-                latent = nn.Parameter(0.1 * torch.randn(E, T, N, m, generator=gen))
+                latent = nn.Parameter(0.1 * torch.randn(E, T, N, m, generator=gen,
+                                                        dtype=torch.float32))
         spec = GameCostSpec(state_dim=n, control_dim=m, embedding_dim=s.embedding_dim,
                             hidden=s.hidden, layers=s.layers, activation=s.activation,
                             goal_conditioned=s.goal_conditioned, terminal=s.terminal)
-        net = GameCostNet(spec)
-    ctrl_stats = controls.float() if controls is not None else torch.ones(1, m)
+        net = GameCostNet(spec).float()  # float32 whatever the default dtype
+    ctrl_stats = controls.float() if controls is not None else torch.ones(2, m)
     net.fit_normalisation(states, ctrl_stats, goals)
-    emb = torch.randn(E, N, s.embedding_dim, generator=gen)
+    emb = torch.randn(E, N, s.embedding_dim, generator=gen, dtype=torch.float32)
     emb = nn.Parameter(emb / emb.norm(dim=-1, keepdim=True))
 
     groups = [{"params": list(net.parameters()), "lr": s.lr},
@@ -345,7 +346,7 @@ def train_game_cost(
         nll = -lik.log_prob.sum() / max(count, 1)
         emb_l, _ = embedding_loss(e)
         loss = nll + s.embedding_weight * emb_l
-        dyn_l = torch.zeros(())
+        dyn_l = torch.zeros((), dtype=torch.float32)
         if isinstance(dyn, LearnedDynamics):
             pred = dyn(x[:, :-1], u)
             dyn_l = (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()

@@ -1,0 +1,131 @@
+"""Training through the equilibrium, prediction by solving the learned game, transfer
+across N, state-only data and the N-agent crossing scenario."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from madg.data.dataset import Dataset
+from madg.data.scenarios import get_scenario
+from madg.errors import NonFiniteError
+from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
+from madg.game.dynamics import DoubleIntegrator
+from madg.learn import game_train
+from madg.learn.game_predictor import GamePredictor, GamePredictorSettings
+from madg.learn.game_train import GameTrainSettings, train_game_cost
+from madg.solve.ilq import SolverSettings
+
+
+def _data(E: int = 8, T: int = 12, N: int = 2, controls: bool = True,
+          dynamics: str = "double_integrator", seed: int = 0) -> Dataset:
+    """Agents heading to the origin with noisy proportional-derivative controls."""
+    g = torch.Generator().manual_seed(seed)
+    f = DoubleIntegrator(0.1)
+    x = torch.cat([3 * torch.randn(E, N, 2, generator=g), torch.zeros(E, N, 2)], -1)
+    xs, us = [x], []
+    for _ in range(T):
+        u = -0.8 * x[..., :2] - 1.5 * x[..., 2:] + 0.3 * torch.randn(E, N, 2, generator=g)
+        x = f(x, u)
+        xs.append(x)
+        us.append(u)
+    split = torch.zeros(E, dtype=torch.long)
+    split[-2:] = 2
+    return Dataset(states=torch.stack(xs, 1), controls=torch.stack(us, 1) if controls else None,
+                   params={"goal": torch.zeros(E, N, 2)}, split=split, dt=0.1,
+                   dynamics=dynamics, scenario="synthetic")
+
+
+FAST = GameTrainSettings(epochs=3, batch_size=3, hidden=16, embedding_dim=4)
+PRED = GamePredictorSettings(fit_steps=5, pad=5, solver=SolverSettings(max_iterations=20))
+
+
+def test_training_lowers_the_likelihood_loss_and_is_reproducible() -> None:
+    data = _data()
+    a = train_game_cost(data, GameTrainSettings(epochs=6, batch_size=3, hidden=16,
+                                                embedding_dim=4))
+    assert a.history[-1].nll < a.history[0].nll
+    b = train_game_cost(data, GameTrainSettings(epochs=6, batch_size=3, hidden=16,
+                                                embedding_dim=4))
+    assert [h.nll for h in a.history] == [h.nll for h in b.history]
+    c = train_game_cost(data, GameTrainSettings(epochs=6, batch_size=3, hidden=16,
+                                                embedding_dim=4, seed=1))
+    assert [h.nll for h in a.history] != [h.nll for h in c.history]
+
+
+def test_predictor_runs_the_protocol_and_transfers_to_more_agents() -> None:
+    data = _data()
+    model = train_game_cost(data, FAST)
+    predictor = GamePredictor(model, PRED)
+    ev = evaluate_predictor(predictor, data, EvaluationSettings(observed=4), method="game")
+    assert ev.predicted.shape == (2, 8, 2, 4) and torch.isfinite(ev.predicted).all()
+    three = _data(N=3, seed=1)
+    ev3 = evaluate_predictor(predictor, three, EvaluationSettings(observed=4), method="game")
+    assert ev3.predicted.shape == (2, 8, 3, 4) and ev3.ade == ev3.ade
+    receding = GamePredictor(model, GamePredictorSettings(fit_steps=3, pad=5, receding=4,
+                                                          window=6))
+    ev_r = evaluate_predictor(receding, data, EvaluationSettings(observed=4))
+    assert torch.isfinite(ev_r.predicted).all()
+
+
+def test_state_only_data_trains_with_inverted_or_latent_controls() -> None:
+    known = train_game_cost(_data(controls=False), FAST)
+    assert not known.learned_dynamics and all(h.nll == h.nll for h in known.history)
+    unknown = _data(controls=False, dynamics="unknown")
+    model = train_game_cost(unknown, FAST)
+    assert model.learned_dynamics and model.control_dim == 2
+    assert all(torch.isfinite(torch.tensor([h.nll, h.dynamics])).all() for h in model.history)
+    ev = evaluate_predictor(GamePredictor(model, PRED), unknown, EvaluationSettings(observed=4))
+    assert torch.isfinite(ev.predicted).all()
+
+
+def test_goal_conditioned_mode_uses_the_data_goals() -> None:
+    data = _data()
+    model = train_game_cost(data, GameTrainSettings(epochs=1, batch_size=4, hidden=8,
+                                                    embedding_dim=2, goal_conditioned=True))
+    ev = evaluate_predictor(GamePredictor(model, PRED, data=data), data,
+                            EvaluationSettings(observed=4))
+    assert torch.isfinite(ev.predicted).all()
+
+
+def test_a_non_finite_epoch_is_replayed_once_with_a_smaller_step(monkeypatch) -> None:
+    calls = {"n": 0}
+    real = game_train.game_log_likelihood
+
+    def flaky(*args, **kw):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        out = real(*args, **kw)
+        if calls["n"] <= 3:  # the whole first epoch
+            return type(out)(out.log_prob * float("nan"), out.ok, out.shift)
+        return out
+
+    monkeypatch.setattr(game_train, "game_log_likelihood", flaky)
+    lines: list[str] = []
+    model = train_game_cost(_data(), FAST, log=lines.append)
+    assert any("recovered" in s for s in lines)
+    assert len(model.history) == FAST.epochs and model.history[0].recovered
+
+    def broken(*args, **kw):  # type: ignore[no-untyped-def]
+        out = real(*args, **kw)
+        return type(out)(out.log_prob * float("nan"), out.ok, out.shift)
+
+    monkeypatch.setattr(game_train, "game_log_likelihood", broken)
+    with pytest.raises(NonFiniteError, match="epoch 0"):
+        train_game_cost(_data(), FAST)
+
+
+@pytest.mark.parametrize("N", [2, 3, 4])
+def test_crossing_scenario_with_n_agents(N: int) -> None:
+    sc = get_scenario("crossing")
+    cfg = sc.configure(num_agents=N)
+    u = torch.rand(5, sc.draws(cfg), generator=torch.Generator().manual_seed(0))
+    ep = sc.build(cfg, u)
+    assert ep.x0.shape == (5, 4 * N) and ep.params["goal"].shape == (5, N, 2)
+    start = ep.x0.reshape(5, N, 4)[..., :2]
+    # every straight path passes within crossing_region * sqrt(2) of its crossing point
+    goal = ep.params["goal"]
+    mid = start + 0.5 * (goal - start)
+    assert float((mid.mean(1, keepdim=True) - mid).norm(dim=-1).max()) < 2.5
+    assert ep.game.num_agents == N
+    if N == 2:
+        assert sc.draws(cfg) == 17  # the two-agent crossing is unchanged
