@@ -67,3 +67,25 @@ def test_likelihood_is_invariant_to_the_batch() -> None:
     whole = game_log_likelihood(net, dyn.jacobians, x, u, e).log_prob
     one = game_log_likelihood(net, dyn.jacobians, x[2:3], u[2:3], e[2:3]).log_prob
     torch.testing.assert_close(whole[2:3], one, rtol=1e-4, atol=1e-5)
+
+
+def test_agrees_with_the_generic_equilibrium_likelihood() -> None:
+    """The learned cost's exact expansion gives madg.solve.likelihood's number (which
+    expands the GameCost by autodiff), convexification off on both sides."""
+    from madg.learn.game_train import GameModel, GameTrainSettings
+    from madg.solve.ilq import SolverSettings
+    from madg.solve.likelihood import equilibrium_log_likelihood
+
+    net = GameCostNet(GameCostSpec(terminal=True)).double()
+    B, T, N = 3, 5, 2
+    x, u, e = torch.randn(B, T + 1, N, 4), torch.randn(B, T, N, 2), torch.randn(B, N, 8)
+    mine = game_log_likelihood(net, DoubleIntegrator(0.1).jacobians, x, u, e, temperature=0.7)
+    model = GameModel(cost=net, dynamics=DoubleIntegrator(0.1), dynamics_name="double_integrator",
+                      dt=0.1, embeddings=e, settings=GameTrainSettings())
+    game = model.game(e, T)
+    theirs = equilibrium_log_likelihood(
+        game, x.reshape(B, T + 1, -1), u.reshape(B, T, -1), temperature=0.7,
+        settings=SolverSettings(convexify=False, control_regularization=1e-12))
+    ok = mine.ok & theirs.ok
+    assert bool(ok.any())
+    torch.testing.assert_close(mine.log_prob[ok], theirs.log_prob[ok], rtol=1e-6, atol=1e-6)

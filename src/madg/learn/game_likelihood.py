@@ -17,9 +17,10 @@ every S^ii positive definite); the likelihood (and its gradient) is then that of
 regularised game, and games ill-posed at every shift are reported (``ok`` False) with
 log p = 0, so callers skip them instead of meeting a NaN.
 
-This module is self-contained so that training does not depend on the generic
-likelihood of ``madg.solve.likelihood`` (which expands any callable cost by autodiff);
-the two agree on the same game (the expansion here is checked against autodiff).
+It is the generic :func:`madg.solve.likelihood.equilibrium_log_likelihood` (which
+expands any callable cost by autodiff) specialised to the learned cost's exact
+forward-mode expansion, which is several times faster for training; the two agree on
+the same game (tested, with the solver's convexification off).
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ import torch
 from torch import Tensor
 
 from madg.learn.game_cost import GameCostNet
-from madg.solve.lq import LQGame, solve_lq_game
+from madg.solve.differentiable import solve_lq_autograd
+from madg.solve.lq import LQGame, LQSolution, solve_lq_game
 
 Jacobians = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
 """Per-agent dynamics Jacobians: (x (S, n), u (S, m)) -> (df/dx (S, n, n), df/du (S, n, m))."""
@@ -116,21 +118,30 @@ def _shifted(lq: LQGame, index: Tensor, mu: float) -> LQGame:
     )
 
 
+def _solve(lq: LQGame, temperature: float) -> LQSolution:
+    """The LQ pass: written for autograd when a graph is needed (O(T) backward), else
+    the solver's (compiled where it serves)."""
+    if torch.is_grad_enabled() and any(
+        v is not None and v.requires_grad for v in (lq.A, lq.B, lq.Q, lq.l, lq.R, lq.r,
+                                                   lq.Q_T, lq.l_T)):
+        return solve_lq_autograd(lq)
+    return solve_lq_game(lq, temperature, check=False, keep_values=False, covariance=False)
+
+
 def lq_log_likelihood(
     lq: LQGame, temperature: float = 1.0, shifts: Sequence[float] = (1e-2, 1e-1, 1.0, 10.0)
 ) -> GameLikelihood:
     """log p of du = 0 under the ECE policies of the LQ game (module docstring)."""
     N = lq.num_agents
     m = lq.control_dims[0]
-    sol = solve_lq_game(lq, temperature, check=False, keep_values=False, covariance=False)
+    sol = _solve(lq, temperature)
     a, own, ok = sol.a, sol.own_hessian, sol.ok
     shift = torch.zeros(ok.shape, dtype=lq.A.dtype, device=lq.A.device)
     for mu in shifts:
         bad = torch.nonzero(~ok).flatten()
         if bad.numel() == 0:
             break
-        sub = solve_lq_game(_shifted(lq, bad, mu), temperature, check=False,
-                            keep_values=False, covariance=False)
+        sub = _solve(_shifted(lq, bad, mu), temperature)
         a = a.index_copy(0, bad, sub.a)
         own = own.index_copy(0, bad, sub.own_hessian)
         ok = ok.index_copy(0, bad, sub.ok)

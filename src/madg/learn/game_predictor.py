@@ -46,6 +46,9 @@ class GamePredictorSettings:
     """Adam learning rate of the fit."""
     embedding_weight: float = 0.1
     """Weight of the embedding loss in the fit (as in training)."""
+    candidates: int = 32
+    """Training embeddings tried as starting points (per agent the one under which its
+    observed controls are most likely is kept); 0 starts every agent from the mean."""
     pad: int | None = None
     """Zero-control steps continuing the prefix in the fitting game (None: to T)."""
     receding: int | None = None
@@ -132,7 +135,12 @@ class GamePredictor:
                 xs.append(dyn(xs[-1], zero))
             tail = torch.stack(xs[1:], dim=1) if pad else x[:, :0]
         xfit = torch.cat([x, tail], dim=1)
-        e = model.mean_embedding().expand(E, N, -1).clone().requires_grad_(True)
+        u_fixed = None if latent is not None else torch.cat(
+            [controls.float(), x.new_zeros(E, pad, N, model.control_dim)], dim=1)
+        e0 = model.mean_embedding().expand(E, N, -1).clone()
+        if s.candidates > 0 and u_fixed is not None:
+            e0 = self._best_candidates(xfit, u_fixed, k, goals, e0)
+        e = e0.requires_grad_(True)
         params = [e] + ([latent] if latent is not None else [])
         opt = torch.optim.Adam(params, lr=s.fit_lr)
         cost = model.cost
@@ -156,6 +164,36 @@ class GamePredictor:
                 opt.step()
                 self.report.fit_losses.append(float(loss.detach()))
         return e.detach()
+
+    @torch.no_grad()
+    def _best_candidates(self, xfit: Tensor, u: Tensor, k: int, goals: Tensor | None,
+                         e0: Tensor) -> Tensor:
+        """Per agent, the training embedding (of ``candidates`` evenly spaced ones, and
+        the mean) under which its observed controls are most likely."""
+        model = self.model
+        table = model.embeddings.reshape(-1, model.embeddings.shape[-1]).to(e0)
+        C = min(self.settings.candidates, table.shape[0])
+        cand = table[torch.linspace(0, table.shape[0] - 1, C).long()]
+        E, N = e0.shape[:2]
+        best = e0.clone()
+        lp0 = game_log_likelihood(model.cost, model.jacobians(), xfit, u, e0, goals,
+                                  model.settings.temperature).log_prob[:, :k].sum(1)
+        best_lp = lp0
+        chunk = max(1, 400 // max(E, 1))
+        for c0 in range(0, C, chunk):
+            cs = cand[c0 : c0 + chunk]  # (c, d)
+            c = cs.shape[0]
+            rep = lambda t: t.repeat(c, *([1] * (t.ndim - 1)))  # noqa: E731
+            ec = cs.repeat_interleave(E, 0).unsqueeze(1).expand(c * E, N, -1)
+            lp = game_log_likelihood(model.cost, model.jacobians(), rep(xfit), rep(u), ec,
+                                     None if goals is None else rep(goals),
+                                     model.settings.temperature).log_prob[:, :k].sum(1)
+            lp = lp.reshape(c, E, N)
+            for j in range(c):
+                better = lp[j] > best_lp
+                best_lp = torch.where(better, lp[j], best_lp)
+                best = torch.where(better.unsqueeze(-1), cs[j].expand(E, N, -1), best)
+        return best
 
     def solve(self, x0: Tensor, embeddings: Tensor, horizon: int,
               goals: Tensor | None = None) -> GameSolution:

@@ -1,0 +1,110 @@
+"""Benchmark of the learned game cost (issue 12): training epoch time, prediction time
+and ADE/FDE at k = 10 on the test split against constant velocity and behaviour
+cloning, and transfer of the 2-agent model to N-agent data.
+
+    madg generate --scenario crossing --episodes 500 --seed 0 --out /tmp/gc/crossing.h5
+    madg generate --scenario crossing --agents 3 --episodes 300 --seed 1 --out /tmp/gc/crossing3.h5
+    python benchmarks/bench_game_cost.py /tmp/gc/crossing.h5 --transfer /tmp/gc/crossing3.h5
+
+Prints one line per measurement and writes them as JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from madg.data.dataset import Dataset
+from madg.data.io import load
+from madg.evaluate.baselines import BCSettings, ConstantVelocity, train_behaviour_cloning
+from madg.evaluate.protocol import EvaluationSettings, Predictor, evaluate_predictor
+from madg.learn.game_predictor import GamePredictor, GamePredictorSettings
+from madg.learn.game_train import GameModel, GameTrainSettings, train_game_cost
+
+
+def _score(name: str, predictor: Predictor, data: Dataset, k: int,
+           out: dict[str, Any]) -> None:
+    ev = evaluate_predictor(predictor, data, EvaluationSettings(observed=k), method=name)
+    out[name] = {"ade": ev.ade, "fde": ev.fde, "seconds": ev.runtime_s,
+                 "goal_reach": ev.goal_reach_rate, "collision": ev.collision_rate,
+                 "episodes": ev.num_episodes}
+    extra = ""
+    report = getattr(predictor, "report", None)
+    if report is not None:
+        out[name]["not_converged"] = report.not_converged
+        extra = f"  solves not converged {report.not_converged}"
+    print(f"{name:>28}: ADE {ev.ade:.3f}  FDE {ev.fde:.3f}  goal reach "
+          f"{ev.goal_reach_rate}  {ev.runtime_s:.1f} s ({ev.num_episodes} episodes){extra}",
+          flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("data", type=Path)
+    ap.add_argument("--transfer", type=Path, nargs="*", default=[],
+                    help="data sets with other agent counts to score the model on")
+    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--batch-size", type=int, default=20)
+    ap.add_argument("--goal-conditioned", action="store_true")
+    ap.add_argument("--terminal", action="store_true")
+    ap.add_argument("--fit-steps", type=int, default=30)
+    ap.add_argument("--fit-lr", type=float, default=0.1)
+    ap.add_argument("--pad", type=int, default=20)
+    ap.add_argument("--observed", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--model", type=Path, help="load a trained GameModel (torch.save) instead")
+    ap.add_argument("--save", type=Path, help="save the trained GameModel here")
+    ap.add_argument("--no-bc", action="store_true")
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    data = load(a.data)
+    res: dict[str, Any] = {"data": str(a.data), "args": {k: str(v) for k, v in vars(a).items()}}
+    if a.model is not None:
+        model: GameModel = torch.load(a.model, weights_only=False)["m"]
+    else:
+        s = GameTrainSettings(epochs=a.epochs, batch_size=a.batch_size, seed=a.seed,
+                              goal_conditioned=a.goal_conditioned, terminal=a.terminal)
+        start = time.perf_counter()
+        model = train_game_cost(data, s, log=lambda line: print(line, flush=True))
+        total = time.perf_counter() - start
+        secs = [h.seconds for h in model.history]
+        res["train"] = {"episodes": int((data.split == 0).sum()), "epochs": len(secs),
+                        "epoch_median_s": statistics.median(secs), "total_s": total,
+                        "final_nll": model.history[-1].nll}
+        print(f"training: {len(secs)} epochs over {res['train']['episodes']} episodes, "
+              f"median epoch {statistics.median(secs):.2f} s, total {total:.0f} s", flush=True)
+        if a.save is not None:
+            torch.save({"m": model}, a.save)
+    ps = GamePredictorSettings(fit_steps=a.fit_steps, fit_lr=a.fit_lr, pad=a.pad)
+    k = a.observed
+    res["scores"] = {}
+    _score("learned game", GamePredictor(model, ps, data=data), data, k, res["scores"])
+    _score("constant velocity", ConstantVelocity(), data, k, res["scores"])
+    if not a.no_bc:
+        bc = train_behaviour_cloning(data, BCSettings(seed=a.seed))
+        _score("behaviour cloning", bc, data, k, res["scores"])
+    for path in a.transfer:
+        other = load(path)
+        key = f"transfer {other.num_agents} agents"
+        res[key] = {}
+        print(f"-- {path}: {other.num_agents} agents", flush=True)
+        _score(f"learned game ({data.num_agents}-agent model)",
+               GamePredictor(model, ps, data=other), other, k, res[key])
+        _score("constant velocity", ConstantVelocity(), other, k, res[key])
+        if not a.no_bc:
+            bc3 = train_behaviour_cloning(other, BCSettings(seed=a.seed))
+            _score(f"behaviour cloning ({other.num_agents}-agent)", bc3, other, k, res[key])
+    if a.out is not None:
+        a.out.write_text(json.dumps(res, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
