@@ -52,10 +52,12 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=30)
     ap.add_argument("--batch-size", type=int, default=20)
     ap.add_argument("--goal-conditioned", action="store_true")
-    ap.add_argument("--terminal", action="store_true")
     ap.add_argument("--fit-steps", type=int, default=30)
     ap.add_argument("--fit-lr", type=float, default=0.1)
     ap.add_argument("--pad", type=int, default=20)
+    ap.add_argument("--candidates", type=int, default=32)
+    ap.add_argument("--prior-weight", type=float, default=0.0)
+    ap.add_argument("--no-terminal", action="store_true")
     ap.add_argument("--observed", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
@@ -71,7 +73,7 @@ def main() -> None:
         model: GameModel = torch.load(a.model, weights_only=False)["m"]
     else:
         s = GameTrainSettings(epochs=a.epochs, batch_size=a.batch_size, seed=a.seed,
-                              goal_conditioned=a.goal_conditioned, terminal=a.terminal)
+                              goal_conditioned=a.goal_conditioned, terminal=not a.no_terminal)
         start = time.perf_counter()
         model = train_game_cost(data, s, log=lambda line: print(line, flush=True))
         total = time.perf_counter() - start
@@ -83,7 +85,8 @@ def main() -> None:
               f"median epoch {statistics.median(secs):.2f} s, total {total:.0f} s", flush=True)
         if a.save is not None:
             torch.save({"m": model}, a.save)
-    ps = GamePredictorSettings(fit_steps=a.fit_steps, fit_lr=a.fit_lr, pad=a.pad)
+    ps = GamePredictorSettings(fit_steps=a.fit_steps, fit_lr=a.fit_lr, pad=a.pad,
+                               candidates=a.candidates, prior_weight=a.prior_weight)
     k = a.observed
     res["scores"] = {}
     _score("learned game", GamePredictor(model, ps, data=data), data, k, res["scores"])

@@ -40,7 +40,7 @@ from madg.solve.ilq import GameSolution, SolverSettings, solve_game
 class GamePredictorSettings:
     """Settings of :class:`GamePredictor`."""
 
-    fit_steps: int = 40
+    fit_steps: int = 30
     """Adam steps fitting the new agents' embeddings."""
     fit_lr: float = 0.05
     """Adam learning rate of the fit."""
@@ -49,8 +49,14 @@ class GamePredictorSettings:
     candidates: int = 32
     """Training embeddings tried as starting points (per agent the one under which its
     observed controls are most likely is kept); 0 starts every agent from the mean."""
-    pad: int | None = None
-    """Zero-control steps continuing the prefix in the fitting game (None: to T)."""
+    pad: int | None = 20
+    """Steps continuing the prefix in the fitting game (None: to T)."""
+    continuation: str = "equilibrium"
+    """How the prefix is continued in the fitting game: "equilibrium" (the learned
+    game's mean path from x_k with the starting embeddings, solved once) or "zero"
+    (a zero-control rollout)."""
+    prior_weight: float = 0.0
+    """Weight of a pull (||e - e_0||^2) of the fitted embeddings to their start."""
     receding: int | None = None
     """Re-solve every this many steps (None: one solve of the whole remaining horizon)."""
     window: int | None = None
@@ -128,19 +134,25 @@ class GamePredictor:
                                 f"{info.dynamics!r} that cannot be inverted")
             latent = torch.zeros(E, k, N, model.control_dim, dtype=x.dtype, requires_grad=True)
         pad = info.steps if s.pad is None else min(s.pad, info.steps)
+        e0 = model.mean_embedding().expand(E, N, -1).clone()
+        zero_u = x.new_zeros(E, pad, N, model.control_dim)
         with torch.no_grad():  # the zero-control continuation of the prefix
             xs = [x[:, -1]]
             zero = x.new_zeros(E, N, model.control_dim)
             for _ in range(pad):
                 xs.append(dyn(xs[-1], zero))
             tail = torch.stack(xs[1:], dim=1) if pad else x[:, :0]
+        tail_u = zero_u
         xfit = torch.cat([x, tail], dim=1)
-        u_fixed = None if latent is not None else torch.cat(
-            [controls.float(), x.new_zeros(E, pad, N, model.control_dim)], dim=1)
-        e0 = model.mean_embedding().expand(E, N, -1).clone()
+        u_fixed = None if latent is not None else torch.cat([controls.float(), tail_u], dim=1)
         if s.candidates > 0 and u_fixed is not None:
             e0 = self._best_candidates(xfit, u_fixed, k, goals, e0)
-        e = e0.requires_grad_(True)
+        if s.continuation == "equilibrium" and pad > 0:
+            sol = self.solve(x[:, -1], e0, pad, goals)
+            tail = sol.states[:, 1:].reshape(E, pad, N, n).float()
+            tail_u = sol.controls.reshape(E, pad, N, -1).float()
+            xfit = torch.cat([x, tail], dim=1)
+        e = e0.clone().requires_grad_(True)
         params = [e] + ([latent] if latent is not None else [])
         opt = torch.optim.Adam(params, lr=s.fit_lr)
         cost = model.cost
@@ -148,12 +160,14 @@ class GamePredictor:
         with _frozen(cost, dyn):
             for _ in range(s.fit_steps):
                 u_obs = latent if latent is not None else controls.float()  # type: ignore[union-attr]
-                u = torch.cat([u_obs, x.new_zeros(E, pad, N, model.control_dim)], dim=1)
+                u = torch.cat([u_obs, tail_u], dim=1)
                 lik = game_log_likelihood(cost, dyn.jacobians,  # type: ignore[attr-defined]
                                           xfit, u, e, goals, model.settings.temperature)
                 lp = lik.log_prob[:, :k]
                 count = max(int(lik.ok.sum()) * k * N, 1)
                 loss = -lp.sum() / count + s.embedding_weight * embedding_loss(e)[0]
+                if s.prior_weight > 0:
+                    loss = loss + s.prior_weight * ((e - e0) ** 2).sum(-1).mean()
                 if latent is not None and isinstance(dyn, LearnedDynamics):
                     pred = dyn(x[:, :-1], latent)
                     loss = loss + (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()

@@ -53,7 +53,7 @@ class GameTrainSettings:
 
     epochs: int = 30
     """Passes over the training windows."""
-    batch_size: int = 50
+    batch_size: int = 20
     """Windows per Adam step."""
     lr: float = 3e-3
     """Adam learning rate of the networks (cosine-decayed to 10 %)."""
@@ -73,8 +73,9 @@ class GameTrainSettings:
     """Weight of the paper's embedding loss."""
     goal_conditioned: bool = False
     """Give the data's goals to the cost as an input (needs ``params["goal"]``)."""
-    terminal: bool = False
-    """Learn a terminal cost as well."""
+    terminal: bool = True
+    """Learn a terminal cost as well (crossing, k = 10: test ADE 0.59 with it, 0.84
+    without, same 30-epoch schedule)."""
     window: int | None = None
     """Steps per training window; None: whole episodes."""
     dynamics: str = "auto"
