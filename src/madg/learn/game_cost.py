@@ -143,7 +143,7 @@ class HessianMLP(nn.Module):
             Js.append(J)
             d1s.append(d1)
             d2s.append(d2)
-            nxt = self.hidden[li] if li < len(self.hidden) else self.out
+            nxt: nn.Linear = self.hidden[li] if li < len(self.hidden) else self.out  # type: ignore[assignment]
             z = nxt(a)
             J = (J * d1.unsqueeze(-2)) @ nxt.weight.t()
         value, grad = z.squeeze(-1), J.squeeze(-1)
@@ -154,7 +154,8 @@ class HessianMLP(nn.Module):
             term = (Js[li] * w.unsqueeze(-2)) @ Js[li].transpose(-1, -2)
             hess = term if hess is None else hess + term
             if li > 0:
-                g = (d1s[li] * g) @ self.hidden[li - 1].weight  # df/da_{l-1}
+                prev: nn.Linear = self.hidden[li - 1]  # type: ignore[assignment]
+                g = (d1s[li] * g) @ prev.weight  # df/da_{l-1}
         assert hess is not None
         if Kv is not None:  # curved inputs: + sum_p df/dv_p d2v_p/dx2
             dv = (d1s[0] * g) @ self.v_in.weight  # (S, p)

@@ -75,6 +75,11 @@ class PredictionReport:
     fit_losses: list[float] = field(default_factory=list)
 
 
+def _tile(t: Tensor, c: int) -> Tensor:
+    """c copies of a batch (B, ...) one after the other: (c B, ...)."""
+    return t.repeat(c, *([1] * (t.ndim - 1)))
+
+
 @contextmanager
 def _frozen(*modules: object) -> Iterator[None]:
     """Parameters of the given modules without gradients for the duration."""
@@ -144,7 +149,10 @@ class GamePredictor:
             tail = torch.stack(xs[1:], dim=1) if pad else x[:, :0]
         tail_u = zero_u
         xfit = torch.cat([x, tail], dim=1)
-        u_fixed = None if latent is not None else torch.cat([controls.float(), tail_u], dim=1)
+        u_fixed = None
+        if latent is None:
+            assert controls is not None
+            u_fixed = torch.cat([controls.float(), tail_u], dim=1)
         if s.candidates > 0 and u_fixed is not None:
             e0 = self._best_candidates(xfit, u_fixed, k, goals, e0)
         if s.continuation == "equilibrium" and pad > 0:
@@ -197,10 +205,9 @@ class GamePredictor:
         for c0 in range(0, C, chunk):
             cs = cand[c0 : c0 + chunk]  # (c, d)
             c = cs.shape[0]
-            rep = lambda t: t.repeat(c, *([1] * (t.ndim - 1)))  # noqa: E731
             ec = cs.repeat_interleave(E, 0).unsqueeze(1).expand(c * E, N, -1)
-            lp = game_log_likelihood(model.cost, model.jacobians(), rep(xfit), rep(u), ec,
-                                     None if goals is None else rep(goals),
+            lp = game_log_likelihood(model.cost, model.jacobians(), _tile(xfit, c), _tile(u, c),
+                                     ec, None if goals is None else _tile(goals, c),
                                      model.settings.temperature).log_prob[:, :k].sum(1)
             lp = lp.reshape(c, E, N)
             for j in range(c):

@@ -34,6 +34,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -83,7 +84,7 @@ class GameTrainSettings:
     "learned"."""
     control_dim: int | None = None
     """Latent control size for learned dynamics without recorded controls (None: the
-    recorded size, else half the state size)."""
+    recorded size, else 2, a planar acceleration or velocity)."""
     dynamics_weight: float = 1.0
     """Weight of the one-step dynamics loss (learned dynamics)."""
     dynamics_hidden: int = 64
@@ -214,7 +215,7 @@ class GameModel:
         return int(self.dynamics.control_dim)
 
     def jacobians(self) -> Jacobians:
-        return self.dynamics.jacobians  # type: ignore[attr-defined,no-any-return]
+        return self.dynamics.jacobians  # type: ignore[attr-defined]
 
     def mean_embedding(self) -> Tensor:
         """(d,) the mean training embedding (the start of a new agent's fit)."""
@@ -297,7 +298,7 @@ def train_game_cost(
             latent = None
         else:
             m = int(controls.shape[-1]) if controls is not None else (
-                s.control_dim or max(1, n // 2))
+                s.control_dim or 2)
             ld = LearnedDynamics(n, m, train.dt, s.dynamics_hidden).float()
             ld.fit_normalisation(states)
             dyn = ld
@@ -314,7 +315,7 @@ def train_game_cost(
     emb = torch.randn(E, N, s.embedding_dim, generator=gen, dtype=torch.float32)
     emb = nn.Parameter(emb / emb.norm(dim=-1, keepdim=True))
 
-    groups = [{"params": list(net.parameters()), "lr": s.lr},
+    groups: list[dict[str, Any]] = [{"params": list(net.parameters()), "lr": s.lr},
               {"params": [emb], "lr": s.embedding_lr}]
     if isinstance(dyn, LearnedDynamics):
         groups.append({"params": list(dyn.parameters()), "lr": s.lr})
@@ -396,9 +397,10 @@ def train_game_cost(
                     f"last good state, step x{lr_scale:g}")
             continue
         good_state = _snapshot(net, dyn, emb, latent, opt)
-        k = max(steps_done, 1)
-        m_ = EpochMetrics(epoch=epoch, nll=sums["nll"] / k, embedding=sums["embedding"] / k,
-                          dynamics=sums["dynamics"] / k, skipped_games=skipped,
+        done = max(steps_done, 1)
+        m_ = EpochMetrics(epoch=epoch, nll=sums["nll"] / done,
+                          embedding=sums["embedding"] / done, dynamics=sums["dynamics"] / done,
+                          skipped_games=skipped,
                           nonfinite_steps=nonfinite, lr=opt.param_groups[0]["lr"],
                           seconds=time.perf_counter() - start, recovered=recoveries > 0)
         model.history.append(m_)
