@@ -45,7 +45,7 @@ def test_every_parameter_gets_a_gradient_and_a_detached_cost_none() -> None:
     lik.log_prob.sum().backward()
     for name, p in [*net.named_parameters(), *dyn.named_parameters()]:
         if name in ("self_net.out.bias", "pair_net.out.bias", "terminal_net.out.bias",
-                    "net.4.bias"):
+                    "net.net.out.bias"):
             continue  # constant offsets: the cost's and the dynamics' (only its Jacobians enter)
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
     assert e.grad is not None and float(e.grad.abs().sum()) > 0

@@ -46,6 +46,7 @@ from madg.game.game import Agent, Game
 from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
 from madg.learn.game_likelihood import Jacobians, game_log_likelihood
 from madg.learn.losses import embedding_loss
+from madg.learn.networks import DynamicsNet
 
 
 @dataclass(frozen=True)
@@ -110,8 +111,9 @@ class GameTrainSettings:
 
 
 class LearnedDynamics(nn.Module):
-    """Per-agent learned dynamics x' = x + sigma_dx * MLP((x - mu)/sigma, u/sigma_u), a
-    madg ``Dynamics`` (shared by all agents; Jacobians by autograd, differentiable)."""
+    """Per-agent learned dynamics x' = x + sigma_dx * DynamicsNet((x - mu)/sigma, u/sigma_u)
+    (madg's :class:`madg.learn.networks.DynamicsNet`, two SiLU layers, residual), a madg
+    ``Dynamics`` (shared by all agents; Jacobians by autograd, differentiable)."""
 
     x_mean: Tensor
     x_std: Tensor
@@ -122,8 +124,7 @@ class LearnedDynamics(nn.Module):
         super().__init__()
         self._n, self._m, self.dt = n, m, dt
         self.position_indices = (0, 1)
-        self.net = nn.Sequential(nn.Linear(n + m, hidden), nn.SiLU(), nn.Linear(hidden, hidden),
-                                 nn.SiLU(), nn.Linear(hidden, n))
+        self.net = DynamicsNet(n, m, hidden, 2, "silu", layer_norm=False, residual=True)
         for k, v in (("x_mean", torch.zeros(n)), ("x_std", torch.ones(n)),
                      ("dx_std", torch.ones(n)), ("u_std", torch.ones(m))):
             self.register_buffer(k, v)
@@ -148,8 +149,8 @@ class LearnedDynamics(nn.Module):
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
         dtype = self.x_mean.dtype
         xx, uu = x.to(dtype), u.to(dtype)
-        z = torch.cat([(xx - self.x_mean) / self.x_std, uu / self.u_std], dim=-1)
-        return (xx + self.dx_std * self.net(z)).to(x.dtype)
+        step = self.net((xx - self.x_mean) / self.x_std, uu / self.u_std)
+        return (xx + self.dx_std * step).to(x.dtype)
 
     def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         """df/dx (S, n, n) and df/du (S, n, m), differentiable (create_graph) when the
