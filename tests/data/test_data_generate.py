@@ -148,7 +148,7 @@ def test_no_converged_episode_is_an_error(SMALL):
     [
         ({"scenario": "nope"}, "unknown scenario 'nope'"),
         ({"episodes": 0}, "episodes must be >= 1"),
-        ({"agents": 3}, "crossing has 2 agents"),
+        ({"agents": 9}, "crossing: num_agents must be 2 to 8"),
         ({"scenario": "circle", "agents": 1}, "num_agents must be 2 to 16"),
         ({"scenario": "maxent-madg", "agents": 4}, "num_agents must be one of"),
         ({"options": '{"path_lenght": [1, 2]}'}, "no parameter 'path_lenght'"),
