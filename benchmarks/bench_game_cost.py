@@ -56,7 +56,7 @@ def main() -> None:
     ap.add_argument("--fit-lr", type=float, default=0.1)
     ap.add_argument("--pad", type=int, default=20)
     ap.add_argument("--candidates", type=int, default=32)
-    ap.add_argument("--prior-weight", type=float, default=0.0)
+    ap.add_argument("--prior-weight", type=float, default=3.0)
     ap.add_argument("--no-terminal", action="store_true")
     ap.add_argument("--observed", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)

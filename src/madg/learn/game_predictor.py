@@ -55,8 +55,10 @@ class GamePredictorSettings:
     """How the prefix is continued in the fitting game: "equilibrium" (the learned
     game's mean path from x_k with the starting embeddings, solved once) or "zero"
     (a zero-control rollout)."""
-    prior_weight: float = 0.0
-    """Weight of a pull (||e - e_0||^2) of the fitted embeddings to their start."""
+    prior_weight: float = 3.0
+    """Weight of a pull (||e - e_0||^2) of the fitted embeddings to their start (the
+    prefix's likelihood alone over-fits the first steps: crossing val ADE 0.630 without,
+    0.500 at 3, 0.502 at 10)."""
     receding: int | None = None
     """Re-solve every this many steps (None: one solve of the whole remaining horizon)."""
     window: int | None = None
