@@ -258,9 +258,8 @@ def test_bad_input_is_one_line_errors():
 @pytest.mark.parametrize("convexify", [True, False])
 def test_differentiable_expansion_equals_the_solver_expansion(convexify):
     """The out-of-place expansion is the forward solver's (same projection, same floor)."""
-    from madg.solve.expand import expand_game
-
     from madg.solve.differentiable import differentiable_expansion
+    from madg.solve.expand import expand_game
 
     game, x0 = _navigation(b=3)
     u = 0.5 * torch.randn(3, game.horizon, 4, dtype=torch.float64)

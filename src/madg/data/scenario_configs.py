@@ -68,7 +68,7 @@ class CrossingConfig(NavigationCosts):
     initial_speed: Range = (0.0, 0.5)
     """Range of the initial speed along the path (m/s); 0 starts at rest."""
     num_agents: int = 2
-    """Number of agents (the crossing has exactly two)."""
+    """Number of agents, 2 to 8 (three or more: :mod:`madg.data.crossing_many`)."""
 
 
 @dataclass(frozen=True)
@@ -142,9 +142,8 @@ def check_config(name: str, cfg: Any) -> None:
     if not cfg.dt > 0:
         raise MadgError(f"{name}: dt must be > 0, got {cfg.dt}")
     if isinstance(cfg, CrossingConfig):
-        if cfg.num_agents != 2:
-            raise MadgError(f"crossing: the crossing has 2 agents, got {cfg.num_agents}; "
-                            "use the circle scenario for more")
+        if not 2 <= cfg.num_agents <= 8:
+            raise MadgError(f"crossing: num_agents must be 2 to 8, got {cfg.num_agents}")
         if not (cfg.crossing_angle[0] > 0 and cfg.crossing_angle[1] < 180):
             raise MadgError(f"crossing: crossing_angle must lie in (0, 180) degrees, got "
                             f"{cfg.crossing_angle}")

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from madg.data.crossing_many import crossing_draws, crossing_many
 from madg.data.scenario_configs import (
     CircleConfig,
     CrossingConfig,
@@ -416,8 +417,9 @@ SCENARIOS: dict[str, Scenario] = {
     "crossing": Scenario(
         name="crossing",
         config_type=CrossingConfig,
-        build=lambda cfg, u, weights=None, window=10: crossing(cfg, u, weights),
-        draws=lambda cfg: 17,
+        build=lambda cfg, u, weights=None, window=10: (
+            crossing(cfg, u, weights) if cfg.num_agents == 2 else crossing_many(cfg, u, weights)),
+        draws=lambda cfg: 17 if cfg.num_agents == 2 else crossing_draws(cfg.num_agents),
         dynamics="double_integrator",
         weight_names=lambda cfg: PAPER_FEATURES,
         game=_navigation_game,

@@ -1,0 +1,259 @@
+"""Prediction by solving the learned game (issue 12, part 3).
+
+For the new agents of each episode: fit their embeddings on the observed steps 0..k by
+the equilibrium likelihood (networks frozen, all episodes at once: each embedding only
+affects its own episode and Adam is per coordinate, so this equals fitting them one by
+one), starting from the mean training embedding; then solve the learned game from x_k
+with :func:`madg.solve.ilq.solve_game` (the full remaining horizon T - k, or a receding
+horizon as an option); the mean equilibrium is the prediction.
+
+The fitting game: the observed prefix is continued by a zero-control rollout of
+``pad`` steps (default: to the end of the episode) so that the game expanded around it
+has the agents' horizon; only the observed steps' controls are scored. With learned
+dynamics and no recorded controls the prefix's latent controls are fitted alongside
+(with the dynamics loss).
+
+:class:`GamePredictor` satisfies the evaluation protocol's ``Predictor``:
+``predict(observed (E, k+1, N, n), info) -> (E, T-k, N, n)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from madg.data.dataset import Dataset
+from madg.errors import DataError
+from madg.evaluate.protocol import PredictionInfo
+from madg.game.dynamics import invert_controls
+from madg.learn.game_likelihood import game_log_likelihood
+from madg.learn.game_train import GameModel, LearnedDynamics
+from madg.learn.losses import embedding_loss
+from madg.solve.ilq import GameSolution, SolverSettings, solve_game
+
+
+@dataclass(frozen=True)
+class GamePredictorSettings:
+    """Settings of :class:`GamePredictor`."""
+
+    fit_steps: int = 30
+    """Adam steps fitting the new agents' embeddings."""
+    fit_lr: float = 0.05
+    """Adam learning rate of the fit."""
+    embedding_weight: float = 0.1
+    """Weight of the embedding loss in the fit (as in training)."""
+    candidates: int = 32
+    """Training embeddings tried as starting points (per agent the one under which its
+    observed controls are most likely is kept); 0 starts every agent from the mean."""
+    pad: int | None = 20
+    """Steps continuing the prefix in the fitting game (None: to T)."""
+    continuation: str = "equilibrium"
+    """How the prefix is continued in the fitting game: "equilibrium" (the learned
+    game's mean path from x_k with the starting embeddings, solved once) or "zero"
+    (a zero-control rollout)."""
+    prior_weight: float = 3.0
+    """Weight of a pull (||e - e_0||^2) of the fitted embeddings to their start (the
+    prefix's likelihood alone over-fits the first steps: crossing val ADE 0.630 without,
+    0.500 at 3, 0.502 at 10)."""
+    receding: int | None = None
+    """Re-solve every this many steps (None: one solve of the whole remaining horizon)."""
+    window: int | None = None
+    """Horizon of each receding solve (None: the remaining steps)."""
+    solver: SolverSettings = field(
+        default_factory=lambda: SolverSettings(max_iterations=30, tolerance=1e-3))
+    """Settings of the learned-game solves."""
+
+
+@dataclass
+class PredictionReport:
+    """Diagnostics of the last call: solves that did not converge, fit losses."""
+
+    not_converged: int = 0
+    solves: int = 0
+    fit_losses: list[float] = field(default_factory=list)
+
+
+def _tile(t: Tensor, c: int) -> Tensor:
+    """c copies of a batch (B, ...) one after the other: (c B, ...)."""
+    return t.repeat(c, *([1] * (t.ndim - 1)))
+
+
+@contextmanager
+def _frozen(*modules: object) -> Iterator[None]:
+    """Parameters of the given modules without gradients for the duration."""
+    params = [p for m in modules if isinstance(m, torch.nn.Module) for p in m.parameters()]
+    flags = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, f in zip(params, flags, strict=True):
+            p.requires_grad_(f)
+
+
+class GamePredictor:
+    """Predict by fitting embeddings on steps 0..k and solving the learned game.
+
+    Args:
+        model: the trained learned game.
+        settings: prediction settings.
+        data: the evaluated data set, for its goals in the goal-conditioned mode (found
+            by ``info.episodes``).
+    """
+
+    def __init__(self, model: GameModel, settings: GamePredictorSettings | None = None,
+                 data: Dataset | None = None) -> None:
+        self.model = model
+        self.settings = settings or GamePredictorSettings()
+        self.data = data
+        self.report = PredictionReport()
+
+    def _goals(self, info: PredictionInfo) -> Tensor | None:
+        if not self.model.cost.spec.goal_conditioned:
+            return None
+        if self.data is None or "goal" not in self.data.params:
+            raise DataError("the goal-conditioned learned game needs the data's goals: pass "
+                            "data= to GamePredictor")
+        return self.data.params["goal"][info.episodes].float()
+
+    def fit_embeddings(self, observed: Tensor, info: PredictionInfo,
+                       goals: Tensor | None = None) -> Tensor:
+        """Embeddings (E, N, d) of the agents of observed states (E, k+1, N, n)."""
+        model, s = self.model, self.settings
+        E, k1, N, n = observed.shape
+        k = k1 - 1
+        x = observed.float()
+        dyn = model.dynamics
+        controls = info.controls
+        latent = None
+        if controls is None:
+            controls = invert_controls(observed, info.dynamics, info.dt)
+        if controls is not None and model.learned_dynamics:
+            controls = controls if controls.shape[-1] == model.control_dim else None
+        if controls is None:
+            if not model.learned_dynamics:
+                raise DataError(f"no controls for the observed steps and dynamics "
+                                f"{info.dynamics!r} that cannot be inverted")
+            latent = torch.zeros(E, k, N, model.control_dim, dtype=x.dtype, requires_grad=True)
+        pad = info.steps if s.pad is None else min(s.pad, info.steps)
+        e0 = model.mean_embedding().expand(E, N, -1).clone()
+        zero_u = x.new_zeros(E, pad, N, model.control_dim)
+        with torch.no_grad():  # the zero-control continuation of the prefix
+            xs = [x[:, -1]]
+            zero = x.new_zeros(E, N, model.control_dim)
+            for _ in range(pad):
+                xs.append(dyn(xs[-1], zero))
+            tail = torch.stack(xs[1:], dim=1) if pad else x[:, :0]
+        tail_u = zero_u
+        xfit = torch.cat([x, tail], dim=1)
+        u_fixed = None
+        if latent is None:
+            assert controls is not None
+            u_fixed = torch.cat([controls.float(), tail_u], dim=1)
+        if s.candidates > 0 and u_fixed is not None:
+            e0 = self._best_candidates(xfit, u_fixed, k, goals, e0)
+        if s.continuation == "equilibrium" and pad > 0:
+            sol = self.solve(x[:, -1], e0, pad, goals)
+            tail = sol.states[:, 1:].reshape(E, pad, N, n).float()
+            tail_u = sol.controls.reshape(E, pad, N, -1).float()
+            xfit = torch.cat([x, tail], dim=1)
+        e = e0.clone().requires_grad_(True)
+        params = [e] + ([latent] if latent is not None else [])
+        opt = torch.optim.Adam(params, lr=s.fit_lr)
+        cost = model.cost
+        self.report.fit_losses = []
+        with _frozen(cost, dyn):
+            for _ in range(s.fit_steps):
+                u_obs = latent if latent is not None else controls.float()  # type: ignore[union-attr]
+                u = torch.cat([u_obs, tail_u], dim=1)
+                lik = game_log_likelihood(cost, dyn.jacobians,  # type: ignore[attr-defined]
+                                          xfit, u, e, goals, model.settings.temperature)
+                lp = lik.log_prob[:, :k]
+                count = max(int(lik.ok.sum()) * k * N, 1)
+                loss = -lp.sum() / count + s.embedding_weight * embedding_loss(e)[0]
+                if s.prior_weight > 0:
+                    loss = loss + s.prior_weight * ((e - e0) ** 2).sum(-1).mean()
+                if latent is not None and isinstance(dyn, LearnedDynamics):
+                    pred = dyn(x[:, :-1], latent)
+                    loss = loss + (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()
+                if not torch.isfinite(loss):
+                    break
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                self.report.fit_losses.append(float(loss.detach()))
+        return e.detach()
+
+    @torch.no_grad()
+    def _best_candidates(self, xfit: Tensor, u: Tensor, k: int, goals: Tensor | None,
+                         e0: Tensor) -> Tensor:
+        """Per agent, the training embedding (of ``candidates`` evenly spaced ones, and
+        the mean) under which its observed controls are most likely."""
+        model = self.model
+        table = model.embeddings.reshape(-1, model.embeddings.shape[-1]).to(e0)
+        C = min(self.settings.candidates, table.shape[0])
+        cand = table[torch.linspace(0, table.shape[0] - 1, C).long()]
+        E, N = e0.shape[:2]
+        best = e0.clone()
+        lp0 = game_log_likelihood(model.cost, model.jacobians(), xfit, u, e0, goals,
+                                  model.settings.temperature).log_prob[:, :k].sum(1)
+        best_lp = lp0
+        chunk = max(1, 400 // max(E, 1))
+        for c0 in range(0, C, chunk):
+            cs = cand[c0 : c0 + chunk]  # (c, d)
+            c = cs.shape[0]
+            ec = cs.repeat_interleave(E, 0).unsqueeze(1).expand(c * E, N, -1)
+            lp = game_log_likelihood(model.cost, model.jacobians(), _tile(xfit, c), _tile(u, c),
+                                     ec, None if goals is None else _tile(goals, c),
+                                     model.settings.temperature).log_prob[:, :k].sum(1)
+            lp = lp.reshape(c, E, N)
+            for j in range(c):
+                better = lp[j] > best_lp
+                best_lp = torch.where(better, lp[j], best_lp)
+                best = torch.where(better.unsqueeze(-1), cs[j].expand(E, N, -1), best)
+        return best
+
+    def solve(self, x0: Tensor, embeddings: Tensor, horizon: int,
+              goals: Tensor | None = None) -> GameSolution:
+        """The learned game's equilibrium from joint states x0 (E, N, n)."""
+        E, N, n = x0.shape
+        game = self.model.game(embeddings, horizon, goals)
+        with _frozen(self.model.cost, self.model.dynamics):
+            sol = solve_game(game, x0.reshape(E, N * n).to(torch.float64), self.settings.solver)
+        self.report.solves += 1
+        self.report.not_converged += int((~sol.converged).sum())
+        return sol
+
+    def predict_from(self, observed: Tensor, embeddings: Tensor, steps: int,
+                     goals: Tensor | None = None) -> Tensor:
+        """Mean equilibrium states (E, steps, N, n) after the last observed state."""
+        E, _, N, n = observed.shape
+        s = self.settings
+        x0 = observed[:, -1].to(torch.float64)
+        if s.receding is None:
+            sol = self.solve(x0, embeddings, steps, goals)
+            return sol.states[:, 1:].reshape(E, steps, N, n)
+        out: list[Tensor] = []
+        x = x0
+        done = 0
+        while done < steps:
+            horizon = steps - done if s.window is None else min(s.window, steps - done)
+            sol = self.solve(x, embeddings, horizon, goals)
+            take = min(s.receding, horizon)
+            part = sol.states[:, 1 : take + 1].reshape(E, take, N, n)
+            out.append(part)
+            x = part[:, -1]
+            done += take
+        return torch.cat(out, dim=1)
+
+    def __call__(self, observed: Tensor, info: PredictionInfo) -> Tensor:
+        self.report = PredictionReport()
+        goals = self._goals(info)
+        e = self.fit_embeddings(observed, info, goals)
+        pred = self.predict_from(observed, e, info.steps, goals)
+        return pred.to(observed.dtype)
