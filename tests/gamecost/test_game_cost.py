@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from madg.solve.approximate import batched_gradient_hessian
+from madg.solve.derivatives import batched_gradient_hessian
 
 from madg.game.dynamics import DoubleIntegrator
 from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
