@@ -36,6 +36,7 @@ from torch import Tensor
 from madg.game.game import Game
 from madg.solve.ilq import SolverSettings
 from madg.solve.lq import LQGame, LQSolution, homogeneous_stage, solve_lq_game
+from madg.solve.regularize import project_psd2
 
 
 def _closed_form_cost(cost: object) -> bool:
@@ -182,19 +183,6 @@ def _generic_cost_blocks(
     }
 
 
-def _psd2(h: Tensor) -> Tensor:
-    """Closed-form projection of symmetric 2x2 matrices onto the PSD cone (the forward
-    solver's per-pair projection), out of place."""
-    a, b, c = h[..., 0, 0], h[..., 0, 1], h[..., 1, 1]
-    m = 0.5 * (a + c)
-    rad = torch.sqrt((0.5 * (a - c)) ** 2 + b * b)
-    lo, hi = m - rad, m + rad
-    eye = torch.eye(2, dtype=h.dtype, device=h.device)
-    top = (hi / torch.clamp(2 * rad, min=1e-300))[..., None, None] * (h - lo[..., None, None] * eye)
-    out = torch.where((hi <= 0)[..., None, None], torch.zeros_like(h), top)
-    return torch.where((lo >= 0)[..., None, None], h, out)
-
-
 def _selector(ins: list[int], d: int, like: Tensor) -> Tensor:
     """(k, d) rows of the identity: v (.., k) @ E scatters v into coordinates ins."""
     E = like.new_zeros(len(ins), d)
@@ -250,7 +238,7 @@ def _feature_blocks(
         gd = w[:, k, None, None] * gd
         hd = w[:, k, None, None, None] * hd
         if convexify:
-            hd = _psd2(hd)
+            hd = project_psd2(hd)  # out of place, as autograd needs
         Ep = _selector([p0, p0 + 1], d, z)
         for j, o in enumerate(others):
             # d/dp_i = gd, d/dp_j = -gd; Hessian [[h, -h], [-h, h]].
