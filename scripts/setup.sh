@@ -7,3 +7,5 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev]"
+# Compile the solver's CPU kernels now (numba caches them), not inside the first command.
+.venv/bin/madg warmup

@@ -76,4 +76,34 @@ def bench_solver(s: BenchSolverSettings) -> int:
     return 0
 
 
-COMMANDS = {"bench solver": Command(BenchSolverSettings, bench_solver)}
+@dataclass(frozen=True)
+class WarmupSettings:
+    """Compile the solver's CPU kernels now (numba caches them; later commands load them)."""
+
+    parallel: bool = True
+    """Also compile the parallel build (used by solves on two or more torch threads)."""
+
+
+def warmup(s: WarmupSettings) -> int:
+    """Compile (or load) every compiled kernel by solving tiny games of each built-in
+    model and feature, with the serial build and optionally the parallel one."""
+    import time
+
+    from madg.solve.warmup import warm_kernels
+
+    builds = (1, 2) if s.parallel else (1,)
+    for threads in builds:
+        kind = "parallel" if threads > 1 else "serial"
+        print(f"madg warmup: {kind} build of the solver's CPU kernels "
+              "(compiles on first use, about 10 s serial and 30 s parallel; "
+              "loads from numba's cache afterwards) ...", flush=True)
+        t0 = time.perf_counter()
+        warm_kernels(threads)
+        print(f"madg warmup: {kind} build ready in {time.perf_counter() - t0:.1f} s", flush=True)
+    return 0
+
+
+COMMANDS = {
+    "bench solver": Command(BenchSolverSettings, bench_solver),
+    "warmup": Command(WarmupSettings, warmup),
+}

@@ -172,13 +172,15 @@ def _line_search_round(
     force: Tensor | None = None,
     workspace: StageWorkspace | None = None,
     force_from: int = 0,
+    bar: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
     groups of ``group`` candidates per game, longest step first). Accept, per game, the
     first candidate that lowers the residual; return the games with none and, per game,
     the candidate taken (-1: none). Games flagged in ``force`` (one flag per game)
     instead take their lowest-residual finite candidate among those from ``force_from``
-    on, even without progress (a non-monotone escape from a stall)."""
+    on, even without progress (a non-monotone escape from a stall). ``bar`` (one per
+    candidate), when given, is the residual a candidate must beat instead."""
     # Every game once, in order (idx comes sorted from nonzero): no gathers.
     whole = group == 1 and idx.numel() == it.x.shape[0]
     if whole:
@@ -192,7 +194,9 @@ def _line_search_round(
         mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
     )
     csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
-    ok = (cres < (it.res if whole else it.res[idx])).view(-1, group)
+    if bar is None:
+        bar = it.res if whole else it.res[idx]
+    ok = (cres < bar).view(-1, group)
     any_ok = ok.any(1)
     first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
     games = idx.view(-1, group)[:, 0]
@@ -217,6 +221,21 @@ def _line_search_round(
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
     return games[~any_ok], taken
+
+
+_EXTRAPOLATE_FROM = 15
+"""Iterations before a game may extrapolate: games that converge in fewer (nearly every
+two-agent game) keep the plain iteration and its numbers."""
+
+
+def _steady(r: Tensor, r_prev: Tensor, iterations: Tensor, longest: float) -> Tensor:
+    """Games in a steady linear regime after :data:`_EXTRAPOLATE_FROM` iterations: their
+    last two full steps shrank the residual by nearly the same ratio, in [0.7, 0.99]
+    (below 0.7 is fast enough)."""
+    if longest <= 1.0:
+        return torch.zeros_like(r, dtype=torch.bool)
+    steady = (r >= 0.7) & (r <= 0.99) & ((r - r_prev).abs() <= 0.05 * r)
+    return steady & (iterations >= _EXTRAPOLATE_FROM)
 
 
 def solve_game(
@@ -261,6 +280,9 @@ def _solve(
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
     forced = torch.zeros(b, dtype=torch.long, device=x0.device)
     damped = torch.zeros(b, dtype=torch.bool, device=x0.device)  # last step was < 1
+    # Residual ratios of the last two full steps (0: not a full step).
+    ratio = x0.new_zeros(b)
+    ratio_prev = x0.new_zeros(b)
     # The current iterate and its LQ solution, kept per game.
     state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.own_hessian, res, mu)
 
@@ -282,18 +304,48 @@ def _solve(
                 force=may_force, workspace=workspace, force_from=1,
             )
             iterations[idx] += 1
+            ratio[idx] = 0.0
             forced[idx] += (may_force & (pick != 0)).long()
             damped[idx] = pick != 0
             stalled[rejected] = True
             continue
+        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx], settings.max_extrapolation)
+        if bool(steady.any()):
+            # Steady linear convergence at rate r: the step 1/(1-r) removes the slow
+            # mode's error at once; without progress these games take a full step below.
+            sidx = idx[steady]
+            r = ratio[sidx]
+            longest = (1.0 / (1.0 - r)).clamp(max=settings.max_extrapolation)
+            alpha = torch.stack([longest, 0.5 * (1.0 + longest)], dim=1).flatten()
+            # Taken only if it beats what a full step would likely give (r times).
+            missed, _ = _line_search_round(
+                game, x0, sidx.repeat_interleave(2), alpha, state, settings, group=2,
+                workspace=workspace, bar=(r * state.res[sidx]).repeat_interleave(2),
+            )
+            took = torch.ones(b, dtype=torch.bool, device=x0.device)
+            took[missed] = False
+            took_idx = sidx[took[sidx]]
+            iterations[took_idx] += 1
+            ratio[took_idx] = 0.0  # two full steps re-measure the rate
+            ratio_prev[took_idx] = 0.0
+            damped[took_idx] = False
+            keep = torch.ones(b, dtype=torch.bool, device=x0.device)
+            keep[took_idx] = False
+            idx = idx[keep[idx]]
+            if idx.numel() == 0:
+                continue
         # Full steps for every active game first.
         full = x0.new_ones(idx.numel())
+        before = state.res[idx].clone()
         rejected, _ = _line_search_round(
             game, x0, idx, full, state, settings, workspace=workspace
         )
         iterations[idx] += 1
         damped[idx] = False
         damped[rejected] = True
+        ratio_prev[idx] = ratio[idx]
+        ratio[idx] = state.res[idx] / before
+        ratio[rejected] = 0.0
         # Rejected games try the shorter steps 2^-k, k = 1..K, keeping the longest that
         # makes progress: all in one batched call when they are few (a call's fixed cost
         # dominates), else k = 1..3 first (where nearly all accepted steps lie).

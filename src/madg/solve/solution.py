@@ -32,6 +32,12 @@ class SolverSettings:
     max_step_halvings: int = 8
     """Shorter steps 2^-1 .. 2^-K tried (in one batched call) when a full step makes no
     progress; a game with none that does is stalled."""
+    max_extrapolation: float = 8.0
+    """Longest extrapolated step tried in a steady linear regime (two full steps in a row
+    that shrank the residual by nearly the same ratio r in [0.7, 0.99], after 15 iterations): the step
+    1/(1-r), at most this, is tried first and a full step if it makes no progress. The
+    convexified iteration converges linearly (the PSD projection of the collision
+    Hessians drops curvature), so many agents need it; 1 turns it off."""
     control_regularization: float = 1e-6
     """Added to the diagonal of each agent's own-control cost Hessian."""
     state_regularization: float = 0.0
@@ -48,6 +54,8 @@ class SolverSettings:
     """A rollout with any |state| above this counts as diverged."""
 
     def __post_init__(self) -> None:
+        if not self.max_extrapolation >= 1.0:
+            raise InvalidValueError(f"max_extrapolation must be >= 1, got {self.max_extrapolation}")
         for name in ("tolerance", "temperature", "control_regularization",
                      "state_regularization", "divergence_threshold"):
             value = getattr(self, name)

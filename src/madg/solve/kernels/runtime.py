@@ -11,7 +11,9 @@ from :func:`threads` (a context manager a solve enters once) or, outside one, fr
 from __future__ import annotations
 
 import os
+import sys
 import threading
+import time
 import types
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -74,11 +76,46 @@ def parallel_kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
             if threads > 1:
                 if numba.get_num_threads() != threads:
                     numba.set_num_threads(threads)
-                return parallel(*args)
-            return serial(*args)
+                build = parallel
+            else:
+                build = serial
+            if build.signatures:  # loaded or compiled in this process already
+                return build(*args)
+            return _first_call(build, threads > 1, args)
 
     call.__doc__ = fn.__doc__
     return call
+
+
+_NOTICED: set[bool] = set()
+"""The builds (parallel or not) whose compilation this process has announced."""
+
+
+def _will_compile(build: Any) -> bool:
+    """Whether a build's first call compiles (no valid entry in numba's cache index for
+    its source file as it is now); reads numba's cache internals, so any surprise there
+    counts as a compilation."""
+    try:
+        return not build._cache._cache_file._load_index()
+    except Exception:  # numba internals moved: announce rather than stay silent
+        return True
+
+
+def _first_call(build: Any, parallel: bool, args: tuple[Any, ...]) -> Any:
+    """A build's first call in this process: one line on stderr, per build, when it is
+    about to compile (numba's first use takes ~10 s serial, ~27 s parallel; ``madg
+    warmup`` does it ahead), and how long it took."""
+    if parallel in _NOTICED or not _will_compile(build):
+        return build(*args)
+    _NOTICED.add(parallel)
+    kind = "parallel" if parallel else "serial"
+    print(f"madg: compiling the solver's {kind} CPU kernels (numba, once per install; "
+          f"`madg warmup` does it ahead) ...", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    out = build(*args)
+    print(f"madg: first kernel compiled in {time.perf_counter() - t0:.1f} s "
+          "(the others follow as they are first used)", file=sys.stderr, flush=True)
+    return out
 
 
 def kernel_available() -> bool:

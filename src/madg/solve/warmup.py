@@ -1,0 +1,37 @@
+"""Compile the solver's kernels ahead of use (``madg warmup``, ``scripts/setup.sh``).
+
+numba compiles each kernel on its first call and caches it beside its source; solving
+tiny games of every built-in model and feature reaches every kernel once, so the user's
+first real command loads them instead of compiling them.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from madg.game.library import maxent_madg_game, navigation_game
+from madg.solve.ilq import SolverSettings, solve_game
+
+
+def warm_kernels(threads: int = 1) -> None:
+    """Solve two tiny games (unicycles with the MaxEnt-MADG costs; double integrators
+    with the paper's costs and a control effort) with ``threads`` kernel threads (1:
+    the serial build; more: the parallel one)."""
+    settings = SolverSettings(max_iterations=3)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)  # a solve runs its kernels on torch's thread count
+    try:
+        _solve_tiny(settings)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _solve_tiny(settings: SolverSettings) -> None:
+    x0 = torch.tensor([[-4.0, 0.0, 1.33, 0.0, 0.0, -4.0, 1.33, 1.57]], dtype=torch.float64)
+    with torch.no_grad():
+        solve_game(maxent_madg_game(x0, horizon=5), x0, settings)
+        goals = torch.tensor([[[4.0, 0.0], [0.0, 4.0]]], dtype=torch.float64)
+        weights = torch.tensor([[[1.0, 0.5, 0.2], [1.0, 0.5, 0.2]]], dtype=torch.float64)
+        nav = navigation_game(goals, weights, horizon=5, control_effort=0.1)
+        xd = torch.tensor([[-4.0, 0.0, 0.0, 0.0, 0.0, -4.0, 0.0, 0.0]], dtype=torch.float64)
+        solve_game(nav, xd, settings)
