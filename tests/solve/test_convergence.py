@@ -55,3 +55,21 @@ def test_iterations_respect_max_iterations():
     for k in (1, 2, 3):
         sol = solve_game(game, x0, SolverSettings(max_iterations=k))
         assert int(sol.iterations.max()) <= k, (k, sol.iterations.tolist())
+
+
+def test_extrapolation_converges_the_eight_agent_circle_to_the_same_equilibrium():
+    # The benchmark's first 8-agent circle game converges linearly (residual ratio ~0.87
+    # a full step): the plain iteration needs 51 iterations, so it misses a budget of 50
+    # (the negative control); the extrapolated steps reach the same equilibrium in fewer.
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    game, x0 = crossing_benchmark_game(agents=8, batch=1, horizon=60, seed=0)
+    plain = solve_game(game, x0, SolverSettings(max_extrapolation=1.0))
+    assert not bool(plain.converged.all())
+    fast = solve_game(game, x0, SolverSettings())
+    assert bool(fast.converged.all())
+    assert int(fast.iterations[0]) <= 35
+    ref = solve_game(game, x0, SolverSettings(max_extrapolation=1.0, max_iterations=80))
+    assert bool(ref.converged.all())
+    # Both within the tolerance of the equilibrium: their nominals agree closely.
+    assert float((fast.controls - ref.controls).abs().max()) < 1e-2
