@@ -8,6 +8,7 @@ log-log. One JSON line per N, then one with the fitted exponents and the load av
 Usage:
 
     .venv/bin/python benchmarks/bench_scaling.py [--batch 50] [--runs 3] [--agents 2 3 4 6 8]
+        [--lq-only]
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--agents", type=int, nargs="*", default=[2, 3, 4, 6, 8])
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--lq-only", action="store_true", help="time only the LQ pass")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     settings = SolverSettings()
@@ -66,6 +68,13 @@ def main() -> None:
             lq_pass = partial(solve_lq_game, lq, settings.temperature, check=False,
                               keep_values=False, covariance=False)
             t_lq = _median_time(lq_pass, args.runs)
+            if args.lq_only:
+                print(json.dumps({"agents": n_agents, "batch": args.batch,
+                                  "lq_pass_ms_per_game": 1e3 * t_lq / args.batch,
+                                  "load_average_1min": round(os.getloadavg()[0], 2)}))
+                ns.append(n_agents)
+                lq_ms.append(1e3 * t_lq / args.batch)
+                continue
             sol = solve_game(game, x0, settings)
             t_solve = _median_time(partial(solve_game, game, x0, settings), args.runs)
         iters = float(sol.iterations.double().mean())
@@ -83,7 +92,10 @@ def main() -> None:
         solve_ms.append(row["solve_ms_per_game"])
         lq_ms.append(row["lq_pass_ms_per_game"])
         iter_ms.append(row["solve_ms_per_game_iteration"])
-    if len(ns) >= 2:
+    if len(ns) >= 2 and args.lq_only:
+        print(json.dumps({"exponent_lq_pass": round(_slope(ns, lq_ms), 2),
+                          "load_average_1min": round(os.getloadavg()[0], 2)}))
+    elif len(ns) >= 2:
         print(json.dumps({
             "exponent_solve": round(_slope(ns, solve_ms), 2),
             "exponent_lq_pass": round(_slope(ns, lq_ms), 2),
