@@ -286,7 +286,7 @@ def _solve(
     # The current iterate and its LQ solution, kept per game.
     state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.own_hessian, res, mu)
 
-    for _ in range(settings.max_iterations - 1):
+    for k in range(settings.max_iterations - 1):
         active = (state.res >= settings.tolerance) & ~failed & ~stalled
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
@@ -309,8 +309,11 @@ def _solve(
             damped[idx] = pick != 0
             stalled[rejected] = True
             continue
-        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx], settings.max_extrapolation)
-        if bool(steady.any()):
+        # No game has more than k + 1 iterations: skip the test (and its sync) before.
+        late = k + 1 >= _EXTRAPOLATE_FROM
+        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx],
+                         settings.max_extrapolation) if late else None
+        if steady is not None and bool(steady.any()):
             # Steady linear convergence at rate r: the step 1/(1-r) removes the slow
             # mode's error at once; without progress these games take a full step below.
             sidx = idx[steady]

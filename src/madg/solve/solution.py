@@ -33,11 +33,11 @@ class SolverSettings:
     """Shorter steps 2^-1 .. 2^-K tried (in one batched call) when a full step makes no
     progress; a game with none that does is stalled."""
     max_extrapolation: float = 8.0
-    """Longest extrapolated step tried in a steady linear regime (two full steps in a row
-    that shrank the residual by nearly the same ratio r in [0.7, 0.99], after 15 iterations): the step
-    1/(1-r), at most this, is tried first and a full step if it makes no progress. The
-    convexified iteration converges linearly (the PSD projection of the collision
-    Hessians drops curvature), so many agents need it; 1 turns it off."""
+    """Longest extrapolated step tried in a steady linear regime (after 15 iterations, two
+    full steps in a row that shrank the residual by nearly the same ratio r in
+    [0.7, 0.99]): the step 1/(1-r), at most this, is tried first and a full step if it
+    makes no progress. The convexified iteration converges linearly (the PSD projection
+    of the collision Hessians drops curvature), so many agents need it; 1 turns it off."""
     control_regularization: float = 1e-6
     """Added to the diagonal of each agent's own-control cost Hessian."""
     state_regularization: float = 0.0
