@@ -73,3 +73,19 @@ def test_extrapolation_converges_the_eight_agent_circle_to_the_same_equilibrium(
     assert bool(ref.converged.all())
     # Both within the tolerance of the equilibrium: their nominals agree closely.
     assert float((fast.controls - ref.controls).abs().max()) < 1e-2
+
+
+def test_watchdog_steps_unstall_a_creeping_eight_agent_game():
+    # Game 25 of the benchmark's 8-agent circle: after 3 iterations no step size lowers
+    # the residual and the least-worsening forced step (2^-8) creeps until the game
+    # stalls (the negative control); watchdog steps (the longest within twice the
+    # residual) after 10 such iterations get it out and it converges.
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    game, x0 = crossing_benchmark_game(agents=8, batch=26, horizon=60, seed=0)
+    one = torch.tensor([25])
+    game, x0 = game.select(one), x0[one]
+    assert not bool(solve_game(game, x0, SolverSettings()).converged.all())
+    sol = solve_game(game, x0, SolverSettings(watchdog_after=10))
+    assert bool(sol.converged.all())
+    assert float(sol.residual[0]) < 1e-3

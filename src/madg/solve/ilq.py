@@ -173,6 +173,7 @@ def _line_search_round(
     workspace: StageWorkspace | None = None,
     force_from: int = 0,
     bar: Tensor | None = None,
+    bold: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
     groups of ``group`` candidates per game, longest step first). Accept, per game, the
@@ -180,7 +181,9 @@ def _line_search_round(
     the candidate taken (-1: none). Games flagged in ``force`` (one flag per game)
     instead take their lowest-residual finite candidate among those from ``force_from``
     on, even without progress (a non-monotone escape from a stall). ``bar`` (one per
-    candidate), when given, is the residual a candidate must beat instead."""
+    candidate), when given, is the residual a candidate must beat instead. Games flagged
+    in ``bold`` (which have crept before) force the longest candidate within twice the
+    residual instead of the lowest (a watchdog step, not another creep)."""
     # Every game once, in order (idx comes sorted from nonzero): no gathers.
     whole = group == 1 and idx.numel() == it.x.shape[0]
     if whole:
@@ -203,6 +206,10 @@ def _line_search_round(
     if force is not None:
         cr = cres.view(-1, group)[:, force_from:]
         best = torch.argmin(cr, dim=1)
+        if bold is not None:
+            within = cr < 2.0 * it.res[games].unsqueeze(1)
+            longest = torch.argmax(within.to(torch.int8), dim=1)
+            best = torch.where(bold & within.any(1), longest, best)
         best_res = cr.gather(1, best.unsqueeze(1)).squeeze(1)
         best = best + force_from
         # A forced step may worsen the residual, but not by more than 10x (no divergence).
@@ -222,6 +229,12 @@ def _line_search_round(
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
     return games[~any_ok], taken
 
+
+def _watchdog(worse: Tensor, settings: SolverSettings) -> Tensor | None:
+    """Games whose forced steps are watchdog steps (``settings.watchdog_after``)."""
+    if settings.watchdog_after <= 0:
+        return None
+    return worse >= settings.watchdog_after
 
 _EXTRAPOLATE_FROM = 15
 """Iterations before a game may extrapolate: games that converge in fewer (nearly every
@@ -286,11 +299,13 @@ def _solve(
     # The current iterate and its LQ solution, kept per game.
     state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.own_hessian, res, mu)
 
+    worse = torch.zeros(b, dtype=torch.long, device=x0.device)  # iterations in a row
     for k in range(settings.max_iterations - 1):
         active = (state.res >= settings.tolerance) & ~failed & ~stalled
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
+        before_all = state.res.clone()
         K = settings.max_step_halvings
         if bool(damped[idx].any()) and idx.numel() * (K + 1) <= _FEW_CANDIDATES:
             # Few games left, some of which needed a shorter step last time: every step
@@ -302,12 +317,14 @@ def _solve(
             rejected, pick = _line_search_round(
                 game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
                 force=may_force, workspace=workspace, force_from=1,
+                bold=_watchdog(worse[idx], settings),
             )
             iterations[idx] += 1
             ratio[idx] = 0.0
             forced[idx] += (may_force & (pick != 0)).long()
             damped[idx] = pick != 0
             stalled[rejected] = True
+            worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
             continue
         # No game has more than k + 1 iterations: skip the test (and its sync) before.
         late = k + 1 >= _EXTRAPOLATE_FROM
@@ -362,12 +379,14 @@ def _solve(
             alpha = scale.repeat(rejected.numel())
             force = (forced[rejected] < settings.max_forced_steps) if hi == K else None
             still, _ = _line_search_round(
-                game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace
+                game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace,
+                bold=None if force is None else _watchdog(worse[rejected], settings),
             )
             if force is not None:
                 forced[rejected] += force.long()
             rejected = still
         stalled[rejected] = True
+        worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
 
     xbar, ubar, P, res = state.x, state.u, state.P, state.res
     Z, zeta = state.Z, state.zeta

@@ -38,6 +38,12 @@ class SolverSettings:
     [0.7, 0.99]): the step 1/(1-r), at most this, is tried first and a full step if it
     makes no progress. The convexified iteration converges linearly (the PSD projection
     of the collision Hessians drops curvature), so many agents need it; 1 turns it off."""
+    watchdog_after: int = 0
+    """Iterations in a row that worsened the residual (forced steps) after which a game's
+    forced steps take the longest step within twice the residual instead of the least
+    worsening one (the shortest, 2^-K, which creeps); 0: off. 10 converges most of the
+    8-agent circle's stalled games, but it also changes some two-agent crossing games'
+    path (within the tolerance), hence off by default."""
     control_regularization: float = 1e-6
     """Added to the diagonal of each agent's own-control cost Hessian."""
     state_regularization: float = 0.0
@@ -61,7 +67,8 @@ class SolverSettings:
             value = getattr(self, name)
             if not math.isfinite(value):
                 raise NonFiniteError(f"SolverSettings.{name} must be finite, got {value}")
-        for name in ("max_forced_steps", "max_step_halvings", "max_regularization_increases"):
+        for name in ("max_forced_steps", "max_step_halvings", "max_regularization_increases",
+                     "watchdog_after"):
             if getattr(self, name) < 0:
                 raise InvalidValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.divergence_threshold > 0:
