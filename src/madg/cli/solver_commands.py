@@ -31,6 +31,9 @@ class BenchSolverSettings:
     """Most LQ solves per game."""
     tolerance: float = 1e-3
     """Convergence tolerance on the equilibrium residual (the solver's default)."""
+    watchdog_after: int = 0
+    """Watchdog steps after this many worsening iterations in a row (0: off; see
+    SolverSettings.watchdog_after)."""
     threads: int = 0
     """Torch CPU threads (0: torch's default)."""
     json: bool = False
@@ -59,7 +62,8 @@ def bench_solver(s: BenchSolverSettings) -> int:
         seed=s.seed,
         device=s.device,
         dtype=getattr(torch, s.dtype),
-        settings=SolverSettings(max_iterations=s.max_iterations, tolerance=s.tolerance),
+        settings=SolverSettings(max_iterations=s.max_iterations, tolerance=s.tolerance,
+                                watchdog_after=s.watchdog_after),
     )
     if s.json:
         print(json.dumps(res.as_dict()))
