@@ -31,6 +31,9 @@ class BenchSolverSettings:
     """Most LQ solves per game."""
     tolerance: float = 1e-3
     """Convergence tolerance on the equilibrium residual (the solver's default)."""
+    watchdog_after: int = 0
+    """Watchdog steps after this many worsening iterations in a row (0: off; see
+    SolverSettings.watchdog_after)."""
     threads: int = 0
     """Torch CPU threads (0: torch's default)."""
     json: bool = False
@@ -60,7 +63,8 @@ def bench_solver(s: BenchSolverSettings) -> int:
         seed=s.seed,
         device=s.device,
         dtype=getattr(torch, s.dtype),
-        settings=SolverSettings(max_iterations=s.max_iterations, tolerance=s.tolerance),
+        settings=SolverSettings(max_iterations=s.max_iterations, tolerance=s.tolerance,
+                                watchdog_after=s.watchdog_after),
     )
     if s.json:
         print(json.dumps(res.as_dict()))
@@ -77,4 +81,34 @@ def bench_solver(s: BenchSolverSettings) -> int:
     return 0
 
 
-COMMANDS = {"bench solver": Command(BenchSolverSettings, bench_solver)}
+@dataclass(frozen=True)
+class WarmupSettings:
+    """Compile the solver's CPU kernels now (numba caches them; later commands load them)."""
+
+    parallel: bool = True
+    """Also compile the parallel build (used by solves on two or more torch threads)."""
+
+
+def warmup(s: WarmupSettings) -> int:
+    """Compile (or load) every compiled kernel by solving tiny games of each built-in
+    model and feature, with the serial build and optionally the parallel one."""
+    import time
+
+    from madg.solve.warmup import warm_kernels
+
+    builds = (1, 2) if s.parallel else (1,)
+    for threads in builds:
+        kind = "parallel" if threads > 1 else "serial"
+        print(f"madg warmup: {kind} build of the solver's CPU kernels "
+              "(compiles on first use, about 10 s serial and 30 s parallel; "
+              "loads from numba's cache afterwards) ...", flush=True)
+        t0 = time.perf_counter()
+        warm_kernels(threads)
+        print(f"madg warmup: {kind} build ready in {time.perf_counter() - t0:.1f} s", flush=True)
+    return 0
+
+
+COMMANDS = {
+    "bench solver": Command(BenchSolverSettings, bench_solver),
+    "warmup": Command(WarmupSettings, warmup),
+}
