@@ -20,7 +20,7 @@ def main() -> None:
     ap.add_argument("--ks", type=int, nargs="+", default=[5, 10, 20, 30])
     ap.add_argument("--positions", action="store_true")
     ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--no-goal-prior", action="store_true")
+    ap.add_argument("--goal-prior", action="store_true")
     ap.add_argument("--starts", type=int, default=4)
     a = ap.parse_args()
     for k in a.ks:
@@ -29,8 +29,8 @@ def main() -> None:
                 "--steps", str(a.steps), "--starts", str(a.starts)]
         if a.positions:
             args.append("--positions")
-        if a.no_goal_prior:
-            args.append("--no-goal-prior")
+        if a.goal_prior:
+            args.append("--goal-prior")
         with contextlib.redirect_stdout(buf):
             madg(args)
         print(json.dumps(json.loads(buf.getvalue().strip().splitlines()[-1])), flush=True)

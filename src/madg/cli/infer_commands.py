@@ -38,9 +38,10 @@ class InferSettings:
     """Adam steps per fit."""
     learning_rate: float = 0.05
     """Adam step size."""
-    goal_prior: bool = True
+    goal_prior: bool = False
     """A weak prior on each goal's distance from the start from the scenario's geometry
-    (the crossing's path_length range), where the data name one."""
+    (the crossing's path_length range), where the data name one (not yet shown to help:
+    BENCHMARKS.md)."""
     seed: int = 0
     """Seed of the observation noise and missing steps."""
     json: bool = False
