@@ -112,8 +112,10 @@ class ImportSettings:
     """Time step in seconds (demo_data: default 0.1; npz: default the file's dt)."""
     seed: int = 0
     """Seed of the train/val/test split."""
-    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
-    """Fractions of train, validation and test episodes."""
+    split: tuple[float, float, float] | None = None
+    """Fractions of train, validation and test episodes (a seeded split by episode); given,
+    it replaces a split stored in the file (npz), else the file's split is kept (default
+    0.8 0.1 0.1 for a file without one)."""
     prior_weights: bool = True
     """demo_data: store the prior work's true weights as the private parameters."""
     derive_velocity: bool = True
@@ -131,7 +133,7 @@ def run_import(s: ImportSettings) -> int:
     from madg.data.stats import format_stats
     from madg.errors import DataError
 
-    check_output(s.out, s.overwrite)
+    check_output(s.out, s.overwrite, inputs=[s.source])
     fmt = detect_format(s.source) if s.format == "auto" else s.format
     if fmt == "demo_data":
         ds = import_demo_data(s.source, dt=0.1 if s.dt is None else s.dt, seed=s.seed,
@@ -169,7 +171,7 @@ def run_export(s: ExportSettings) -> int:
     from madg.data.convert import export_arrays, export_demo_data
     from madg.data.io import check_output, load
 
-    check_output(s.out, s.overwrite)
+    check_output(s.out, s.overwrite, inputs=[s.source])
     ds = load(s.source)
     fmt = s.format if s.format != "auto" else ("npz" if s.out.suffix == ".npz" else "demo_data")
     if fmt == "npz":
@@ -265,7 +267,7 @@ def run_merge(s: MergeSettings) -> int:
 
     if not s.shards:
         raise DataError("give the shard files to merge")
-    check_output(s.out, s.overwrite)
+    check_output(s.out, s.overwrite, inputs=s.shards)
     ds = merge([load(p) for p in s.shards])
     total = expected_episodes(ds)
     ranges = ds.stats.get("generation", {}).get("episode_ranges", [])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -12,7 +13,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from madg.cli.main import Command
-from madg.errors import DataError, InvalidValueError, MadgError
+from madg.errors import DataError, InvalidValueError, MadgError, NonFiniteError
 from madg.learn.config import TrainConfig
 
 
@@ -180,8 +181,20 @@ def run_adapt(s: AdaptSettings) -> int:
     from madg.learn.adapt import adapt
     from madg.learn.checkpoint import atomic_write_bytes, load_run, write_json
 
+    # Every setting is checked before any work, and --out made only once there is a result.
+    if s.steps < 0:
+        raise InvalidValueError(f"steps must be >= 0, got {s.steps}")
+    if not 0 < s.lr < math.inf:
+        raise InvalidValueError(f"lr must be a finite number > 0, got {s.lr}")
+    if s.observed < 1:
+        raise InvalidValueError(f"observed must be >= 1, got {s.observed}")
+    if s.out.exists() and not s.out.is_dir():
+        raise FileExistsError(f"--out {s.out} is a file, not a folder")
     torch.manual_seed(s.seed)
-    run = load_run(s.run, s.checkpoint)
+    if s.checkpoint == "best" and (s.run / "last.pt").exists() and not (s.run / "best.pt").exists():
+        raise FileNotFoundError(f"{s.run} has no best.pt (no epoch was validated as best); "
+                                "pass --checkpoint last to use last.pt")
+    run = load_run(s.run, s.checkpoint, fallback=False)
     data = _load_dataset(s.data)
     if s.split != "all":
         data = data.split_subset(s.split)
@@ -191,6 +204,9 @@ def run_adapt(s: AdaptSettings) -> int:
     res = adapt(run.model, data, observed=s.observed, steps=s.steps, lr=s.lr,
                 loss=run.config.loss, refit_known=s.refit_known, terms=terms)
     fitted, mean = res.errors(), res.errors(initial=True)
+    if not all(math.isfinite(v) for v in fitted.values()):
+        raise NonFiniteError(f"the embedding fit diverged (ADE {fitted.get('ade')}, not finite);"
+                             f" use a smaller --lr than {s.lr:g}")
     s.out.mkdir(parents=True, exist_ok=True)
     out = {"embeddings": res.embeddings.cpu(), "initial": res.initial.cpu(),
            "fitted": res.fitted.cpu(), "states": res.states.cpu(),

@@ -18,7 +18,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib
+import signal
 import sys
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -178,8 +180,32 @@ def parse(argv: Sequence[str], cmds: dict[str, Command] | None = None) -> tuple[
     return by_type[type(settings)], settings
 
 
+class Terminated(BaseException):
+    """Raised in the main thread when the process receives SIGTERM, so that the same
+    cleanup as for Ctrl-C (temporary files removed by their ``finally`` blocks) runs."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Any:
+    """SIGTERM raises :class:`Terminated` while the block runs (main thread only; the
+    previous handler is restored after)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run ``madg``; returns the exit status."""
+    """Run ``madg``; returns the exit status (1 for an error, 128 + the signal's number
+    when interrupted: 130 for Ctrl-C, 143 for SIGTERM)."""
     from madg.errors import MadgError
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -189,14 +215,28 @@ def main(argv: list[str] | None = None) -> int:
             parse(["--help"], cmds)
         return 2
     name = _name_of(cmds, argv)
+    prog = f"madg{' ' + name if name else ''}"
     try:
-        name, settings = parse(argv, cmds)
-        result = cmds[name].run(settings)
+        with _sigterm_raises():
+            name, settings = parse(argv, cmds)
+            result = cmds[name].run(settings)
     # madg's own errors, and files that are missing, present or locked: one line
     # (``madg NAME: error: ...``, exit status 1) instead of a traceback.
-    except (MadgError, FileExistsError, FileNotFoundError, PermissionError) as e:
-        print(f"madg{' ' + name if name else ''}: error: {e}", file=sys.stderr)
+    except (MadgError, FileExistsError, FileNotFoundError, PermissionError,
+            NotADirectoryError, IsADirectoryError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
         return 1
+    except MemoryError:
+        print(f"{prog}: error: out of memory; use fewer episodes, a smaller batch or "
+              "shards", file=sys.stderr)
+        return 1
+    # Interrupted: the ``finally`` blocks on the way up removed the temporary files.
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted (Ctrl-C); temporary files removed", file=sys.stderr)
+        return 128 + signal.SIGINT
+    except Terminated:
+        print(f"{prog}: terminated (SIGTERM); temporary files removed", file=sys.stderr)
+        return 128 + signal.SIGTERM
     return int(result) if isinstance(result, int) else 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -41,15 +42,18 @@ def bench_solver(s: BenchSolverSettings) -> int:
     """Benchmark the batched iterative-LQ ECE solver."""
     import torch
 
-    from madg.errors import InvalidValueError, MadgError
+    from madg.device import check_device
+    from madg.errors import InvalidValueError
     from madg.solve.benchmark import run_solver_benchmark
     from madg.solve.ilq import SolverSettings
 
-    if s.agents < 2 or s.batch < 1 or s.horizon < 1 or s.runs < 1 or s.threads < 0:
-        raise InvalidValueError("agents must be >= 2, batch, horizon, runs >= 1 and "
-                                "threads >= 0")
-    if s.device.startswith("cuda") and not torch.cuda.is_available():
-        raise MadgError(f"device {s.device!r} requested but CUDA is not available")
+    for name, low in (("agents", 2), ("batch", 1), ("horizon", 1), ("runs", 1),
+                      ("max_iterations", 1), ("threads", 0)):
+        if getattr(s, name) < low:
+            raise InvalidValueError(f"{name} must be >= {low}, got {getattr(s, name)}")
+    if not 0 < s.tolerance < math.inf:
+        raise InvalidValueError(f"tolerance must be a finite number > 0, got {s.tolerance}")
+    check_device(s.device)
     if s.threads > 0:
         torch.set_num_threads(s.threads)
     res = run_solver_benchmark(

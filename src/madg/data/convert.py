@@ -16,6 +16,8 @@ prefix) and ``weight_names``. State-only demonstrations of any number of agents 
 from __future__ import annotations
 
 import json
+import math
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -37,14 +39,24 @@ DEMO_STATE, DEMO_CONTROL = 4, 2
 """The demo_data layout's state and control size per agent (unicycles)."""
 
 
+DEFAULT_SPLIT = (0.8, 0.1, 0.1)
+"""The split of an import that neither gives ``split`` nor finds one in the file."""
+
+
 def _check_options(split: Sequence[float], radius: float) -> None:
     """InvalidValueError for import options no data set can have (checked whether or
     not the file brings its own split)."""
-    if len(split) != 3 or min(split) < 0 or abs(sum(split) - 1) > 1e-6:
+    if (len(split) != 3 or not all(math.isfinite(f) for f in split) or min(split) < 0
+            or abs(sum(split) - 1) > 1e-6):
         raise InvalidValueError(f"split must be three fractions >= 0 that sum to 1, got "
                                 f"{tuple(split)}")
-    if not radius > 0:
-        raise InvalidValueError(f"radius must be > 0, got {radius}")
+    if not 0 < radius < math.inf:
+        raise InvalidValueError(f"radius must be a finite number > 0, got {radius}")
+
+
+def _check_dt(dt: float | None, path: Path) -> None:
+    if dt is not None and not 0 < dt < math.inf:
+        raise InvalidValueError(f"dt must be a finite number > 0, got {dt}")
 
 
 def _split(seed: int, episodes: int, fractions: Sequence[float]) -> Tensor:
@@ -59,7 +71,7 @@ def import_demo_data(
     path: Path,
     dt: float = 0.1,
     seed: int = 0,
-    split: Sequence[float] = (0.8, 0.1, 0.1),
+    split: Sequence[float] | None = None,
     prior_weights: bool = True,
     radius: float = 0.25,
 ) -> Dataset:
@@ -73,7 +85,9 @@ def import_demo_data(
         radius: agent radius, for the statistics.
     """
     path = Path(path)
+    split = DEFAULT_SPLIT if split is None else split
     _check_options(split, radius)
+    _check_dt(dt, path)
     with open_hdf5(path) as f:
         if "demo_data" not in f or not isinstance(f["demo_data"], h5py.Dataset):
             raise DataError(f"{path}: no 'demo_data' dataset (not the prior work's layout)")
@@ -82,6 +96,10 @@ def import_demo_data(
         except OSError:
             raise DataError(f"{path}: 'demo_data' cannot be read (truncated or damaged "
                             "file)") from None
+        except (TypeError, ValueError):
+            raise DataError(f"{path}: 'demo_data' must be a numeric array") from None
+        dyn = f.attrs.get("dynamics", "unicycle")
+        dynamics = dyn.decode() if isinstance(dyn, bytes) else str(dyn)
     if arr.ndim != 3:
         raise DataError(f"{path}: demo_data must be (features, time, demos), got shape {arr.shape}")
     F, T1, E = arr.shape
@@ -91,6 +109,8 @@ def import_demo_data(
                         "(4 state, 4 reference, 2 control)")
     if T1 < 2:
         raise DataError(f"{path}: demo_data needs at least 2 time steps, got {T1}")
+    if E == 0:
+        raise DataError(f"{path}: demo_data has no episodes (demonstrations)")
     N = F // per_agent
     x = torch.from_numpy(arr).permute(2, 1, 0)  # (E, T+1, F)
     states = x[:, :, : DEMO_STATE * N].reshape(E, T1, N, DEMO_STATE)
@@ -107,7 +127,7 @@ def import_demo_data(
         params=params,
         split=_split(seed, E, split),
         dt=float(dt),
-        dynamics="unicycle",
+        dynamics=dynamics,
         scenario="imported",
         settings={"source": str(path), "format": "demo_data", "radius": radius, "seed": seed,
                   "split": list(split), "prior_weights": prior_weights},
@@ -136,14 +156,30 @@ def export_demo_data(ds: Dataset, path: Path, overwrite: bool = False) -> Path:
     arr = np.ascontiguousarray(rows.permute(2, 1, 0).numpy().astype(np.float64))
     with atomic_path(Path(path), overwrite) as tmp, h5py.File(tmp, "w") as f:
         f.create_dataset("demo_data", data=arr)
+        # The layout itself has no dynamics (the prior work's are unicycles): say which,
+        # so that importing the file back keeps them.
+        f.attrs["dynamics"] = ds.dynamics
     return Path(path)
 
 
 # ---- generic arrays ----------------------------------------------------------------------
 
 
+def _raw(z: Any, name: str, path: Path) -> np.ndarray:
+    """Array ``name`` of the archive; an object array (which would need pickle) or an
+    unreadable member raises DataError."""
+    try:
+        return np.asarray(z[name])
+    except ValueError:
+        raise DataError(f"{path}: {name!r} is an object array (pickled); store numbers or "
+                        "strings") from None
+    except (OSError, EOFError, zipfile.BadZipFile):
+        raise DataError(f"{path}: {name!r} cannot be read (truncated or damaged "
+                        "archive)") from None
+
+
 def _array(z: Any, name: str, ndim: int, shape: dict[int, int], path: Path, what: str) -> Tensor:
-    a = np.asarray(z[name])
+    a = _raw(z, name, path)
     if a.ndim != ndim or any(a.shape[i] != n for i, n in shape.items()):
         raise DataError(f"{path}: {name!r} must be {what}, got shape {a.shape}")
     if a.dtype.kind not in "fiu":
@@ -155,7 +191,7 @@ def import_arrays(
     path: Path,
     dt: float | None = None,
     seed: int = 0,
-    split: Sequence[float] = (0.8, 0.1, 0.1),
+    split: Sequence[float] | None = None,
     derive_velocity: bool = True,
     radius: float = 0.25,
 ) -> Dataset:
@@ -169,12 +205,15 @@ def import_arrays(
         radius: agent radius, for the statistics.
     """
     path = Path(path)
-    _check_options(split, radius)
+    _check_options(DEFAULT_SPLIT if split is None else split, radius)
+    _check_dt(dt, path)
     if not path.exists():
         raise DataError(f"{path}: no such file")
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, not an .npz archive")
     try:
         z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise DataError(f"{path}: not a readable .npz archive ({type(e).__name__})") from None
     if not hasattr(z, "files"):
         raise DataError(f"{path}: not an .npz archive of named arrays")
@@ -184,7 +223,7 @@ def import_arrays(
             raise DataError(f"{path}: needs exactly one of 'states' (E, T+1, N, n) or 'positions' "
                             f"(E, T+1, N, 2); has {sorted(keys)}")
         name = "states" if "states" in keys else "positions"
-        raw = np.asarray(z[name])
+        raw = _raw(z, name, path)
         single = raw.ndim == 3
         if raw.ndim not in (3, 4):
             raise DataError(f"{path}: {name!r} must be (E, T+1, N, n) or (T+1, N, n), got shape "
@@ -201,14 +240,22 @@ def import_arrays(
         x = get(name, 4, {3: 2} if name == "positions" else {}, "(E, T+1, N, 2)"
                 if name == "positions" else "(E, T+1, N, n)").to(torch.float64)
         E, T1, N, _ = x.shape
+        if E == 0:
+            raise DataError(f"{path}: {name!r} has no episodes (E = 0)")
+        if N == 0:
+            raise DataError(f"{path}: {name!r} has no agents (N = 0)")
         if T1 < 2:
             raise DataError(f"{path}: {name!r} needs at least 2 time steps, got {T1}")
         if dt is None:
             if "dt" not in keys:
                 raise DataError(f"{path}: no 'dt' in the file; pass the time step (--dt)")
-            dt = float(np.asarray(z["dt"]))
-        if not dt > 0:
-            raise DataError(f"{path}: dt must be > 0, got {dt}")
+            dt_arr = _raw(z, "dt", path)
+            if dt_arr.size != 1 or dt_arr.dtype.kind not in "fiu":
+                raise DataError(f"{path}: 'dt' must be one number, got shape {dt_arr.shape} "
+                                f"of dtype {dt_arr.dtype}")
+            dt = float(dt_arr.reshape(-1)[0])
+        if not 0 < dt < math.inf:
+            raise DataError(f"{path}: dt must be a finite number > 0, got {dt}")
         if name == "positions" and derive_velocity:
             v = (x[:, 1:] - x[:, :-1]) / dt
             x = torch.cat([x, torch.cat([v, v[:, -1:]], dim=1)], dim=-1)
@@ -222,23 +269,28 @@ def import_arrays(
             pname = k if k in ("goal", "weights") else pname
             if pname:
                 params[pname] = get(k, 3, {0: E, 1: N}, f"(E={E}, N={N}, k)").to(torch.float64)
-        agent_ids = get("agent_ids", 2, {0: E, 1: N}, f"(E={E}, N={N})").long() \
-            if "agent_ids" in keys else None
+        agent_ids = _integers(get("agent_ids", 2, {0: E, 1: N}, f"(E={E}, N={N})"),
+                              "agent_ids", path) if "agent_ids" in keys else None
         episode_index = None
         if "episode_index" in keys:
-            episode_index = torch.from_numpy(np.asarray(z["episode_index"]).astype(np.int64))
-            episode_index = episode_index.reshape(-1)
-        if "split" in keys:
-            sp = torch.from_numpy(np.asarray(z["split"]).astype(np.int64)).reshape(-1)
-            if tuple(sp.shape) != (E,):
-                raise DataError(f"{path}: 'split' must be (E={E},), got shape {tuple(sp.shape)}")
-        else:
+            episode_index = _integers(get("episode_index", 1, {0: E}, f"(E={E},)"),
+                                      "episode_index", path)
+        if split is not None:  # an explicit split wins over the file's
             sp = _split(seed, E, split)
-        names = tuple(str(s) for s in np.asarray(z["weight_names"]).reshape(-1)) \
+        elif "split" in keys:
+            sp = _integers(get("split", 1, {0: E}, f"(E={E},)"), "split", path)
+            if sp.numel() and (int(sp.min()) < 0 or int(sp.max()) > 2):
+                raise DataError(f"{path}: 'split' values must be 0 (train), 1 (val) or 2 "
+                                "(test)")
+        else:
+            sp = _split(seed, E, DEFAULT_SPLIT)
+        names = tuple(str(s) for s in _raw(z, "weight_names", path).reshape(-1)) \
             if "weight_names" in keys else ()
-        meta = {k: _scalar_str(z, k) for k in ("scenario", "dynamics", "settings") if k in keys}
+        meta = {k: _scalar_str(z, k, path)
+                for k in ("scenario", "dynamics", "settings") if k in keys}
     settings: dict[str, Any] = {"source": str(path), "format": "npz", "radius": radius,
-                                "seed": seed, "split": list(split),
+                                "seed": seed,
+                                "split": "from the file" if split is None else list(split),
                                 "derive_velocity": derive_velocity}
     if "settings" in meta:
         try:
@@ -265,8 +317,20 @@ def import_arrays(
     return with_stats(ds)
 
 
-def _scalar_str(z: Any, k: str) -> str:
-    return str(np.asarray(z[k]).reshape(-1)[0])
+def _integers(t: Tensor, name: str, path: Path) -> Tensor:
+    """``t`` as int64; floats that are not whole numbers (0.2, 0.7, which a cast would
+    truncate to duplicates) raise DataError."""
+    if t.is_floating_point() and not (bool(torch.isfinite(t).all())
+                                      and bool((t == t.round()).all())):
+        raise DataError(f"{path}: {name!r} must hold integers, got non-integer values")
+    return t.long()
+
+
+def _scalar_str(z: Any, k: str, path: Path) -> str:
+    a = _raw(z, k, path)
+    if a.size == 0:
+        return ""
+    return str(a.reshape(-1)[0])
 
 
 def export_arrays(ds: Dataset, path: Path, overwrite: bool = False) -> Path:
@@ -300,6 +364,8 @@ def detect_format(path: Path) -> str:
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file")
+    if not path.is_file():
+        raise DataError(f"{path}: is a directory or not a regular file; give a data file")
     with open(path, "rb") as fh:
         head = fh.read(8)
     if head[:4] == b"PK\x03\x04":

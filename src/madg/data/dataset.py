@@ -9,6 +9,7 @@ and the split of each episode (E,) with values :data:`TRAIN`, :data:`VAL`, :data
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -80,6 +81,8 @@ class Dataset:
         for k, v in self.params.items():
             if v.ndim != 3 or tuple(v.shape[:2]) != (E, N):
                 raise DataError(f"params[{k!r}] must be (E={E}, N={N}, k), got {tuple(v.shape)}")
+            if v.is_floating_point() and not torch.isfinite(v).all():
+                raise DataError(f"params[{k!r}] contain NaN or inf")
         if tuple(self.split.shape) != (E,):
             raise DataError(f"split must be (E={E},), got {tuple(self.split.shape)}")
         if self.split.numel() and (self.split.min() < 0 or self.split.max() > 2):
@@ -90,8 +93,8 @@ class Dataset:
             raise DataError(
                 f"episode_index must be (E={E},), got {tuple(self.episode_index.shape)}"
             )
-        if not self.dt > 0:
-            raise DataError(f"dt must be > 0, got {self.dt}")
+        if not 0 < self.dt < math.inf:
+            raise DataError(f"dt must be a finite number > 0, got {self.dt}")
         if "weights" in self.params and self.weight_names:
             nw = int(self.params["weights"].shape[-1])
             if len(self.weight_names) != nw:

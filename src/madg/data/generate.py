@@ -25,6 +25,8 @@ the statistics, never kept.
 from __future__ import annotations
 
 import json
+import math
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
@@ -198,10 +200,16 @@ def resolve(settings: GenerateSettings) -> Plan:
     sampling = scenario.sampling if s.sampling == "default" else s.sampling
     temperature = scenario.temperature if s.temperature is None else s.temperature
     noise = scenario.control_noise if s.control_noise is None else s.control_noise
+    for name, v in (("temperature", temperature), ("control_noise", noise),
+                    ("process_noise", s.process_noise), ("tolerance", s.tolerance)):
+        if not math.isfinite(v):
+            raise MadgError(f"{name} must be a finite number, got {v}")
     if temperature < 0:
         raise MadgError(f"temperature must be >= 0, got {temperature}")
-    if noise < 0 or s.process_noise < 0:
-        raise MadgError("control_noise and process_noise must be >= 0")
+    if noise < 0:
+        raise MadgError(f"control_noise must be >= 0, got {noise}")
+    if s.process_noise < 0:
+        raise MadgError(f"process_noise must be >= 0, got {s.process_noise}")
     if sampling == "ece" and temperature == 0:
         sampling = "mean"
     if mode == "receding" and s.window < 1:
@@ -215,15 +223,84 @@ def resolve(settings: GenerateSettings) -> Plan:
                             f"episode, got {s.population}")
     if len(s.split) != 3 or min(s.split) < 0 or abs(sum(s.split) - 1.0) > 1e-6:
         raise MadgError(f"split must be three fractions >= 0 that sum to 1, got {s.split}")
-    if s.max_iterations < 1 or not s.tolerance > 0 or s.retries < 0:
-        raise MadgError("max_iterations must be >= 1, tolerance > 0 and retries >= 0")
-    if s.batch_size < 0 or s.threads < 0:
-        raise MadgError("batch_size and threads must be >= 0")
+    if s.max_iterations < 1:
+        raise MadgError(f"max_iterations must be >= 1, got {s.max_iterations}")
+    if not s.tolerance > 0:
+        raise MadgError(f"tolerance must be > 0, got {s.tolerance}")
+    if s.retries < 0:
+        raise MadgError(f"retries must be >= 0, got {s.retries}")
+    if s.batch_size < 0:
+        raise MadgError(f"batch_size must be >= 0, got {s.batch_size}")
+    if s.threads < 0:
+        raise MadgError(f"threads must be >= 0, got {s.threads}")
     if parse_shard(s.shard)[1] > s.episodes:
         raise MadgError(f"shard {s.shard} splits {s.episodes} episodes into more shards than "
                         "episodes")
-    return Plan(s, scenario, cfg, mode, float(temperature), sampling, float(noise),
+    plan = Plan(s, scenario, cfg, mode, float(temperature), sampling, float(noise),
                 shard_range(s.episodes, s.shard))
+    check_memory(plan)
+    return plan
+
+
+# ---- memory -----------------------------------------------------------------------------
+
+_AGENT_DIMS = {"double_integrator": (4, 2), "unicycle": (4, 2)}
+"""State and control size of one agent, by the scenario's dynamics name."""
+_BASE_BYTES = 500 * 2**20
+"""The process itself (Python, torch, h5py) before any episode: about 0.5 GB."""
+
+
+def estimate_memory(plan: Plan) -> int:
+    """Estimated peak bytes of a generation run: the solver's working set for one batch
+    (per game and step, every agent's quadratized cost, the dynamics Jacobians, gains and
+    value matrices, about 4 copies of each alive at once: measured 16 kB per crossing
+    game-step) plus the whole run's states, controls and pre-drawn noise (3 copies while
+    the data set is assembled and written) and the process itself."""
+    cfg = plan.config
+    N, T = int(cfg.num_agents), int(cfg.horizon)
+    ni, mi = _AGENT_DIMS.get(plan.scenario.dynamics, (4, 2))
+    n, M = N * ni, N * mi
+    per_step = 8 * 4 * (N * (n + M) ** 2 + n * (n + M) + N * n * n + M * n + M * M + N * n)
+    E = len(plan.episodes)
+    batch = min(plan.settings.batch_size or E, E)
+    steps = plan.settings.window if plan.mode == "receding" else T
+    solver = batch * (steps + 1) * per_step
+    data = 3 * 8 * E * (T + 1) * (2 * n + M)
+    return _BASE_BYTES + solver + data
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux ``MemAvailable``; else the
+    physical memory; None if unknown)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(plan: Plan) -> None:
+    """Refuse, before any work, a run whose estimated memory exceeds what is available
+    (naming the estimate and how to shrink it) instead of running into the kernel's
+    out-of-memory killer or a MemoryError."""
+    need, have = estimate_memory(plan), available_memory()
+    if have is not None and need > have:
+        hint = ("a smaller --batch-size" if (plan.settings.batch_size or len(plan.episodes)) > 1
+                else "a shorter --horizon")
+        raise MadgError(
+            f"this run needs about {_gb(need)} of memory, {_gb(have)} is available; use fewer "
+            f"--episodes, {hint}, or --shard I/N and `madg merge`"
+        )
+
+
+def _gb(b: float) -> str:
+    return f"{b / 2**30:.3g} GB"
 
 
 # ---- simulation ------------------------------------------------------------------------

@@ -16,8 +16,9 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,14 +38,26 @@ HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 # ---- output paths ---------------------------------------------------------------------
 
 
-def check_output(path: Path, overwrite: bool = False) -> Path:
+def check_output(path: Path, overwrite: bool = False, inputs: Sequence[Path] = ()) -> Path:
     """Check before any work that ``path`` can be written: refuses an existing file
-    without ``overwrite`` (FileExistsError) and a missing or unwritable folder."""
+    without ``overwrite`` (FileExistsError), anything there that is not a regular file
+    (a device, a FIFO, a socket: even with ``overwrite``, which would replace it), one of
+    the command's ``inputs``, and a missing or unwritable folder."""
     path = Path(path)
     if path.is_dir():
         raise MadgError(f"output {path} is a directory; give a file name")
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"output {path} exists; pass --overwrite to replace it")
+    if os.path.lexists(path):
+        # A link is judged by what it points to (the rename replaces only the link).
+        mode = (path.stat() if path.exists() else path.lstat()).st_mode
+        if not stat.S_ISREG(mode):
+            raise MadgError(f"output {path} exists and is not a regular file; refusing to "
+                            "replace it")
+        for i in inputs:
+            if Path(i).exists() and os.path.samefile(i, path):
+                raise MadgError(f"output {path} is also an input of the command; write to "
+                                "another file")
+        if not overwrite:
+            raise FileExistsError(f"output {path} exists; pass --overwrite to replace it")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise MadgError(f"cannot write {path}: folder {parent} does not exist")
@@ -63,8 +76,8 @@ def atomic_path(path: Path, overwrite: bool = False) -> Iterator[Path]:
     tmp = Path(tmp_name)
     try:
         yield tmp
-        if path.exists() and not overwrite:  # appeared while we worked
-            raise FileExistsError(f"output {path} exists; pass --overwrite to replace it")
+        if os.path.lexists(path):  # appeared while we worked
+            check_output(path, overwrite)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:

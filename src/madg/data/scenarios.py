@@ -403,10 +403,10 @@ class Scenario:
                 f"{', '.join(sorted(known))}"
             )
         cfg = self.config_type()
-        kw = {}
-        for k, v in merged.items():
-            default = getattr(cfg, k)
-            kw[k] = tuple(float(x) for x in v) if isinstance(default, tuple) else type(default)(v)
+        # Every given value is checked, also an option that an override replaces.
+        for k, v in dict(options or {}).items():
+            _coerce(self.name, k, v, getattr(cfg, k))
+        kw = {k: _coerce(self.name, k, v, getattr(cfg, k)) for k, v in merged.items()}
         cfg = replace(cfg, **kw)
         check_config(self.name, cfg)
         return cfg
@@ -416,10 +416,48 @@ class Scenario:
         return _paper_weights(u, cfg)
 
 
+def _number(v: Any, integer: bool) -> bool:
+    if isinstance(v, bool):
+        return False
+    if integer:
+        return isinstance(v, int) or (isinstance(v, float) and v.is_integer())
+    return isinstance(v, int | float)
+
+
+def _coerce(scenario: str, name: str, v: Any, default: Any) -> Any:
+    """``v`` as the type of the parameter's default; a value of another type (null, a
+    string for a number, 2.5 for an integer) raises MadgError instead of being cast."""
+    if isinstance(default, tuple):
+        if (not isinstance(v, list | tuple) or len(v) != len(default)
+                or not all(_number(x, False) for x in v)):
+            raise MadgError(f"{scenario}: {name} must be a range [low, high] of two numbers, "
+                            f"got {v!r}")
+        return tuple(float(x) for x in v)
+    if isinstance(default, bool):
+        if not isinstance(v, bool):
+            raise MadgError(f"{scenario}: {name} must be true or false, got {v!r}")
+        return v
+    if isinstance(default, int):
+        if not _number(v, True):
+            raise MadgError(f"{scenario}: {name} must be an integer, got {v!r}")
+        return int(v)
+    if isinstance(default, float):
+        if not _number(v, False):
+            raise MadgError(f"{scenario}: {name} must be a number, got {v!r}")
+        return float(v)
+    return v
+
+
 def check_config(name: str, cfg: Any) -> None:
     """Raise MadgError naming the first impossible parameter of a configuration."""
+    # The horizon first: its message is the one bound (>= 1) for every value below it.
+    if cfg.horizon < 1:
+        raise MadgError(f"{name}: horizon must be >= 1, got {cfg.horizon}")
     for f in fields(cfg):
         v = getattr(cfg, f.name)
+        values = v if isinstance(v, tuple) else (v,)
+        if any(isinstance(x, float) and not math.isfinite(x) for x in values):
+            raise MadgError(f"{name}: {f.name} must be finite, got {v}")
         if isinstance(v, tuple):
             if len(v) != 2 or not v[0] <= v[1]:
                 raise MadgError(f"{name}: {f.name} must be a range (low, high) with low <= "
@@ -430,8 +468,6 @@ def check_config(name: str, cfg: Any) -> None:
             continue
         elif isinstance(v, int | float) and v < 0:
             raise MadgError(f"{name}: {f.name} must be >= 0, got {v}")
-    if cfg.horizon < 1:
-        raise MadgError(f"{name}: horizon must be >= 1, got {cfg.horizon}")
     if not cfg.dt > 0:
         raise MadgError(f"{name}: dt must be > 0, got {cfg.dt}")
     if isinstance(cfg, CrossingConfig):

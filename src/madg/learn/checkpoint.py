@@ -46,8 +46,22 @@ def atomic_write_bytes(path: Path, write: Any) -> None:
             tmp.unlink()
 
 
+def finite_json(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float replaced by None (JSON has no NaN; a bare
+    ``NaN`` makes the file unreadable to strict parsers)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite_json(v) for v in obj]
+    return obj
+
+
 def write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, lambda p: Path(p).write_text(json.dumps(obj, indent=2) + "\n"))
+    """Write ``obj`` as strict JSON (non-finite floats as null), atomically."""
+    text = json.dumps(finite_json(obj), indent=2, allow_nan=False) + "\n"
+    atomic_write_bytes(path, lambda p: Path(p).write_text(text))
 
 
 def write_metrics_csv(path: Path, history: list[dict[str, float]]) -> None:
@@ -141,13 +155,13 @@ class Run:
     path: Path
 
 
-def load_run(run_dir: Path, which: str = "best") -> Run:
-    """The model of a run directory: ``which`` = "best" (best.pt, else last.pt) or
-    "last"."""
+def load_run(run_dir: Path, which: str = "best", fallback: bool = True) -> Run:
+    """The model of a run directory: ``which`` = "best" (best.pt; else last.pt when
+    ``fallback``, else FileNotFoundError) or "last"."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"no run directory {run_dir}")
-    names = ["best.pt", "last.pt"] if which == "best" else ["last.pt"]
+    names = ["best.pt", "last.pt"] if which == "best" and fallback else [f"{which}.pt"]
     for name in names:
         if (run_dir / name).exists():
             path = run_dir / name

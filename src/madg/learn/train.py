@@ -12,6 +12,7 @@ step k (val_ade, val_fde: mean and final position error). The best epoch by
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from collections.abc import Callable
@@ -107,8 +108,49 @@ def data_fingerprint(data: Dataset) -> dict[str, Any]:
         "dt": float(data.dt),
         "dynamics": data.dynamics,
         "scenario": data.scenario,
-        "checksum": float(data.states.double().sum()),
+        "sha256": data_hash(data),
     }
+
+
+def data_hash(data: Dataset) -> str:
+    """SHA-256 of the data's arrays (states, controls, split) as float64/int64 bytes: a
+    content hash, unlike a float sum, the same whatever the thread count."""
+    h = hashlib.sha256()
+    for t in (data.states, data.controls, data.split):
+        if t is None:
+            h.update(b"none")
+            continue
+        a = t.detach().cpu()
+        a = a.to(torch.float64) if a.is_floating_point() else a.to(torch.int64)
+        h.update(str(tuple(a.shape)).encode())
+        h.update(a.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _same_data(stored: Any, data: Dataset) -> bool:
+    """Whether ``data`` is the data of a checkpoint's fingerprint ``stored``; runs
+    written before the content hash stored a float sum of the states, compared with a
+    relative tolerance (the sum depends on the thread count in its last digits)."""
+    now = data_fingerprint(data)
+    if not isinstance(stored, dict):
+        return False
+    if "sha256" in stored:
+        return bool(stored == now)
+    old = {k: v for k, v in stored.items() if k != "checksum"}
+    if old != {k: v for k, v in now.items() if k != "sha256"} or "checksum" not in stored:
+        return False
+    total = float(data.states.double().sum())
+    return math.isclose(float(stored["checksum"]), total, rel_tol=1e-12, abs_tol=1e-12)
+
+
+def check_run_dir(run_dir: Path) -> None:
+    """Refuse a run directory that is a file or a folder with contents (a new run)."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FileExistsError(f"--out {run_dir} is a file, not a run directory; give a "
+                              "new folder")
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise FileExistsError(f"run directory {run_dir} exists and is not empty "
+                              "(use --resume to continue it, or another --out)")
 
 
 def _dtype(name: str) -> torch.dtype:
@@ -270,6 +312,11 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
            show: bool, log: Callable[[str], None] | None, extra: dict[str, Any],
            info: D.DistInfo, t_start: float) -> TrainResult:
     ckpt: dict[str, Any] | None = None
+    if data.num_agents < 1:
+        raise DataError("the data set has no agents (N = 0)")
+    if data.state_dim < 2:
+        raise DataError(f"the states have {data.state_dim} entry per agent; the model needs "
+                        "at least the planar position (x, y) first")
     if resume:
         if run_dir is None:
             raise MadgError("resume needs a run directory")
@@ -278,14 +325,11 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
             config = replace(TrainConfig.from_dict(ckpt["config"]), device=config.device)
         except MadgError as e:
             raise DataError(f"corrupt checkpoint {run_dir / 'last.pt'}: {e}") from e
-        if ckpt.get("data") != data_fingerprint(data):
+        if not _same_data(ckpt.get("data"), data):
             raise DataError(f"the data differs from the data the run in {run_dir} was "
                             f"trained on (episodes, sizes or values)")
     elif run_dir is not None and info.is_main:
-        if run_dir.exists() and any(run_dir.iterdir()):
-            raise FileExistsError(f"run directory {run_dir} exists and is not empty "
-                                  "(use --resume to continue it, or another --out)")
-        run_dir.mkdir(parents=True, exist_ok=True)
+        check_run_dir(run_dir)
     device = _device(config.device, info)
     dtype = _dtype(config.dtype)
     train_ds = data.split_subset("train")
@@ -303,6 +347,9 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
         raise DataError(f"validation episodes have {val_ds.horizon} steps: val_observed="
                         f"{config.val_observed} plus rollout_steps={L} leaves none to "
                         "validate on")
+    # Every check passed: only now does the run directory come to exist.
+    if run_dir is not None and info.is_main and not resume:
+        run_dir.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(config.seed)
     ep_train = prepare(train_ds, spec, True, dtype, device)
