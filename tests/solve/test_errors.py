@@ -247,3 +247,12 @@ def test_bad_types_raise_madg_errors():
         game.check_state([0.0] * 8)
     with pytest.raises(TypeError):  # still a TypeError for callers that catch those
         game.check_state([0.0] * 8)
+
+
+@pytest.mark.parametrize("name", ["tolerance", "temperature", "control_regularization",
+                                  "state_regularization", "divergence_threshold"])
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_non_finite_solver_settings_are_refused(name, value):
+    # temperature=nan used to give converged=True with NaN covariances.
+    with pytest.raises(NonFiniteError, match=name):
+        SolverSettings(**{name: value})

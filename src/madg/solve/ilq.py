@@ -19,12 +19,15 @@ nonlinear multi-player general-sum differential games", ICRA 2020; MaxEnt-MADG A
    batched call when few games need them, else k = 1..3 first (where nearly all
    accepted steps lie) and then the rest. The candidate's expansion is the next
    iteration's, so an accepted step costs nothing extra. When no step makes progress
-   (a symmetric stand-off, say), the best candidate is taken anyway a bounded number
-   of times before the game is stalled.
+   (a symmetric stand-off, say), the best of the short steps 2^-4 .. 2^-K is taken
+   anyway a bounded number of times before the game is stalled.
 
 A game has converged when rho < tolerance. Games stop independently: converged, stalled
 (no step size makes progress) or failed (non-finite rollout, singular coupled system),
-each reported per game; they are never returned as silent NaN.
+each reported per game; they are never returned as silent NaN. Which batched calls
+try a game's candidates depends on the other games of the batch, but the decision does
+not (the first step that makes progress, else the forced step above, counted once per
+iteration), so a game's solution does not depend on which games share its batch.
 """
 
 from __future__ import annotations
@@ -160,6 +163,9 @@ class _Iterate:
 _FEW_CANDIDATES = 256
 """Below this many step candidates a batched call costs about its fixed overhead."""
 
+_FORCED_FROM = 4
+"""Forced steps (no step size makes progress) are chosen among 2^-4 .. 2^-K."""
+
 
 def _line_search_round(
     game: Game,
@@ -172,13 +178,15 @@ def _line_search_round(
     force: Tensor | None = None,
     workspace: StageWorkspace | None = None,
     force_from: int = 0,
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
     groups of ``group`` candidates per game, longest step first). Accept, per game, the
-    first candidate that lowers the residual; return the games with none and, per game,
-    the candidate taken (-1: none). Games flagged in ``force`` (one flag per game)
-    instead take their lowest-residual finite candidate among those from ``force_from``
-    on, even without progress (a non-monotone escape from a stall)."""
+    first candidate that lowers the residual; return the games with none, per game the
+    candidate taken (-1: none) and whether the game made a forced attempt. Games flagged
+    in ``force`` (one flag per game) with no such candidate instead take their
+    lowest-residual finite candidate among those from ``force_from`` on, even without
+    progress (a non-monotone escape from a stall): an attempt, taken unless that
+    candidate is more than 10x worse."""
     # Every game once, in order (idx comes sorted from nonzero): no gathers.
     whole = group == 1 and idx.numel() == it.x.shape[0]
     if whole:
@@ -196,7 +204,9 @@ def _line_search_round(
     any_ok = ok.any(1)
     first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
     games = idx.view(-1, group)[:, 0]
+    attempted = torch.zeros_like(any_ok)
     if force is not None:
+        attempted = force & ~any_ok
         cr = cres.view(-1, group)[:, force_from:]
         best = torch.argmin(cr, dim=1)
         best_res = cr.gather(1, best.unsqueeze(1)).squeeze(1)
@@ -209,14 +219,14 @@ def _line_search_round(
     if whole and bool(any_ok.all()):  # every game takes its one candidate
         it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
         it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
-        return games[:0], taken
+        return games[:0], taken, attempted
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
     it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
-    return games[~any_ok], taken
+    return games[~any_ok], taken, attempted
 
 
 def solve_game(
@@ -270,6 +280,9 @@ def _solve(
         if idx.numel() == 0:
             break
         K = settings.max_step_halvings
+        # A forced step is the best of the short steps 2^-F .. 2^-K (a small move away
+        # from the stall), whichever path below tries them.
+        F = min(_FORCED_FROM, K)
         if bool(damped[idx].any()) and idx.numel() * (K + 1) <= _FEW_CANDIDATES:
             # Few games left, some of which needed a shorter step last time: every step
             # 1, 2^-1, .., 2^-K in one call (two calls cost twice one call's fixed cost).
@@ -277,18 +290,18 @@ def _solve(
             rep = idx.repeat_interleave(G)
             scale = 0.5 ** torch.arange(0, K + 1, dtype=x0.dtype, device=x0.device)
             may_force = forced[idx] < settings.max_forced_steps
-            rejected, pick = _line_search_round(
+            rejected, pick, attempted = _line_search_round(
                 game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
-                force=may_force, workspace=workspace, force_from=1,
+                force=may_force if K > 0 else None, workspace=workspace, force_from=F,
             )
             iterations[idx] += 1
-            forced[idx] += (may_force & (pick != 0)).long()
+            forced[idx] += attempted.long()
             damped[idx] = pick != 0
             stalled[rejected] = True
             continue
         # Full steps for every active game first.
         full = x0.new_ones(idx.numel())
-        rejected, _ = _line_search_round(
+        rejected, _, _ = _line_search_round(
             game, x0, idx, full, state, settings, workspace=workspace
         )
         iterations[idx] += 1
@@ -296,9 +309,12 @@ def _solve(
         damped[rejected] = True
         # Rejected games try the shorter steps 2^-k, k = 1..K, keeping the longest that
         # makes progress: all in one batched call when they are few (a call's fixed cost
-        # dominates), else k = 1..3 first (where nearly all accepted steps lie).
+        # dominates), else k = 1..F-1 first (where nearly all accepted steps lie), then
+        # F..K. Every path gives a game the same decision (the first step that makes
+        # progress; else a forced attempt at the best of 2^-F..2^-K, counted once), so a
+        # game's solve does not depend on which games share its batch.
         few = rejected.numel() * K <= _FEW_CANDIDATES
-        for lo, hi in ((1, K),) if few else ((1, min(3, K)), (4, K)):
+        for lo, hi in ((1, K),) if few or F <= 1 else ((1, F - 1), (F, K)):
             if rejected.numel() == 0 or hi < lo:
                 continue
             G = hi - lo + 1
@@ -306,11 +322,11 @@ def _solve(
             scale = 0.5 ** torch.arange(lo, hi + 1, dtype=x0.dtype, device=x0.device)
             alpha = scale.repeat(rejected.numel())
             force = (forced[rejected] < settings.max_forced_steps) if hi == K else None
-            still, _ = _line_search_round(
-                game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace
+            still, _, attempted = _line_search_round(
+                game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace,
+                force_from=max(F - lo, 0),
             )
-            if force is not None:
-                forced[rejected] += force.long()
+            forced[rejected] += attempted.long()
             rejected = still
         stalled[rejected] = True
 
