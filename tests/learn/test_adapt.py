@@ -94,5 +94,5 @@ def test_impossible_fit_settings_raise_madg_errors(trained_run) -> None:
 
     data, result, _ = trained_run
     for steps, lr in ((-1, 0.05), (5, 0.0), (5, -1.0)):
-        with pytest.raises(InvalidValueError, match="steps >= 0 and lr > 0"):
+        with pytest.raises(InvalidValueError, match="steps >= 0 and a finite lr > 0"):
             adapt(result.model, data.split_subset("test"), observed=4, steps=steps, lr=lr)

@@ -41,6 +41,14 @@ def _write_settings(
     return write_json(settings_path(out), doc, overwrite=True)
 
 
+def _check_out(out: Path, overwrite: bool, inputs: Any = ()) -> None:
+    """Before any work: ``out`` and its ``<out>.settings.json`` can be written."""
+    from madg.data.io import check_output, settings_path
+
+    check_output(out, overwrite, inputs=inputs)
+    check_output(settings_path(out), overwrite=True, inputs=inputs)
+
+
 def _print(lines: list[str]) -> None:
     from rich.console import Console
 
@@ -65,12 +73,12 @@ class GenerateCommand(GenerateSettings):
 def run_generate(s: GenerateCommand) -> int:
     """Generate a data set (scenario, ECE sampling, split, statistics) into an HDF5 file."""
     from madg.data.generate import generate, resolve
-    from madg.data.io import check_output, save
+    from madg.data.io import save
     from madg.data.stats import format_stats
     from madg.progress import Progress
 
     plan = resolve(s)  # impossible settings fail before any work
-    check_output(s.out, s.overwrite)
+    _check_out(s.out, s.overwrite)
     t0 = time.perf_counter()
     head = f"{s.scenario}, {len(plan.episodes)} episodes"
     # A bar on a terminal; otherwise a line per stage and at each tenth of the work.
@@ -129,11 +137,11 @@ class ImportSettings:
 def run_import(s: ImportSettings) -> int:
     """Import the prior work's demo_data layout or generic .npz arrays into a madg data file."""
     from madg.data.convert import detect_format, import_arrays, import_demo_data
-    from madg.data.io import check_output, save
+    from madg.data.io import save
     from madg.data.stats import format_stats
     from madg.errors import DataError
 
-    check_output(s.out, s.overwrite, inputs=[s.source])
+    _check_out(s.out, s.overwrite, inputs=[s.source])
     fmt = detect_format(s.source) if s.format == "auto" else s.format
     if fmt == "demo_data":
         ds = import_demo_data(s.source, dt=0.1 if s.dt is None else s.dt, seed=s.seed,
@@ -169,9 +177,9 @@ class ExportSettings:
 def run_export(s: ExportSettings) -> int:
     """Export a madg data file to the prior work's demo_data layout or generic .npz arrays."""
     from madg.data.convert import export_arrays, export_demo_data
-    from madg.data.io import check_output, load
+    from madg.data.io import load
 
-    check_output(s.out, s.overwrite, inputs=[s.source])
+    _check_out(s.out, s.overwrite, inputs=[s.source])
     ds = load(s.source)
     fmt = s.format if s.format != "auto" else ("npz" if s.out.suffix == ".npz" else "demo_data")
     if fmt == "npz":
@@ -261,13 +269,13 @@ class MergeSettings:
 def run_merge(s: MergeSettings) -> int:
     """Merge shards of one run; the result equals the data set made in one run."""
     from madg.data.generate import expected_episodes, merge
-    from madg.data.io import check_output, load, save
+    from madg.data.io import load, save
     from madg.data.stats import format_stats
     from madg.errors import DataError
 
     if not s.shards:
         raise DataError("give the shard files to merge")
-    check_output(s.out, s.overwrite, inputs=s.shards)
+    _check_out(s.out, s.overwrite, inputs=s.shards)
     ds = merge([load(p) for p in s.shards])
     total = expected_episodes(ds)
     ranges = ds.stats.get("generation", {}).get("episode_ranges", [])

@@ -126,8 +126,15 @@ def run_train(s: TrainSettings) -> int:
     data = _load_dataset(s.data)
     extra = {"command": {k: (str(v) if isinstance(v, Path) else v)
                          for k, v in dataclasses.asdict(s).items() if k != "train"}}
-    result = train(data, cfg, s.out, resume=s.resume, progress=s.progress,
-                   log=None if s.progress else print, extra_settings=extra)
+    existed = s.out.exists()
+    try:
+        result = train(data, cfg, s.out, resume=s.resume, progress=s.progress,
+                       log=None if s.progress else print, extra_settings=extra)
+    except BaseException:
+        # A run that failed (or was interrupted) before its first file leaves no folder.
+        if not existed and s.out.is_dir() and not any(s.out.iterdir()):
+            s.out.rmdir()
+        raise
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 reports
         return 0
     if s.figures and result.history:

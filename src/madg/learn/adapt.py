@@ -10,6 +10,7 @@ fitting them one by one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import torch
@@ -112,9 +113,9 @@ def fit_embeddings(
     With ``restarts`` R > 0 the fit also starts from R random rows of the embedding
     table (seeded), all in one batch, and each episode keeps the start whose fit
     predicts its observed steps best."""
-    if steps < 0 or not lr > 0:
-        raise InvalidValueError(f"need steps >= 0 and lr > 0 for the embedding fit, got "
-                                f"steps {steps}, lr {lr}")
+    if steps < 0 or not 0 < lr < math.inf:
+        raise InvalidValueError(f"the adaptation (embedding fit) needs steps >= 0 and a "
+                                f"finite lr > 0, got steps {steps}, lr {lr}")
     emb = init.detach().clone()
     if steps == 0 or not bool(mask.any()):
         return emb, emb.new_zeros(0)
