@@ -96,3 +96,17 @@ def test_impossible_fit_settings_raise_madg_errors(trained_run) -> None:
     for steps, lr in ((-1, 0.05), (5, 0.0), (5, -1.0)):
         with pytest.raises(InvalidValueError, match="steps >= 0 and a finite lr > 0"):
             adapt(result.model, data.split_subset("test"), observed=4, steps=steps, lr=lr)
+
+
+def test_adapt_json_is_strict_json(tmp_path) -> None:
+    """A diverged number is written as null, never as a bare NaN (not JSON)."""
+    import json
+    import math
+
+    from madg.learn.checkpoint import write_json
+
+    write_json(tmp_path / "a.json", {"fitted": {"ade": math.nan, "fde": math.inf}, "k": [1.5]})
+    text = (tmp_path / "a.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(c)) == {
+        "fitted": {"ade": None, "fde": None}, "k": [1.5]}

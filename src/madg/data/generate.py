@@ -221,7 +221,8 @@ def resolve(settings: GenerateSettings) -> Plan:
         if s.population < cfg.num_agents:
             raise MadgError(f"population must have at least the {cfg.num_agents} agents of an "
                             f"episode, got {s.population}")
-    if len(s.split) != 3 or min(s.split) < 0 or abs(sum(s.split) - 1.0) > 1e-6:
+    if (len(s.split) != 3 or not all(math.isfinite(f) for f in s.split) or min(s.split) < 0
+            or abs(sum(s.split) - 1.0) > 1e-6):
         raise MadgError(f"split must be three fractions >= 0 that sum to 1, got {s.split}")
     if s.max_iterations < 1:
         raise MadgError(f"max_iterations must be >= 1, got {s.max_iterations}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import numbers
 import types
 import typing
@@ -64,6 +65,9 @@ def check_types(obj: Any, prefix: str = "") -> None:
             want = ("one of " + ", ".join(map(repr, choices)) if choices
                     else getattr(t, "__name__", str(t)))
             raise InvalidValueError(f"{prefix}{f.name} must be {want}, got {value!r}")
+        # No setting of training is meaningful as NaN or infinity.
+        if isinstance(value, float) and not math.isfinite(value):
+            raise InvalidValueError(f"{prefix}{f.name} must be a finite number, got {value}")
 
 
 Activation = Literal["silu", "softplus", "tanh", "relu"]
