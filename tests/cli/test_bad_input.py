@@ -12,10 +12,12 @@ import contextlib
 import hashlib
 import json
 import os
+import queue
 import signal
 import stat
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -194,6 +196,14 @@ CASES = [
     Case("process-noise-nan", (*GEN, "--process-noise", "nan", "--out", "{w}/x.h5"),
          "process"),
     Case("tolerance-nan", (*GEN, "--tolerance", "nan", "--out", "{w}/x.h5"), "tolerance"),
+    Case("control-noise-inf", (*GEN, "--sampling", "isotropic", "--control-noise", "inf",
+                               "--out", "{w}/x.h5"), "control_noise"),
+    Case("dt-inf", (*GEN, "--dt", "inf", "--out", "{w}/x.h5"), "dt"),
+    Case("split-nan", (*GEN, "--split", "nan", "0.5", "0.5", "--out", "{w}/x.h5"), "split"),
+    Case("options-nan", (*GEN, "--options", '{"path_length": [NaN, 7]}', "--out", "{w}/x.h5"),
+         "path_length"),
+    Case("train-lr-nan", ("train", D, "--out", "{w}/r", "--lr", "nan"), "lr"),
+    Case("train-weight-inf", ("train", D, "--out", "{w}/r", "--w-ece", "inf"), "finite"),
     # import's split
     Case("import-split-sum", ("import", N, "--split", "0.5", "0.5", "0.5", "--out", "{w}/i.h5"),
          "split"),
@@ -298,7 +308,17 @@ def test_interruption_is_clean(sig: int, code: int, tmp_path: Path) -> None:
     """An interrupted generation prints one line, exits 128 + signal, leaves no file."""
     proc = _spawn(["generate", "--scenario", "crossing", "--episodes", "3000", "--seed", "0",
                    "--batch-size", "50", "--out", str(tmp_path / "big.h5")], tmp_path)
-    time.sleep(8.0)
+    # Signal once the generation is under way (its first progress line), not while the
+    # interpreter is still importing torch: a fixed sleep raced on a loaded machine.
+    first: queue.Queue[str] = queue.Queue()
+    assert proc.stdout is not None
+    threading.Thread(target=lambda: first.put(proc.stdout.readline()), daemon=True).start()
+    try:
+        assert first.get(timeout=300), "no progress line"
+    except queue.Empty:
+        proc.kill()
+        pytest.fail("the generation printed no progress within 300 s")
+    time.sleep(2.0)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err

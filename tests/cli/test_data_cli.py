@@ -124,7 +124,8 @@ def test_export_and_import_round_trip(tiny, tmp_path, capsys):
     rc, _, _ = _run(capsys, "export", tiny, "--out", tmp_path / "demo.h5", "--format", "demo_data")
     assert rc == 0
     rc, _, _ = _run(capsys, "import", tmp_path / "demo.h5", "--out", tmp_path / "c.h5")
-    assert rc == 0 and load(tmp_path / "c.h5").dynamics == "unicycle"
+    # The layout has no dynamics field: madg's export records them, so they come back.
+    assert rc == 0 and load(tmp_path / "c.h5").dynamics == a.dynamics == "double_integrator"
 
 
 def test_import_of_wrong_shaped_arrays(tmp_path, capsys):

@@ -100,5 +100,8 @@ def test_learning_commands_report_bad_input(data_file: Path, tmp_path: Path,
     run.mkdir()
     (run / "last.pt").write_bytes(b"garbage")
     assert main(["adapt", str(run), str(data_file), "--out", str(tmp_path / "a")]) == 1
+    assert "no best.pt" in capsys.readouterr().err  # --checkpoint best means best.pt
+    assert main(["adapt", str(run), str(data_file), "--out", str(tmp_path / "a"),
+                 "--checkpoint", "last"]) == 1
     assert "corrupt checkpoint" in capsys.readouterr().err
     assert main(["plot", "run", str(tmp_path / "nowhere")]) == 1

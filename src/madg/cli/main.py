@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib
+import os
 import signal
 import sys
 import threading
@@ -209,15 +210,17 @@ def main(argv: list[str] | None = None) -> int:
     from madg.errors import MadgError
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    cmds = commands()
-    if not argv:  # no command: the list of commands, and a failing status
-        with contextlib.suppress(SystemExit):
-            parse(["--help"], cmds)
-        return 2
-    name = _name_of(cmds, argv)
-    prog = f"madg{' ' + name if name else ''}"
+    # Interruptions are clean from here on, also while the commands' modules (torch) load.
+    name, prog = None, "madg"
     try:
         with _sigterm_raises():
+            cmds = commands()
+            if not argv:  # no command: the list of commands, and a failing status
+                with contextlib.suppress(SystemExit):
+                    parse(["--help"], cmds)
+                return 2
+            name = _name_of(cmds, argv)
+            prog = f"madg{' ' + name if name else ''}"
             name, settings = parse(argv, cmds)
             result = cmds[name].run(settings)
     # madg's own errors, and files that are missing, present or locked: one line
@@ -237,6 +240,12 @@ def main(argv: list[str] | None = None) -> int:
     except Terminated:
         print(f"{prog}: terminated (SIGTERM); temporary files removed", file=sys.stderr)
         return 128 + signal.SIGTERM
+    except BrokenPipeError:
+        # The reader of stdout went away (``madg ... | head``): stop quietly, as a
+        # process killed by SIGPIPE would; later writes to stdout go nowhere.
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     return int(result) if isinstance(result, int) else 0
 
 

@@ -51,7 +51,7 @@ def _check_options(split: Sequence[float], radius: float) -> None:
         raise InvalidValueError(f"split must be three fractions >= 0 that sum to 1, got "
                                 f"{tuple(split)}")
     if not 0 < radius < math.inf:
-        raise InvalidValueError(f"radius must be a finite number > 0, got {radius}")
+        raise InvalidValueError(f"radius must be > 0 and finite, got {radius}")
 
 
 def _check_dt(dt: float | None, path: Path) -> None:

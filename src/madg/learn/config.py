@@ -65,9 +65,10 @@ def check_types(obj: Any, prefix: str = "") -> None:
             want = ("one of " + ", ".join(map(repr, choices)) if choices
                     else getattr(t, "__name__", str(t)))
             raise InvalidValueError(f"{prefix}{f.name} must be {want}, got {value!r}")
-        # No setting of training is meaningful as NaN or infinity.
+        # No setting of training is meaningful as NaN or infinity. (A MadgError, not a
+        # ValueError: tyro would catch that inside a nested config and print a box.)
         if isinstance(value, float) and not math.isfinite(value):
-            raise InvalidValueError(f"{prefix}{f.name} must be a finite number, got {value}")
+            raise MadgError(f"{prefix}{f.name} must be a finite number, got {value}")
 
 
 Activation = Literal["silu", "softplus", "tanh", "relu"]
