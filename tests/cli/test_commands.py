@@ -180,7 +180,7 @@ def test_bad_settings_of_the_commands_are_one_line_errors(
          "radius must be > 0"),
         (["plot", "dataset", str(data), "--out", str(tmp_path / "f"), "--max-episodes", "0"],
          "max_episodes must be >= 1"),
-        (["bench", "solver", "--threads", "-2"], "threads >= 0"),
+        (["bench", "solver", "--threads", "-2"], "threads must be >= 0"),
     ]
     capsys.readouterr()
     for argv, needle in cases:
