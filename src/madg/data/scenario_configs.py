@@ -4,6 +4,7 @@ of a configuration (:func:`check_config`). The builders and the registry are in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -123,10 +124,48 @@ class MaxEntConfig:
     """With random_initial: each initial heading turns by up to this (rad)."""
 
 
+def _number(v: Any, integer: bool) -> bool:
+    if isinstance(v, bool):
+        return False
+    if integer:
+        return isinstance(v, int) or (isinstance(v, float) and v.is_integer())
+    return isinstance(v, int | float)
+
+
+def coerce_option(scenario: str, name: str, v: Any, default: Any) -> Any:
+    """``v`` as the type of the parameter's default; a value of another type (null, a
+    string for a number, 2.5 for an integer) raises MadgError instead of being cast."""
+    if isinstance(default, tuple):
+        if (not isinstance(v, list | tuple) or len(v) != len(default)
+                or not all(_number(x, False) for x in v)):
+            raise MadgError(f"{scenario}: {name} must be a range [low, high] of two numbers, "
+                            f"got {v!r}")
+        return tuple(float(x) for x in v)
+    if isinstance(default, bool):
+        if not isinstance(v, bool):
+            raise MadgError(f"{scenario}: {name} must be true or false, got {v!r}")
+        return v
+    if isinstance(default, int):
+        if not _number(v, True):
+            raise MadgError(f"{scenario}: {name} must be an integer, got {v!r}")
+        return int(v)
+    if isinstance(default, float):
+        if not _number(v, False):
+            raise MadgError(f"{scenario}: {name} must be a number, got {v!r}")
+        return float(v)
+    return v
+
+
 def check_config(name: str, cfg: Any) -> None:
     """Raise MadgError naming the first impossible parameter of a configuration."""
+    # The horizon first: its message is the one bound (>= 1) for every value below it.
+    if cfg.horizon < 1:
+        raise MadgError(f"{name}: horizon must be >= 1, got {cfg.horizon}")
     for f in fields(cfg):
         v = getattr(cfg, f.name)
+        values = v if isinstance(v, tuple) else (v,)
+        if any(isinstance(x, float) and not math.isfinite(x) for x in values):
+            raise MadgError(f"{name}: {f.name} must be finite, got {v}")
         if isinstance(v, tuple):
             if len(v) != 2 or not v[0] <= v[1]:
                 raise MadgError(f"{name}: {f.name} must be a range (low, high) with low <= "
@@ -137,8 +176,6 @@ def check_config(name: str, cfg: Any) -> None:
             continue
         elif isinstance(v, int | float) and v < 0:
             raise MadgError(f"{name}: {f.name} must be >= 0, got {v}")
-    if cfg.horizon < 1:
-        raise MadgError(f"{name}: horizon must be >= 1, got {cfg.horizon}")
     if not cfg.dt > 0:
         raise MadgError(f"{name}: dt must be > 0, got {cfg.dt}")
     if isinstance(cfg, CrossingConfig):

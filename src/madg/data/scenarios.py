@@ -40,6 +40,7 @@ from madg.data.scenario_configs import (
     NavigationCosts,
     Range,
     check_config,
+    coerce_option,
 )
 from madg.errors import DataError, MadgError
 from madg.game.game import Game
@@ -326,10 +327,10 @@ class Scenario:
                 f"{', '.join(sorted(known))}"
             )
         cfg = self.config_type()
-        kw = {}
-        for k, v in merged.items():
-            default = getattr(cfg, k)
-            kw[k] = tuple(float(x) for x in v) if isinstance(default, tuple) else type(default)(v)
+        # Every given value is checked, also an option that an override replaces.
+        for k, v in dict(options or {}).items():
+            coerce_option(self.name, k, v, getattr(cfg, k))
+        kw = {k: coerce_option(self.name, k, v, getattr(cfg, k)) for k, v in merged.items()}
         cfg = replace(cfg, **kw)
         check_config(self.name, cfg)
         return cfg
