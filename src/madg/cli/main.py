@@ -52,6 +52,7 @@ MODULES = (
     "madg.cli.learn_commands",
     "madg.cli.evaluate_commands",
     "madg.cli.infer_commands",
+    "madg.cli.game_commands",
 )
 
 

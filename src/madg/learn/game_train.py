@@ -273,9 +273,11 @@ def train_game_cost(
     settings: GameTrainSettings | None = None,
     split: str = "train",
     log: Callable[[str], None] | None = None,
+    on_epoch: Callable[[EpochMetrics], None] | None = None,
 ) -> GameModel:
     """Train the learned game cost on the ``split`` episodes of ``data``; same seed,
-    same numbers."""
+    same numbers. ``log`` gets one line per epoch (and one per recovery);
+    ``on_epoch`` each finished epoch's metrics (a command writes them as they come)."""
     s = settings or GameTrainSettings()
     train = data.split_subset(split) if split != "all" else data
     if train.num_episodes == 0:
@@ -405,6 +407,8 @@ def train_game_cost(
                           nonfinite_steps=nonfinite, lr=opt.param_groups[0]["lr"],
                           seconds=time.perf_counter() - start, recovered=recoveries > 0)
         model.history.append(m_)
+        if on_epoch is not None:
+            on_epoch(m_)
         if log:
             log(f"epoch {epoch + 1}/{s.epochs}: nll {m_.nll:.4f} emb {m_.embedding:.4f} "
                 f"dyn {m_.dynamics:.4f} skipped {skipped} nonfinite {nonfinite} "

@@ -1,0 +1,210 @@
+"""Commands of the learned game (issue 12): ``madg train-game`` and ``madg plot game``.
+
+``madg train-game DATA --out RUN_DIR`` trains the learned N-agent game cost
+(:func:`madg.learn.game_train.train_game_cost`) on any madg data file, with controls or
+without: controls are inverted from the data's dynamics when it names built-in ones,
+and latent controls are learned with a DynamicsNet otherwise (``--control-dim`` sets
+their size; for known dynamics it is the model's). The run directory gets
+``settings.json`` (the resolved settings), ``game_model.pt`` (a ``weights_only``
+checkpoint, :mod:`madg.learn.game_checkpoint`) and ``metrics.csv`` (one row per epoch,
+written as the epochs finish).
+
+``madg plot game RUN_DIR DATA --episode E --step T --out FILE.png`` draws one agent's
+learned stage cost over positions beside the true one (:mod:`madg.plotting.game`).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from madg.cli.main import Command
+from madg.errors import DataError, InvalidValueError
+from madg.learn.game_train import GameTrainSettings
+
+MODEL_FILE = "game_model.pt"
+METRICS_FILE = "metrics.csv"
+SETTINGS_FILE = "settings.json"
+
+
+@dataclass(frozen=True)
+class TrainGameSettings:
+    """Train the learned N-agent game cost through the equilibrium likelihood.
+
+    The training settings are :class:`~madg.learn.game_train.GameTrainSettings`'s fields
+    (``--epochs``, ``--seed``, ``--control-dim``, ``--goal-conditioned``, ``--lr``, ...)."""
+
+    data: tyro.conf.Positional[Path]
+    """Data file (its train split trains the game)."""
+    out: Path
+    """Run directory: settings.json, game_model.pt and metrics.csv."""
+    train: Annotated[GameTrainSettings, tyro.conf.arg(name="")] = field(
+        default_factory=GameTrainSettings)
+    """The training settings (written resolved to settings.json)."""
+    device: str = "cpu"
+    """torch device; the learned game trains on the CPU (its LQ passes are small and
+    sequential in time), so only "cpu" is accepted for now."""
+    threads: int | None = None
+    """torch CPU threads (default torch's)."""
+    overwrite: bool = False
+    """Replace a model already in --out (else an error)."""
+    progress: bool = True
+    """Show the progress: a bar on a terminal, one line per epoch otherwise."""
+
+
+def _load(path: Path) -> Any:
+    from madg.data.io import load
+
+    if not Path(path).exists():
+        raise FileNotFoundError(f"no data file {path}")
+    return load(Path(path))
+
+
+def resolve_game_settings(data: Any, s: GameTrainSettings) -> GameTrainSettings:
+    """The settings with the dynamics mode and the control size made explicit for this
+    data (what the run will use; written to settings.json). One-line errors for a
+    ``control_dim`` the data contradicts."""
+    from madg.game.dynamics import dynamics_by_name
+    from madg.learn.game_train import resolve_dynamics
+
+    mode = resolve_dynamics(data, s)
+    if mode == "known":
+        m = int(dynamics_by_name(data.dynamics, data.dt).control_dim)
+        source = f"the {data.dynamics} dynamics"
+    elif data.controls is not None:
+        m = int(data.controls.shape[-1])
+        source = "the recorded controls"
+    else:
+        m = s.control_dim or 2
+        source = ""
+    if s.control_dim is not None and s.control_dim != m and source:
+        raise InvalidValueError(f"--control-dim {s.control_dim} contradicts {source} "
+                                f"({m} per agent); leave it out")
+    if s.goal_conditioned and "goal" not in data.params:
+        raise DataError("--goal-conditioned needs the data's goals (params['goal']); this "
+                        "data set has none")
+    return replace(s, dynamics=mode, control_dim=m)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+def run_train_game(s: TrainGameSettings) -> int:
+    """Train the learned N-agent game cost through the equilibrium likelihood."""
+    import torch
+
+    import madg
+    from madg.data.io import write_json
+    from madg.learn.game_checkpoint import save_game_model
+    from madg.learn.game_train import EpochMetrics, train_game_cost
+    from madg.progress import Progress
+
+    if s.device != "cpu":
+        raise InvalidValueError(f"train-game runs on the CPU only, got --device {s.device}")
+    if s.threads is not None:
+        if s.threads < 1:
+            raise InvalidValueError(f"threads must be >= 1, got {s.threads}")
+        torch.set_num_threads(s.threads)
+    out = Path(s.out)
+    if out.exists() and not out.is_dir():
+        raise InvalidValueError(f"--out {out} exists and is not a folder")
+    if (out / MODEL_FILE).exists() and not s.overwrite:
+        raise FileExistsError(f"{out / MODEL_FILE} exists (pass --overwrite to replace it)")
+    data = _load(s.data)
+    resolved = resolve_game_settings(data, s.train)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / SETTINGS_FILE, {
+        "command": "train-game",
+        "madg_version": madg.__version__,
+        "data": str(s.data),
+        "settings": _jsonable({**{k: v for k, v in dataclasses.asdict(s).items()
+                                  if k != "train"}, "train": dataclasses.asdict(resolved)}),
+        "data_summary": {"episodes": data.num_episodes, "agents": data.num_agents,
+                         "horizon": data.horizon, "dt": data.dt, "dynamics": data.dynamics,
+                         "controls_recorded": data.controls is not None},
+    })
+    columns = [f.name for f in dataclasses.fields(EpochMetrics)]
+    metrics = out / METRICS_FILE
+    tmp = metrics.with_name(f".{metrics.name}.tmp{os.getpid()}")
+    with tmp.open("w", newline="") as fh, Progress("train-game", total=resolved.epochs,
+                                                   enabled=s.progress, every_step=True) as bar:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+
+        def on_epoch(m: EpochMetrics) -> None:
+            writer.writerow(dataclasses.asdict(m))
+            fh.flush()
+            bar.update(m.epoch + 1, info=f"nll {m.nll:.4f} dyn {m.dynamics:.4f} "
+                       f"skipped {m.skipped_games}")
+
+        def log(line: str) -> None:
+            if "recovered" in line:  # a recovery is always said, progress or not
+                bar.log(line)
+            elif not s.progress:
+                print(line)
+
+        model = train_game_cost(data, resolved, log=log, on_epoch=on_epoch)
+    os.replace(tmp, metrics)
+    save_game_model(model, out / MODEL_FILE)
+    last = model.history[-1] if model.history else None
+    print(f"trained {len(model.history)} epochs ({model.dynamics_name} dynamics, "
+          f"{model.control_dim} controls per agent)"
+          + (f"; last nll {last.nll:.4f}" if last else "") + f"; wrote {out}")
+    return 0
+
+
+# ---- plot game ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlotGameSettings:
+    """Draw one agent's learned stage cost over positions beside the true one."""
+
+    run: tyro.conf.Positional[Path]
+    """Run directory of ``madg train-game`` (its game_model.pt)."""
+    data: tyro.conf.Positional[Path]
+    """Data file of the episode to draw."""
+    out: Path
+    """PNG file to write."""
+    episode: int = 0
+    """Episode (row of the data file)."""
+    step: int = 0
+    """Step whose positions place the other agents (and the agent's velocity)."""
+    agent: int = 0
+    """The agent whose cost is drawn."""
+    resolution: int = 81
+    """Grid points per axis."""
+    margin: float = 2.0
+    """Metres added around the episode's positions."""
+
+
+def run_plot_game(s: PlotGameSettings) -> int:
+    """Draw one agent's learned stage cost over positions beside the true one."""
+    from madg.learn.game_checkpoint import load_game_model
+    from madg.plotting.game import plot_game_cost
+
+    model = load_game_model(Path(s.run) / MODEL_FILE)
+    data = _load(s.data)
+    path = plot_game_cost(model, data, s.out, episode=s.episode, step=s.step, agent=s.agent,
+                          resolution=s.resolution, margin=s.margin)
+    print(f"wrote {path}")
+    return 0
+
+
+COMMANDS = {
+    "train-game": Command(TrainGameSettings, run_train_game),
+    "plot game": Command(PlotGameSettings, run_plot_game),
+}
