@@ -36,27 +36,46 @@ def test_one_step_likelihood_is_the_closed_form_gaussian() -> None:
 
 
 def test_every_parameter_gets_a_gradient_and_a_detached_cost_none() -> None:
+    """Every parameter of the cost, the embeddings and the learned dynamics
+    (DynamicsNet) gets a non-zero finite gradient from the equilibrium likelihood,
+    except the networks' output biases: constant offsets of a cost, and of the dynamics'
+    step, which the expansion only sees through its derivatives (they get none, and
+    must get none)."""
     net = GameCostNet(GameCostSpec(terminal=True))
     dyn = LearnedDynamics(4, 2, 0.1)
     B, T, N = 3, 6, 2
     x, u = torch.randn(B, T + 1, N, 4), torch.randn(B, T, N, 2)
     e = torch.randn(B, N, 8, requires_grad=True)
     lik = game_log_likelihood(net, dyn.jacobians, x, u, e)
+    assert bool(lik.ok.all())
     lik.log_prob.sum().backward()
-    for name, p in [*net.named_parameters(), *dyn.named_parameters()]:
-        if name in ("self_net.out.bias", "pair_net.out.bias", "terminal_net.out.bias",
-                    "net.net.out.bias"):
-            continue  # constant offsets: the cost's and the dynamics' (only its Jacobians enter)
-        assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
-    assert e.grad is not None and float(e.grad.abs().sum()) > 0
-    # negative control: a detached cost passes no gradient to its parameters
-    net.zero_grad()
+    offsets = {"self_net.out.bias", "pair_net.out.bias", "terminal_net.out.bias",
+               "dynamics.net.net.out.bias"}
+    named = [*net.named_parameters(), *[(f"dynamics.{k}", p) for k, p in dyn.named_parameters()]]
+    assert len(named) > 20
+    for name, p in named:
+        if name in offsets:
+            assert p.grad is None or float(p.grad.abs().sum()) == 0.0, name
+            continue
+        assert p.grad is not None and bool(torch.isfinite(p.grad).all()), name
+        assert float(p.grad.abs().sum()) > 0, name
+    assert e.grad is not None and bool(torch.isfinite(e.grad).all())
+    assert bool((e.grad.abs().sum(-1) > 0).all())  # every agent's own embedding
+    # negative control: a detached cost passes no gradient to its parameters, while the
+    # embeddings' and the dynamics' gradients still flow (the graph is there)
+    net.zero_grad(set_to_none=True)
+    dyn.zero_grad(set_to_none=True)
+    e.grad = None
     for p in net.parameters():
         p.requires_grad_(False)
-    e2 = e.detach()
-    lik = game_log_likelihood(net, DoubleIntegrator(0.1).jacobians, x, u, e2)
+    lik = game_log_likelihood(net, dyn.jacobians, x, u, e)
+    lik.log_prob.sum().backward()
+    assert all(p.grad is None for p in net.parameters())
+    assert e.grad is not None and float(e.grad.abs().sum()) > 0
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in dyn.parameters())
+    # and with the embeddings detached as well, nothing of the cost is left to train
+    lik = game_log_likelihood(net, DoubleIntegrator(0.1).jacobians, x, u, e.detach())
     assert not lik.log_prob.requires_grad
-    assert all(p.grad is None or float(p.grad.abs().sum()) == 0 for p in net.parameters())
 
 
 def test_likelihood_is_invariant_to_the_batch() -> None:

@@ -110,8 +110,11 @@ def test_a_non_finite_epoch_is_replayed_once_with_a_smaller_step(monkeypatch) ->
         return type(out)(out.log_prob * float("nan"), out.ok, out.shift)
 
     monkeypatch.setattr(game_train, "game_log_likelihood", broken)
-    with pytest.raises(NonFiniteError, match="epoch 0"):
-        train_game_cost(_data(), FAST)
+    lines = []
+    with pytest.raises(NonFiniteError, match="epoch 0") as err:
+        train_game_cost(_data(), FAST, log=lines.append)
+    assert "\n" not in str(err.value)  # one line for the command's error
+    assert sum("recovered" in s for s in lines) == 1  # one replay, said, then the stop
 
 
 @pytest.mark.parametrize("N", [2, 3, 4])
