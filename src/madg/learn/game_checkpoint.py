@@ -30,6 +30,8 @@ def game_model_state(model: GameModel) -> dict[str, Any]:
     """The checkpoint's contents: tensors, state dicts and plain dicts only."""
     dyn = model.dynamics
     learned = isinstance(dyn, LearnedDynamics)
+    dyn_state = ({k: v.detach().cpu() for k, v in dyn.state_dict().items()}
+                 if isinstance(dyn, LearnedDynamics) else None)
     return {
         "format": FORMAT,
         "version": VERSION,
@@ -41,8 +43,7 @@ def game_model_state(model: GameModel) -> dict[str, Any]:
             "state_dim": int(dyn.state_dim),
             "control_dim": int(dyn.control_dim),
             "hidden": int(model.settings.dynamics_hidden),
-            "state": ({k: v.detach().cpu() for k, v in dyn.state_dict().items()}
-                      if learned else None),
+            "state": dyn_state,
         },
         "dt": float(model.dt),
         "embeddings": model.embeddings.detach().cpu(),
