@@ -127,12 +127,15 @@ def plot_game_cost(model: Any, data: Dataset, path: Path, episode: int = 0, step
         top = float(torch.quantile(grid.flatten(), 0.98))
         im = ax.imshow(grid.numpy(), origin="lower", extent=extent, cmap="viridis",
                        vmin=0.0, vmax=max(top, 1e-9), aspect="equal")
-        ax.contour(gx.numpy(), gy.numpy(), grid.numpy(), levels=12, colors="white",
-                   linewidths=0.4, alpha=0.6)
+        ax.contour(gx.numpy(), gy.numpy(), grid.numpy(),
+                   levels=torch.linspace(0.0, max(top, 1e-9), 12)[1:].tolist(),
+                   colors="white", linewidths=0.4, alpha=0.6)
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="cost - min (capped at 98 %)")
         for j in range(N):
             c = colours(j % 10)
             ax.plot(xs[:, j, px], xs[:, j, py], "--", color=c, lw=1.0, alpha=0.8)
+            ax.plot(float(xs[0, j, px]), float(xs[0, j, py]), "^", color=c, ms=6,
+                    mec="black", mew=0.5)  # the path's start
             marker = "*" if j == agent else "o"
             ax.plot(float(xs[step, j, px]), float(xs[step, j, py]), marker, color=c,
                     ms=13 if j == agent else 9, mec="black",
@@ -146,6 +149,7 @@ def plot_game_cost(model: Any, data: Dataset, path: Path, episode: int = 0, step
         ax.set_ylabel("y (m)")
         ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
     fig.suptitle(f"agent {agent}'s stage cost over its position, episode {episode}, step "
-                 f"{step} (others at their step-{step} states)", fontsize=11)
+                 f"{step} (others at their step-{step} states; dashed: the paths, triangles: their "
+                 "starts)", fontsize=11)
     fig.tight_layout()
     return save_figure(fig, Path(path))
