@@ -108,17 +108,19 @@ def _log_likelihood(Q: Tensor, R: Tensor, xs: Tensor, us: Tensor) -> Tensor:
     return lik.log_prob.mean()
 
 
-_START = (torch.eye(2).repeat(N, 1, 1), (0.5 ** 0.5) * torch.eye(2).repeat(N, 1, 1))
+def _start() -> tuple[Tensor, Tensor]:
+    """Cholesky factors of S = I and P = I / 2 (built at call time: float64 in tests)."""
+    return torch.eye(2).repeat(N, 1, 1), (0.5 ** 0.5) * torch.eye(2).repeat(N, 1, 1)
 
 
 def _start_costs() -> tuple[Tensor, Tensor]:
-    Ls, Lp = _START
+    Ls, Lp = _start()
     return _joint_Q(Ls @ Ls.mT, Lp @ Lp.mT), torch.ones(N)
 
 
 def _fit(xs: Tensor, us: Tensor, steps: int = 60) -> tuple[Tensor, Tensor]:
     """Maximum likelihood of the quadratic cost, from S = I, P = I / 2, R = 1."""
-    Ls, Lp = (v.clone().requires_grad_(True) for v in _START)
+    Ls, Lp = (v.requires_grad_(True) for v in _start())
     rho = torch.zeros(N, requires_grad=True)
     tril = torch.tril(torch.ones(2, 2))
 
