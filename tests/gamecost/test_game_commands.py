@@ -85,3 +85,53 @@ def test_checkpoint_round_trip_is_weights_only_and_atomic(tmp_path: Path) -> Non
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(DataError, match="cannot read"):
         load_game_model(tmp_path / "bad.pt")
+
+
+def test_cost_grid_is_the_learned_cost_with_the_agent_moved() -> None:
+    """The heat map's values are the network's cost of the joint state with only the
+    drawn agent's position changed (an independent evaluation at one grid point)."""
+    from madg.plotting.game import cost_grids
+
+    data = goal_seeking(E=8, T=8, N=3, seed=3)
+    model = train_game_cost(data, GameTrainSettings(epochs=1, batch_size=4, hidden=8,
+                                                    embedding_dim=2))
+    gx, gy, learned, true = cost_grids(model, data, episode=0, step=2, agent=1,
+                                       resolution=9)
+    assert true is None  # the goal-seeking builder's game is not a scenario's
+    assert float(learned.min()) == 0.0 and learned.shape == (9, 9)
+    x = data.states[0, 2].clone().float().unsqueeze(0).repeat(2, 1, 1)
+    x[0, 1, :2] = torch.stack([gx[6], gy[3]]).float()  # column 6, row 3
+    x[1, 1, :2] = torch.stack([gx[0], gy[0]]).float()
+    e = model.embeddings[0].unsqueeze(0).expand(2, 3, -1)
+    with torch.no_grad():
+        c = model.cost.value(x, x.new_zeros(2, 3, 2), e)[:, 1].double()
+    torch.testing.assert_close(learned[3, 6] - learned[0, 0], c[0] - c[1], rtol=1e-4,
+                               atol=1e-5)
+    # negative control: rows are y, columns x (the transposed point differs)
+    assert abs(float(learned[6, 3] - learned[3, 6])) > 1e-6
+
+
+def test_plot_game_draws_the_true_crossing_cost_beside_the_learned(tmp_path: Path) -> None:
+    """On crossing data the true panel is the scenario's cost with the episode's
+    private parameters: over the grid it is lowest near the drawn agent's goal."""
+    from madg.data.io import load
+    from madg.plotting.game import cost_grids
+
+    path = tmp_path / "crossing.h5"
+    assert main(["generate", "--scenario", "crossing", "--episodes", "5", "--seed", "0",
+                 "--horizon", "20", "--out", str(path)]) == 0
+    data = load(path)
+    run = tmp_path / "run"
+    assert main(["train-game", str(path), "--out", str(run), "--epochs", "1",
+                 "--hidden", "8", "--embedding-dim", "2"]) == 0
+    model = load_game_model(run / "game_model.pt")
+    gx, gy, _, true = cost_grids(model, data, episode=0, step=0, agent=0, resolution=41,
+                                 margin=3.0)
+    assert true is not None
+    row, col = divmod(int(true.argmin()), 41)
+    goal = data.params["goal"][0, 0]
+    spacing = float(gx[1] - gx[0]) + float(gy[1] - gy[0])
+    assert abs(float(gx[col] - goal[0])) + abs(float(gy[row] - goal[1])) < 1.0 + spacing
+    png = tmp_path / "cost.png"
+    assert main(["plot", "game", str(run), str(path), "--out", str(png)]) == 0
+    assert png.stat().st_size > 1000
