@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -137,9 +136,10 @@ def run_train_game(s: TrainGameSettings) -> int:
                          "controls_recorded": data.controls is not None},
     })
     columns = [f.name for f in dataclasses.fields(EpochMetrics)]
+    # metrics.csv grows by a row per finished epoch (flushed: it can be watched, and a
+    # run that stops keeps the epochs it finished)
     metrics = out / METRICS_FILE
-    tmp = metrics.with_name(f".{metrics.name}.tmp{os.getpid()}")
-    with tmp.open("w", newline="") as fh, Progress("train-game", total=resolved.epochs,
+    with metrics.open("w", newline="") as fh, Progress("train-game", total=resolved.epochs,
                                                    enabled=s.progress, every_step=True) as bar:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
@@ -157,7 +157,6 @@ def run_train_game(s: TrainGameSettings) -> int:
                 print(line)
 
         model = train_game_cost(data, resolved, log=log, on_epoch=on_epoch)
-    os.replace(tmp, metrics)
     save_game_model(model, out / MODEL_FILE)
     last = model.history[-1] if model.history else None
     print(f"trained {len(model.history)} epochs ({model.dynamics_name} dynamics, "
