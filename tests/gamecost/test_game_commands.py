@@ -1,0 +1,137 @@
+"""Smoke runs of ``madg train-game`` and ``madg plot game`` on tiny budgets, and the
+game-model checkpoint (weights_only, atomic, same predictions after a round trip)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from madg.cli.main import main
+from madg.data.io import save
+from madg.errors import DataError
+from madg.learn.game_checkpoint import load_game_model, save_game_model
+from madg.learn.game_train import GameTrainSettings, train_game_cost
+from madg.testing import goal_seeking
+
+TINY = ["--epochs", "2", "--batch-size", "4", "--hidden", "8", "--embedding-dim", "2"]
+
+
+def _data(tmp: Path, name: str, **kw: object) -> Path:
+    ds = goal_seeking(E=10, T=10, N=2, seed=0, **kw)  # type: ignore[arg-type]
+    return save(ds, tmp / name)
+
+
+def test_train_game_on_state_only_data_with_known_dynamics(tmp_path: Path, capsys) -> None:
+    path = _data(tmp_path, "states.h5", controls=False)
+    run = tmp_path / "run"
+    assert main(["train-game", str(path), "--out", str(run), *TINY]) == 0
+    out = capsys.readouterr().out
+    assert "train-game: 2/2" in out  # one progress line per epoch off a terminal
+    settings = json.loads((run / "settings.json").read_text())["settings"]["train"]
+    assert settings["dynamics"] == "known" and settings["control_dim"] == 2
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    assert all(torch.isfinite(torch.tensor(float(r["nll"]))) for r in rows)
+    model = load_game_model(run / "game_model.pt")
+    assert not model.learned_dynamics and len(model.history) == 2
+    # a second run into the same folder needs --overwrite (one-line error otherwise)
+    assert main(["train-game", str(path), "--out", str(run), *TINY]) == 1
+    assert "--overwrite" in capsys.readouterr().err
+    # and a control size that contradicts the known dynamics is refused
+    assert main(["train-game", str(path), "--out", str(tmp_path / "r2"), "--control-dim",
+                 "3", *TINY]) == 1
+    assert "contradicts" in capsys.readouterr().err
+
+
+def test_train_game_on_unknown_dynamics_learns_latent_controls(tmp_path: Path, capsys) -> None:
+    ds = dataclasses.replace(goal_seeking(E=10, T=10, N=2, seed=1), controls=None,
+                             dynamics="unknown")
+    path = save(ds, tmp_path / "unknown.h5")
+    run = tmp_path / "run"
+    assert main(["train-game", str(path), "--out", str(run), "--control-dim", "3", *TINY]) == 0
+    settings = json.loads((run / "settings.json").read_text())["settings"]["train"]
+    assert settings["dynamics"] == "learned" and settings["control_dim"] == 3
+    model = load_game_model(run / "game_model.pt")
+    assert model.learned_dynamics and model.control_dim == 3
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert len(rows) == 2 and all(float(r["dynamics"]) == float(r["dynamics"]) for r in rows)
+    png = tmp_path / "cost.png"
+    assert main(["plot", "game", str(run), str(path), "--episode", "9", "--step", "3",
+                 "--out", str(png), "--resolution", "20"]) == 0
+    assert png.stat().st_size > 1000
+
+
+def test_checkpoint_round_trip_is_weights_only_and_atomic(tmp_path: Path) -> None:
+    data = goal_seeking(E=8, T=8, N=2, seed=2)
+    model = train_game_cost(data, GameTrainSettings(epochs=1, batch_size=4, hidden=8,
+                                                    embedding_dim=2))
+    path = save_game_model(model, tmp_path / "m.pt")
+    raw = torch.load(path, weights_only=True)  # plain containers and tensors only
+    assert isinstance(raw["settings"], dict) and isinstance(raw["cost_spec"], dict)
+    assert not list(tmp_path.glob(".m.pt.tmp*"))  # no temporary left behind
+    back = load_game_model(path)
+    x = data.states[:2, 0].float()
+    e = model.embeddings[:2]
+    u = x.new_zeros(2, 2, 2)
+    torch.testing.assert_close(back.cost.value(x, u, e), model.cost.value(x, u, e))
+    torch.testing.assert_close(back.embeddings, model.embeddings)
+    assert back.settings == model.settings and back.history == model.history
+    # negative control: a file that is not a checkpoint is refused in one line
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match="cannot read"):
+        load_game_model(tmp_path / "bad.pt")
+
+
+def test_cost_grid_is_the_learned_cost_with_the_agent_moved() -> None:
+    """The heat map's values are the network's cost of the joint state with only the
+    drawn agent's position changed (an independent evaluation at one grid point)."""
+    from madg.plotting.game import cost_grids
+
+    data = goal_seeking(E=8, T=8, N=3, seed=3)
+    model = train_game_cost(data, GameTrainSettings(epochs=1, batch_size=4, hidden=8,
+                                                    embedding_dim=2))
+    gx, gy, learned, true = cost_grids(model, data, episode=0, step=2, agent=1,
+                                       resolution=9)
+    assert true is None  # the goal-seeking builder's game is not a scenario's
+    assert float(learned.min()) == 0.0 and learned.shape == (9, 9)
+    x = data.states[0, 2].clone().float().unsqueeze(0).repeat(2, 1, 1)
+    x[0, 1, :2] = torch.stack([gx[6], gy[3]]).float()  # column 6, row 3
+    x[1, 1, :2] = torch.stack([gx[0], gy[0]]).float()
+    e = model.embeddings[0].unsqueeze(0).expand(2, 3, -1)
+    with torch.no_grad():
+        c = model.cost.value(x, x.new_zeros(2, 3, 2), e)[:, 1].double()
+    torch.testing.assert_close(learned[3, 6] - learned[0, 0], c[0] - c[1], rtol=1e-4,
+                               atol=1e-5)
+    # negative control: rows are y, columns x (the transposed point differs)
+    assert abs(float(learned[6, 3] - learned[3, 6])) > 1e-6
+
+
+def test_plot_game_draws_the_true_crossing_cost_beside_the_learned(tmp_path: Path) -> None:
+    """On crossing data the true panel is the scenario's cost with the episode's
+    private parameters: over the grid it is lowest near the drawn agent's goal."""
+    from madg.data.io import load
+    from madg.plotting.game import cost_grids
+
+    path = tmp_path / "crossing.h5"
+    assert main(["generate", "--scenario", "crossing", "--episodes", "5", "--seed", "0",
+                 "--horizon", "20", "--out", str(path)]) == 0
+    data = load(path)
+    run = tmp_path / "run"
+    assert main(["train-game", str(path), "--out", str(run), "--epochs", "1",
+                 "--hidden", "8", "--embedding-dim", "2"]) == 0
+    model = load_game_model(run / "game_model.pt")
+    gx, gy, _, true = cost_grids(model, data, episode=0, step=0, agent=0, resolution=41,
+                                 margin=3.0)
+    assert true is not None
+    row, col = divmod(int(true.argmin()), 41)
+    goal = data.params["goal"][0, 0]
+    spacing = float(gx[1] - gx[0]) + float(gy[1] - gy[0])
+    assert abs(float(gx[col] - goal[0])) + abs(float(gy[row] - goal[1])) < 1.0 + spacing
+    png = tmp_path / "cost.png"
+    assert main(["plot", "game", str(run), str(path), "--out", str(png)]) == 0
+    assert png.stat().st_size > 1000
