@@ -8,7 +8,7 @@ from pathlib import Path
 import tyro
 
 from madg.cli.main import Command, config_defaults
-from madg.evaluate.study.settings import StudySettings, load_study_config
+from madg.evaluate.study.settings import BASELINES, StudySettings, load_study_config
 
 
 @dataclass(frozen=True)
@@ -19,20 +19,33 @@ class RunSettings(StudySettings):
     """A JSON or TOML file of study settings (names as the options here); options given
     on the command line win over it."""
 
+    def __post_init__(self) -> None:
+        # Validated by ``run`` (StudySettings), so that a bad value is one line rather
+        # than tyro's box of a ValueError raised while parsing.
+        pass
+
 
 def run(s: RunSettings) -> int:
     """Generate data, train madg's model and the baselines, evaluate, write report/."""
     from madg.evaluate.study import run_study
 
     # The config file supplied the defaults the flags were parsed over (see COMMANDS),
-    # so a flag given explicitly wins, even when it equals the built-in default.
+    # so a flag given explicitly wins, even when it equals the built-in default; the
+    # settings were validated when parsed, the output directory is checked before any
+    # work (run_study).
     run_study(StudySettings(**{f.name: getattr(s, f.name) for f in fields(StudySettings)}))
     return 0
 
 
+#: Methods of ``madg evaluate --methods``: madg's run (fitted embeddings, the mean
+#: embedding) and every method the study can fit on the data set.
+EVALUATE_METHODS = ("madg", "madg_mean_embedding",
+                    *(b for b in BASELINES if b != "prototype"))
+
+
 @dataclass(frozen=True)
 class EvaluateSettings:
-    """Evaluate a trained run on a data set's held-out agents."""
+    """Evaluate a trained run (and other methods) on a data set's held-out agents."""
 
     run_dir: tyro.conf.Positional[Path]
     """The training run directory (madg train --out)."""
@@ -44,31 +57,68 @@ class EvaluateSettings:
     """Episodes to evaluate: test (held-out agents), val, train (in-sample) or all."""
     adapt_steps: int = 150
     """Adam steps fitting each new agent's embedding."""
-    baselines: bool = True
-    """Also evaluate constant velocity and the true-cost oracle on the same episodes."""
+    methods: tuple[str, ...] = ("madg", "madg_mean_embedding", "constant_velocity", "oracle")
+    """Methods to evaluate on the same episodes: madg, madg_mean_embedding, or any
+    baseline of madg run (fitted here on the data set's train and val splits), e.g.
+    forecaster, recurrent_bc, inverse_game, learned_game."""
     out: Path | None = None
     """Where to write metrics.json (default RUN_DIR/evaluation-<data stem>.json)."""
+    overwrite: bool = False
+    """Replace an existing --out file."""
     seed: int = 0
-    """Seed of the embedding fits."""
+    """Seed of the embedding fits and of the methods that train."""
+
+    def check(self) -> None:
+        """One-line errors for bad values (called by the command before any work: tyro
+        would print a ValueError raised while parsing as a box)."""
+        from madg.errors import InvalidValueError
+
+        if self.adapt_steps < 0:
+            raise InvalidValueError(f"--adapt-steps must be >= 0, got {self.adapt_steps}")
+        if self.observed < 1:
+            raise InvalidValueError(f"--observed must be >= 1, got {self.observed}")
+        bad = [m for m in self.methods if m not in EVALUATE_METHODS]
+        if bad:
+            raise InvalidValueError(f"unknown methods {bad}; choose from "
+                                    f"{', '.join(EVALUATE_METHODS)}")
+        if not self.methods:
+            raise InvalidValueError("--methods names no method")
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    """One-line errors before any work: an existing --out without --overwrite, a
+    directory, or a path below a file."""
+    from madg.errors import InvalidValueError
+
+    if out.is_dir():
+        raise InvalidValueError(f"--out {out} is a directory; name a file")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    parent = next((p for p in out.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise InvalidValueError(f"--out {out}: {parent} is a file, not a directory")
 
 
 def evaluate(s: EvaluateSettings) -> int:
-    """Metrics of a trained model (and simple baselines) under the evaluation protocol."""
+    """Metrics of a trained model (and other methods) under the evaluation protocol."""
     from rich.console import Console
     from rich.table import Table
 
     from madg.data import io
     from madg.data.io import write_json
-    from madg.evaluate.baselines import ConstantVelocity, Oracle
     from madg.evaluate.protocol import (
         EvaluationSettings,
         check_model_data,
         check_observed,
         evaluate_predictor,
     )
+    from madg.evaluate.study.methods import fit_method
     from madg.learn.checkpoint import load_run
     from madg.learn.predictor import MADGPredictor
 
+    s.check()
+    out = s.out or s.run_dir / f"evaluation-{s.data.stem}.json"
+    _check_out(out, s.overwrite)
     data = io.load(s.data)
     run_ = load_run(s.run_dir)
     check_model_data(run_.model, data, s.run_dir, s.data)
@@ -76,16 +126,24 @@ def evaluate(s: EvaluateSettings) -> int:
     ev_s = EvaluationSettings(observed=s.observed, split=s.split)
     k = s.observed
     madg = MADGPredictor(run_.model, loss=run_.config.loss, steps=s.adapt_steps, seed=s.seed)
-    evs = [evaluate_predictor(madg, data, ev_s, "madg"),
-           evaluate_predictor(replace(madg, embeddings="initial"), data, ev_s,
-                              "madg (mean embedding)")]
-    if s.baselines:
-        evs.append(evaluate_predictor(ConstantVelocity(), data, ev_s, "constant_velocity"))
-        if data.generation is not None:
-            evs.append(evaluate_predictor(Oracle(data), data, ev_s, "oracle"))
-        else:  # the oracle needs the game that generated the data
-            Console(stderr=True).print(f"oracle skipped: no game is known for "
+    evs = []
+    settings: dict[str, object] = {}
+    for name in dict.fromkeys(s.methods):
+        if name == "madg":
+            evs.append(evaluate_predictor(madg, data, ev_s, "madg"))
+            continue
+        if name == "madg_mean_embedding":
+            evs.append(evaluate_predictor(replace(madg, embeddings="initial"), data, ev_s,
+                                          "madg (mean embedding)"))
+            continue
+        if name in ("oracle", "inverse_game", "mairl_goal") and data.generation is None:
+            # these need the game that generated the data
+            Console(stderr=True).print(f"{name} skipped: no game is known for "
                                        f"{data.scenario!r} data")
+            continue
+        fitted = fit_method(name, data, k, s.seed)
+        settings[name] = fitted.settings
+        evs.append(evaluate_predictor(fitted.predictor, data, ev_s, name))
     table = Table(title=f"madg evaluate ({s.split} split, k = {k})")
     for col in ("method", "ADE", "FDE", "collision", "goal reach"):
         table.add_column(col)
@@ -94,8 +152,8 @@ def evaluate(s: EvaluateSettings) -> int:
                       "-" if ev.collision_rate is None else f"{ev.collision_rate:.3f}",
                       "-" if ev.goal_reach_rate is None else f"{ev.goal_reach_rate:.3f}")
     Console().print(table)
-    out = s.out or s.run_dir / f"evaluation-{s.data.stem}.json"
     write_json(out, {"settings": {k2: str(v) for k2, v in vars(s).items()},
+                     "method_settings": settings,
                      "results": [ev.metrics() for ev in evs]})
     print(f"wrote {out}")
     return 0

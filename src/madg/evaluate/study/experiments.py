@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from madg.data.dataset import TEST, TRAIN, Dataset
-from madg.errors import DataError, InvalidValueError, MadgError
+from madg.errors import DataError, MadgError
 from madg.evaluate.study.results import Results, RunKey
 from madg.evaluate.study.settings import StudySettings
 
@@ -57,6 +57,7 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
     res = Results()
     method = key.label
     seed = s.seed + key.seed
+    cpu = time.process_time()
     run_dir = out / "runs" / f"{method.replace(':', '-')}-seed{seed}"
     t = time.perf_counter()
     tr = train(data, replace(cfg, seed=seed), run_dir)
@@ -66,14 +67,15 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
     predictor = MADGPredictor(tr.model, loss=cfg.loss, steps=s.adapt_steps, seed=seed)
     initial = replace(predictor, embeddings="initial")
     ev = evaluate_predictor(predictor, data, ev_settings, method)
-    res.record(method, ev)
+    res.record(method, ev, data)
     ev0 = evaluate_predictor(initial, data, ev_settings, f"{method} (mean embedding)")
     res.add(method, "ade_mean_embedding", ev0.ade)
     if ev0.ade > 0:
         res.add(method, "adaptation_gain", 1.0 - ev.ade / ev0.ade)
     if not full:
+        res.cpu[f"{method} (seed {key.seed})"] = time.process_time() - cpu
         return res
-    res.record(f"{method} (mean embedding)", ev0)
+    res.record(f"{method} (mean embedding)", ev0, data)
     k = s.observed
     test = data.subset(select_split(data, "test"))
     embeddings = predictor.fit(*observe(test, k)).embeddings.detach()
@@ -93,6 +95,7 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
             curve.append((kk, e2.ade, e0.ade))
         res.curves.setdefault(method, {})["adaptation_k"] = [[float(c) for c in row]
                                                              for row in curve]
+    res.cpu[f"{method} (seed {key.seed})"] = time.process_time() - cpu
     return res
 
 
@@ -189,40 +192,51 @@ def _in_sample(model: Any, data: Dataset, s: StudySettings, res: Results, method
 
 
 def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
-    """Evaluate one baseline (seed ``s.seed + key.seed`` where it trains) on the test
-    split."""
-    from madg.evaluate.baselines import (
-        BCSettings,
-        ConstantVelocity,
-        MAIRLPredictor,
-        MAIRLSettings,
-        Oracle,
-        RolloutSettings,
-        train_behaviour_cloning,
-    )
+    """Fit and evaluate one method other than madg's model (seed ``s.seed + key.seed``
+    where it trains) on the test split (:func:`madg.evaluate.study.methods.fit_method`);
+    ``full`` adds its curve against k (the same fitted predictor at every k)."""
     from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor, one_step_errors
+    from madg.evaluate.study.methods import MethodSettings, fit_method
 
     res = Results()
     name = key.method
-    ev_settings = EvaluationSettings(observed=s.observed)
-    if name == "constant_velocity":
-        predictor: Any = ConstantVelocity()
-    elif name == "behaviour_cloning":
-        predictor = train_behaviour_cloning(
-            data, BCSettings(seed=s.seed + key.seed, steps=200 if s.quick else 1500))
-    elif name == "oracle":
-        predictor = Oracle(data)
-    elif name == "mairl_goal":
-        predictor = MAIRLPredictor(data, settings=MAIRLSettings(
-            iterations=3 if s.quick else 12, schedule="simultaneous",
-            rollout=RolloutSettings(mode="closed_loop", rollouts=10, control_noise=None)))
-    else:
-        raise InvalidValueError(f"unknown baseline {name!r}")
-    res.record(name, evaluate_predictor(predictor, data, ev_settings, name))
+    cpu, t = time.process_time(), time.perf_counter()
+    ms = MethodSettings(quick=s.quick, inverse_starts=s.inverse_starts,
+                        inverse_steps=s.inverse_steps, game_epochs=s.game_epochs)
+    fitted = fit_method(name, data, s.observed, s.seed + key.seed, ms)
+    predictor = fitted.predictor
+    res.settings[name] = fitted.settings
+    res.add(name, "fit_seconds", time.perf_counter() - t)
+    ev = evaluate_predictor(predictor, data, EvaluationSettings(observed=s.observed), name)
+    res.record(name, ev, data)
     if name in ("constant_velocity", "behaviour_cloning"):
         res.add(name, "one_step_velocity_error", float(one_step_errors(
             predictor, data, "test", start=s.observed, quantity="velocity").mean()))
+    if name == "inverse_game":
+        _inverse_recovery(predictor, data, res)
+    if s.full and key.seed == 0 and not name.startswith(("recurrent_bc", "forecaster")):
+        # (The learned baselines are trained for one k: their curve would need a model
+        # per k.)
+        curve = []
+        for kk in (5, 10, 20, 30):
+            if 1 <= kk < data.horizon:
+                e = evaluate_predictor(predictor, data, EvaluationSettings(observed=kk))
+                curve.append([float(kk), e.ade, e.fde, e.goal_reach_rate or float("nan")])
+        res.curves.setdefault(name, {})["k_curve"] = curve
+    res.cpu[f"{name} (seed {key.seed})"] = time.process_time() - cpu
     return res
+
+
+def _inverse_recovery(predictor: Any, data: Dataset, res: Results) -> None:
+    """The inverse game's median goal error and weight cosine on the test split."""
+    from madg.evaluate.protocol import select_split
+    from madg.inverse.known import recovery
+
+    if not predictor.last:
+        return
+    rec = recovery(predictor.last[0], data, select_split(data, "test"))
+    res.add("inverse_game", "goal_error_median", float(rec.goal_error.median()))
+    res.add("inverse_game", "weight_cosine_median", float(rec.weight_cosine.median()))
 
 
 def mairl_job(s: StudySettings) -> Results:
@@ -238,7 +252,7 @@ def mairl_job(s: StudySettings) -> Results:
     )
 
     res = Results()
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     # Demonstrations and model rollouts alike sample the closed-loop ECE policy of one
     # 60-step solve with the prior work's N(0, I) control noise (its receding re-plans
     # cost ~40 s an MA-IRL iteration here; benchmarks/bench_mairl.py measures both modes;
@@ -256,10 +270,19 @@ def mairl_job(s: StudySettings) -> Results:
                                                          control_noise=1.0),
                                  seed=s.seed + 1))
     cos = M.cosine_similarity(result.weights[0], true_w.to(result.weights))
+    # The cosine is nearly free when one weight dominates; the error of the weights
+    # normalised to sum 1 and the last relative feature mismatch can fail.
+    w_hat = result.weights[0] / result.weights[0].sum(-1, keepdim=True)
+    w_true = true_w.to(w_hat) / true_w.to(w_hat).sum(-1, keepdim=True)
     for i in range(N):
         res.add("mairl", f"cosine_agent{i}", float(cos[i]))
+        res.add("mairl", f"weight_error_agent{i}", float((w_hat[i] - w_true[i]).abs().max()))
+        if result.mismatch.numel():
+            res.add("mairl", f"feature_mismatch_agent{i}",
+                    float(result.mismatch[-1, 0, i].abs().max()))
         res.values.setdefault("mairl", {})[f"weights_agent{i}"] = [
             float(v) for v in result.weights[0, i]]
     res.add("mairl", "runtime_s", result.runtime_s)
+    res.cpu["mairl"] = time.process_time() - cpu
     res.stages["MA-IRL weight recovery"] = time.perf_counter() - t
     return res

@@ -8,8 +8,11 @@ from dataclasses import asdict
 from pathlib import Path
 
 from madg.data.dataset import Dataset
+from madg.evaluate.statistics import compare, format_interval
+from madg.evaluate.study.intervals import comparisons, episode_values, fmt_interval, fmt_spread
 from madg.evaluate.study.results import Results
 from madg.evaluate.study.settings import ABLATIONS, StudySettings
+from madg.evaluate.study.targets import targets
 
 
 def figures(data: Dataset, out: Path, res: Results, main_runs: Sequence[Path]) -> None:
@@ -34,41 +37,25 @@ def _fmt(s: tuple[float, float, int] | None, digits: int = 3) -> str:
     return f"{m:.{digits}f} ± {sd:.{digits}f}" if n > 1 else f"{m:.{digits}f}"
 
 
-def targets(res: Results) -> list[tuple[str, str, bool | None]]:
-    """The issue's targets: (target, measured, met) for the default study."""
-    out: list[tuple[str, str, bool | None]] = []
+HYGIENE = ("Every default setting of madg's model and every baseline's setting was tuned "
+           "on a crossing data set of generator seed 7 (`madg generate --scenario crossing "
+           "--episodes 500 --seed 7`), never on the study's seed-0 episodes; each fit "
+           "makes its choices (windows, early stopping) on the train and validation "
+           "splits only.")
 
-    def mean(method: str, metric: str) -> float | None:
-        s = res.summary(method, metric)
-        return None if s is None else s[0]
 
-    ade, cv, bc, orc = (mean("madg", "ade"), mean("constant_velocity", "ade"),
-                        mean("behaviour_cloning", "ade"), mean("oracle", "ade"))
-    if ade is not None and cv is not None:
-        out.append(("madg ADE <= 0.5 x constant velocity", f"{ade:.3f} vs 0.5 x {cv:.3f}",
-                    ade <= 0.5 * cv))
-    if ade is not None and bc is not None:
-        out.append(("madg ADE < behaviour cloning", f"{ade:.3f} vs {bc:.3f}", ade < bc))
-    if ade is not None and orc is not None:
-        out.append(("madg ADE <= 1.5 x oracle", f"{ade:.3f} vs 1.5 x {orc:.3f}",
-                    ade <= 1.5 * orc))
-    cr, dcr = mean("madg", "collision_rate"), mean("madg", "data_collision_rate")
-    if cr is not None and dcr is not None:
-        out.append(("madg collision rate <= data's", f"{cr:.3f} vs {dcr:.3f}", cr <= dcr + 1e-12))
-    gain = mean("madg", "adaptation_gain")
-    if gain is not None:
-        out.append(("online adaptation cuts ADE >= 30 % vs mean embedding",
-                    f"{100 * gain:.1f} %", gain >= 0.3))
-    for name in ("goal", "weights"):
-        r2 = mean("madg", f"probe_r2_{name}")
-        if r2 is not None:
-            out.append((f"embedding probe R^2 >= 0.8 ({name})", f"{r2:.3f}", r2 >= 0.8))
-    cos = [mean("mairl", f"cosine_agent{i}") for i in range(8)]
-    cos_v = [c for c in cos if c is not None]
-    if cos_v:
-        out.append(("MA-IRL cosine similarity >= 0.99 per agent",
-                    ", ".join(f"{c:.4f}" for c in cos_v), min(cos_v) >= 0.99))
-    return out
+def _method_rows(res: Results) -> list[str]:
+    cols = ("ade", "fde", "goal_reach", "collision")
+    lines = ["| method | ADE (m) [95 %] | ADE seed spread | FDE (m) [95 %] | goal reach [95 %] "
+             "| collision rate [95 %] | min-distance W1 |", "|---|---|---|---|---|---|---|"]
+    for method in res.values:
+        if method.startswith("ablation:") or method == "mairl" or "ade" not in res.values[method]:
+            continue
+        cells = [fmt_interval(res, method, c) for c in cols]
+        cells.insert(1, fmt_spread(res, method, "ade"))
+        lines.append(f"| {method} | " + " | ".join(cells) + " | "
+                     f"{_fmt(res.summary(method, 'min_distance_w1'))} |")
+    return lines
 
 
 def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
@@ -78,77 +65,126 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
     from madg.data.io import write_json, write_text_atomic
 
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
-    write_json(out / "settings.json", {"study": settings, "madg_version": __version__,
+    write_json(out / "settings.json", {"study": settings, "methods": res.settings,
+                                       "tuning": HYGIENE, "madg_version": __version__,
                                        "seconds": seconds})
     tg = targets(res)
+    cmp = comparisons(res)
     write_json(out / "metrics.json", {
         "rows": res.rows(),
+        "episodes": res.episodes,
         "curves": res.curves,
-        "targets": [{"target": t, "measured": m, "met": ok} for t, m, ok in tg],
+        "targets": [t.row() for t in tg],
+        "comparisons": cmp,
         "notes": res.notes,
         "seconds": seconds,
         "stage_seconds": res.stages,
+        "job_cpu_seconds": res.cpu,
     })
-    metrics = ["ade", "fde", "collision_rate", "goal_reach_rate", "min_distance_w1",
-               "one_step_velocity_error"]
     lines = [
         "# madg study report", "",
         f"Scenario `{s.scenario}`, {data.num_episodes} episodes ({data.num_agents} agents, "
         f"{data.horizon} steps of {data.dt} s), k = {s.observed} observed steps, "
         f"{s.seeds} seed(s) per trained method; madg {__version__}; {seconds:.0f} s.",
         "" if not s.quick else "**Quick mode: budgets are tiny; the numbers mean nothing.**",
-        "",
+        "", f"Tuning: {HYGIENE}", "",
         "## Held-out agents (test split)", "",
-        "| method | " + " | ".join(metrics) + " |",
-        "|---" * (len(metrics) + 1) + "|",
-    ]
-    for method in res.values:
-        if method.startswith("ablation:") or method == "mairl":
-            continue
-        if not any(m in res.values[method] for m in metrics):
-            continue
-        lines.append(f"| {method} | " + " | ".join(_fmt(res.summary(method, m))
-                                                  for m in metrics) + " |")
+        "Intervals: 95 % percentile bootstrap over the test episodes (4000 resamples), "
+        "each episode's value averaged over the seeds first; the seed spread is the "
+        "standard deviation of the per-seed means.", "",
+        *_method_rows(res)]
     dcr = res.summary("constant_velocity", "data_collision_rate")
     lines += ["", f"Data collision rate on these steps: {_fmt(dcr)}.", ""]
-    lines += ["## madg's model: more numbers", "",
-              "| metric | value |", "|---|---|"]
+    if cmp:
+        lines += ["## Comparisons: the learned game (a) against b", "",
+                  "| b | measure | value [95 %] | verdict |", "|---|---|---|---|"]
+        lines += [f"| {r['against']} | {r['measure']} | {r['value']} | {r['verdict']} |"
+                  for r in cmp]
+        lines += ["", "A verdict is better / worse only where the paired interval excludes 0.",
+                  ""]
+    lines += ["## madg's model: more numbers", "", "| metric | value |", "|---|---|"]
     for m in ("ade_mean_embedding", "adaptation_gain", "probe_r2_goal", "probe_r2_weights",
               "ade_in_sample", "fde_in_sample", "train_seconds", "epochs"):
         lines.append(f"| {m} | {_fmt(res.summary('madg', m))} |")
-    lines += ["", "## Ablations (test split, held-out agents)", "",
-              "| variant | ADE | FDE | collision rate | adaptation gain |", "|---|---|---|---|---|",
-              f"| madg (all terms) | {_fmt(res.summary('madg', 'ade'))} | "
-              f"{_fmt(res.summary('madg', 'fde'))} | "
-              f"{_fmt(res.summary('madg', 'collision_rate'))} | "
-              f"{_fmt(res.summary('madg', 'adaptation_gain'))} |"]
-    for name in s.ablations:
-        m = f"ablation:{name}"
-        lines.append(f"| {name}: {ABLATIONS[name][0]} | {_fmt(res.summary(m, 'ade'))} | "
-                     f"{_fmt(res.summary(m, 'fde'))} | {_fmt(res.summary(m, 'collision_rate'))}"
-                     f" | {_fmt(res.summary(m, 'adaptation_gain'))} |")
-    lines.append("")
-    lines.append(f"Ablations train for at most {s.ablation_epochs} epochs (the main model "
-                 f"{s.epochs}), so compare them with each other.")
-    if "mairl" in res.values:
-        lines += ["", "## MA-IRL on the prior work's maxent-madg demonstrations", "",
-                  f"{s.mairl_demos} demonstrations, {s.mairl_iterations} iterations.", "",
-                  "| agent | recovered weights | cosine similarity |", "|---|---|---|"]
-        i = 0
-        while f"cosine_agent{i}" in res.values["mairl"]:
-            w = res.values["mairl"].get(f"weights_agent{i}", [])
-            lines.append(f"| {i} | {', '.join(f'{v:.3f}' for v in w)} | "
-                         f"{_fmt(res.summary('mairl', f'cosine_agent{i}'), 4)} |")
-            i += 1
-    lines += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
-    for t, m, ok in tg:
-        lines.append(f"| {t} | {m} | {'yes' if ok else 'no'} |")
+    if "inverse_game" in res.values:
+        lines += ["", "## The inverse game (known features, the ceiling)", "",
+                  f"Fit: {s.inverse_starts} starts x {s.inverse_steps} Adam steps per test "
+                  "episode (`madg infer`'s defaults are 4 x 60; `--full` uses 4 x 40 at "
+                  "least). Median goal error "
+                  f"{_fmt(res.summary('inverse_game', 'goal_error_median'))} m, median weight "
+                  f"cosine {_fmt(res.summary('inverse_game', 'weight_cosine_median'), 4)}.", ""]
+    lines += _ablation_lines(s, res)
+    lines += _mairl_lines(s, res)
+    lines += ["", "## Targets", "", "| target | reference | measured [95 %] | verdict |",
+              "|---|---|---|---|"]
+    lines += [f"| {t.target} | {t.reference} | {t.measured} | {t.verdict} |" for t in tg]
+    lines += ["", "met / missed: the whole interval lies on the target's side / the other "
+              "side; undecided: it straddles the bound."]
+    lines += _curve_lines(res)
     if res.notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in res.notes]
     if res.stages:
         lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---|"]
         lines += [f"| {k} | {v:.1f} |" for k, v in res.stages.items()]
+    if res.cpu:
+        lines += ["", "## CPU seconds per job (one torch thread each)", "",
+                  "| job | CPU s |", "|---|---|"]
+        lines += [f"| {k} | {v:.1f} |" for k, v in res.cpu.items()]
+        lines += ["", f"Sum: {sum(res.cpu.values()):.0f} CPU s."]
     lines += ["", "## Figures", ""]
     for p in sorted((out / "figures").glob("*.png")):
         lines.append(f"![{p.stem}](figures/{p.name})")
     write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _ablation_lines(s: StudySettings, res: Results) -> list[str]:
+    lines = ["", "## Ablations (test split, held-out agents)", "",
+             "| variant | ADE [95 %] | ADE - all_terms [95 %] | verdict | FDE [95 %] | "
+             "adaptation gain |", "|---|---|---|---|---|---|"]
+    control = episode_values(res, "ablation:all_terms", "ade")
+    for name in s.ablations:
+        m = f"ablation:{name}"
+        diff, verdict = "–", "–"
+        x = episode_values(res, m, "ade")
+        if control is not None and x is not None and x.shape == control.shape \
+                and name != "all_terms":
+            c = compare(x, control)
+            diff, verdict = format_interval(c.difference), str(c.verdict)
+        lines.append(f"| {name}: {ABLATIONS[name][0]} | {fmt_interval(res, m, 'ade')} | "
+                     f"{diff} | {verdict} | {fmt_interval(res, m, 'fde')} | "
+                     f"{_fmt(res.summary(m, 'adaptation_gain'))} |")
+    lines += ["", f"Matched budget: every variant, the all-terms control included, trains "
+              f"for at most {s.ablation_epochs} epochs with the same patience (madg's main "
+              f"model: {s.epochs}); the data-size variants scale epochs and patience by "
+              "the study's training episodes / theirs, the same number of gradient steps. "
+              "Compare a variant with all_terms (better = lower ADE than the control)."]
+    return lines
+
+
+def _mairl_lines(s: StudySettings, res: Results) -> list[str]:
+    if "mairl" not in res.values:
+        return []
+    lines = ["", "## MA-IRL on the prior work's maxent-madg demonstrations", "",
+             f"{s.mairl_demos} demonstrations, {s.mairl_iterations} iterations.", "",
+             "| agent | recovered weights | cosine similarity | normalised per-weight error "
+             "| last relative feature mismatch |", "|---|---|---|---|---|"]
+    i = 0
+    while f"cosine_agent{i}" in res.values["mairl"]:
+        w = res.values["mairl"].get(f"weights_agent{i}", [])
+        lines.append(f"| {i} | {', '.join(f'{v:.3f}' for v in w)} | "
+                     f"{_fmt(res.summary('mairl', f'cosine_agent{i}'), 4)} | "
+                     f"{_fmt(res.summary('mairl', f'weight_error_agent{i}'))} | "
+                     f"{_fmt(res.summary('mairl', f'feature_mismatch_agent{i}'))} |")
+        i += 1
+    return lines
+
+
+def _curve_lines(res: Results) -> list[str]:
+    rows = [(m, c) for m, cs in res.curves.items() for name, c in cs.items() if name == "k_curve"]
+    if not rows:
+        return []
+    lines = ["", "## Against k (seed 0; the same fitted predictor at every k)", "",
+             "| method | k | ADE | FDE | goal reach |", "|---|---|---|---|---|"]
+    for m, c in rows:
+        lines += [f"| {m} | {int(r[0])} | {r[1]:.3f} | {r[2]:.3f} | {r[3]:.3f} |" for r in c]
+    return lines

@@ -46,6 +46,13 @@ class Results:
     notes: list[str] = field(default_factory=list)
     stages: dict[str, float] = field(default_factory=dict)
     """Wall-clock seconds of each stage of the study."""
+    episodes: dict[str, dict[str, list[list[float]]]] = field(default_factory=dict)
+    """Per method, per metric, one list of per-test-episode values per seed (the
+    bootstrap's input: :mod:`madg.evaluate.study.intervals`)."""
+    settings: dict[str, Any] = field(default_factory=dict)
+    """Resolved settings of each method's fit (name -> JSON-ready settings)."""
+    cpu: dict[str, float] = field(default_factory=dict)
+    """CPU seconds of each job (one torch thread), by the job's name."""
 
     def merge(self, other: Results) -> None:
         """Append another job's values, curves, notes and stage times."""
@@ -55,8 +62,13 @@ class Results:
         for method, cs in other.curves.items():
             for name, curves in cs.items():
                 self.curves.setdefault(method, {}).setdefault(name, []).extend(curves)
+        for method, eps in other.episodes.items():
+            for metric, per_seed in eps.items():
+                self.episodes.setdefault(method, {}).setdefault(metric, []).extend(per_seed)
         self.notes.extend(other.notes)
         self.stages.update(other.stages)
+        self.settings.update(other.settings)
+        self.cpu.update(other.cpu)
 
     def add(self, method: str, metric: str, value: float | None) -> None:
         if value is None or (isinstance(value, float) and math.isnan(value)):
@@ -83,8 +95,14 @@ class Results:
                             "seeds": s[2], "values": vals})
         return out
 
-    def record(self, method: str, ev: Any) -> None:
-        """The protocol metrics of an Evaluation, as rows of ``method``."""
+    def record(self, method: str, ev: Any, data: Any = None) -> None:
+        """The protocol metrics of an Evaluation, as rows of ``method``; with the
+        evaluated ``data`` (test split) also its per-episode values."""
+        if data is not None:
+            from madg.evaluate.study.intervals import episode_metrics
+
+            for metric, vals in episode_metrics(ev, data).items():
+                self.episodes.setdefault(method, {}).setdefault(metric, []).append(vals)
         m = ev.metrics()
         for k in ("ade", "fde", "collision_rate", "goal_reach_rate", "min_distance_w1"):
             self.add(method, k, m.get(k))

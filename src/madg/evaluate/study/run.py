@@ -18,15 +18,13 @@ from madg.evaluate.study.report import figures, write_report
 from madg.evaluate.study.results import DataKey, Results, RunKey
 from madg.evaluate.study.settings import (
     ABLATIONS,
+    SEEDED_BASELINES,
     StudySettings,
     ablation_config,
     generate_settings,
     train_configs,
     train_count,
 )
-
-#: Baselines trained at every seed (the others are deterministic: one run).
-SEEDED_BASELINES = ("behaviour_cloning", "prototype")
 
 
 def report_order(s: StudySettings) -> list[RunKey]:
@@ -56,6 +54,20 @@ def _own_data(s: StudySettings, name: str) -> Any | None:
     return None
 
 
+def check_output_dir(out: Path, overwrite: bool) -> None:
+    """One-line errors, before any work: ``out`` is a file, lies below a file, or is a
+    non-empty directory without ``overwrite``."""
+    from madg.errors import InvalidValueError
+
+    if out.exists() and not out.is_dir():
+        raise InvalidValueError(f"--out {out} is an existing file, not a directory")
+    parent = next((p for p in out.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise InvalidValueError(f"--out {out}: {parent} is a file, not a directory")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out} exists and is not empty; pass --overwrite to replace it")
+
+
 def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Path:
     """Run the whole study and write the report; returns the report directory.
 
@@ -66,9 +78,8 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
     job ran."""
     s = settings.resolved()
     out = Path(s.out)
+    check_output_dir(out, s.overwrite)
     if out.exists() and any(out.iterdir()):
-        if not s.overwrite:
-            raise FileExistsError(f"{out} exists and is not empty; pass --overwrite to replace it")
         for sub in ("runs", "figures", "data"):
             shutil.rmtree(out / sub, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -133,7 +144,7 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
                 key = RunKey(name, seed=i)
                 submit(key, X.baseline_job, data, s, key)
         for name in s.ablations:
-            cfg, n_train = ablation_config(cfgs["ablation"], ABLATIONS[name][1])
+            cfg, n_train = ablation_config(cfgs["ablation"], ABLATIONS[name][1], train_count(s))
             if _own_data(s, name) is not None:
                 continue  # submitted when its own data set is ready
             abl = data.limit_split("train", n_train, s.seed + 7919) if n_train else data
@@ -146,7 +157,7 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
                 continue
             # An extra data set is ready: train its ablation on it.
             name = job.key.variant
-            cfg, _ = ablation_config(cfgs["ablation"], ABLATIONS[name][1])
+            cfg, _ = ablation_config(cfgs["ablation"], ABLATIONS[name][1], train_count(s))
             own = "agents" in ABLATIONS[name][1]
             d = value if own else data.concat(value.with_split("train"))
             trainings(d, cfg, "madg", name)

@@ -20,6 +20,10 @@ ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "no_acceleration": ("acceleration loss off", {"loss.acceleration": 0.0}),
     "no_embedding_loss": ("embedding loss off", {"loss.embedding": 0.0}),
     "no_dynamics": ("dynamics loss off", {"loss.dynamics": 0.0}),
+    # The control of the matched budget: every term on, trained like every variant.
+    "all_terms": ("every term on (the control, same budget)", {}),
+    "no_cost": ("no cost learning: ECE and entropy terms off", {"loss.ece": 0.0,
+                                                                "loss.entropy": 0.0}),
     "exact_logdet": ("exact log-determinant", {"loss.logdet": "exact"}),
     "known_dynamics": ("known dynamics instead of DynamicsNet", {"model.dynamics": "known"}),
     "embedding_2": ("embedding size 2", {"model.embedding_dim": 2}),
@@ -34,10 +38,24 @@ ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "circle_3": ("circle scenario, 3 agents (own data set)", {"scenario": "circle", "agents": 3}),
 }
 
-DEFAULT_ABLATIONS = tuple(ABLATIONS)
+ALL_ABLATIONS = tuple(ABLATIONS)
+#: The default study's ablations (``--full``: all of them), each at the same budget.
+DEFAULT_ABLATIONS = ("all_terms", "no_cost", "no_ece", "episodes_100")
 
-#: Baselines a study can evaluate (``prototype`` is the paper's preset, trained).
-BASELINES = ("constant_velocity", "behaviour_cloning", "oracle", "prototype", "mairl_goal")
+#: The prediction baselines of :mod:`madg.evaluate.baselines.fitting` (same names).
+PREDICTION_BASELINES = ("cv_least_squares", "ca_least_squares", "recurrent_bc",
+                        "recurrent_bc_tf", "forecaster", "forecaster_k5")
+#: Methods a study (and ``madg evaluate --methods``) can evaluate beside madg's model:
+#: ``prototype`` is the paper's preset (trained), ``inverse_game`` the known-features
+#: inverse game (the ceiling), ``learned_game`` the learned game cost of issue 12.
+BASELINES = ("constant_velocity", "behaviour_cloning", "oracle", "prototype", "mairl_goal",
+             *PREDICTION_BASELINES, "inverse_game", "learned_game")
+DEFAULT_BASELINES = ("constant_velocity", "cv_least_squares", "ca_least_squares",
+                     "behaviour_cloning", "recurrent_bc", "forecaster", "oracle",
+                     "inverse_game", "learned_game")
+#: Methods trained at every seed (the others are deterministic: one run).
+SEEDED_BASELINES = ("behaviour_cloning", "prototype", "recurrent_bc", "recurrent_bc_tf",
+                    "forecaster", "forecaster_k5", "learned_game")
 
 
 @dataclass(frozen=True)
@@ -48,8 +66,9 @@ class StudySettings:
     """Report directory (the data set and runs go below it)."""
     seed: int = 0
     """Seed of the data set; model seeds are seed, seed+1, ..."""
-    seeds: int = 3
-    """Seeds per trained method and ablation (mean and standard deviation over them)."""
+    seeds: int = 2
+    """Seeds per trained method and ablation (mean and standard deviation over them;
+    ``full``: at least 5)."""
     scenario: str = "crossing"
     """Scenario of the study's data set."""
     episodes: int = 500
@@ -69,13 +88,26 @@ class StudySettings:
     """Early-stopping patience (epochs without a better validation ADE) of the main
     runs; the validation split alone decides, the best epoch's weights are kept."""
     ablations: tuple[str, ...] = DEFAULT_ABLATIONS
-    """Ablation variants (names in madg.evaluate.study.ABLATIONS)."""
+    """Ablation variants (names in madg.evaluate.study.ABLATIONS; ``full``: all). Every
+    variant trains for ``ablation_epochs`` with the main runs' patience; the data-size
+    variants scale epochs and patience by 400 / their training episodes, so that every
+    variant takes the same number of gradient steps."""
     adapt_steps: int = 150
     """Adam steps fitting a held-out agent's embedding."""
     adaptation_ks: tuple[int, ...] = (2, 5, 10, 20, 30)
     """Observed lengths k of the online-adaptation curve (error against k)."""
-    baselines: tuple[str, ...] = ("constant_velocity", "behaviour_cloning", "oracle", "prototype")
-    """Baselines evaluated on the study's data set."""
+    baselines: tuple[str, ...] = DEFAULT_BASELINES
+    """Methods evaluated beside madg's model (names in madg.evaluate.study.BASELINES;
+    ``full``: all)."""
+    inverse_starts: int = 2
+    """Starts per episode of the inverse game's fit (``full``: 4, ``madg infer``'s)."""
+    inverse_steps: int = 20
+    """Adam steps per start of the inverse game's fit (``full``: 40)."""
+    game_epochs: int = 30
+    """Training epochs of the learned game cost (GameTrainSettings.epochs)."""
+    full: bool = False
+    """The whole study: at least 5 seeds, every ablation and method, the inverse game at
+    full settings, the curve against k (5, 10, 20, 30) for every method."""
     mairl: bool = True
     """Run MA-IRL on the prior work's maxent-madg demonstrations (weight recovery)."""
     mairl_demos: int = 200
@@ -98,8 +130,19 @@ class StudySettings:
     see the report directory (a shared file system)."""
 
     def __post_init__(self) -> None:
-        if self.seeds < 1 or self.episodes < 10:
-            raise InvalidValueError("a study needs seeds >= 1 and episodes >= 10")
+        _check_types(self)
+        if self.seeds < 1:
+            raise InvalidValueError(f"seeds must be >= 1, got {self.seeds}")
+        if self.episodes < 10:
+            raise InvalidValueError(f"episodes must be >= 10, got {self.episodes}")
+        if self.observed < 1 or self.epochs < 0 or self.ablation_epochs < 0:
+            raise InvalidValueError("observed must be >= 1, epochs and ablation_epochs >= 0")
+        if self.adapt_steps < 0 or self.inverse_starts < 1 or self.inverse_steps < 0 \
+                or self.game_epochs < 0:
+            raise InvalidValueError("adapt_steps, inverse_steps and game_epochs must be >= 0, "
+                                    "inverse_starts >= 1")
+        if self.device != "cpu" and not self.device.startswith(("cuda", "mps")):
+            raise InvalidValueError(f"unknown device {self.device!r}; choose cpu, cuda[:i] or mps")
         if self.workers < 0:
             raise InvalidValueError(f"workers must be >= 0, got {self.workers}")
         unknown = [a for a in self.ablations if a not in ABLATIONS]
@@ -111,6 +154,10 @@ class StudySettings:
 
     def resolved(self) -> StudySettings:
         """The settings actually run (``quick`` shrinks every budget)."""
+        if self.full and not self.quick:
+            return replace(self, seeds=max(self.seeds, 5), ablations=ALL_ABLATIONS,
+                           baselines=BASELINES, inverse_starts=max(self.inverse_starts, 4),
+                           inverse_steps=max(self.inverse_steps, 40))
         if not self.quick:
             return self
         return replace(
@@ -124,6 +171,9 @@ class StudySettings:
             adaptation_ks=tuple(k for k in self.adaptation_ks if k <= 10)[:2] or (5,),
             mairl_demos=min(self.mairl_demos, 6),
             mairl_iterations=min(self.mairl_iterations, 3),
+            inverse_starts=1,
+            inverse_steps=min(self.inverse_steps, 2),
+            game_epochs=min(self.game_epochs, 1),
             preset="quick" if self.preset == "default" else self.preset,
             workers=self.workers or 1,
         )
@@ -131,6 +181,32 @@ class StudySettings:
     def worker_count(self) -> int:
         """Worker processes of the embedded cluster (1: the jobs run in this process)."""
         return self.workers or max(1, os.cpu_count() or 1)
+
+
+def _check_types(s: StudySettings) -> None:
+    """One-line errors for values of the wrong type (a config file's {"episodes": "many"})."""
+    for f in fields(s):
+        v = getattr(s, f.name)
+        t = str(f.type)
+        if t.startswith("tuple"):
+            ok = isinstance(v, tuple) and all(isinstance(x, int if "int" in t else str)
+                                              and not isinstance(x, bool) for x in v)
+        elif t in ("int", "float"):
+            ok = isinstance(v, (int, float) if t == "float" else int) and not isinstance(v, bool)
+        elif t == "bool":
+            ok = isinstance(v, bool)
+        elif t == "str":
+            ok = isinstance(v, str)
+        elif t == "Path":
+            ok = isinstance(v, Path)
+        elif t.startswith("int | None"):
+            ok = v is None or (isinstance(v, int) and not isinstance(v, bool))
+        elif t.startswith("str | None"):
+            ok = v is None or isinstance(v, str)
+        else:
+            ok = True
+        if not ok:
+            raise InvalidValueError(f"setting {f.name} must be of type {t}, got {v!r}")
 
 
 def load_study_config(path: Path) -> dict[str, Any]:
@@ -150,10 +226,16 @@ def load_study_config(path: Path) -> dict[str, Any]:
         raise InvalidValueError(f"config file {path}: unknown settings {unknown}")
     out = dict(data)
     for k in ("ablations", "adaptation_ks", "baselines"):
-        if k in out:
+        if k in out and isinstance(out[k], list):
             out[k] = tuple(out[k])
     if "out" in out:
-        out["out"] = Path(out["out"])
+        out["out"] = Path(out["out"]) if isinstance(out["out"], str) else out["out"]
+    try:  # a value of the wrong type: one line now, not a traceback later
+        StudySettings(**out)
+    except TypeError as e:
+        raise InvalidValueError(f"config file {path}: {e}") from None
+    except InvalidValueError as e:
+        raise InvalidValueError(f"config file {path}: {e}") from None
     return out
 
 
@@ -195,12 +277,22 @@ def train_configs(s: StudySettings) -> dict[str, Any]:
     return {"main": main, "ablation": abl, "prototype": proto}
 
 
-def ablation_config(cfg: Any, overrides: Mapping[str, Any]) -> tuple[Any, int | None]:
+#: Training episodes the data-size variants' budgets are matched to (the default study's).
+DEFAULT_TRAIN = 400
+
+
+def ablation_config(cfg: Any, overrides: Mapping[str, Any], full_train: int = DEFAULT_TRAIN
+                    ) -> tuple[Any, int | None]:
     """An ablation's training configuration and its number of training episodes (None:
-    the study's)."""
+    the study's); a data-size variant's epochs and patience are scaled by
+    ``full_train`` / its episodes (the same number of gradient steps)."""
     from madg.learn.config import merge
 
     n_train = overrides.get("train_episodes")
+    if n_train:  # matched gradient steps: epochs (and patience) x 400 / n_train
+        scale = max(1, full_train) / int(n_train)
+        cfg = replace(cfg, epochs=max(1, round(cfg.epochs * scale)),
+                      patience=max(1, round(cfg.patience * scale)) if cfg.patience else 0)
     # Data-set overrides (training episodes, agents) are the study's business.
     rest = {k: v for k, v in overrides.items()
             if k not in ("train_episodes", "agents", "scenario")}
