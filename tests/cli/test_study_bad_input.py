@@ -38,7 +38,8 @@ CASES: list[tuple[str, Callable[[Path], list[str]], str]] = [
     ("run unknown ablation", lambda t: ["run", "--ablations", "bogus"], "no_ece"),
     ("run unknown baseline", lambda t: ["run", "--baselines", "bogus"], "learned_game"),
     ("run negative workers", lambda t: ["run", "--workers", "-1"], "workers"),
-    ("run out is a file", lambda t: ["run", "--out", str(_file(t, "report"))], "is an existing file"),
+    ("run out is a file", lambda t: ["run", "--out", str(_file(t, "report"))],
+     "is an existing file"),
     ("run config of the wrong type", lambda t: [
         "run", "--config", str(_file(t, "c.json", json.dumps({"episodes": "many"})))],
      "episodes"),

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from madg.solve.derivatives import batched_gradient_hessian
 
 from madg.game.dynamics import DoubleIntegrator
 from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
 from madg.learn.game_train import GameModel, GameTrainSettings
+from madg.solve.derivatives import batched_gradient_hessian
 from madg.solve.ilq import SolverSettings, solve_game
 
 

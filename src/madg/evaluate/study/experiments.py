@@ -137,7 +137,7 @@ def _learned_cost(model: Any, test: Dataset, embeddings: torch.Tensor, k: int, r
         res.notes.append(f"learned cost in the solver skipped: {e}")
         return
     res.record(name, evaluate_predictions(pred, test, k, EvaluationSettings(observed=k), name,
-                                          time.perf_counter() - t))
+                                          time.perf_counter() - t), test)
 
 
 def _one_step_model_error(model: Any, data: Dataset, embeddings: torch.Tensor, k: int
@@ -223,6 +223,11 @@ def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
                 e = evaluate_predictor(predictor, data, EvaluationSettings(observed=kk))
                 curve.append([float(kk), e.ade, e.fde, e.goal_reach_rate or float("nan")])
         res.curves.setdefault(name, {})["k_curve"] = curve
+    if s.full and key.seed == 0:
+        from madg.evaluate.study.shifts import SHIFT_METHODS, shift_tests
+
+        if name in SHIFT_METHODS:
+            shift_tests(predictor, name, s, res)
     res.cpu[f"{name} (seed {key.seed})"] = time.process_time() - cpu
     return res
 

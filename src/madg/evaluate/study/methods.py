@@ -109,12 +109,16 @@ def fit_method(name: str, data: Dataset, observed: int, seed: int = 0,
 
         inv = inverse_settings(data, ms.inverse_starts, ms.inverse_steps)
         return FittedMethod(name, InversePredictor(data, inv), _jsonable(inv))
-    # learned_game
+    # learned_game, learned_game_goals
     from madg.learn.game_predictor import GamePredictor, GamePredictorSettings
     from madg.learn.game_train import GameTrainSettings, train_game_cost
 
-    gt = GameTrainSettings(epochs=ms.game_epochs, seed=seed)
-    gp = GamePredictorSettings(fit_steps=3, candidates=4) if ms.quick else GamePredictorSettings()
+    goals = name == "learned_game_goals"
+    gt = GameTrainSettings(epochs=ms.game_epochs, seed=seed, goal_conditioned=goals)
+    # With goals given the pull to the start is 10 (docs/game_cost.md, chosen on val).
+    gp = GamePredictorSettings(prior_weight=10.0 if goals else 3.0)
+    if ms.quick:
+        gp = dataclasses.replace(gp, fit_steps=3, candidates=4)
     model = train_game_cost(data, gt)
     return FittedMethod(name, GamePredictor(model, gp, data=data),
                         {"train": _jsonable(gt), "predictor": _jsonable(gp)})

@@ -121,6 +121,11 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
     lines += ["", "met / missed: the whole interval lies on the target's side / the other "
               "side; undecided: it straddles the bound."]
     lines += _curve_lines(res)
+    lines += _shift_lines(res)
+    if "learned_game_goals" in res.values:
+        lines += ["", "Goal-conditioned track: `learned_game_goals` is given every agent's "
+                  "goal (as a robot's announced destination); its reference is the oracle "
+                  "(issue 12: ADE within 2x the oracle's)."]
     if res.notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in res.notes]
     if res.stages:
@@ -187,4 +192,21 @@ def _curve_lines(res: Results) -> list[str]:
              "| method | k | ADE | FDE | goal reach |", "|---|---|---|---|---|"]
     for m, c in rows:
         lines += [f"| {m} | {int(r[0])} | {r[1]:.3f} | {r[2]:.3f} | {r[3]:.3f} |" for r in c]
+    return lines
+
+
+def _shift_lines(res: Results) -> list[str]:
+    from madg.evaluate.study.shifts import SHIFTS
+
+    shifts = [n for n in SHIFTS if f"shift:{n}" in res.values]
+    if not shifts:
+        return []
+    methods = sorted({m.split(":", 1)[1] for n in shifts for m in res.values[f"shift:{n}"]
+                      if m.startswith("ade:")})
+    lines = ["", "## Shift tests (fitted on the crossing, evaluated on unseen geometries; "
+             "ADE, seed 0, all 100 episodes)", "",
+             "| shift | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
+    for n in shifts:
+        cells = [_fmt(res.summary(f"shift:{n}", f"ade:{m}")) for m in methods]
+        lines.append(f"| {n}: {SHIFTS[n][0]} | " + " | ".join(cells) + " |")
     return lines

@@ -47,15 +47,17 @@ PREDICTION_BASELINES = ("cv_least_squares", "ca_least_squares", "recurrent_bc",
                         "recurrent_bc_tf", "forecaster", "forecaster_k5")
 #: Methods a study (and ``madg evaluate --methods``) can evaluate beside madg's model:
 #: ``prototype`` is the paper's preset (trained), ``inverse_game`` the known-features
-#: inverse game (the ceiling), ``learned_game`` the learned game cost of issue 12.
+#: inverse game (the ceiling), ``learned_game`` the learned game cost of issue 12,
+#: ``learned_game_goals`` its goal-conditioned track (the goals given to the cost, as a
+#: robot's announced destination; compare it with the oracle).
 BASELINES = ("constant_velocity", "behaviour_cloning", "oracle", "prototype", "mairl_goal",
-             *PREDICTION_BASELINES, "inverse_game", "learned_game")
+             *PREDICTION_BASELINES, "inverse_game", "learned_game", "learned_game_goals")
 DEFAULT_BASELINES = ("constant_velocity", "cv_least_squares", "ca_least_squares",
                      "behaviour_cloning", "recurrent_bc", "forecaster", "oracle",
                      "inverse_game", "learned_game")
 #: Methods trained at every seed (the others are deterministic: one run).
 SEEDED_BASELINES = ("behaviour_cloning", "prototype", "recurrent_bc", "recurrent_bc_tf",
-                    "forecaster", "forecaster_k5", "learned_game")
+                    "forecaster", "forecaster_k5", "learned_game", "learned_game_goals")
 
 
 @dataclass(frozen=True)
