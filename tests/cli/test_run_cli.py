@@ -18,7 +18,14 @@ def test_madg_run_quick_writes_report(tmp_path: Path) -> None:
     assert "## Held-out agents" in report and "## Ablations" in report
     metrics = json.loads((out / "metrics.json").read_text())
     methods = {r["method"] for r in metrics["rows"]}
-    assert {"madg", "constant_velocity", "behaviour_cloning", "oracle", "mairl"} <= methods
+    assert {"madg", "constant_velocity", "behaviour_cloning", "oracle", "mairl",
+            "cv_least_squares", "recurrent_bc", "forecaster", "inverse_game",
+            "learned_game", "ablation:all_terms"} <= methods
+    assert "## Comparisons" in report and "## Targets" in report and "seed 7" in report
+    assert all(t["verdict"] in ("met", "missed", "undecided") for t in metrics["targets"])
+    assert len(metrics["episodes"]["learned_game"]["ade"][0]) > 0  # the bootstrap's input
+    settings = json.loads((out / "settings.json").read_text())
+    assert "learned_game" in settings["methods"] and "inverse_game" in settings["methods"]
     for row in metrics["rows"]:
         assert {"method", "metric", "mean", "std", "seeds"} <= set(row)
     for fig in ("fig2_episode", "fig3_all_episodes", "fig4_losses", "fig5_predictions",

@@ -80,6 +80,12 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
     test = data.subset(select_split(data, "test"))
     embeddings = predictor.fit(*observe(test, k)).embeddings.detach()
     _probe(tr.model, data, test, embeddings, res, method)
+    learned = _training_embeddings(tr.model, data)
+    if learned is not None:
+        from madg.evaluate.study.probes import adaptation_references, prefix_probe
+
+        prefix_probe(data, learned[1], test, k, res, method)
+        adaptation_references(tr.model, data, learned, test, k, seed, res, method)
     res.add(method, "one_step_velocity_error", _one_step_model_error(tr.model, test, embeddings,
                                                                      k))
     _learned_cost(tr.model, test, embeddings, k, res, method)

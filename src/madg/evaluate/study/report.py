@@ -103,8 +103,11 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
         lines += ["", "A verdict is better / worse only where the paired interval excludes 0.",
                   ""]
     lines += ["## madg's model: more numbers", "", "| metric | value |", "|---|---|"]
-    for m in ("ade_mean_embedding", "adaptation_gain", "probe_r2_goal", "probe_r2_weights",
-              "ade_in_sample", "fde_in_sample", "train_seconds", "epochs"):
+    for m in ("ade_mean_embedding", "adaptation_gain", "adaptation_gain_random",
+              "adaptation_gain_nn", "probe_r2_goal", "probe_r2_goal_prefix",
+              "probe_r2_gain_goal", "probe_r2_weights", "probe_r2_weights_prefix",
+              "probe_r2_gain_weights", "ade_in_sample", "fde_in_sample", "train_seconds",
+              "epochs"):
         lines.append(f"| {m} | {_fmt(res.summary('madg', m))} |")
     if "inverse_game" in res.values:
         lines += ["", "## The inverse game (known features, the ceiling)", "",

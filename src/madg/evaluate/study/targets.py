@@ -102,6 +102,23 @@ def targets(res: Results) -> list[Target]:
             verdict = "met" if lo >= 0.8 else "missed" if hi < 0.8 else "undecided"
             out.append(Target(f"madg embedding probe R^2 >= 0.8 ({name}; over seeds)", "0.8",
                               f"{sum(r2) / len(r2):.3f} (range {lo:.3f}-{hi:.3f})", verdict))
+    for name in ("goal", "weights"):
+        gain_v = res.values.get("madg", {}).get(f"probe_r2_gain_{name}")
+        if gain_v:
+            lo, hi = min(gain_v), max(gain_v)
+            verdict = "met" if lo > 0 else "missed" if hi <= 0 else "undecided"
+            out.append(Target(f"madg embedding probe R^2 above a probe on the prefix's start "
+                              f"position, heading and speed ({name}; every seed)", "gain > 0",
+                              f"{sum(gain_v) / len(gain_v):+.3f} (range {lo:+.3f} to "
+                              f"{hi:+.3f})", verdict))
+    for ref in ("random training embedding", "nearest-neighbour embedding"):
+        a, b = episode_values(res, "madg", "ade"), episode_values(res, f"madg ({ref})", "ade")
+        if a is not None and b is not None and a.shape == b.shape:
+            c = S.compare(a, b)
+            verdict = {"better": "met", "worse": "missed"}.get(str(c.verdict), "undecided")
+            out.append(Target(f"madg online adaptation beats the {ref}",
+                              "paired ADE difference < 0",
+                              f"{S.format_interval(c.difference)} (adapted - {ref})", verdict))
     cos = [res.summary("mairl", f"cosine_agent{i}") for i in range(8)]
     err = [res.summary("mairl", f"weight_error_agent{i}") for i in range(8)]
     cos_v = [c[0] for c in cos if c is not None]
