@@ -111,3 +111,18 @@ def test_settings_of_the_wrong_type_and_unknown_methods_are_one_line_errors() ->
 
     with pytest.raises(InvalidValueError, match="learned_game"):
         fit_method("bogus", None, 10)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_shift_tests_evaluate_one_predictor_on_every_shifted_data_set() -> None:
+    from madg.evaluate.baselines import ConstantVelocity
+    from madg.evaluate.study.shifts import SHIFTS, shift_data, shift_tests
+
+    s = StudySettings(quick=True).resolved()
+    wide = shift_data(s, "wide_angles")
+    assert wide.settings["spec"]["config"]["crossing_angle"] == [120.0, 170.0]
+    res = Results()
+    shift_tests(ConstantVelocity(), "constant_velocity", s, res)
+    for name in SHIFTS:
+        assert res.summary(f"shift:{name}", "ade:constant_velocity")[0] > 0
+    assert shift_data(s, "crossing_3").num_agents == 3

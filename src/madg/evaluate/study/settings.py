@@ -156,28 +156,30 @@ class StudySettings:
 
     def resolved(self) -> StudySettings:
         """The settings actually run (``quick`` shrinks every budget)."""
-        if self.full and not self.quick:
-            return replace(self, seeds=max(self.seeds, 5), ablations=ALL_ABLATIONS,
-                           baselines=BASELINES, inverse_starts=max(self.inverse_starts, 4),
-                           inverse_steps=max(self.inverse_steps, 40))
-        if not self.quick:
-            return self
+        s = self
+        if s.full:
+            s = replace(s, seeds=max(s.seeds, 5), ablations=ALL_ABLATIONS,
+                        baselines=BASELINES, inverse_starts=max(s.inverse_starts, 4),
+                        inverse_steps=max(s.inverse_steps, 40))
+        if not s.quick:
+            return s
+        # quick shrinks the full study too (a smoke run of --full)
         return replace(
-            self,
+            s,
             seeds=1,
-            episodes=min(self.episodes, 40),
-            epochs=min(self.epochs, 2),
-            ablation_epochs=min(self.ablation_epochs, 1),
-            ablations=self.ablations[:1],
-            adapt_steps=min(self.adapt_steps, 10),
-            adaptation_ks=tuple(k for k in self.adaptation_ks if k <= 10)[:2] or (5,),
-            mairl_demos=min(self.mairl_demos, 6),
-            mairl_iterations=min(self.mairl_iterations, 3),
+            episodes=min(s.episodes, 40),
+            epochs=min(s.epochs, 2),
+            ablation_epochs=min(s.ablation_epochs, 1),
+            ablations=s.ablations[:1],
+            adapt_steps=min(s.adapt_steps, 10),
+            adaptation_ks=tuple(k for k in s.adaptation_ks if k <= 10)[:2] or (5,),
+            mairl_demos=min(s.mairl_demos, 6),
+            mairl_iterations=min(s.mairl_iterations, 3),
             inverse_starts=1,
-            inverse_steps=min(self.inverse_steps, 2),
-            game_epochs=min(self.game_epochs, 1),
-            preset="quick" if self.preset == "default" else self.preset,
-            workers=self.workers or 1,
+            inverse_steps=min(s.inverse_steps, 2),
+            game_epochs=min(s.game_epochs, 1),
+            preset="quick" if s.preset == "default" else s.preset,
+            workers=s.workers or 1,
         )
 
     def worker_count(self) -> int:
