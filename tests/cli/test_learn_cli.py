@@ -72,8 +72,14 @@ def test_train_adapt_plot_commands(data_file: Path, tmp_path: Path,
     # with a k longer than the episodes.
     ev = tmp_path / "ev.json"
     assert main(["evaluate", str(run), str(data_file), "--observed", "3", "--adapt-steps",
-                 "3", "--out", str(ev)]) == 0
-    assert {r["method"] for r in json.loads(ev.read_text())["results"]} >= {"madg"}
+                 "3", "--out", str(ev), "--methods", "madg", "cv_least_squares",
+                 "constant_velocity"]) == 0
+    written = json.loads(ev.read_text())
+    assert [r["method"] for r in written["results"]] == ["madg", "cv_least_squares",
+                                                         "constant_velocity"]
+    assert "window" in written["method_settings"]["cv_least_squares"]
+    assert main(["evaluate", str(run), str(data_file), "--observed", "3", "--adapt-steps",
+                 "3", "--out", str(ev), "--overwrite"]) == 0
     from dataclasses import replace
 
     other = tmp_path / "other.h5"
