@@ -114,15 +114,22 @@ def test_settings_of_the_wrong_type_and_unknown_methods_are_one_line_errors() ->
 
 
 @pytest.mark.slow
-def test_shift_tests_evaluate_one_predictor_on_every_shifted_data_set() -> None:
-    from madg.evaluate.baselines import ConstantVelocity
-    from madg.evaluate.study.shifts import SHIFTS, shift_data, shift_tests
+def test_full_baseline_job_adds_the_k_curve_and_the_shift_tests() -> None:
+    from madg.data.generate import generate
+    from madg.evaluate.study import RunKey
+    from madg.evaluate.study.experiments import baseline_job
+    from madg.evaluate.study.settings import generate_settings
+    from madg.evaluate.study.shifts import SHIFTS, shift_data
 
-    s = StudySettings(quick=True).resolved()
+    s = StudySettings(quick=True, full=True).resolved()
+    assert s.full and s.seeds == 1  # quick shrinks the full study
     wide = shift_data(s, "wide_angles")
     assert wide.settings["spec"]["config"]["crossing_angle"] == [120.0, 170.0]
-    res = Results()
-    shift_tests(ConstantVelocity(), "constant_velocity", s, res)
+    assert shift_data(s, "crossing_3").num_agents == 3
+    res = baseline_job(generate(generate_settings(s)), s, RunKey("constant_velocity"))
+    curve = res.curves["constant_velocity"]["k_curve"]
+    assert [int(r[0]) for r in curve] == [5, 10, 20, 30]
+    assert all(r[2] <= r[1] <= r[3] for r in curve)  # ADE inside its band
     for name in SHIFTS:
         assert res.summary(f"shift:{name}", "ade:constant_velocity")[0] > 0
-    assert shift_data(s, "crossing_3").num_agents == 3
+    assert len(res.episodes["constant_velocity"]["ade"][0]) > 0

@@ -201,6 +201,7 @@ def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
     """Fit and evaluate one method other than madg's model (seed ``s.seed + key.seed``
     where it trains) on the test split (:func:`madg.evaluate.study.methods.fit_method`);
     ``full`` adds its curve against k (the same fitted predictor at every k)."""
+    from madg.evaluate import statistics as S
     from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor, one_step_errors
     from madg.evaluate.study.methods import MethodSettings, fit_method
 
@@ -227,7 +228,9 @@ def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
         for kk in (5, 10, 20, 30):
             if 1 <= kk < data.horizon:
                 e = evaluate_predictor(predictor, data, EvaluationSettings(observed=kk))
-                curve.append([float(kk), e.ade, e.fde, e.goal_reach_rate or float("nan")])
+                band = S.percentile_interval(S.episode_ade(e.predicted, e.target))
+                curve.append([float(kk), e.ade, float(band.low), float(band.high), e.fde,
+                              e.goal_reach_rate or float("nan")])
         res.curves.setdefault(name, {})["k_curve"] = curve
     if s.full and key.seed == 0:
         from madg.evaluate.study.shifts import SHIFT_METHODS, shift_tests

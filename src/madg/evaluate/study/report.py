@@ -192,9 +192,10 @@ def _curve_lines(res: Results) -> list[str]:
     if not rows:
         return []
     lines = ["", "## Against k (seed 0; the same fitted predictor at every k)", "",
-             "| method | k | ADE | FDE | goal reach |", "|---|---|---|---|---|"]
+             "| method | k | ADE [95 %] | FDE | goal reach |", "|---|---|---|---|---|"]
     for m, c in rows:
-        lines += [f"| {m} | {int(r[0])} | {r[1]:.3f} | {r[2]:.3f} | {r[3]:.3f} |" for r in c]
+        lines += [f"| {m} | {int(r[0])} | {r[1]:.3f} [{r[2]:.3f}, {r[3]:.3f}] | {r[4]:.3f} | "
+                  f"{r[5]:.3f} |" for r in c]
     return lines
 
 
