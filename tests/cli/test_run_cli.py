@@ -60,7 +60,7 @@ def test_run_sends_the_jobs_to_an_existing_dask_scheduler(tmp_path: Path) -> Non
     def numbers(out: Path) -> list[object]:
         rows = json.loads((out / "metrics.json").read_text())["rows"]
         return [(r["method"], r["metric"], r["values"]) for r in rows
-                if r["metric"] not in ("train_seconds", "runtime_s")]  # timings aside
+                if r["metric"] not in ("train_seconds", "runtime_s", "fit_seconds")]  # timings
 
     here, there = numbers(tmp_path / "here"), numbers(tmp_path / "there")
     assert {r[0] for r in here} >= {"madg", "constant_velocity", "oracle"}

@@ -125,7 +125,7 @@ def _tiny(out: Path, **kw: object) -> StudySettings:
 
 def _numbers(out: Path) -> dict[str, object]:
     m = json.loads((out / "metrics.json").read_text())
-    timing = ("train_seconds", "runtime_s")
+    timing = ("train_seconds", "runtime_s", "fit_seconds")
     rows = [(r["method"], r["metric"], r["values"]) for r in m["rows"]
             if r["metric"] not in timing]
     return {"rows": rows, "curves": m["curves"], "targets": m["targets"], "notes": m["notes"]}

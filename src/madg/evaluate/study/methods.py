@@ -27,7 +27,7 @@ class MethodSettings:
 
     quick: bool = False
     """Tiny budgets for smoke runs."""
-    inverse_starts: int = 2
+    inverse_starts: int = 4
     """Starts per episode of the inverse game's fit."""
     inverse_steps: int = 20
     """Adam steps per start of the inverse game's fit."""

@@ -101,10 +101,11 @@ class StudySettings:
     baselines: tuple[str, ...] = DEFAULT_BASELINES
     """Methods evaluated beside madg's model (names in madg.evaluate.study.BASELINES;
     ``full``: all)."""
-    inverse_starts: int = 2
-    """Starts per episode of the inverse game's fit (``full``: 4, ``madg infer``'s)."""
+    inverse_starts: int = 4
+    """Starts per episode of the inverse game's fit (``madg infer``'s 4)."""
     inverse_steps: int = 20
-    """Adam steps per start of the inverse game's fit (``full``: 40)."""
+    """Adam steps per start of the inverse game's fit (``full``: 40; crossing seed 0,
+    test split: 4 x 20 took 29 CPU s, ADE 0.450; ``madg infer``'s 4 x 40, 0.535)."""
     game_epochs: int = 30
     """Training epochs of the learned game cost (GameTrainSettings.epochs)."""
     full: bool = False
