@@ -17,8 +17,9 @@ import torch
 
 from madg.data import GenerateSettings, generate, load, save
 from madg.data.convert import export_arrays, export_demo_data, import_arrays, import_demo_data
-from madg.data.generate import estimate_memory, resolve
+from madg.data.generate import resolve
 from madg.data.io import check_output
+from madg.data.memory import estimate_memory
 from madg.errors import DataError, MadgError
 
 

@@ -268,8 +268,8 @@ class MergeSettings:
 
 def run_merge(s: MergeSettings) -> int:
     """Merge shards of one run; the result equals the data set made in one run."""
-    from madg.data.generate import expected_episodes, merge
     from madg.data.io import load, save
+    from madg.data.merge import expected_episodes, merge
     from madg.data.stats import format_stats
     from madg.errors import DataError
 

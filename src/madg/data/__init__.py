@@ -10,8 +10,9 @@
 """
 
 from madg.data.dataset import SPLIT_NAMES, TEST, TRAIN, VAL, Dataset
-from madg.data.generate import GenerateSettings, generate, merge
+from madg.data.generate import GenerateSettings, generate
 from madg.data.io import load, save
+from madg.data.merge import merge
 
 __all__ = [
     "SPLIT_NAMES",

@@ -26,8 +26,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
@@ -246,69 +245,10 @@ def resolve(settings: GenerateSettings) -> Plan:
                         "episodes")
     plan = Plan(s, scenario, cfg, mode, float(temperature), sampling, float(noise),
                 shard_range(s.episodes, s.shard))
+    from madg.data.memory import check_memory
+
     check_memory(plan)
     return plan
-
-
-# ---- memory -----------------------------------------------------------------------------
-
-_AGENT_DIMS = {"double_integrator": (4, 2), "unicycle": (4, 2)}
-"""State and control size of one agent, by the scenario's dynamics name."""
-_BASE_BYTES = 500 * 2**20
-"""The process itself (Python, torch, h5py) before any episode: about 0.5 GB."""
-
-
-def estimate_memory(plan: Plan) -> int:
-    """Estimated peak bytes of a generation run: the solver's working set for one batch
-    (per game and step, every agent's quadratized cost, the dynamics Jacobians, gains and
-    value matrices, about 4 copies of each alive at once: measured 16 kB per crossing
-    game-step) plus the whole run's states, controls and pre-drawn noise (3 copies while
-    the data set is assembled and written) and the process itself."""
-    cfg = plan.config
-    N, T = int(cfg.num_agents), int(cfg.horizon)
-    ni, mi = _AGENT_DIMS.get(plan.scenario.dynamics, (4, 2))
-    n, M = N * ni, N * mi
-    per_step = 8 * 4 * (N * (n + M) ** 2 + n * (n + M) + N * n * n + M * n + M * M + N * n)
-    E = len(plan.episodes)
-    batch = min(plan.settings.batch_size or E, E)
-    steps = plan.settings.window if plan.mode == "receding" else T
-    solver = batch * (steps + 1) * per_step
-    data = 3 * 8 * E * (T + 1) * (2 * n + M)
-    return _BASE_BYTES + solver + data
-
-
-def available_memory() -> int | None:
-    """Bytes of memory available to a new allocation (Linux ``MemAvailable``; else the
-    physical memory; None if unknown)."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def check_memory(plan: Plan) -> None:
-    """Refuse, before any work, a run whose estimated memory exceeds what is available
-    (naming the estimate and how to shrink it) instead of running into the kernel's
-    out-of-memory killer or a MemoryError."""
-    need, have = estimate_memory(plan), available_memory()
-    if have is not None and need > have:
-        hint = ("a smaller --batch-size" if (plan.settings.batch_size or len(plan.episodes)) > 1
-                else "a shorter --horizon")
-        raise MadgError(
-            f"this run needs about {_gb(need)} of memory, {_gb(have)} is available; use fewer "
-            f"--episodes, {hint}, or --shard I/N and `madg merge`"
-        )
-
-
-def _gb(b: float) -> str:
-    return f"{b / 2**30:.3g} GB"
 
 
 # ---- simulation ------------------------------------------------------------------------
@@ -469,105 +409,12 @@ def with_stats(ds: Dataset, generation: Mapping[str, Any] | None = None) -> Data
     return replace(ds, stats=stats)
 
 
-# ---- shards ---------------------------------------------------------------------------------
-
-
-def _ranges_union(ranges: Sequence[Sequence[int]]) -> list[list[int]]:
-    out: list[list[int]] = []
-    for a, b in sorted((int(r[0]), int(r[1])) for r in ranges):
-        if out and a < out[-1][1]:
-            raise DataError(f"shards overlap: episodes {a}..{min(b, out[-1][1]) - 1} appear twice")
-        if out and a == out[-1][1]:
-            out[-1][1] = b
-        else:
-            out.append([a, b])
-    return out
-
-
-def merge(datasets: Sequence[Dataset]) -> Dataset:
-    """Join shards of one run (same scenario, settings except the shard, and seed) into
-    the data set the whole run makes: episodes ordered by ``episode_index``, statistics
-    recomputed and generation counts summed."""
-    if not datasets:
-        raise DataError("nothing to merge")
-    first = datasets[0]
-
-    def key(d: Dataset) -> str:
-        st = json.loads(json.dumps(dict(d.settings)))
-        st.get("generate", {}).pop("shard", None)
-        return json.dumps(
-            [st, d.scenario, d.dynamics, d.dt, d.seed, list(d.weight_names), d.num_agents,
-             d.horizon, d.state_dim, d.control_dim, sorted(d.params),
-             d.agent_ids is None],
-            sort_keys=True,
-        )
-
-    k0 = key(first)
-    for i, d in enumerate(datasets[1:], start=1):
-        if key(d) != k0:
-            raise DataError(f"shard {i} was not made by the same run as shard 0 (settings, "
-                            "scenario, seed or shapes differ)")
-        if d.episode_index is None:
-            raise DataError(f"shard {i} has no episode_index; only generated shards merge")
-    if first.episode_index is None:
-        raise DataError("shard 0 has no episode_index; only generated shards merge")
-    gens = [dict(d.stats.get("generation", {})) for d in datasets]
-    ranges = _ranges_union([r for g in gens for r in g.get("episode_ranges", [])])
-    index = torch.cat([d.episode_index for d in datasets if d.episode_index is not None])
-    if index.unique().numel() != index.numel():
-        raise DataError("shards overlap: some episodes appear twice")
-    order = torch.argsort(index)
-
-    def cat(xs: list[Tensor]) -> Tensor:
-        return torch.cat(xs)[order]
-
-    controls = None if first.controls is None else cat([d.controls for d in datasets])  # type: ignore[misc]
-    ds = replace(
-        first,
-        states=cat([d.states for d in datasets]),
-        controls=controls,
-        params={k: cat([d.params[k] for d in datasets]) for k in first.params},
-        split=cat([d.split for d in datasets]),
-        agent_ids=None if first.agent_ids is None else cat([d.agent_ids for d in datasets]),  # type: ignore[misc]
-        episode_index=index[order],
-        settings=_without_shard(first.settings),
-    )
-    generation: dict[str, Any] = {
-        "requested": sum(int(g.get("requested", 0)) for g in gens),
-        "generated": ds.num_episodes,
-        "dropped": sum(int(g.get("dropped", 0)) for g in gens),
-        "dropped_episodes": sorted(e for g in gens for e in g.get("dropped_episodes", [])),
-        "retried": sum(int(g.get("retried", 0)) for g in gens),
-        "converged_first_try": sum(int(g.get("converged_first_try", 0)) for g in gens),
-        "solver_iterations": sum(int(g.get("solver_iterations", 0)) for g in gens),
-        "episode_ranges": ranges,
-    }
-    return with_stats(ds, generation)
-
-
-def _without_shard(settings: Mapping[str, Any]) -> dict[str, Any]:
-    out = json.loads(json.dumps(dict(settings)))
-    if "generate" in out:
-        out["generate"]["shard"] = None
-    return out
-
-
-def expected_episodes(ds: Dataset) -> int | None:
-    """The number of episodes of the whole run ``ds`` comes from (None if unknown)."""
-    try:
-        return int(ds.settings["generate"]["episodes"])
-    except (KeyError, TypeError, ValueError):
-        return None
-
-
 __all__ = [
     "GenerateSettings",
     "Plan",
     "episode_draws",
     "episode_noise",
-    "expected_episodes",
     "generate",
-    "merge",
     "parse_shard",
     "resolve",
     "shard_range",

@@ -12,7 +12,6 @@ step k (val_ade, val_fde: mean and final position error). The best epoch by
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from collections.abc import Callable
@@ -36,8 +35,11 @@ from madg.learn.adapt import (
 from madg.learn.checkpoint import (
     METRICS_FILE,
     atomic_write_bytes,
+    check_run_dir,
+    data_fingerprint,
     load_checkpoint,
     read_metrics_csv,
+    same_data,
     save_checkpoint,
     write_json,
     write_metrics_csv,
@@ -94,63 +96,6 @@ class _Objective(nn.Module):
     def forward(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         out = compute_losses(self.model, batch, self.model.embeddings(batch.slots), self.loss)
         return out.total, out.terms, out.metrics
-
-
-def data_fingerprint(data: Dataset) -> dict[str, Any]:
-    """What a resumed run checks the data against."""
-    return {
-        "episodes": data.num_episodes,
-        "train_episodes": int((data.split == 0).sum()),
-        "horizon": data.horizon,
-        "agents": data.num_agents,
-        "state_dim": data.state_dim,
-        "control_dim": data.control_dim,
-        "dt": float(data.dt),
-        "dynamics": data.dynamics,
-        "scenario": data.scenario,
-        "sha256": data_hash(data),
-    }
-
-
-def data_hash(data: Dataset) -> str:
-    """SHA-256 of the data's arrays (states, controls, split) as float64/int64 bytes: a
-    content hash, unlike a float sum, the same whatever the thread count."""
-    h = hashlib.sha256()
-    for t in (data.states, data.controls, data.split):
-        if t is None:
-            h.update(b"none")
-            continue
-        a = t.detach().cpu()
-        a = a.to(torch.float64) if a.is_floating_point() else a.to(torch.int64)
-        h.update(str(tuple(a.shape)).encode())
-        h.update(a.contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
-def _same_data(stored: Any, data: Dataset) -> bool:
-    """Whether ``data`` is the data of a checkpoint's fingerprint ``stored``; runs
-    written before the content hash stored a float sum of the states, compared with a
-    relative tolerance (the sum depends on the thread count in its last digits)."""
-    now = data_fingerprint(data)
-    if not isinstance(stored, dict):
-        return False
-    if "sha256" in stored:
-        return bool(stored == now)
-    old = {k: v for k, v in stored.items() if k != "checksum"}
-    if old != {k: v for k, v in now.items() if k != "sha256"} or "checksum" not in stored:
-        return False
-    total = float(data.states.double().sum())
-    return math.isclose(float(stored["checksum"]), total, rel_tol=1e-12, abs_tol=1e-12)
-
-
-def check_run_dir(run_dir: Path) -> None:
-    """Refuse a run directory that is a file or a folder with contents (a new run)."""
-    if run_dir.exists() and not run_dir.is_dir():
-        raise FileExistsError(f"--out {run_dir} is a file, not a run directory; give a "
-                              "new folder")
-    if run_dir.exists() and any(run_dir.iterdir()):
-        raise FileExistsError(f"run directory {run_dir} exists and is not empty "
-                              "(use --resume to continue it, or another --out)")
 
 
 def _dtype(name: str) -> torch.dtype:
@@ -325,7 +270,7 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
             config = replace(TrainConfig.from_dict(ckpt["config"]), device=config.device)
         except MadgError as e:
             raise DataError(f"corrupt checkpoint {run_dir / 'last.pt'}: {e}") from e
-        if not _same_data(ckpt.get("data"), data):
+        if not same_data(ckpt.get("data"), data):
             raise DataError(f"the data differs from the data the run in {run_dir} was "
                             f"trained on (episodes, sizes or values)")
     elif run_dir is not None and info.is_main:
