@@ -127,12 +127,14 @@ class DaskRunner:
                                             scheduler_kwargs={"dashboard_address":
                                                               "127.0.0.1:0"})
                 self.client = Client(self.cluster)
+                # Fail, rather than wait forever for results, if the workers never start.
+                self.client.wait_for_workers(workers, timeout=180)
                 self.description = f"{workers} worker{'s' if workers > 1 else ''}"
             else:
                 self.client = Client(address)  # waits distributed.comm.timeouts.connect
                 n = len(self.client.scheduler_info().get("workers", {}))
                 self.description = f"{n} worker{'s' if n != 1 else ''} at {address}"
-        except OSError as e:
+        except (OSError, TimeoutError) as e:
             self._shutdown()
             raise MadgError(f"cannot start or reach the Dask cluster: {e}") from None
         self._futures: dict[Any, Job] = {}
