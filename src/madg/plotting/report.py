@@ -18,7 +18,12 @@ from madg.plotting._save import save_figure  # noqa: E402
 
 def plot_error_by_horizon(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
     """Mean position error per step ahead, one line per method (band: +- 1 sd over seeds)."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(8.0, 5.0))
+    # Many methods: colours and line styles both vary, so no two lines look alike; the
+    # errors span orders of magnitude (extrapolation against the oracle), hence log y.
+    colours = plt.get_cmap("tab10").colors
+    styles = ("-", "--", ":", "-.")
+    drawn = 0
     for method, cs in curves.items():
         if method.startswith("ablation:") or "error_by_horizon" not in cs:
             continue
@@ -27,14 +32,20 @@ def plot_error_by_horizon(curves: Mapping[str, Mapping[str, Any]], path: Path) -
             continue
         m, sd = arr.mean(0), arr.std(0)
         steps = np.arange(1, arr.shape[1] + 1)
-        ax.plot(steps, m, label=method)
+        colour = colours[drawn % len(colours)]
+        ax.plot(steps, m, styles[(drawn // len(colours)) % len(styles)], color=colour,
+                label=method)
         if arr.shape[0] > 1:
-            ax.fill_between(steps, m - sd, m + sd, alpha=0.2)
+            ax.fill_between(steps, np.maximum(m - sd, 1e-3), m + sd, color=colour, alpha=0.2)
+        drawn += 1
+    ax.set_yscale("log")
+    ax.set_ylim(bottom=1e-2)  # the first step is near 0 for the best methods
     ax.set_xlabel("steps ahead")
-    ax.set_ylabel("position error (m)")
-    ax.set_title("Prediction error against horizon (held-out agents)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.set_ylabel("position error (m, log scale)")
+    ax.set_title("Prediction error against horizon (held-out agents; band: +- 1 sd over seeds)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
     return save_figure(fig, path)
 
 
