@@ -21,7 +21,7 @@ def plot_error_by_horizon(curves: Mapping[str, Mapping[str, Any]], path: Path) -
     fig, ax = plt.subplots(figsize=(8.0, 5.0))
     # Many methods: colours and line styles both vary, so no two lines look alike; the
     # errors span orders of magnitude (extrapolation against the oracle), hence log y.
-    colours = plt.get_cmap("tab10").colors
+    colours = [f"C{i}" for i in range(10)]  # the default cycle's ten colours
     styles = ("-", "--", ":", "-.")
     drawn = 0
     for method, cs in curves.items():
