@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from madg.data.dataset import Dataset
+from madg.data.scenarios import data_game
 from madg.errors import DataError
 from madg.evaluate.baselines import (
     ConstantVelocity,
@@ -18,7 +19,6 @@ from madg.evaluate.baselines import (
     Oracle,
     OracleSettings,
     RolloutSettings,
-    scenario_game,
 )
 from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
 from madg.game.library import MAXENT_MADG_WEIGHTS, maxent_madg_game, navigation_game
@@ -96,7 +96,7 @@ def test_oracle_replans_receding_horizon_data():
         settings={"window": W, "radius": 0.25},
     )
     data = replace(data, states=x0.reshape(1, 1, 2, 4).expand(1, T + 1, 2, 4).clone())
-    game = scenario_game(data)  # its reference: straight lines from x0
+    game = data_game(data)  # its reference: straight lines from x0
     roll = simulate_receding(game, x0, steps=T, window=W, control_noise=0.0)
     data = replace(data, states=roll.states.reshape(1, T + 1, 2, 4))
     ev = evaluate_predictor(Oracle(data), data, EvaluationSettings(observed=3))
@@ -108,7 +108,7 @@ def test_oracle_replans_receding_horizon_data():
 
 def test_scenario_game_matches_the_library_games(navigation):
     clean, _ = navigation
-    game = scenario_game(clean)
+    game = data_game(clean)
     assert game.horizon == 20 and game.num_agents == 2
     torch.testing.assert_close(game.params[1]["goal"], GOALS[:, 1])
     effort = torch.full((2, 1), EFFORT, dtype=F64)
@@ -118,10 +118,10 @@ def test_scenario_game_matches_the_library_games(navigation):
     mm = Dataset(states=x0.reshape(1, 1, 2, 4).expand(1, 6, 2, 4).clone(), controls=None,
                  params={"weights": torch.ones(1, 2, 3, dtype=F64)}, split=torch.tensor([2]),
                  dt=0.1, dynamics="unicycle", scenario="maxent-madg")
-    torch.testing.assert_close(scenario_game(mm).params[0]["reference"][:, :6], ref)
+    torch.testing.assert_close(data_game(mm).params[0]["reference"][:, :6], ref)
     unknown = replace(clean, params={"weights": WEIGHTS}, scenario="imported")
     with pytest.raises(DataError, match="no game is known"):
-        scenario_game(unknown)
+        data_game(unknown)
 
 
 def test_mairl_predictor_runs_through_the_protocol(navigation):

@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 
+from madg.data.scenarios import data_game
 from madg.evaluate.baselines import (
     BCSettings,
     ConstantVelocity,
     Oracle,
-    scenario_game,
     train_behaviour_cloning,
 )
 from madg.evaluate.baselines.oracle import generation_noise, receding_window
@@ -34,7 +34,7 @@ def test_settings_are_read_from_the_generator(crossing):
     assert crossing.settings["generate"]["sampling"] == "ece"
     assert generation_noise(crossing) == (None, pytest.approx(tau))
     assert collision_radius(crossing) == pytest.approx(crossing.settings["scenario"]["radius"])
-    game = scenario_game(crossing)
+    game = data_game(crossing)
     assert game.horizon == 30 and game.agents[0].cost.names[-1] == "control_effort"
     effort = crossing.settings["scenario"]["control_effort"]
     assert bool((game.params[0]["weights"][:, -1] == effort).all())
@@ -57,7 +57,7 @@ def test_maxent_madg_data_are_receding_with_isotropic_noise():
     assert receding_window(data) == 10
     assert generation_noise(data)[0] == pytest.approx(1.0)
     # The rebuilt game's reference is the generator's (straight lines from x0).
-    game = scenario_game(data)
+    game = data_game(data)
     x0 = data.states[:, 0].reshape(2, -1)
     ref = game.params[0]["reference"]
     assert ref.shape[1] >= data.horizon + 10 + 1

@@ -53,9 +53,10 @@ def infer(s: InferSettings) -> int:
     import torch
 
     from madg.data.io import load, write_json
+    from madg.data.scenarios import data_game
     from madg.errors import DataError, MadgError
     from madg.evaluate import metrics as M
-    from madg.evaluate.baselines.oracle import continue_game, joint_states, scenario_game
+    from madg.evaluate.baselines.oracle import continue_game, joint_states
     from madg.evaluate.protocol import check_observed, select_split
     from madg.inverse.fit import InverseSettings
     from madg.inverse.known import check_known, fit_dataset, observations, recovery
@@ -84,7 +85,7 @@ def infer(s: InferSettings) -> int:
                        missing=s.missing, seed=s.seed)
     res = fit_dataset(data, index, obs, settings)
     k = s.observed
-    game = scenario_game(data, index, weights=res.weights, goals=res.goals)
+    game = data_game(data, index, weights=res.weights, goals=res.goals)
     xk = data.states[index, k] if not s.positions else None
     if xk is None:  # positions only: the state at k from the last two observed positions
         p = obs[:, k - 1 : k + 1]

@@ -9,9 +9,9 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import TRAIN, Dataset
+from madg.data.scenarios import data_game
 from madg.errors import DataError, InvalidValueError
 from madg.evaluate import metrics as M
-from madg.evaluate.baselines.oracle import scenario_game
 from madg.inverse.fit import GameBuilder, InverseResult, InverseSettings, fit_private_parameters
 
 #: Scenarios whose games madg rebuilds from per-agent goals and weights.
@@ -39,7 +39,7 @@ def builder_for(data: Dataset) -> GameBuilder:
 
     def build(weights: Tensor, goals: Tensor) -> object:
         index = torch.zeros(weights.shape[0], dtype=torch.long)
-        return scenario_game(data, index, weights=weights, goals=goals)
+        return data_game(data, index, weights=weights, goals=goals)
 
     return build  # type: ignore[return-value]
 

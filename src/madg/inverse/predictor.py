@@ -10,8 +10,9 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import Dataset
+from madg.data.scenarios import data_game
 from madg.errors import ShapeError
-from madg.evaluate.baselines.oracle import continue_game, joint_states, scenario_game
+from madg.evaluate.baselines.oracle import continue_game, joint_states
 from madg.evaluate.protocol import PredictionInfo
 from madg.inverse.fit import InverseResult, InverseSettings
 from madg.inverse.known import check_known, fit_dataset
@@ -44,7 +45,7 @@ class InversePredictor:
         result = fit_dataset(self.data, info.episodes, observed, self.settings)
         self.last[:] = [result]
         k = info.observed
-        game = scenario_game(self.data, info.episodes, weights=result.weights,
+        game = data_game(self.data, info.episodes, weights=result.weights,
                              goals=result.goals)
         x = continue_game(game, joint_states(observed[:, -1].to(torch.float64)), k,
                           info.steps, None, self.settings.solver)

@@ -23,7 +23,7 @@ from madg.evaluate.baselines.mairl_predictor import (
     dataset_game_builder,
     prior_goals,
 )
-from madg.evaluate.baselines.oracle import Oracle, OracleSettings, continue_game, scenario_game
+from madg.evaluate.baselines.oracle import Oracle, OracleSettings, continue_game
 
 __all__ = [
     "BCSettings",
@@ -44,6 +44,5 @@ __all__ = [
     "inverse_controls",
     "mairl",
     "prior_goals",
-    "scenario_game",
     "train_behaviour_cloning",
 ]

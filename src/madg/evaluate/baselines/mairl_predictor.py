@@ -12,6 +12,7 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import Dataset
+from madg.data.scenarios import data_game
 from madg.errors import InvalidValueError
 from madg.evaluate.baselines.behaviour_cloning import inverse_controls
 from madg.evaluate.baselines.mairl import (
@@ -27,7 +28,6 @@ from madg.evaluate.baselines.oracle import (
     generation_noise,
     joint_states,
     receding_window,
-    scenario_game,
 )
 from madg.evaluate.protocol import PredictionInfo
 from madg.game.game import Game
@@ -38,7 +38,8 @@ def dataset_game_builder(
     data: Dataset, episodes: Tensor | None = None, horizon: int | None = None
 ) -> GameBuilder:
     """MA-IRL's game builder for ``episodes`` (default the first) of a data set: the
-    data's game (:func:`scenario_game`, reference and fixed control effort included) with
+    data's game (:func:`madg.data.scenarios.data_game`, reference and fixed control
+    effort included) with
     the weights and goals MA-IRL proposes, one problem per episode. ``horizon`` defaults
     to the data's re-planning window for receding-horizon data, else the episode length.
     """
@@ -47,7 +48,7 @@ def dataset_game_builder(
     H = horizon if horizon is not None else (data.horizon if window is None else window)
 
     def make(weights: Tensor, goals: Tensor | None) -> Game:
-        return scenario_game(data, index, horizon=H, weights=weights, goals=goals)
+        return data_game(data, index, horizon=H, weights=weights, goals=goals)
 
     return make
 

@@ -13,10 +13,10 @@ Two ways to continue, matching how the data were generated:
 * ``"receding"``: re-solve a ``window``-step game at every step from the current state
   and apply its mean first control (MaxEnt-MADG's data: 10-step windows).
 
-The game of a data set (:func:`scenario_game`) comes from the scenario that generated
-it (:meth:`madg.data.scenarios.Scenario.game_for`), through the generation spec stored
-with the data (:mod:`madg.data.spec`) and its ``params``: ``maxent-madg`` gives
-:func:`madg.game.library.maxent_madg_game` (reference: the zero-control rollout from each
+The game of a data set (:func:`madg.data.scenarios.data_game`) comes from the scenario
+that generated it (:meth:`madg.data.scenarios.Scenario.game_for`), through the
+generation spec stored with the data (:mod:`madg.data.spec`) and its ``params``:
+``maxent-madg`` gives :func:`madg.game.library.maxent_madg_game` (reference: the zero-control rollout from each
 episode's initial state), ``crossing`` and ``circle``
 :func:`madg.game.library.navigation_game`. The same builder takes estimated weights and
 goals in place of the true ones, which is how MA-IRL predicts
@@ -66,21 +66,6 @@ def straight_reference(x0: Tensor, steps: int, dt: float) -> Tensor:
     ones = x0.new_ones(x0.shape[0], x0.shape[-1] // 4, 3)  # weights do not matter here
     game = maxent_madg_game(x0, ones, horizon=steps, dt=dt)
     return torch.cat([p["reference"] for p in game.params], dim=-1)
-
-
-def scenario_game(
-    data: Dataset,
-    episodes: Tensor | None = None,
-    horizon: int | None = None,
-    weights: Tensor | None = None,
-    goals: Tensor | None = None,
-) -> Game:
-    """The game that generated ``episodes`` (default all) of ``data``, from its scenario
-    (:meth:`madg.data.scenarios.Scenario.game_for`): batch E, horizon ``horizon``
-    (default the episode length T), time-varying parameters indexed from the episode's
-    step 0. ``weights`` (E, N, K) and ``goals`` (E, N, 2) replace the data's true
-    parameters. Raises DataError where the data set's game is not known."""
-    return data_game(data, episodes, horizon, weights, goals)
 
 
 def control_effort(data: Dataset) -> float:
@@ -170,7 +155,7 @@ class Oracle:
         truth = self.data.states[info.episodes, : k + 1]
         if truth.shape != observed.shape or not torch.allclose(truth, observed.to(truth)):
             raise DataError("the oracle was built from another data set than the one observed")
-        game = scenario_game(self.data, info.episodes)
+        game = data_game(self.data, info.episodes)
         x = continue_game(game, joint_states(observed[:, -1]), k, info.steps, self.window(),
                           self.settings.solver, self.settings.retries)
         return x.reshape(*x.shape[:2], *observed.shape[2:])
