@@ -16,8 +16,8 @@ Two ways to continue, matching how the data were generated:
 The game of a data set (:func:`madg.data.scenarios.data_game`) comes from the scenario
 that generated it (:meth:`madg.data.scenarios.Scenario.game_for`), through the
 generation spec stored with the data (:mod:`madg.data.spec`) and its ``params``:
-``maxent-madg`` gives :func:`madg.game.library.maxent_madg_game` (reference: the zero-control rollout from each
-episode's initial state), ``crossing`` and ``circle``
+``maxent-madg`` gives :func:`madg.game.library.maxent_madg_game` (reference: the
+zero-control rollout from each episode's initial state), ``crossing`` and ``circle``
 :func:`madg.game.library.navigation_game`. The same builder takes estimated weights and
 goals in place of the true ones, which is how MA-IRL predicts
 (:mod:`madg.evaluate.baselines.mairl`).
