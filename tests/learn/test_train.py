@@ -168,10 +168,6 @@ def test_bad_data_and_mismatches_give_clear_errors(data: Dataset, tmp_path: Path
     with pytest.raises(DataError, match="no training episodes"):
         train(no_train, TINY)
     blind = replace(data, controls=None, dynamics="unknown")
-    with pytest.raises(DataError, match="control_dim"):
-        train(blind, TINY)
-    with pytest.raises(DataError, match="ECE loss needs demonstrated controls"):
-        train(blind, replace(TINY, model=replace(TINY.model, control_dim=2)))
     with pytest.raises(DataError, match="known dynamics"):
         train(blind, replace(TINY, model=replace(TINY.model, dynamics="known", control_dim=2),
                              loss=LossConfig(ece=0, entropy=0)))
@@ -193,12 +189,45 @@ def test_bad_data_and_mismatches_give_clear_errors(data: Dataset, tmp_path: Path
 
 
 def test_state_only_data_infers_controls_or_learns_latent_ones(data: Dataset) -> None:
-    """State-only demonstrations: controls are inferred from the known dynamics (the ECE
-    loss still works); with unknown dynamics a latent control is learned without it."""
+    """State-only demonstrations: controls are inferred from the known dynamics; with
+    unknown dynamics latent controls of the DynamicsNet (2 per agent unless
+    model.control_dim says otherwise) are scored by the ECE terms. No config needed."""
     res = train(replace(data, controls=None), replace(TINY, epochs=1))
     assert res.spec.controls == "inferred" and math.isfinite(res.history[0]["train_ece"])
     latent = replace(data, controls=None, dynamics="unknown")
+    res = train(latent, replace(TINY, epochs=1))
+    assert res.spec.controls == "none" and res.spec.control_dim == 2
+    assert math.isfinite(res.history[0]["train_ece"]) and res.history[0]["train_ece"] != 0
     cfg = replace(TINY, epochs=1, model=replace(TINY.model, control_dim=3),
                   loss=LossConfig(ece=0, entropy=0))
     res = train(latent, cfg)
     assert res.spec.control_dim == 3 and math.isfinite(res.history[0]["train_total"])
+
+
+def test_latent_controls_recover_the_controls_of_known_dynamics() -> None:
+    """Gauss-Newton on the dynamics residual: under a model whose step is the true
+    double integrator the latent controls are the recorded ones (a linear least-squares
+    problem, solved in one step); a wrong start does not matter."""
+    from madg.learn.losses import latent_controls
+    from madg.learn.model import known_dynamics
+
+    data = goal_seeking(E=4, T=6)
+    assert data.controls is not None
+    dyn = known_dynamics(data.dynamics, float(data.dt))
+    assert dyn is not None
+
+    class _Model:
+        delta_std = torch.tensor([0.1, 0.1, 0.5, 0.5], dtype=torch.float64)
+
+        def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+            assert dyn is not None
+            return dyn(x, u)
+
+    x = data.states.to(torch.float64)
+    u_true = data.controls.to(torch.float64)
+    init = torch.randn_like(u_true)
+    u = latent_controls(_Model(), x[:, :-1], x[:, 1:], init)  # type: ignore[arg-type]
+    assert torch.allclose(u, u_true, atol=1e-8)
+    # negative control: zero iterations return the start
+    assert torch.equal(latent_controls(_Model(), x[:, :-1], x[:, 1:], init, iterations=0),
+                       init)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import tyro
 
@@ -48,7 +49,9 @@ class EvaluateSettings:
     """Evaluate a trained run (and other methods) on a data set's held-out agents."""
 
     run_dir: tyro.conf.Positional[Path]
-    """The training run directory (madg train --out)."""
+    """The training run directory: of `madg train --out` (madg's model: the rows madg
+    and madg_mean_embedding) or of `madg train-game --out` (the learned game: the row
+    "learned game", its embeddings fitted on the k observed steps)."""
     data: tyro.conf.Positional[Path]
     """The data set (HDF5) to evaluate on."""
     observed: int = 10
@@ -99,6 +102,23 @@ def _check_out(out: Path, overwrite: bool) -> None:
         raise InvalidValueError(f"--out {out}: {parent} is a file, not a directory")
 
 
+#: The rows of a `madg train` run's model (a `madg train-game` run has its learned game).
+MODEL_METHODS = ("madg", "madg_mean_embedding")
+
+
+def _game_predictor(run_dir: Path, data: Any) -> Any:
+    """The learned game of a `madg train-game` run directory (its game_model.pt) as a
+    predictor for ``data``, or None for any other directory."""
+    from madg.cli.game_commands import MODEL_FILE
+    from madg.learn.game_checkpoint import load_game_model
+    from madg.learn.game_predictor import GamePredictor
+
+    path = Path(run_dir) / MODEL_FILE
+    if not path.exists():
+        return None
+    return GamePredictor(load_game_model(path), data=data)
+
+
 def evaluate(s: EvaluateSettings) -> int:
     """Metrics of a trained model (and other methods) under the evaluation protocol."""
     from rich.console import Console
@@ -120,15 +140,22 @@ def evaluate(s: EvaluateSettings) -> int:
     out = s.out or s.run_dir / f"evaluation-{s.data.stem}.json"
     _check_out(out, s.overwrite)
     data = io.load(s.data)
-    run_ = load_run(s.run_dir)
-    check_model_data(run_.model, data, s.run_dir, s.data)
     check_observed(s.observed, data.horizon)
     ev_s = EvaluationSettings(observed=s.observed, split=s.split)
     k = s.observed
-    madg = MADGPredictor(run_.model, loss=run_.config.loss, steps=s.adapt_steps, seed=s.seed)
     evs = []
     settings: dict[str, object] = {}
-    for name in dict.fromkeys(s.methods):
+    game = _game_predictor(s.run_dir, data)
+    if game is not None:  # a `madg train-game` run: its learned game is the model's row
+        methods = [m for m in dict.fromkeys(s.methods) if m not in MODEL_METHODS]
+        evs.append(evaluate_predictor(game, data, ev_s, "learned game"))
+    else:
+        methods = list(dict.fromkeys(s.methods))
+        run_ = load_run(s.run_dir)
+        check_model_data(run_.model, data, s.run_dir, s.data)
+        madg = MADGPredictor(run_.model, loss=run_.config.loss, steps=s.adapt_steps,
+                             seed=s.seed)
+    for name in methods:
         if name == "madg":
             evs.append(evaluate_predictor(madg, data, ev_s, "madg"))
             continue

@@ -130,9 +130,10 @@ class ModelConfig:
     each agent identity of the data's agent_ids ("identity"), each agent index shared
     by all episodes ("index", the paper's prototype); "auto": identity when the data
     has agent_ids, else episode."""
-    control_dim: int | None = None
-    """Control size when the data has no controls and unknown dynamics (a latent
-    control); otherwise taken from the data."""
+    control_dim: Annotated[int | None, _flag("--control-dim")] = None
+    """Control size when the data has no controls and unknown dynamics (latent controls
+    of the DynamicsNet; None: 2, one per planar position coordinate); otherwise taken
+    from the data."""
 
     def __post_init__(self) -> None:
         check_types(self, "model.")

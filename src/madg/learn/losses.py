@@ -304,6 +304,34 @@ class LossOutput:
     metrics: dict[str, Tensor]
 
 
+def latent_controls(model: MADGModel, x: Tensor, x_next: Tensor, init: Tensor,
+                    iterations: int = 3, damping: float = 1e-6) -> Tensor:
+    """The controls (..., N, m) that best explain the transitions x -> x_next (..., N, n)
+    under the model's dynamics: argmin_u ||(step(x, u) - x_next) / delta_std||^2 per
+    (window, step, agent), by ``iterations`` damped Gauss-Newton steps from ``init``
+    (the Jacobian by m forward-mode passes). Detached: the latent controls of state-only
+    data under unknown dynamics, consistent with the DynamicsNet being trained."""
+    scale = model.delta_std
+    u = init.detach().clone()
+    m = u.shape[-1]
+    eye = torch.eye(m, dtype=u.dtype, device=u.device)
+    x, x_next = x.detach(), x_next.detach()
+
+    def resid(v: Tensor) -> Tensor:
+        return (model.step(x, v) - x_next) / scale
+
+    with torch.enable_grad():
+        for _ in range(iterations):
+            cols = [torch.func.jvp(resid, (u,), (eye[j].expand_as(u),)) for j in range(m)]
+            r = cols[0][0].detach()
+            J = torch.stack([c[1].detach() for c in cols], -1)  # (..., N, n, m)
+            JtJ = J.transpose(-1, -2) @ J + damping * eye
+            Jtr = (J.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)
+            du = torch.linalg.solve(JtJ, -Jtr)
+            u = torch.where(torch.isfinite(du), u + du, u)
+    return u.detach()
+
+
 def compute_losses(model: MADGModel, batch: Batch, emb: Tensor, config: LossConfig) -> LossOutput:
     """Every loss term on a batch of windows with embeddings emb (B, N, d).
 
@@ -351,10 +379,13 @@ def compute_losses(model: MADGModel, batch: Batch, emb: Tensor, config: LossConf
 
     need_ece = config.ece > 0 or config.entropy > 0
     terms["correction"] = zero
-    if need_ece and batch.controls is not None:
+    demo = batch.controls
+    if need_ece and demo is None and model.dynamics_net is not None:
+        demo = latent_controls(model, xd, x[:, 1:], u_pi)
+    if need_ece and demo is not None:
         S = B * L * N
         ctx = model.cost_context(xd, e_rep).reshape(S, -1)
-        u_obs = model.norm_control(batch.controls).reshape(S, -1)
+        u_obs = model.norm_control(demo).reshape(S, -1)
         u_n = model.norm_control(u_pi).reshape(S, -1)
         hmode = "diagonal" if config.logdet == "diagonal" else "full"
         # One forward-mode pass at the policy's (detached) control trains CostNet;

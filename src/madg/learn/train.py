@@ -147,11 +147,13 @@ def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float
     return config.lr * (config.lr_final + (1 - config.lr_final) * cos)
 
 
-def _check_ece(spec: ModelSpec, loss: LossConfig) -> None:
-    if spec.controls == "none" and (loss.ece > 0 or loss.entropy > 0):
+def _check_ece(spec: ModelSpec, loss: LossConfig, learned_dynamics: bool) -> None:
+    # State-only data under unknown dynamics: the ECE terms score the latent controls
+    # that explain each transition under the DynamicsNet (losses.latent_controls).
+    if spec.controls == "none" and not learned_dynamics and (loss.ece > 0 or loss.entropy > 0):
         raise DataError(
-            "the ECE loss needs demonstrated controls: the data has none and unknown "
-            "dynamics; set loss.ece and loss.entropy to 0"
+            "the ECE loss needs demonstrated controls: the data has none and the model "
+            "has no dynamics network to infer them; set loss.ece and loss.entropy to 0"
         )
 
 
@@ -284,7 +286,7 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
     spec = build_spec(train_ds, config.model)
     if ckpt is not None and ModelSpec.from_dict(ckpt["spec"]) != spec:
         raise DataError("the data does not fit the run's model (agents, sizes or embeddings)")
-    _check_ece(spec, config.loss)
+    _check_ece(spec, config.loss, config.model.dynamics == "learned")
     L = config.loss.rollout_steps
     if train_ds.horizon <= L:
         raise DataError(f"rollout_steps={L} needs episodes longer than {train_ds.horizon} steps")
@@ -333,7 +335,7 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
         best_value, bad_epochs = float(ckpt["best_value"]), int(ckpt["bad_epochs"])
     objective: nn.Module = _Objective(model, config.loss)
     if info.enabled:
-        cost_used = (config.loss.ece > 0 or config.loss.entropy > 0) and spec.controls != "none"
+        cost_used = config.loss.ece > 0 or config.loss.entropy > 0
         objective = nn.parallel.DistributedDataParallel(
             objective, device_ids=[device.index] if device.type == "cuda" else None,
             find_unused_parameters=not cost_used,

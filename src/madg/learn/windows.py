@@ -69,6 +69,11 @@ class Batch:
         return int(self.states.shape[1]) - 1
 
 
+#: Latent controls per agent for state-only data under unknown dynamics when
+#: ``model.control_dim`` is not given (planar navigation: one per position coordinate).
+LATENT_CONTROL_DIM = 2
+
+
 def resolve_embedding(mode: str, data: Dataset) -> str:
     if mode == "auto":
         return "identity" if data.agent_ids is not None else "episode"
@@ -101,12 +106,9 @@ def build_spec(train: Dataset, config: ModelConfig) -> ModelSpec:
         assert inferred is not None
         controls, m = "inferred", int(inferred.shape[-1])
     else:
-        if config.control_dim is None:
-            raise DataError(
-                f"the data has no controls and unknown dynamics ({train.dynamics!r}); "
-                "set model.control_dim to learn a latent control"
-            )
-        controls, m = "none", config.control_dim
+        # No controls, unknown dynamics: latent controls of the DynamicsNet, by default
+        # one per position coordinate (planar agents: 2).
+        controls, m = "none", config.control_dim or LATENT_CONTROL_DIM
     return ModelSpec(
         num_agents=N, state_dim=train.state_dim, control_dim=m, dt=float(train.dt),
         dynamics=train.dynamics, embedding=mode, num_slots=slots, controls=controls,

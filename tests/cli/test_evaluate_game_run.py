@@ -1,0 +1,30 @@
+"""`madg evaluate` on a `madg train-game` run directory: the learned game is the model's
+row (its embeddings fitted on the observed steps), beside the baselines asked for."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from madg.cli.main import main
+from madg.data.io import save
+from madg.testing import goal_seeking
+
+TINY = ["--epochs", "1", "--batch-size", "4", "--hidden", "8", "--embedding-dim", "2"]
+
+
+def test_evaluate_scores_a_train_game_run(tmp_path: Path, capsys) -> None:
+    path = save(goal_seeking(E=10, T=10, N=2, seed=0), tmp_path / "data.h5")
+    run = tmp_path / "game"
+    assert main(["train-game", str(path), "--out", str(run), "--no-progress", *TINY]) == 0
+    capsys.readouterr()
+    out = tmp_path / "metrics.json"
+    assert main(["evaluate", str(run), str(path), "--observed", "4", "--split", "all",
+                 "--methods", "madg", "constant_velocity", "--out", str(out)]) == 0
+    rows = {r["method"]: r for r in json.loads(out.read_text())["results"]}
+    # "madg" names a `madg train` run's model: for a game run the learned game stands in
+    assert set(rows) == {"learned game", "constant_velocity"}
+    assert all(r["ade"] == r["ade"] and r["ade"] >= 0 for r in rows.values())
+    # a directory that is neither kind of run still fails in one line
+    assert main(["evaluate", str(tmp_path), str(path), "--observed", "4"]) == 1
+    assert "checkpoint" in capsys.readouterr().err
