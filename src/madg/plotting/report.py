@@ -1,5 +1,6 @@
-"""Figures of the study report: prediction error against horizon for every method, and
-the online-adaptation error against the number of observed steps k."""
+"""Figures of the study report: prediction error against horizon for every method, the
+online-adaptation error against the number of observed steps k, and every method's ADE
+against k with its bootstrap band."""
 
 from __future__ import annotations
 
@@ -64,4 +65,32 @@ def plot_adaptation(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path
     ax.set_title("Online adaptation of new agents' embeddings")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def plot_k_curve(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
+    """ADE of steps k+1..T against the observed steps k, one line per method, the band its
+    95 % bootstrap interval over the test episodes (rows [k, ADE, low, high, ...])."""
+    fig, ax = plt.subplots(figsize=(8.0, 5.0))
+    colours = [f"C{i}" for i in range(10)]
+    styles = ("-", "--", ":", "-.")
+    drawn = 0
+    for method, cs in curves.items():
+        rows = cs.get("k_curve")
+        if not rows:
+            continue
+        arr = np.array(sorted(rows), dtype=float)
+        colour = colours[drawn % len(colours)]
+        ax.plot(arr[:, 0], arr[:, 1], styles[(drawn // len(colours)) % len(styles)],
+                marker="o", color=colour, label=method)
+        ax.fill_between(arr[:, 0], np.maximum(arr[:, 2], 1e-3), arr[:, 3], color=colour,
+                        alpha=0.2)
+        drawn += 1
+    ax.set_yscale("log")
+    ax.set_xlabel("observed steps k")
+    ax.set_ylabel("ADE of steps k+1..T (m, log scale)")
+    ax.set_title("Error against k (held-out agents; band: 95 % bootstrap over episodes)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
     return save_figure(fig, path)

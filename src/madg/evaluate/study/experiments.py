@@ -30,19 +30,38 @@ def generate_job(gs: Any) -> Dataset:
     return generate(gs)
 
 
-def study_data(s: StudySettings, out: Path) -> Dataset:
-    """Generate the study's data set and save it under ``out/data``."""
+def study_data(s: StudySettings, out: Path, index: int = 0) -> Dataset:
+    """Generate the study's data set of generator seed ``s.seed + index`` and save it
+    under ``out/data`` (``<scenario>.h5``, the others ``<scenario>-data<index>.h5``)."""
     from madg.data import io
     from madg.data.generate import GenerateSettings, generate
 
-    gs = GenerateSettings(scenario=s.scenario, episodes=s.episodes, seed=s.seed,
+    gs = GenerateSettings(scenario=s.scenario, episodes=s.episodes, seed=s.seed + index,
                           agents=s.agents)
     data = generate(gs)
     if int((data.split == TEST).sum()) == 0:
         raise DataError("the study's data set has an empty test split; use more episodes")
     (out / "data").mkdir(exist_ok=True)
-    io.save(data, out / "data" / f"{s.scenario}.h5", overwrite=True)
+    name = s.scenario if index == 0 else f"{s.scenario}-data{index}"
+    io.save(data, out / "data" / f"{name}.h5", overwrite=True)
     return data
+
+
+def k_point(predictor: Any, data: Dataset, k: int) -> list[float]:
+    """One row of the curve against k: [k, ADE, its 95 % bootstrap interval over the test
+    episodes (low, high), FDE, goal reach (NaN without goals)]."""
+    from madg.evaluate import statistics as S
+    from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
+
+    e = evaluate_predictor(predictor, data, EvaluationSettings(observed=k))
+    band = S.percentile_interval(S.episode_ade(e.predicted, e.target))
+    goal = e.goal_reach_rate if e.goal_reach_rate is not None else float("nan")
+    return [float(k), e.ade, float(band.low), float(band.high), e.fde, goal]
+
+
+def curve_ks(s: StudySettings, data: Dataset) -> list[int]:
+    """The k of the curve against k that the data's episodes allow."""
+    return [kk for kk in s.curve_ks if 1 <= kk < data.horizon]
 
 
 def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
@@ -58,7 +77,8 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
     method = key.label
     seed = s.seed + key.seed
     cpu = time.process_time()
-    run_dir = out / "runs" / f"{method.replace(':', '-')}-seed{seed}"
+    data_part = f"-data{key.data}" if key.data else ""
+    run_dir = out / "runs" / f"{method.replace(':', '-')}{data_part}-seed{seed}"
     t = time.perf_counter()
     tr = train(data, replace(cfg, seed=seed), run_dir)
     res.add(method, "train_seconds", time.perf_counter() - t)
@@ -72,25 +92,30 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
     res.add(method, "ade_mean_embedding", ev0.ade)
     if ev0.ade > 0:
         res.add(method, "adaptation_gain", 1.0 - ev.ade / ev0.ade)
+    if key.seed == 0 and key.data == 0 and key.variant is None:
+        # The curve against k with bands: the embeddings are fitted on each k's prefix.
+        for kk in curve_ks(s, data):
+            res.curves.setdefault(method, {}).setdefault("k_curve", []).append(
+                k_point(predictor, data, kk))
     if not full:
-        res.cpu[f"{method} (seed {key.seed})"] = time.process_time() - cpu
+        res.cpu[key.job_name] = time.process_time() - cpu
         return res
     res.record(f"{method} (mean embedding)", ev0, data)
     k = s.observed
     test = data.subset(select_split(data, "test"))
     embeddings = predictor.fit(*observe(test, k)).embeddings.detach()
-    _probe(tr.model, data, test, embeddings, res, method)
     learned = _training_embeddings(tr.model, data)
     if learned is not None:
-        from madg.evaluate.study.probes import adaptation_references, prefix_probe
+        from madg.evaluate.study.probes import adaptation_references, embedding_probes
 
-        prefix_probe(data, learned[1], test, k, res, method)
+        embedding_probes(learned[0], data, learned[1], embeddings.double(), test, k, res,
+                         method)
         adaptation_references(tr.model, data, learned, test, k, seed, res, method)
     res.add(method, "one_step_velocity_error", _one_step_model_error(tr.model, test, embeddings,
                                                                      k))
     _learned_cost(tr.model, test, embeddings, k, res, method)
     _in_sample(tr.model, data, s, res, method)
-    if key.seed == 0:  # the adaptation curve: error against k (a curve per k)
+    if key.seed == 0 and key.data == 0:  # the adaptation curve: error against k
         curve = []
         for kk in s.adaptation_ks:
             if not 1 <= kk < data.horizon:
@@ -101,29 +126,8 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
             curve.append((kk, e2.ade, e0.ade))
         res.curves.setdefault(method, {})["adaptation_k"] = [[float(c) for c in row]
                                                              for row in curve]
-    res.cpu[f"{method} (seed {key.seed})"] = time.process_time() - cpu
+    res.cpu[key.job_name] = time.process_time() - cpu
     return res
-
-
-def _probe(model: Any, data: Dataset, test: Dataset, embeddings: torch.Tensor, res: Results,
-           method: str) -> None:
-    """Embedding probe: fit on the training agents' learned embeddings, score on the
-    held-out agents' fitted ones."""
-    from madg.evaluate import metrics as M
-
-    learned = _training_embeddings(model, data)
-    if learned is None:
-        return
-    emb_tr, idx_tr = learned
-    for name in ("goal", "weights"):
-        if name in data.params:
-            try:
-                probe = M.linear_probe(emb_tr, data.params[name][idx_tr].to(emb_tr),
-                                       embeddings.to(emb_tr), test.params[name].to(emb_tr),
-                                       ridge=1e-3)
-                res.add(method, f"probe_r2_{name}", float(probe.mean_r2))
-            except MadgError as e:
-                res.notes.append(f"probe {name} skipped: {e}")
 
 
 def _learned_cost(model: Any, test: Dataset, embeddings: torch.Tensor, k: int, res: Results,
@@ -200,17 +204,18 @@ def _in_sample(model: Any, data: Dataset, s: StudySettings, res: Results, method
 def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
     """Fit and evaluate one method other than madg's model (seed ``s.seed + key.seed``
     where it trains) on the test split (:func:`madg.evaluate.study.methods.fit_method`);
-    ``full`` adds its curve against k (the same fitted predictor at every k)."""
-    from madg.evaluate import statistics as S
+    with ``s.curve_ks`` (seed 0, first data set) its points of the curve against k: every
+    k for a method that predicts after any k with one fit, the study's k only for a
+    method fitted for one k (the others are :func:`curve_job`'s); ``full`` adds the
+    shift tests."""
     from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor, one_step_errors
-    from madg.evaluate.study.methods import MethodSettings, fit_method
+    from madg.evaluate.study.methods import fit_method, method_settings
+    from madg.evaluate.study.settings import K_FITTED
 
     res = Results()
     name = key.method
     cpu, t = time.process_time(), time.perf_counter()
-    ms = MethodSettings(quick=s.quick, inverse_starts=s.inverse_starts,
-                        inverse_steps=s.inverse_steps, game_epochs=s.game_epochs)
-    fitted = fit_method(name, data, s.observed, s.seed + key.seed, ms)
+    fitted = fit_method(name, data, s.observed, s.seed + key.seed, method_settings(s))
     predictor = fitted.predictor
     res.settings[name] = fitted.settings
     res.add(name, "fit_seconds", time.perf_counter() - t)
@@ -221,23 +226,34 @@ def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
             predictor, data, "test", start=s.observed, quantity="velocity").mean()))
     if name == "inverse_game":
         _inverse_recovery(predictor, data, res)
-    if s.full and key.seed == 0 and not name.startswith(("recurrent_bc", "forecaster")):
-        # (The learned baselines are trained for one k: their curve would need a model
-        # per k.)
-        curve = []
-        for kk in (5, 10, 20, 30):
-            if 1 <= kk < data.horizon:
-                e = evaluate_predictor(predictor, data, EvaluationSettings(observed=kk))
-                band = S.percentile_interval(S.episode_ade(e.predicted, e.target))
-                curve.append([float(kk), e.ade, float(band.low), float(band.high), e.fde,
-                              e.goal_reach_rate or float("nan")])
-        res.curves.setdefault(name, {})["k_curve"] = curve
-    if s.full and key.seed == 0:
+    if key.seed == 0 and key.data == 0:
+        ks = curve_ks(s, data)
+        for kk in ks if name not in K_FITTED else [k for k in ks if k == s.observed]:
+            res.curves.setdefault(name, {}).setdefault("k_curve", []).append(
+                k_point(predictor, data, kk))
+    if s.full and key.seed == 0 and key.data == 0:
         from madg.evaluate.study.shifts import SHIFT_METHODS, shift_tests
 
         if name in SHIFT_METHODS:
             shift_tests(predictor, name, s, res)
-    res.cpu[f"{name} (seed {key.seed})"] = time.process_time() - cpu
+    res.cpu[key.job_name] = time.process_time() - cpu
+    return res
+
+
+def curve_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
+    """A point of the curve against k of a method fitted for one k (the learned
+    baselines' encoders and the least-squares windows are chosen for it): fitted anew at
+    k = ``key.observed`` on the train and validation splits and evaluated at that k."""
+    from madg.evaluate.study.methods import fit_method, method_settings
+
+    assert key.observed is not None
+    res = Results()
+    cpu = time.process_time()
+    fitted = fit_method(key.method, data, key.observed, s.seed + key.seed, method_settings(s))
+    res.curves.setdefault(key.method, {})["k_curve"] = [
+        k_point(fitted.predictor, data, key.observed)]
+    res.settings[f"{key.method} (k = {key.observed})"] = fitted.settings
+    res.cpu[key.job_name] = time.process_time() - cpu
     return res
 
 

@@ -43,7 +43,7 @@ class Job:
         k = self.key
         if isinstance(k, DataKey):
             return f"data set of {k.variant}"
-        return f"{k.label} (seed {k.seed})"
+        return k.job_name
 
 
 def timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:

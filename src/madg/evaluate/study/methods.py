@@ -35,6 +35,12 @@ class MethodSettings:
     """Training epochs of the learned game cost."""
 
 
+def method_settings(s: Any) -> MethodSettings:
+    """The budgets of :func:`fit_method` of a study's settings (a ``StudySettings``)."""
+    return MethodSettings(quick=s.quick, inverse_starts=s.inverse_starts,
+                          inverse_steps=s.inverse_steps, game_epochs=s.game_epochs)
+
+
 @dataclass(frozen=True)
 class FittedMethod:
     """A fitted method: its predictor and its resolved settings (JSON-ready)."""

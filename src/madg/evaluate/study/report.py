@@ -28,6 +28,8 @@ def figures(data: Dataset, out: Path, res: Results, main_runs: Sequence[Path]) -
         plearn.plot_run(main_runs[0], fig)
     preport.plot_error_by_horizon(res.curves, fig / "error_by_horizon.png")
     preport.plot_adaptation(res.curves, fig / "adaptation_k.png")
+    if any("k_curve" in cs for cs in res.curves.values()):
+        preport.plot_k_curve(res.curves, fig / "error_against_k.png")
 
 
 def _fmt(s: tuple[float, float, int] | None, digits: int = 3) -> str:
@@ -59,8 +61,10 @@ def _method_rows(res: Results) -> list[str]:
 
 
 def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
-                 data: Dataset) -> None:
-    """``settings.json``, ``metrics.json`` and ``report.md`` (figures linked)."""
+                 data: Dataset, parts: Sequence[Results] | None = None) -> None:
+    """``settings.json``, ``metrics.json`` and ``report.md`` (figures linked); ``res``
+    pooled over the data sets ``parts`` (one per generator seed) where there are
+    several."""
     from madg import __version__
     from madg.data.io import write_json, write_text_atomic
 
@@ -80,19 +84,29 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
         "seconds": seconds,
         "stage_seconds": res.stages,
         "job_cpu_seconds": res.cpu,
+        "per_data_seed": [{"data_seed": s.seed + j, "rows": p.rows(), "episodes": p.episodes,
+                           "targets": [t.row() for t in targets(p)]}
+                          for j, p in enumerate(parts or [])],
     })
     lines = [
         "# madg study report", "",
         f"Scenario `{s.scenario}`, {data.num_episodes} episodes ({data.num_agents} agents, "
         f"{data.horizon} steps of {data.dt} s), k = {s.observed} observed steps, "
-        f"{s.seeds} seed(s) per trained method; madg {__version__}; {seconds:.0f} s.",
+        f"{s.seeds} seed(s) per trained method, {s.data_seeds} data set(s) (generator "
+        f"seed(s) {', '.join(str(s.seed + j) for j in range(s.data_seeds))}); madg "
+        f"{__version__}; {seconds:.0f} s.",
         "" if not s.quick else "**Quick mode: budgets are tiny; the numbers mean nothing.**",
         "", f"Tuning: {HYGIENE}", "",
         "## Held-out agents (test split)", "",
         "Intervals: 95 % percentile bootstrap over the test episodes (4000 resamples), "
         "each episode's value averaged over the seeds first; the seed spread is the "
-        "standard deviation of the per-seed means.", "",
+        "standard deviation of the per-seed means."
+        + (" Pooled over the data sets: the test episodes of all of them, the seeds of "
+           "all (each data set's table follows)." if parts else ""), "",
         *_method_rows(res)]
+    for j, part in enumerate(parts or []):
+        lines += ["", f"### Data set {j} (generator seed {s.seed + j}) alone", "",
+                  *_method_rows(part)]
     dcr = res.summary("constant_velocity", "data_collision_rate")
     lines += ["", f"Data collision rate on these steps: {_fmt(dcr)}.", ""]
     if cmp:
@@ -104,11 +118,10 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
                   ""]
     lines += ["## madg's model: more numbers", "", "| metric | value |", "|---|---|"]
     for m in ("ade_mean_embedding", "adaptation_gain", "adaptation_gain_random",
-              "adaptation_gain_nn", "probe_r2_goal", "probe_r2_goal_prefix",
-              "probe_r2_gain_goal", "probe_r2_weights", "probe_r2_weights_prefix",
-              "probe_r2_gain_weights", "ade_in_sample", "fde_in_sample", "train_seconds",
+              "adaptation_gain_nn", "ade_in_sample", "fde_in_sample", "train_seconds",
               "epochs"):
         lines.append(f"| {m} | {_fmt(res.summary('madg', m))} |")
+    lines += _probe_lines(res)
     if "inverse_game" in res.values:
         lines += ["", "## The inverse game (known features, the ceiling)", "",
                   f"Fit: {s.inverse_starts} starts x {s.inverse_steps} Adam steps per test "
@@ -143,6 +156,27 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
     for p in sorted((out / "figures").glob("*.png")):
         lines.append(f"![{p.stem}](figures/{p.name})")
     write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _probe_lines(res: Results, method: str = "madg") -> list[str]:
+    from madg.evaluate.study.probes import PROBE_TARGETS, probe_gain
+
+    rows = []
+    for name, what in PROBE_TARGETS.items():
+        if res.summary(method, f"probe_r2_{name}") is None:
+            continue
+        iv = probe_gain(res, method, name)
+        rows.append(f"| {name}: {what} | {_fmt(res.summary(method, f'probe_r2_{name}'))} | "
+                    f"{_fmt(res.summary(method, f'probe_r2_{name}_prefix'))} | "
+                    f"{'–' if iv is None else format_interval(iv)} |")
+    if not rows:
+        return []
+    return ["", "Linear probes of the held-out agents' fitted embeddings against a probe on "
+            "the prefix's observable features (start position, heading and speed at step "
+            "k), both fitted on the training agents; R^2 mean ± seed spread, the gain's 95 % "
+            "paired bootstrap over the test episodes:", "",
+            "| target | R^2 embedding | R^2 prefix features | R^2 gain [95 %] |",
+            "|---|---|---|---|", *rows]
 
 
 def _ablation_lines(s: StudySettings, res: Results) -> list[str]:
@@ -191,11 +225,19 @@ def _curve_lines(res: Results) -> list[str]:
     rows = [(m, c) for m, cs in res.curves.items() for name, c in cs.items() if name == "k_curve"]
     if not rows:
         return []
-    lines = ["", "## Against k (seed 0; the same fitted predictor at every k)", "",
+    from madg.evaluate.study.settings import K_FITTED
+
+    lines = ["", "## Against k (seed 0, first data set; ADE with its 95 % bootstrap "
+             "interval over the test episodes)", "",
+             f"Methods fitted for one k ({', '.join(K_FITTED)}: their encoders take the "
+             "k-step prefix, the least-squares windows are chosen on validation at k) are "
+             "fitted once per k; every other method is fitted once and predicts after any "
+             "k (madg's model and the learned game fit the new agents' embeddings on the "
+             "k-step prefix, the inverse game and MA-IRL fit each episode's prefix).", "",
              "| method | k | ADE [95 %] | FDE | goal reach |", "|---|---|---|---|---|"]
     for m, c in rows:
         lines += [f"| {m} | {int(r[0])} | {r[1]:.3f} [{r[2]:.3f}, {r[3]:.3f}] | {r[4]:.3f} | "
-                  f"{r[5]:.3f} |" for r in c]
+                  f"{r[5]:.3f} |" for r in sorted(c)]
     return lines
 
 

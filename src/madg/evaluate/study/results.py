@@ -18,16 +18,32 @@ class RunKey:
         method: "madg", "prototype", a baseline's name or "mairl".
         variant: the ablation variant of madg's model (a name in ABLATIONS), or None.
         seed: the seed's index i (the seed itself is the study's seed + i).
+        data: the index j of the study's data set (generator seed: the study's seed + j).
+        observed: for a job of the curve against k only: the k it fits and evaluates
+            at (None: the study's k).
     """
 
     method: str
     variant: str | None = None
     seed: int = 0
+    data: int = 0
+    observed: int | None = None
 
     @property
     def label(self) -> str:
         """The method's name in the report ("ablation:<variant>" for a variant)."""
         return self.method if self.variant is None else f"ablation:{self.variant}"
+
+    @property
+    def job_name(self) -> str:
+        """The job's name in progress lines and the CPU table: "madg (seed 1)", "forecaster
+        (seed 0, data set 1)", "forecaster (seed 0, k = 5)"."""
+        parts = [f"seed {self.seed}"]
+        if self.data:
+            parts.append(f"data set {self.data}")
+        if self.observed is not None:
+            parts.append(f"k = {self.observed}")
+        return f"{self.label} ({', '.join(parts)})"
 
 
 @dataclass(frozen=True)
@@ -74,6 +90,11 @@ class Results:
         if value is None or (isinstance(value, float) and math.isnan(value)):
             return
         self.values.setdefault(method, {}).setdefault(metric, []).append(float(value))
+
+    def add_episodes(self, method: str, metric: str, values: Any) -> None:
+        """One seed's per-test-episode values (E,) of ``metric``."""
+        self.episodes.setdefault(method, {}).setdefault(metric, []).append(
+            [float(v) for v in values])
 
     def add_curve(self, method: str, name: str, curve: Sequence[float]) -> None:
         self.curves.setdefault(method, {}).setdefault(name, []).append([float(v) for v in curve])

@@ -18,6 +18,7 @@ from madg.evaluate.study.report import figures, write_report
 from madg.evaluate.study.results import DataKey, Results, RunKey
 from madg.evaluate.study.settings import (
     ABLATIONS,
+    K_FITTED,
     SEEDED_BASELINES,
     StudySettings,
     ablation_config,
@@ -32,13 +33,50 @@ def report_order(s: StudySettings) -> list[RunKey]:
     methods): MA-IRL, madg's model, the baselines, the ablation variants; seeds in
     order."""
     keys = [RunKey("mairl")] if s.mairl else []
-    keys += [RunKey("madg", seed=i) for i in range(s.seeds)]
-    for name in dict.fromkeys(s.baselines):
-        keys += [RunKey(name, seed=i)
-                 for i in range(s.seeds if name in SEEDED_BASELINES else 1)]
+    for j in range(s.data_seeds):
+        keys += _method_keys(s, j)
     for name in s.ablations:
         keys += [RunKey("madg", name, i) for i in range(s.seeds)]
     return keys
+
+
+def _method_keys(s: StudySettings, data: int) -> list[RunKey]:
+    """The keys of madg's model and the methods on the data set of index ``data`` (on
+    the first one also the curve jobs: per method fitted for one k, each k but the
+    study's)."""
+    keys = [RunKey("madg", seed=i, data=data) for i in range(s.seeds)] if s.trains_madg else []
+    for name in dict.fromkeys(s.baselines):
+        keys += [RunKey(name, seed=i, data=data)
+                 for i in range(s.seeds if name in SEEDED_BASELINES else 1)]
+        if data == 0 and name in K_FITTED:
+            keys += [RunKey(name, observed=kk) for kk in s.curve_ks if kk != s.observed]
+    return keys
+
+
+def pool_data_seeds(parts: list[Results]) -> Results:
+    """One data set's results, or those of several data sets (generator seeds) pooled:
+    the per-episode values of each seed concatenated over the data sets (intervals over
+    the test episodes of all of them), the per-seed values of all seeds of all data sets,
+    the curves, notes, stages and CPU seconds of all (the first data set's where only it
+    has them: MA-IRL, the ablations, the curves against k)."""
+    if len(parts) == 1:
+        return parts[0]
+    out = Results()
+    out.merge(parts[0])
+    for part in parts[1:]:
+        episodes, part_rest = part.episodes, Results(
+            values=part.values, curves=part.curves, notes=part.notes, stages=part.stages,
+            settings={}, cpu=part.cpu)
+        out.merge(part_rest)
+        for method, metrics in episodes.items():
+            mine = out.episodes.setdefault(method, {})
+            for metric, per_seed in metrics.items():
+                have = mine.get(metric)
+                if have is None or len(have) != len(per_seed):
+                    mine[metric] = [list(v) for v in per_seed]  # only this data set has it
+                    continue
+                mine[metric] = [a + b for a, b in zip(have, per_seed, strict=True)]
+    return out
 
 
 def _own_data(s: StudySettings, name: str) -> Any | None:
@@ -93,16 +131,17 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
         runner.close(abort=True)
         raise
     runner.close()
-    res = Results()
-    res.stages["study data set"] = t_data
+    parts = [Results() for _ in range(s.data_seeds)]
+    parts[0].stages["study data set"] = t_data
     for key in report_order(s):
         if key in results:
-            res.merge(results[key])
+            parts[key.data].merge(results[key])
+    res = pool_data_seeds(parts)
     seconds = time.perf_counter() - t0
     res.stages["all jobs (wall)"] = seconds
     main_runs = sorted((out / "runs").glob("madg-seed*"))
     figures(data, out, res, main_runs[:1])
-    write_report(s, out, res, seconds, data)
+    write_report(s, out, res, seconds, data, parts if len(parts) > 1 else None)
     log(f"madg run: report written to {out} in {seconds:.0f} s")
     return out
 
@@ -135,14 +174,17 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
         progress.stage("generating the study's data set")
         data = X.study_data(s, out)
         t_data = time.perf_counter() - t0
-        trainings(data, cfgs["main"], "madg", full=True)
-        for name in dict.fromkeys(s.baselines):
-            if name == "prototype":
-                trainings(data, cfgs["prototype"], "prototype")
-                continue
-            for i in range(s.seeds if name in SEEDED_BASELINES else 1):
-                key = RunKey(name, seed=i)
-                submit(key, X.baseline_job, data, s, key)
+        for j in range(s.data_seeds):
+            d_j = data if j == 0 else X.study_data(s, out, j)
+            for key in _method_keys(s, j):
+                if key.method == "madg":
+                    submit(key, X.madg_job, d_j, s, out, cfgs["main"], key, True)
+                elif key.method == "prototype":
+                    submit(key, X.madg_job, d_j, s, out, cfgs["prototype"], key, False)
+                elif key.observed is not None:
+                    submit(key, X.curve_job, d_j, s, key)
+                else:
+                    submit(key, X.baseline_job, d_j, s, key)
         for name in s.ablations:
             cfg, n_train = ablation_config(cfgs["ablation"], ABLATIONS[name][1], train_count(s))
             if _own_data(s, name) is not None:

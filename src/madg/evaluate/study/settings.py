@@ -55,6 +55,15 @@ BASELINES = ("constant_velocity", "behaviour_cloning", "oracle", "prototype", "m
 DEFAULT_BASELINES = ("constant_velocity", "cv_least_squares", "ca_least_squares",
                      "behaviour_cloning", "recurrent_bc", "forecaster", "oracle",
                      "inverse_game", "learned_game")
+#: Methods fitted for one k (the encoders of the learned baselines take the k-step prefix,
+#: the least-squares windows are chosen on validation at k): the curve against k fits
+#: them once per k. Every other method predicts after any k from one fit.
+K_FITTED = PREDICTION_BASELINES
+#: Names of ``madg run --methods``: madg's policy model (``madg``, its rows with the mean
+#: embedding included; ``madg_mean_embedding`` names the same job) and every baseline.
+RUN_METHODS = ("madg", "madg_mean_embedding", *BASELINES)
+#: The k of the full study's curve against k.
+FULL_CURVE_KS = (5, 10, 20, 30)
 #: Methods trained at every seed (the others are deterministic: one run).
 SEEDED_BASELINES = ("behaviour_cloning", "prototype", "recurrent_bc", "recurrent_bc_tf",
                     "forecaster", "forecaster_k5", "learned_game", "learned_game_goals")
@@ -101,6 +110,19 @@ class StudySettings:
     baselines: tuple[str, ...] = DEFAULT_BASELINES
     """Methods evaluated beside madg's model (names in madg.evaluate.study.BASELINES;
     ``full``: all)."""
+    methods: tuple[str, ...] = ()
+    """The methods to run, as ``madg evaluate --methods``: madg (madg's policy model;
+    madg_mean_embedding names the same run) and any of the baselines; empty: madg and
+    ``baselines``. Named methods replace ``baselines`` (``full`` included); the
+    ablations are ``ablations``' (pass --ablations with no name for none)."""
+    data_seeds: int = 1
+    """Generator seeds of the study's data set (seed, seed + 1, ...): madg's model and
+    every method are fitted and evaluated on each; the report gives each data set's
+    table and the pooled one (intervals over the test episodes of all). ``full``: at
+    least 2. (The ablations, MA-IRL and the curves run on the first data set.)"""
+    curve_ks: tuple[int, ...] = ()
+    """The k of the curve against k for every method (seed 0, first data set; a method
+    fitted for one k is fitted once per k); empty: no curve; ``full``: 5, 10, 20, 30."""
     inverse_starts: int = 4
     """Starts per episode of the inverse game's fit (``madg infer``'s 4)."""
     inverse_steps: int = 20
@@ -154,6 +176,19 @@ class StudySettings:
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise InvalidValueError(f"unknown baselines {bad}; choose from {list(BASELINES)}")
+        bad = [m for m in self.methods if m not in RUN_METHODS]
+        if bad:
+            raise InvalidValueError(f"unknown methods {bad}; choose from "
+                                    f"{', '.join(RUN_METHODS)}")
+        if self.data_seeds < 1:
+            raise InvalidValueError(f"data_seeds must be >= 1, got {self.data_seeds}")
+        if any(k < 1 for k in self.curve_ks):
+            raise InvalidValueError(f"curve_ks must be >= 1, got {list(self.curve_ks)}")
+
+    @property
+    def trains_madg(self) -> bool:
+        """Whether madg's policy model is one of the methods run."""
+        return not self.methods or bool({"madg", "madg_mean_embedding"} & set(self.methods))
 
     def resolved(self) -> StudySettings:
         """The settings actually run (``quick`` shrinks every budget)."""
@@ -161,7 +196,11 @@ class StudySettings:
         if s.full:
             s = replace(s, seeds=max(s.seeds, 5), ablations=ALL_ABLATIONS,
                         baselines=BASELINES, inverse_starts=max(s.inverse_starts, 4),
-                        inverse_steps=max(s.inverse_steps, 40))
+                        inverse_steps=max(s.inverse_steps, 40),
+                        data_seeds=max(s.data_seeds, 2), curve_ks=s.curve_ks or FULL_CURVE_KS)
+        if s.methods:
+            s = replace(s, baselines=tuple(m for m in dict.fromkeys(s.methods)
+                                           if m in BASELINES))
         if not s.quick:
             return s
         # quick shrinks the full study too (a smoke run of --full)
@@ -174,6 +213,7 @@ class StudySettings:
             ablations=s.ablations[:1],
             adapt_steps=min(s.adapt_steps, 10),
             adaptation_ks=tuple(k for k in s.adaptation_ks if k <= 10)[:2] or (5,),
+            curve_ks=s.curve_ks[:2],
             mairl_demos=min(s.mairl_demos, 6),
             mairl_iterations=min(s.mairl_iterations, 3),
             inverse_starts=1,
@@ -230,7 +270,7 @@ def load_study_config(path: Path) -> dict[str, Any]:
     if unknown:
         raise InvalidValueError(f"config file {path}: unknown settings {unknown}")
     out = dict(data)
-    for k in ("ablations", "adaptation_ks", "baselines"):
+    for k in ("ablations", "adaptation_ks", "baselines", "methods", "curve_ks"):
         if k in out and isinstance(out[k], list):
             out[k] = tuple(out[k])
     if "out" in out:

@@ -102,15 +102,7 @@ def targets(res: Results) -> list[Target]:
             verdict = "met" if lo >= 0.8 else "missed" if hi < 0.8 else "undecided"
             out.append(Target(f"madg embedding probe R^2 >= 0.8 ({name}; over seeds)", "0.8",
                               f"{sum(r2) / len(r2):.3f} (range {lo:.3f}-{hi:.3f})", verdict))
-    for name in ("goal", "weights"):
-        gain_v = res.values.get("madg", {}).get(f"probe_r2_gain_{name}")
-        if gain_v:
-            lo, hi = min(gain_v), max(gain_v)
-            verdict = "met" if lo > 0 else "missed" if hi <= 0 else "undecided"
-            out.append(Target(f"madg embedding probe R^2 above a probe on the prefix's start "
-                              f"position, heading and speed ({name}; every seed)", "gain > 0",
-                              f"{sum(gain_v) / len(gain_v):+.3f} (range {lo:+.3f} to "
-                              f"{hi:+.3f})", verdict))
+    out.extend(probe_targets(res))
     for ref in ("random training embedding", "nearest-neighbour embedding"):
         a, b = episode_values(res, "madg", "ade"), episode_values(res, f"madg ({ref})", "ade")
         if a is not None and b is not None and a.shape == b.shape:
@@ -132,4 +124,23 @@ def targets(res: Results) -> list[Target]:
                           "(weights scaled to sum 1)", "0.05",
                           ", ".join(f"{e:.3f}" for e in err_v),
                           "met" if max(err_v) <= 0.05 else "missed"))
+    return out
+
+
+def probe_targets(res: Results, method: str = "madg") -> list[Target]:
+    """The embedding probe's R^2 gain over the probe on the prefix's start, heading and
+    speed, per target (:data:`madg.evaluate.study.probes.PROBE_TARGETS`), with its paired
+    bootstrap interval over the test episodes: met where the interval lies above 0,
+    missed where it lies below."""
+    from madg.evaluate.study.probes import PROBE_TARGETS, probe_gain
+
+    out = []
+    for name in PROBE_TARGETS:
+        iv = probe_gain(res, method, name)
+        if iv is None or not bool(torch.isfinite(iv.estimate)):
+            continue
+        out.append(Target(f"{method} embedding probe R^2 above a probe on the prefix's start "
+                          f"position, heading and speed ({name})", "gain > 0",
+                          f"{S.format_interval(iv)} (R^2 gain)",
+                          bound_verdict(iv, 0.0, upper=False)))
     return out
