@@ -76,3 +76,23 @@ def test_run_reports_an_unreachable_scheduler_in_one_line(tmp_path: Path, capsys
                      str(out)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "Dask cluster" in err[0]
+
+
+@pytest.mark.slow
+def test_run_methods_selects_the_methods_of_the_study(tmp_path: Path) -> None:
+    out = tmp_path / "r"
+    assert main(["run", "--quick", "--no-mairl", "--ablations", "--methods",
+                 "constant_velocity", "oracle", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {r["method"] for r in metrics["rows"]} == {"constant_velocity", "oracle"}
+    assert "madg" not in metrics["episodes"]
+    assert json.loads((out / "settings.json").read_text())["study"]["methods"] == [
+        "constant_velocity", "oracle"]
+
+
+def test_run_methods_rejects_an_unknown_name_in_one_line(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r"
+    assert main(["run", "--quick", "--methods", "madg", "bogus", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bogus" in err[0] and "forecaster" in err[0]
+    assert not out.exists()

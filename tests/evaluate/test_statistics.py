@@ -97,3 +97,49 @@ def test_episode_metrics_average_to_the_protocol_metrics():
     torch.testing.assert_close(S.episode_ade(pred, true).mean(), M.ade(pred, true))
     torch.testing.assert_close(S.episode_fde(pred, true).mean(), M.fde(pred, true))
     assert S.episode_ade(pred, true).shape == (7,)
+
+
+def _paired_draws(g: torch.Generator, n: int, p_data: float, flip_on: float,
+                  flip_off: float) -> tuple[torch.Tensor, torch.Tensor]:
+    d = (torch.rand(n, generator=g, dtype=torch.float64) < p_data).double()
+    u = torch.rand(n, generator=g, dtype=torch.float64)
+    pred = torch.where(d > 0, (u >= flip_on).double(), (u < flip_off).double())
+    return pred, d
+
+
+@pytest.mark.parametrize(("p_data", "flip_on", "flip_off"),
+                         [(0.06, 0.1, 0.01), (0.06, 0.0, 0.02), (0.3, 0.2, 0.1)])
+def test_paired_proportion_interval_covers_the_true_difference(p_data: float, flip_on: float,
+                                                               flip_off: float) -> None:
+    # Paired 0/1 draws (a prediction's collisions against the data's) of known rates;
+    # rare discordance is where the percentile bootstrap undercovers (negative control).
+    g = torch.Generator().manual_seed(0)
+    true = p_data * (1 - flip_on) + (1 - p_data) * flip_off - p_data
+    cover = boot_cover = 0
+    reps, boot_reps = 600, 200
+    for r in range(reps):
+        pred, d = _paired_draws(g, 50, p_data, flip_on, flip_off)
+        cover += bool(S.paired_proportion_difference(pred, d).covers(true))
+        if r < boot_reps:
+            boot_cover += bool(S.paired_difference(pred, d, resamples=500, seed=r).covers(true))
+    assert cover / reps >= 0.93
+    if p_data < 0.1:  # rare events: the bootstrap's interval is too short
+        assert boot_cover / boot_reps < 0.85
+
+
+def test_paired_proportion_interval_keeps_a_width_where_the_bootstrap_collapses() -> None:
+    # Both collide in the same 3 of 50 episodes: the bootstrap gives [0, 0].
+    a = torch.zeros(50, dtype=torch.float64)
+    a[[11, 16, 17]] = 1.0
+    boot = S.paired_difference(a, a)
+    assert float(boot.low) == float(boot.high) == 0.0
+    iv = S.paired_proportion_difference(a, a)
+    assert float(iv.estimate) == 0.0 and -0.1 < float(iv.low) < -0.03 and 0.03 < float(iv.high) < 0.1
+    # More episodes, a shorter interval; a large difference excludes 0.
+    big = a.repeat(4)
+    assert float(S.paired_proportion_difference(big, big).high) < float(iv.high)
+    b = torch.zeros(50, dtype=torch.float64)
+    b[:25] = 1.0
+    assert float(S.paired_proportion_difference(b, a).low) > 0
+    lo, hi = S.wilson_interval(3, 50)
+    assert lo == pytest.approx(0.02061, abs=1e-4) and hi == pytest.approx(0.16217, abs=1e-4)

@@ -128,7 +128,7 @@ def test_full_baseline_job_adds_the_k_curve_and_the_shift_tests() -> None:
     assert shift_data(s, "crossing_3").num_agents == 3
     res = baseline_job(generate(generate_settings(s)), s, RunKey("constant_velocity"))
     curve = res.curves["constant_velocity"]["k_curve"]
-    assert [int(r[0]) for r in curve] == [5, 10, 20, 30]
+    assert [int(r[0]) for r in curve] == [5, 10]  # quick: the first two k
     assert all(r[2] <= r[1] <= r[3] for r in curve)  # ADE inside its band
     for name in SHIFTS:
         assert res.summary(f"shift:{name}", "ade:constant_velocity")[0] > 0

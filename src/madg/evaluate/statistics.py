@@ -158,6 +158,58 @@ def paired_difference(a: Tensor | Sequence[float], b: Tensor | Sequence[float],
     return percentile_interval(xa - xb.to(xa), level, resamples, seed)
 
 
+def wilson_interval(successes: float, n: float, level: float = 0.95) -> tuple[float, float]:
+    """The Wilson score interval of a proportion (Wilson 1927) from ``successes`` of ``n``
+    (fractional counts allowed: seed-averaged indicators)."""
+    if n <= 0:
+        raise ValueError(f"n must be > 0, got {n}")
+    z = _normal_quantile(0.5 + level / 2)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(max(p * (1 - p) / n + z * z / (4 * n * n), 0.0))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _normal_quantile(q: float) -> float:
+    return float(torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(q, dtype=torch.float64)))
+
+
+def paired_proportion_difference(a: Tensor | Sequence[float], b: Tensor | Sequence[float],
+                                 level: float = 0.95) -> Interval:
+    """The interval of the difference of two paired proportions mean(a) - mean(b), a and
+    b per-episode indicators (E,) in [0, 1] (seed averages allowed), by Newcombe's hybrid
+    score method (Newcombe 1998, Stat. Med. 17:2635, method 10: the two Wilson intervals
+    combined with the pairs' phi correlation).
+
+    The percentile bootstrap of a 0/1 difference collapses to [0, 0] when the two agree
+    on every episode (e.g. both collide in the same 3 of 50 episodes): zero discordant
+    episodes in a sample do not make a discordance of rate 0.05 implausible. This
+    interval keeps a width of about 3 / E in that case."""
+    xa, xb = _as_values(a).double().flatten(), _as_values(b).double().flatten()
+    if xa.shape != xb.shape:
+        raise ShapeError(f"paired values must have one shape (the same episodes), got "
+                         f"{tuple(xa.shape)} and {tuple(xb.shape)}")
+    if bool(((xa < 0) | (xa > 1) | (xb < 0) | (xb > 1)).any()):
+        raise ValueError("paired proportions take per-episode values in [0, 1]")
+    n = float(xa.numel())
+    both, only_a = float((xa * xb).sum()), float((xa * (1 - xb)).sum())
+    only_b, neither = float(((1 - xa) * xb).sum()), float(((1 - xa) * (1 - xb)).sum())
+    p1, p2 = (both + only_a) / n, (both + only_b) / n
+    l1, u1 = wilson_interval(both + only_a, n, level)
+    l2, u2 = wilson_interval(both + only_b, n, level)
+    margins = (both + only_a) * (only_b + neither) * (both + only_b) * (only_a + neither)
+    phi = (both * neither - only_a * only_b) / math.sqrt(margins) if margins > 0 else 0.0
+    delta = math.sqrt(max((p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2,
+                          0.0))
+    eps = math.sqrt(max((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2,
+                        0.0))
+    d = p1 - p2
+    t = torch.tensor
+    return Interval(estimate=t(d, dtype=torch.float64), low=t(max(-1.0, d - delta),
+                                                              dtype=torch.float64),
+                    high=t(min(1.0, d + eps), dtype=torch.float64), level=level)
+
+
 def verdicts(difference: Interval, lower_is_better: bool = True) -> list[Verdict]:
     """The verdict of each row of a paired difference's interval (flattened)."""
     lo, hi = difference.low.flatten().tolist(), difference.high.flatten().tolist()

@@ -55,9 +55,21 @@ def episode_values(res: Results, method: str, metric: str) -> Tensor | None:
     return torch.tensor(per_seed, dtype=torch.float64).mean(0)
 
 
+#: Per-episode 0/1 metrics (seed-averaged): their rate's interval is Wilson's score
+#: interval, which keeps a width where the bootstrap of a sample without (or with only)
+#: events collapses to a point.
+INDICATORS = ("collision",)
+
+
 def interval(res: Results, method: str, metric: str) -> S.Interval | None:
     x = episode_values(res, method, metric)
-    return None if x is None else S.percentile_interval(x)
+    if x is None:
+        return None
+    if metric in INDICATORS:
+        low, high = S.wilson_interval(float(x.sum()), float(x.numel()))
+        return S.Interval(estimate=x.mean(), low=torch.tensor(low, dtype=x.dtype),
+                          high=torch.tensor(high, dtype=x.dtype), level=0.95)
+    return S.percentile_interval(x)
 
 
 def fmt_interval(res: Results, method: str, metric: str) -> str:

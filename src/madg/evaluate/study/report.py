@@ -27,7 +27,8 @@ def figures(data: Dataset, out: Path, res: Results, main_runs: Sequence[Path]) -
     if main_runs:
         plearn.plot_run(main_runs[0], fig)
     preport.plot_error_by_horizon(res.curves, fig / "error_by_horizon.png")
-    preport.plot_adaptation(res.curves, fig / "adaptation_k.png")
+    if any("adaptation_k" in cs for cs in res.curves.values()):
+        preport.plot_adaptation(res.curves, fig / "adaptation_k.png")
     if any("k_curve" in cs for cs in res.curves.values()):
         preport.plot_k_curve(res.curves, fig / "error_against_k.png")
 
