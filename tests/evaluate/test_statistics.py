@@ -134,7 +134,8 @@ def test_paired_proportion_interval_keeps_a_width_where_the_bootstrap_collapses(
     boot = S.paired_difference(a, a)
     assert float(boot.low) == float(boot.high) == 0.0
     iv = S.paired_proportion_difference(a, a)
-    assert float(iv.estimate) == 0.0 and -0.1 < float(iv.low) < -0.03 and 0.03 < float(iv.high) < 0.1
+    assert float(iv.estimate) == 0.0
+    assert -0.1 < float(iv.low) < -0.03 and 0.03 < float(iv.high) < 0.1
     # More episodes, a shorter interval; a large difference excludes 0.
     big = a.repeat(4)
     assert float(S.paired_proportion_difference(big, big).high) < float(iv.high)

@@ -30,8 +30,9 @@ import torch
 from torch import Tensor, nn
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError, ShapeError
+from madg.errors import DataError, InvalidValueError, ShapeError
 from madg.evaluate.baselines.scene_encoder import (
+    LearnedBaselineSettings,
     Scales,
     SceneEncoder,
     TrainingHistory,
@@ -44,15 +45,10 @@ from madg.evaluate.protocol import PredictionInfo, check_observed
 
 
 @dataclass(frozen=True)
-class ForecasterSettings:
-    """Settings of :func:`train_forecaster`."""
+class ForecasterSettings(LearnedBaselineSettings):
+    """Settings of :func:`train_forecaster` (the shared ones: :class:`LearnedBaselineSettings`;
+    k: the model observes steps 0..k and learns steps k+1..T)."""
 
-    observed: int = 10
-    """k: the model observes steps 0..k and learns steps k+1..T (the evaluation's k)."""
-    hidden: int = 64
-    """GRU hidden size (encoder and decoder)."""
-    pool: int = 64
-    """Size of the pooled interaction message."""
     modes: int = 1
     """K: joint futures predicted (1: deterministic; > 1 winner-takes-all)."""
     mode_weight: float = 0.1
@@ -63,22 +59,11 @@ class ForecasterSettings:
     """Stop after this many epochs without a better validation ADE (the 49 validation
     episodes of the crossing make the ADE noisy: patience 10 stopped seeds 1 and 2 at
     epochs 22-24, 0.03-0.04 m worse than seed 0's 60 epochs)."""
-    batch_size: int = 64
-    """Episodes per Adam step."""
-    lr: float = 3e-3
-    """Adam learning rate (cosine-decayed over ``epochs`` to 5 % of it)."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay."""
-    rotate: bool = True
-    """Rotate each training scene by a random angle about the origin (augmentation)."""
-    seed: int = 0
-    """Seed of the initialisation, the batches and the rotations."""
 
     def __post_init__(self) -> None:
-        if self.observed < 1 or self.modes < 1 or self.hidden < 1 or self.pool < 1:
-            raise ValueError("observed, modes, hidden and pool must be >= 1")
-        if self.epochs < 0 or self.patience < 1 or self.batch_size < 1:
-            raise ValueError("epochs must be >= 0, patience and batch_size >= 1")
+        super().__post_init__()
+        if self.modes < 1:
+            raise InvalidValueError(f"modes must be >= 1, got {self.modes}")
 
 
 class SocialForecaster(nn.Module):

@@ -24,7 +24,6 @@ so nothing is tuned on the test split.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -33,6 +32,7 @@ from torch import Tensor
 
 from madg.data.dataset import Dataset
 from madg.errors import ShapeError
+from madg.evaluate.baselines.scene_encoder import complete_states
 from madg.evaluate.protocol import EvaluationSettings, PredictionInfo, evaluate_predictor
 
 
@@ -75,22 +75,9 @@ def polynomial_extrapolation(
     # Anchored: through p_k, least squares on p(s) - p_k = sum_{j>=1} c_j s^j.
     base = p[:, -1:] if anchored else torch.zeros_like(p[:, -1:])
     future = torch.einsum("am,emnc->eanc", fit, p - base) + base  # (E, steps+1, N, 2)
-    last = observed[:, -1]  # (E, N, n)
-    out = last.unsqueeze(1).repeat(1, steps, 1, 1)
-    out[..., pos] = future[:, :steps]
     # The velocity entries of the state at step k+s are Δp_{k+s} / dt (forward Euler).
-    delta = future[:, 1:] - future[:, :-1]  # (E, steps, N, 2): Δp at steps k+1..k+steps
-    if dynamics == "double_integrator":
-        out[..., 2:4] = delta / dt
-    elif dynamics == "unicycle":
-        speed = torch.linalg.vector_norm(delta, dim=-1) / dt  # (E, steps, N)
-        angle = torch.atan2(delta[..., 1], delta[..., 0])
-        prev = torch.cat([last[:, None, :, 3], angle[:, :-1]], dim=1)
-        turn = torch.remainder(angle - prev + math.pi, 2 * math.pi) - math.pi
-        turn = torch.where(speed > 1e-9, turn, torch.zeros_like(turn))
-        out[..., 2] = speed
-        out[..., 3] = last[:, None, :, 3] + torch.cumsum(turn, dim=1)
-    return out
+    return complete_states(observed[:, -1], future[:, :steps], dt, dynamics,
+                           after=future[:, steps:], position=position)
 
 
 @dataclass(frozen=True)

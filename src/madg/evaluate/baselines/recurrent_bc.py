@@ -29,6 +29,7 @@ from torch import Tensor, nn
 from madg.data.dataset import Dataset
 from madg.errors import DataError, ShapeError
 from madg.evaluate.baselines.scene_encoder import (
+    LearnedBaselineSettings,
     Scales,
     SceneEncoder,
     TrainingHistory,
@@ -43,27 +44,13 @@ from madg.game.dynamics import DYNAMICS, dynamics_by_name, invert_controls
 
 
 @dataclass(frozen=True)
-class RecurrentBCSettings:
-    """Settings of :func:`train_recurrent_bc`."""
+class RecurrentBCSettings(LearnedBaselineSettings):
+    """Settings of :func:`train_recurrent_bc` (the shared ones:
+    :class:`LearnedBaselineSettings`; every step of each episode of a batch is a
+    sample)."""
 
-    observed: int = 10
-    """k of the validation rollouts that early stopping watches (the evaluation's k)."""
-    hidden: int = 64
-    """GRU hidden size."""
-    pool: int = 64
-    """Size of the pooled interaction message."""
     head: tuple[int, ...] = (64,)
     """Hidden widths of the control head."""
-    epochs: int = 30
-    """Most training epochs (passes over the training episodes)."""
-    patience: int = 8
-    """Stop after this many epochs without a better validation ADE."""
-    batch_size: int = 64
-    """Episodes per Adam step (every step of each is a sample)."""
-    lr: float = 3e-3
-    """Adam learning rate (cosine-decayed over ``epochs`` to 5 % of it)."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay."""
     rollout_weight: float = 1.0
     """Weight of a multi-step loss: the ADE (m) of the policy's own closed-loop rollout
     from step k through the dynamics (differentiable), beside the control loss (0: pure
@@ -71,16 +58,6 @@ class RecurrentBCSettings:
     0.47 against 0.41 with the rollout loss after 25 epochs on crossing seed 7)."""
     rollout_horizon: int | None = None
     """Steps of that rollout (None: to the end of the episode)."""
-    rotate: bool = True
-    """Rotate each training scene by a random angle about the origin (augmentation)."""
-    seed: int = 0
-    """Seed of the initialisation, the batches and the rotations."""
-
-    def __post_init__(self) -> None:
-        if self.observed < 1 or self.hidden < 1 or self.pool < 1:
-            raise ValueError("observed, hidden and pool must be >= 1")
-        if self.epochs < 0 or self.patience < 1 or self.batch_size < 1:
-            raise ValueError("epochs must be >= 0, patience and batch_size >= 1")
 
 
 class RecurrentPolicy(nn.Module):

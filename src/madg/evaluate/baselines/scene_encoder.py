@@ -33,6 +33,7 @@ import torch
 from torch import Tensor, nn
 
 from madg.data.dataset import Dataset
+from madg.errors import InvalidValueError
 from madg.game.dynamics import DYNAMICS, dynamics_by_name
 
 
@@ -169,14 +170,20 @@ def mlp(inputs: int, hidden: tuple[int, ...], outputs: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def complete_states(last: Tensor, positions: Tensor, dt: float, dynamics: str) -> Tensor:
+def complete_states(last: Tensor, positions: Tensor, dt: float, dynamics: str,
+                    after: Tensor | None = None,
+                    position: tuple[int, int] = (0, 1)) -> Tensor:
     """States (E, S, N, n) from predicted positions (E, S, N, 2) after the last observed
-    state (E, N, n): velocity entries from forward differences as forward Euler has them
-    (the last step repeats the previous one), other entries held."""
+    state (E, N, n): velocity entries from forward differences as forward Euler has them,
+    the last step's towards ``after`` (E, 1, N, 2), the position one step beyond the
+    predicted ones (None: the last step repeats the previous one's), other entries held
+    (the one state completion of every baseline that predicts positions)."""
     out = last.unsqueeze(1).repeat(1, positions.shape[1], 1, 1)
-    out[..., :2] = positions
-    full = torch.cat([positions, 2 * positions[:, -1:] - positions[:, -2:-1]], dim=1) \
-        if positions.shape[1] > 1 else torch.cat([positions, positions], dim=1)
+    out[..., list(position)] = positions
+    if after is None:
+        after = 2 * positions[:, -1:] - positions[:, -2:-1] if positions.shape[1] > 1 \
+            else positions[:, -1:]
+    full = torch.cat([positions, after], dim=1)
     delta = full[:, 1:] - full[:, :-1]
     if dynamics == "double_integrator":
         out[..., 2:4] = delta / dt
@@ -192,6 +199,40 @@ def complete_states(last: Tensor, positions: Tensor, dt: float, dynamics: str) -
 
 
 # ---- the training loop --------------------------------------------------------------
+@dataclass(frozen=True)
+class LearnedBaselineSettings:
+    """The settings every learned baseline on :class:`SceneEncoder` shares (the
+    forecaster's and recurrent behaviour cloning's add their own and their defaults)."""
+
+    observed: int = 10
+    """k: the prefix the model observes, of its validation rollouts that early stopping
+    watches (the evaluation's k)."""
+    hidden: int = 64
+    """GRU hidden size."""
+    pool: int = 64
+    """Size of the pooled interaction message."""
+    epochs: int = 30
+    """Most training epochs (passes over the training episodes)."""
+    patience: int = 8
+    """Stop after this many epochs without a better validation ADE."""
+    batch_size: int = 64
+    """Episodes per Adam step."""
+    lr: float = 3e-3
+    """Adam learning rate (cosine-decayed over ``epochs`` to 5 % of it)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    rotate: bool = True
+    """Rotate each training scene by a random angle about the origin (augmentation)."""
+    seed: int = 0
+    """Seed of the initialisation, the batches and the rotations."""
+
+    def __post_init__(self) -> None:
+        if self.observed < 1 or self.hidden < 1 or self.pool < 1:
+            raise InvalidValueError("observed, hidden and pool must be >= 1")
+        if self.epochs < 0 or self.patience < 1 or self.batch_size < 1:
+            raise InvalidValueError("epochs must be >= 0, patience and batch_size >= 1")
+
+
 @dataclass(frozen=True)
 class TrainingHistory:
     """What a training run did.

@@ -76,12 +76,12 @@ def targets(res: Results) -> list[Target]:
             if iv is not None:
                 out.append(Target(f"{method} goal reach >= 0.8 x the data's", "0.8 (ratio)",
                                   S.format_interval(iv), bound_verdict(iv, 0.8, upper=False)))
-        c, ex = episode_values(res, method, "collision"), episode_values(
+        coll, ex = episode_values(res, method, "collision"), episode_values(
             res, method, "collision_excess")
-        if c is not None and ex is not None and c.shape == ex.shape:
+        if coll is not None and ex is not None and coll.shape == ex.shape:
             # Newcombe's paired score interval, not the bootstrap: a prediction that
             # collides in exactly the data's episodes gave the bootstrap [0, 0].
-            iv = S.paired_proportion_difference(c, (c - ex).clamp(0.0, 1.0))
+            iv = S.paired_proportion_difference(coll, (coll - ex).clamp(0.0, 1.0))
             out.append(Target(f"{method} collision rate within ±{COLLISION_BAND} of the data's "
                               "(two-sided)", f"|difference| <= {COLLISION_BAND}",
                               S.format_interval(iv), band_verdict(iv, COLLISION_BAND)))
