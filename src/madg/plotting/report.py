@@ -17,13 +17,28 @@ import numpy as np  # noqa: E402
 from madg.plotting._save import save_figure  # noqa: E402
 
 
+def _style(i: int) -> tuple[str, str]:
+    """The i-th method's colour and line style: many methods, so colours and line styles
+    both vary and no two lines look alike."""
+    return f"C{i % 10}", ("-", "--", ":", "-.")[(i // 10) % 4]  # the default cycle's ten
+
+
+def _finish(fig: Any, ax: Any, xlabel: str, ylabel: str, title: str, path: Path) -> Path:
+    """Log y (the errors span orders of magnitude: extrapolation against the oracle),
+    labels, grid, the legend beside the axes; saved."""
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def plot_error_by_horizon(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
     """Mean position error per step ahead, one line per method (band: +- 1 sd over seeds)."""
     fig, ax = plt.subplots(figsize=(8.0, 5.0))
-    # Many methods: colours and line styles both vary, so no two lines look alike; the
-    # errors span orders of magnitude (extrapolation against the oracle), hence log y.
-    colours = [f"C{i}" for i in range(10)]  # the default cycle's ten colours
-    styles = ("-", "--", ":", "-.")
     drawn = 0
     for method, cs in curves.items():
         if method.startswith("ablation:") or "error_by_horizon" not in cs:
@@ -33,21 +48,15 @@ def plot_error_by_horizon(curves: Mapping[str, Mapping[str, Any]], path: Path) -
             continue
         m, sd = arr.mean(0), arr.std(0)
         steps = np.arange(1, arr.shape[1] + 1)
-        colour = colours[drawn % len(colours)]
-        ax.plot(steps, m, styles[(drawn // len(colours)) % len(styles)], color=colour,
-                label=method)
+        colour, style = _style(drawn)
+        ax.plot(steps, m, style, color=colour, label=method)
         if arr.shape[0] > 1:
             ax.fill_between(steps, np.maximum(m - sd, 1e-3), m + sd, color=colour, alpha=0.2)
         drawn += 1
-    ax.set_yscale("log")
     ax.set_ylim(bottom=1e-2)  # the first step is near 0 for the best methods
-    ax.set_xlabel("steps ahead")
-    ax.set_ylabel("position error (m, log scale)")
-    ax.set_title("Prediction error against horizon (held-out agents; band: +- 1 sd over seeds)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
-    fig.tight_layout()
-    return save_figure(fig, path)
+    return _finish(fig, ax, "steps ahead", "position error (m, log scale)",
+                   "Prediction error against horizon (held-out agents; band: +- 1 sd over "
+                   "seeds)", path)
 
 
 def plot_adaptation(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
@@ -72,25 +81,17 @@ def plot_k_curve(curves: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
     """ADE of steps k+1..T against the observed steps k, one line per method, the band its
     95 % bootstrap interval over the test episodes (rows [k, ADE, low, high, ...])."""
     fig, ax = plt.subplots(figsize=(8.0, 5.0))
-    colours = [f"C{i}" for i in range(10)]
-    styles = ("-", "--", ":", "-.")
     drawn = 0
     for method, cs in curves.items():
         rows = cs.get("k_curve")
         if not rows:
             continue
         arr = np.array(sorted(rows), dtype=float)
-        colour = colours[drawn % len(colours)]
-        ax.plot(arr[:, 0], arr[:, 1], styles[(drawn // len(colours)) % len(styles)],
-                marker="o", color=colour, label=method)
+        colour, style = _style(drawn)
+        ax.plot(arr[:, 0], arr[:, 1], style, marker="o", color=colour, label=method)
         ax.fill_between(arr[:, 0], np.maximum(arr[:, 2], 1e-3), arr[:, 3], color=colour,
                         alpha=0.2)
         drawn += 1
-    ax.set_yscale("log")
-    ax.set_xlabel("observed steps k")
-    ax.set_ylabel("ADE of steps k+1..T (m, log scale)")
-    ax.set_title("Error against k (held-out agents; band: 95 % bootstrap over episodes)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
-    fig.tight_layout()
-    return save_figure(fig, path)
+    return _finish(fig, ax, "observed steps k", "ADE of steps k+1..T (m, log scale)",
+                   "Error against k (held-out agents; band: 95 % bootstrap over episodes)",
+                   path)
