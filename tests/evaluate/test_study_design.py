@@ -34,11 +34,13 @@ def test_pooling_concatenates_each_seeds_episodes_over_the_data_sets() -> None:
             part.add_episodes("m", "ade", seed_vals)
             part.add("m", "ade", sum(seed_vals) / len(seed_vals))
     a.add_episodes("ablation:x", "ade", [9.0, 9.0])  # only the first data set has it
+    a.settings["m"], b.settings["m"] = {"window": 2}, {"window": 3}
     pooled = pool_data_seeds([a, b])
     assert pooled.episodes["m"]["ade"] == [[1.0, 2.0, 5.0], [3.0, 4.0, 7.0]]
     assert pooled.values["m"]["ade"] == [1.5, 3.5, 5.0, 7.0]
     assert pooled.episodes["ablation:x"]["ade"] == [[9.0, 9.0]]
     assert a.episodes["m"]["ade"] == [[1.0, 2.0], [3.0, 4.0]]  # the parts are unchanged
+    assert pooled.settings == {"m": {"window": 2}, "m (data set 1)": {"window": 3}}
     assert pool_data_seeds([a]) is a
 
 

@@ -63,10 +63,11 @@ def pool_data_seeds(parts: list[Results]) -> Results:
         return parts[0]
     out = Results()
     out.merge(parts[0])
-    for part in parts[1:]:
+    for j, part in enumerate(parts[1:], 1):
         episodes, part_rest = part.episodes, Results(
             values=part.values, curves=part.curves, notes=part.notes, stages=part.stages,
-            settings={}, cpu=part.cpu)
+            settings={f"{k} (data set {j})": v for k, v in part.settings.items()},
+            cpu=part.cpu)
         out.merge(part_rest)
         for method, metrics in episodes.items():
             mine = out.episodes.setdefault(method, {})
