@@ -68,7 +68,7 @@ def test_wrong_feature_set_fits_worse(crossing):
     data, _ = crossing
     ep = _test_episodes(data, 3)
     obs = observations(data, ep, data.horizon)
-    right = fit_dataset(data, ep, obs, FULL)
+    right = fit_dataset(data, ep, obs, FULL, prior=None)  # the same (weak) prior as wrong's
     prior = prior_weights(data).clone()
     prior[:, 1] = 1e-6
     wrong = fit_private_parameters(builder_for(data), obs, data.dt, data.dynamics, prior, FULL,

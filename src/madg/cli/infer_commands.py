@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from typing import Literal
 
 import tyro
 
@@ -32,18 +35,24 @@ class InferSettings:
     """Fraction of (step >= 2, agent) observations dropped (NaN, missing)."""
     loss: str = "auto"
     """likelihood, path or auto (the likelihood for full states without gaps)."""
-    starts: int = 4
-    """Starts per episode."""
-    steps: int = 60
-    """Adam steps per fit."""
+    prior: Literal["auto", "empirical", "none"] = "auto"
+    """The prior over goals and weights: "empirical" (the Gaussian of the training
+    split's true parameters, goals in the agents' initial frames; an error if the data
+    hold no training parameters), "none" (a weak log-weight prior, goals unconstrained),
+    "auto" (empirical where the training split has parameters, else none, said so)."""
+    starts: int = 2
+    """Starts per episode (the prior's mean and sigma points, or goal guesses)."""
+    steps: int = 16
+    """Iterations (BFGS) or steps (Adam) per fit."""
+    optimizer: Literal["bfgs", "adam"] = "bfgs"
+    """Batched per-episode BFGS or Adam."""
     learning_rate: float = 0.05
     """Adam step size."""
-    goal_prior: bool = False
-    """A weak prior on each goal's distance from the start from the scenario's geometry
-    (the crossing's path_length range), where the data name one (not yet shown to help:
-    BENCHMARKS.md)."""
     seed: int = 0
     """Seed of the observation noise and missing steps."""
+    threads: int = 1
+    """torch CPU threads (the fit's small batched operations run faster on one: on the
+    shared 2-core machine two threads took 7x the wall clock of one, BENCHMARKS.md)."""
     json: bool = False
     """Print one JSON line instead of the summary."""
 
@@ -54,13 +63,23 @@ def infer(s: InferSettings) -> int:
 
     from madg.data.io import load, write_json
     from madg.data.scenarios import data_game
-    from madg.errors import DataError, MadgError
+    from madg.errors import DataError, InvalidValueError, MadgError
     from madg.evaluate import metrics as M
     from madg.evaluate.baselines.oracle import continue_game, joint_states
     from madg.evaluate.protocol import check_observed, select_split
     from madg.inverse.fit import InverseSettings
-    from madg.inverse.known import check_known, fit_dataset, observations, recovery
+    from madg.inverse.known import (
+        check_known,
+        empirical_prior,
+        fit_dataset,
+        has_train_params,
+        observations,
+        recovery,
+    )
 
+    if s.threads < 1:
+        raise InvalidValueError(f"threads must be >= 1, got {s.threads}")
+    torch.set_num_threads(s.threads)
     data = load(s.data)
     check_known(data)
     check_observed(s.observed, data.horizon)  # DataError: one line
@@ -70,20 +89,22 @@ def infer(s: InferSettings) -> int:
         raise DataError(f"{s.data}: the data set does not say how it was generated; the "
                         "known-features inverse game needs its scenario's settings")
     tau = spec.temperature if spec.temperature is not None else 0.2
-    lengths = getattr(spec.config, "path_length", None)
-    distance_prior = None
-    if s.goal_prior and isinstance(lengths, list | tuple) and len(lengths) == 2:
-        lo, hi = float(lengths[0]), float(lengths[1])
-        # The scenario's start-goal distances are uniform on [lo, hi].
-        distance_prior = (0.5 * (lo + hi), max((hi - lo) / 12**0.5, 0.1))
-    settings = InverseSettings(loss=s.loss, starts=s.starts, steps=s.steps,
-                               learning_rate=s.learning_rate,
+    use_prior = s.prior == "empirical" or (s.prior == "auto" and has_train_params(data))
+    if s.prior == "auto" and not use_prior:
+        print(f"{s.data}: no training parameters, so no empirical prior (weak log-weight "
+              "prior only)", file=sys.stderr)
+    settings = InverseSettings(loss=s.loss, optimizer=s.optimizer, starts=s.starts,
+                               steps=s.steps, learning_rate=s.learning_rate,
                                noise=max(s.noise, 0.05), temperature=float(tau),
-                               goal_distance_prior=distance_prior)
+                               empirical_prior=use_prior)
     t0 = time.perf_counter()
     obs = observations(data, index, s.observed, positions=s.positions, noise=s.noise,
                        missing=s.missing, seed=s.seed)
-    res = fit_dataset(data, index, obs, settings)
+    # The prior's frames come from the training episodes observed as these are (same k,
+    # kind, noise and gaps; another seed); DataError when there are no training params.
+    prior = empirical_prior(data, s.observed, s.positions, s.noise, s.missing, s.seed,
+                            settings.prior_floor, settings.frame_min_speed) if use_prior else None
+    res = fit_dataset(data, index, obs, settings, prior=prior)
     k = s.observed
     game = data_game(data, index, weights=res.weights, goals=res.goals)
     xk = data.states[index, k] if not s.positions else None
@@ -108,6 +129,9 @@ def infer(s: InferSettings) -> int:
         "episodes": int(index.numel()),
         "observed": k,
         "loss": res.loss_kind,
+        "prior": "empirical" if prior is not None else "none",
+        "starts": s.starts,
+        "steps": s.steps,
         "goal_error_median": gq[1],
         "goal_error_p10": gq[0],
         "goal_error_p90": gq[2],
@@ -139,7 +163,7 @@ def infer(s: InferSettings) -> int:
         print(json.dumps(summary))
         return 0
     print(f"inverse game (known features), {summary['episodes']} episodes, K = {k}, "
-          f"{res.loss_kind} loss, {seconds:.1f} s")
+          f"{res.loss_kind} loss, {summary['prior']} prior, {seconds:.1f} s")
     print(f"goal error (m): p10 {gq[0]:.3f}, median {gq[1]:.3f}, p90 {gq[2]:.3f}")
     print(f"weight cosine: median {summary['weight_cosine_median']:.4f}")
     print(f"prediction of steps {k + 1}..{data.horizon}: ADE {ade:.3f} m, FDE {fde:.3f} m, "

@@ -18,10 +18,13 @@ stay fixed and fix the cost's scale against the temperature). Two losses:
   initial state, divided by the noise variance (Li et al., AAMAS 2023), with gradients
   of the equilibrium by implicit differentiation (:mod:`madg.solve.implicit`).
 
-Both add a weak Gaussian prior on log w around the prior mean. Batched over episodes and
-over several starts per episode (goals guessed ahead of the last observed position, at
-several distances along the observed heading); Adam steps; the start with the lowest loss
-wins. :func:`update_online` continues a fit from its estimates when a new step arrives.
+Both add a prior: the empirical Gaussian of the training episodes' parameters (goals in the
+agents' initial frames and log-weights, :mod:`madg.inverse.prior`), whose mean and sigma
+points are also the starts; without one, a weak Gaussian on log w around the prior mean
+and goals guessed ahead of the last observed position. Batched over episodes and over the
+starts; batched per-game BFGS (:mod:`madg.inverse.optim`) or Adam; the start with the
+lowest loss wins. :func:`update_online` continues a fit from its estimates when a new step
+arrives.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ from torch import Tensor
 
 from madg.errors import InvalidValueError, NonFiniteError, ShapeError
 from madg.game.game import Game
+from madg.inverse.optim import bfgs_iteration, bfgs_reevaluate, bfgs_start
+from madg.inverse.prior import ParameterPrior, from_frame, initial_frames, to_frame
 from madg.solve.ilq import GameSolution, SolverSettings, solve_game
 from madg.solve.implicit import AdjointSettings, solve_game_differentiable
 from madg.solve.likelihood import demonstration_controls, equilibrium_log_likelihood
@@ -45,6 +50,7 @@ from madg.solve.simulate import window_game
 GameBuilder = Callable[[Tensor, Tensor], Game]
 
 LOSSES = ("auto", "likelihood", "path")
+OPTIMIZERS = ("bfgs", "adam")
 
 
 @dataclass(frozen=True)
@@ -54,27 +60,40 @@ class InverseSettings:
     loss: str = "auto"
     """"likelihood", "path" or "auto" (the likelihood when full states are observed with
     no step missing, so the controls are recoverable; else the path distance)."""
-    starts: int = 4
-    """Starts per episode (goal guesses at ``start_distances`` ahead of the last position)."""
+    optimizer: str = "bfgs"
+    """"bfgs" (batched per-game BFGS, one loss and gradient evaluation per iteration,
+    :mod:`madg.inverse.optim`) or "adam"."""
+    starts: int = 2
+    """Starts per episode: with an empirical prior its mean and sigma points
+    (:meth:`madg.inverse.prior.ParameterPrior.sigma_points`); without one, goal guesses at
+    ``start_distances`` ahead of the last observed position."""
     start_distances: tuple[float, ...] = (0.5, 2.0, 4.0, 6.0)
-    """Distances (m) of the goal guesses along the observed heading from the last observed
-    position (the first ``starts`` are used; cycled if fewer)."""
-    steps: int = 60
-    """Adam steps per fit."""
-    learning_rate: float = 0.1
+    """Without a prior: distances (m) of the goal guesses along the observed heading from
+    the last observed position (the first ``starts`` are used; cycled if fewer)."""
+    steps: int = 16
+    """Iterations (BFGS) or steps (Adam) per fit."""
+    learning_rate: float = 0.05
     """Adam step size (on goals in metres and log-weights)."""
+    max_step: float = 1.0
+    """BFGS: the longest step per game (Euclidean, in metres and log-weights)."""
     noise: float = 0.05
     """Observation noise standard deviation (m) of the path loss."""
     prior_scale: float = 1.0
-    """Standard deviation of the Gaussian prior on each log-weight around the prior mean."""
+    """Without an empirical prior: standard deviation of the Gaussian prior on each
+    log-weight around the prior mean (goals have no prior then)."""
+    empirical_prior: bool = True
+    """Fit with the empirical prior of the training episodes' parameters where the data
+    hold them (:func:`madg.inverse.known.empirical_prior`); False: the weak log-weight
+    prior only."""
+    prior_floor: float = 0.02
+    """Floor added to the empirical prior's standard deviations (see
+    :func:`madg.inverse.prior.fit_prior`)."""
+    frame_min_speed: float = 0.05
+    """Slowest initial speed (m/s) whose direction defines an agent's initial frame."""
     temperature: float = 0.2
     """ECE temperature of the likelihood (the data's)."""
-    goal_distance_prior: tuple[float, float] | None = None
-    """(mean, standard deviation) in metres of a Gaussian prior on each goal's distance from
-    the agent's initial position (a scenario's known geometry, e.g. the crossing's path
-    lengths); None: no prior on goals (their distance is weakly identified early)."""
-    refresh: int = 5
-    """Adam steps between refreshes of the likelihood's completion of a prefix (k < T) by
+    refresh: int = 4
+    """Iterations between refreshes of the likelihood's completion of a prefix (k < T) by
     the current estimates' equilibrium mean path from x_k."""
     adjoint_iterations: int = 3
     """Adjoint iterations of the path loss's implicit gradient (a few suffice for descent;
@@ -87,10 +106,15 @@ class InverseSettings:
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:
             raise InvalidValueError(f"unknown loss {self.loss!r}; choose {', '.join(LOSSES)}")
+        if self.optimizer not in OPTIMIZERS:
+            raise InvalidValueError(f"unknown optimizer {self.optimizer!r}; choose "
+                                    f"{', '.join(OPTIMIZERS)}")
         if self.starts < 1 or self.steps < 0 or not self.learning_rate > 0:
             raise InvalidValueError("starts must be >= 1, steps >= 0, learning_rate > 0")
         if not self.noise > 0 or not self.prior_scale > 0 or not self.temperature > 0:
             raise InvalidValueError("noise, prior_scale and temperature must be > 0")
+        if not self.max_step > 0 or self.prior_floor < 0 or self.refresh < 1:
+            raise InvalidValueError("max_step must be > 0, prior_floor >= 0, refresh >= 1")
 
 
 @dataclass(frozen=True)
@@ -176,14 +200,15 @@ def _goal_guesses(obs: Tensor, observed: Tensor, distances: list[float]) -> Tens
     return p_last.unsqueeze(1) + d * heading.unsqueeze(1)
 
 
-def _detached(game: Game) -> Game:
-    return game.with_params([{k: v.detach() for k, v in p.items()} for p in game.params])
-
-
 def _prior(logw: Tensor, mean_log: Tensor, scale: float, free: Tensor) -> Tensor:
     """(B,) the weak prior's negative log-density on the free log-weights."""
     z = (logw - mean_log) / scale
     return 0.5 * (z * z * free).sum((-1, -2))
+
+
+def _detach_solution(sol: GameSolution) -> GameSolution:
+    return GameSolution(**{f: (getattr(sol, f).detach() if isinstance(
+        getattr(sol, f), Tensor) else getattr(sol, f)) for f in sol.__dataclass_fields__})
 
 
 def fit_private_parameters(
@@ -195,8 +220,15 @@ def fit_private_parameters(
     settings: InverseSettings | None = None,
     fixed: Tensor | None = None,
     initial: tuple[Tensor, Tensor] | None = None,
+    prior: ParameterPrior | None = None,
 ) -> InverseResult:
     """Fit goals and weights of every agent of E episodes from observations of steps 0..k.
+
+    The objective per episode is the negative log-posterior divided by the number of
+    observed agent-steps: (-log p(data | theta) - log p(theta)) / (k N) for the
+    likelihood, (squared residuals / (2 noise^2) - log p(theta)) / (observed entries) for
+    the path loss; p(theta) is ``prior`` (goals in the agents' initial frames and
+    log-weights) or, without one, the weak log-weight prior of ``settings.prior_scale``.
 
     Args:
         builder: ``builder(weights (B, N, K), goals (B, N, 2)) -> Game`` (horizon T, the
@@ -204,11 +236,13 @@ def fit_private_parameters(
         observations: (E, k+1, N, d) observed states (d = n) or positions (d = 2);
             NaN marks a missing value (steps 0 and 1 must be observed).
         dt: time step; dynamics: the agents' dynamics name (for the initial state).
-        prior_weights: (N, K) or (E, N, K) prior mean of the weights, also the start.
+        prior_weights: (N, K) or (E, N, K) the weights' start without an empirical
+            prior, and the value of the fixed ones.
         settings: fit settings.
-        fixed: (K,) bool, weights that are not fitted (kept at the prior mean).
+        fixed: (K,) bool, weights that are not fitted (kept at ``prior_weights``).
         initial: (goals (E, N, 2), weights (E, N, K)) to start from instead of the
             guesses (one start per episode: the online mode).
+        prior: the empirical prior (:mod:`madg.inverse.prior`), or None.
     """
     settings = settings or InverseSettings()
     t0 = time.perf_counter()
@@ -228,52 +262,68 @@ def fit_private_parameters(
             "recovered from consecutive states); use the path loss"
         )
     K = prior_weights.shape[-1]
+    if prior is not None and prior.num_weights != K:
+        raise ShapeError(f"the prior has {prior.num_weights} weights, the game {K}")
     w0 = prior_weights.to(obs).expand(E, N, K)
-    free = (torch.ones(K, dtype=torch.bool) if fixed is None else ~fixed.bool()).to(obs)
-    if initial is None:
-        dists = [settings.start_distances[s % len(settings.start_distances)]
-                 for s in range(settings.starts)]
-        S = settings.starts
-        goals0 = _goal_guesses(obs, observed, dists)  # (E, S, N, 2)
-        logw0 = w0.log().unsqueeze(1).expand(E, S, N, K)
-    else:
+    free_b = torch.ones(K, dtype=torch.bool) if fixed is None else ~fixed.bool()
+    free = free_b.to(obs)
+    origin, axis = initial_frames(obs, observed, dynamics, settings.frame_min_speed)
+    if initial is not None:
         S = 1
         goals0 = initial[0].to(obs).unsqueeze(1)
         logw0 = initial[1].to(obs).clamp(min=1e-8).log().unsqueeze(1)
+    elif prior is not None:
+        S = settings.starts
+        pts = prior.sigma_points(S).to(obs)  # (S, 2 + K)
+        goals0 = from_frame(pts[:, :2].view(1, S, 1, 2), origin.unsqueeze(1),
+                            axis.unsqueeze(1))
+        logw0 = torch.where(free_b, pts[:, 2:].view(1, S, 1, K), w0.log().unsqueeze(1))
+        logw0 = logw0.expand(E, S, N, K)
+    else:
+        S = settings.starts
+        dists = [settings.start_distances[s % len(settings.start_distances)]
+                 for s in range(S)]
+        goals0 = _goal_guesses(obs, observed, dists)  # (E, S, N, 2)
+        logw0 = w0.log().unsqueeze(1).expand(E, S, N, K)
     B = E * S
-    goal = goals0.reshape(B, N, 2).clone().requires_grad_(True)
-    logw = logw0.reshape(B, N, K).clone().requires_grad_(True)
+    goal = goals0.reshape(B, N, 2).clone()
+    logw = logw0.reshape(B, N, K).clone()
     mean_log = w0.log().repeat_interleave(S, 0)
     obs_b = obs.repeat_interleave(S, 0)
     mask_b = observed.repeat_interleave(S, 0)
+    origin_b, axis_b = origin.repeat_interleave(S, 0), axis.repeat_interleave(S, 0)
     x0 = initial_state(obs_b, dt, dynamics)
-    opt = torch.optim.Adam([goal, logw], lr=settings.learning_rate)
-    warm: GameSolution | None = None
-    ok = torch.ones(B, dtype=torch.bool)
-    count = (mask_b.sum((1, 2)) * (1 if loss_kind == "path" else 1)).clamp(min=1).to(obs)
+    count = mask_b.sum((1, 2)).clamp(min=1).to(obs)
+    cont: list[GameSolution | None] = [None]
+    warm: list[GameSolution | None] = [None]
 
     def weights_of(lw: Tensor) -> Tensor:
-        return torch.where(free.bool(), lw.exp(), mean_log.exp())
+        return torch.where(free_b, lw.exp(), mean_log.exp())
 
-    def loss_of(goal: Tensor, lw: Tensor) -> tuple[Tensor, Tensor, GameSolution | None]:
+    def prior_term(goal: Tensor, lw: Tensor) -> Tensor:
+        if prior is None:
+            return _prior(lw, mean_log, settings.prior_scale, free)
+        return prior.neg_log_density(to_frame(goal, origin_b, axis_b), lw, free_b)
+
+    def refresh(goal: Tensor, lw: Tensor) -> None:
+        """The completion of the prefix (k < T) by the estimates' mean path from x_k: a
+        fixed nominal of the likelihood's expansion (a truncated k-step game would misread
+        the plan: the goal distance's gradient has unit length)."""
+        if loss_kind != "likelihood" or k >= T:
+            return
+        with torch.no_grad():
+            game = builder(weights_of(lw.detach()), goal.detach())
+            rest = window_game(game, k, T - k)
+            xk = obs_b[:, k].reshape(B, -1)
+            cont[0] = solve_game(rest, xk, settings.solver, warm_start=cont[0])
+
+    def loss_of(goal: Tensor, lw: Tensor) -> tuple[Tensor, Tensor]:
         game = builder(weights_of(lw), goal)
-        prior = _prior(lw, mean_log, settings.prior_scale, free)
-        if settings.goal_distance_prior is not None:
-            mu, sd = settings.goal_distance_prior
-            dist = (goal - obs_b[:, 0, :, :2]).norm(dim=-1)
-            prior = prior + 0.5 * (((dist - mu) / sd) ** 2).sum(-1)
+        prior_nlp = prior_term(goal, lw)
         if loss_kind == "likelihood":
             states = obs_b.reshape(B, k1, -1)
             controls = None
-            if k < game.horizon:
-                # Complete the prefix with the current estimates' equilibrium mean path from
-                # x_k (a fixed nominal, refreshed every few steps): the full-horizon game is
-                # expanded around the completed trajectory, only steps < k are scored.
-                if cont[0] is None or step[0] % settings.refresh == 0:
-                    with torch.no_grad():
-                        rest = window_game(_detached(game), k, game.horizon - k)
-                        cont[0] = solve_game(rest, states[:, k], settings.solver,
-                                             warm_start=cont[0])
+            if k < T:
                 cs = cont[0]
                 assert cs is not None
                 prefix_u = demonstration_controls(window_game(game, 0, k), states)
@@ -283,51 +333,75 @@ def fit_private_parameters(
                 game, states, controls, temperature=settings.temperature,
                 settings=settings.solver,
             )
-            nll = -lik.log_prob[:, :k].sum((1, 2)) / (k * N)
-            return nll + prior / (k * N), lik.ok, None
+            nll = -lik.log_prob[:, :k].sum((1, 2))
+            return (nll + prior_nlp) / (k * N), lik.ok
         sol = solve_game_differentiable(
-            game, x0, settings.solver, warm_start=warm,
+            game, x0, settings.solver, warm_start=warm[0],
             adjoint=AdjointSettings(iterations=settings.adjoint_iterations, policies=False),
         )
+        warm[0] = _detach_solution(sol)
         pred = sol.states[:, :k1].reshape(B, k1, N, n)
         d = obs_b.shape[-1]
         resid = torch.where(mask_b.unsqueeze(-1), pred[..., :d] - obs_b.nan_to_num(0.0),
                             torch.zeros_like(obs_b))
         fit = 0.5 * (resid * resid).sum((1, 2, 3)) / settings.noise**2
-        return (fit + prior) / count, sol.converged & ~sol.failed, sol
+        return (fit + prior_nlp) / count, sol.converged & ~sol.failed
 
-    losses = torch.full((B,), float("inf"), dtype=obs.dtype)
-    cont: list[GameSolution | None] = [None]
-    step = [0]
-    for it in range(settings.steps):
-        step[0] = it
-        opt.zero_grad()
-        loss, ok, sol = loss_of(goal, logw)
-        loss.sum().backward()
-        # Games whose solve failed or whose approximation was ill-posed do not move.
-        for p in (goal, logw):
-            assert p.grad is not None
-            p.grad = torch.where(
-                (ok & torch.isfinite(p.grad).flatten(1).all(1)).view(-1, 1, 1), p.grad,
-                torch.zeros_like(p.grad),
-            )
-        opt.step()
-        if sol is not None:
-            warm = GameSolution(**{f: (getattr(sol, f).detach() if isinstance(
-                getattr(sol, f), Tensor) else getattr(sol, f)) for f in sol.__dataclass_fields__})
-    step[0] = 0  # a fresh completion at the final estimates
+
+    def split(x: Tensor) -> tuple[Tensor, Tensor]:
+        return x[:, : 2 * N].reshape(B, N, 2), x[:, 2 * N :].reshape(B, N, K)
+
+    def objective(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        x = x.detach().requires_grad_(True)
+        loss, ok = loss_of(*split(x))
+        (grad,) = torch.autograd.grad(loss.sum(), x)
+        return loss.detach(), grad, ok
+
+    refresh(goal, logw)
+    if settings.optimizer == "bfgs":
+        mask = torch.cat([torch.ones(2 * N, dtype=torch.bool),
+                          free_b.repeat(N)])
+        state = bfgs_start(objective, torch.cat([goal.flatten(1), logw.flatten(1)], 1),
+                           mask)
+        for it in range(1, settings.steps + 1):
+            state = bfgs_iteration(objective, state, settings.max_step)
+            if it % settings.refresh == 0 and it < settings.steps and k < T:
+                refresh(*split(state.x))
+                state = bfgs_reevaluate(objective, state)
+        goal, logw = (t.detach() for t in split(state.x))
+    else:
+        goal.requires_grad_(True)
+        logw.requires_grad_(True)
+        opt = torch.optim.Adam([goal, logw], lr=settings.learning_rate)
+        for it in range(settings.steps):
+            if it and it % settings.refresh == 0:
+                refresh(goal, logw)
+            opt.zero_grad()
+            loss, ok = loss_of(goal, logw)
+            loss.sum().backward()
+            # Games whose solve failed or whose approximation was ill-posed do not move.
+            for p in (goal, logw):
+                assert p.grad is not None
+                p.grad = torch.where(
+                    (ok & torch.isfinite(p.grad).flatten(1).all(1)).view(-1, 1, 1), p.grad,
+                    torch.zeros_like(p.grad),
+                )
+            opt.step()
+        goal, logw = goal.detach(), logw.detach()
+    refresh(goal, logw)  # a fresh completion at the final estimates
     with torch.no_grad():
-        loss, ok, _ = loss_of(goal, logw)
+        loss, ok = loss_of(goal, logw)
         losses = torch.where(ok & torch.isfinite(loss), loss, torch.full_like(loss, math.inf))
     per = losses.view(E, S)
     best = per.argmin(1)
     pick = torch.arange(E) * S + best
+    best_loss = per.gather(1, best[:, None]).squeeze(1)
     return InverseResult(
-        goals=goal.detach()[pick],
-        weights=weights_of(logw.detach())[pick],
-        loss=per.gather(1, best[:, None]).squeeze(1),
+        goals=goal[pick],
+        weights=weights_of(logw)[pick],
+        loss=best_loss,
         start_losses=per,
-        converged=ok[pick] & torch.isfinite(per.gather(1, best[:, None]).squeeze(1)),
+        converged=ok[pick] & torch.isfinite(best_loss),
         loss_kind=loss_kind,
         observed=k,
         seconds=time.perf_counter() - t0,
@@ -344,15 +418,16 @@ def update_online(
     settings: InverseSettings | None = None,
     fixed: Tensor | None = None,
     steps: int | None = None,
+    prior: ParameterPrior | None = None,
 ) -> InverseResult:
     """The online mode: refit from the previous estimates when observations of a longer
-    prefix arrive (one start per episode, ``steps`` Adam steps, default a third of the
-    settings')."""
+    prefix arrive (one start per episode, ``steps`` iterations, default a third of the
+    settings'), with the same ``prior``."""
     settings = settings or InverseSettings()
     from dataclasses import replace
 
     s = replace(settings, steps=steps if steps is not None else max(1, settings.steps // 3))
     return fit_private_parameters(
         builder, observations, dt, dynamics, prior_weights, s, fixed,
-        initial=(previous.goals, previous.weights),
+        initial=(previous.goals, previous.weights), prior=prior,
     )
