@@ -45,7 +45,8 @@ def main() -> None:
             cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
             line = json.loads(out.strip().splitlines()[-1])
             line.update(repeat=r, load_before=before, load_after=os.getloadavg()[0],
-                        cpu_seconds=(cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime),
+                        cpu_seconds=(cpu1.ru_utime - cpu0.ru_utime)
+                        + (cpu1.ru_stime - cpu0.ru_stime),
                         optimizer=a.optimizer, split=a.split)
             print(json.dumps(line), flush=True)
 

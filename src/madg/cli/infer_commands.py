@@ -7,7 +7,6 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-
 from typing import Literal
 
 import tyro
