@@ -55,19 +55,14 @@ def _jsonable(x: Any) -> Any:
 
 
 def inverse_settings(data: Dataset, starts: int, steps: int) -> Any:
-    """``madg infer``'s settings with ``starts`` x ``steps``: the data's temperature and
-    a prior on each goal's distance from the scenario's path lengths."""
+    """``madg infer``'s settings with ``starts`` x ``steps`` (BFGS iterations): the data's
+    temperature and the empirical prior of the training split's parameters (where the
+    data hold them; madg.inverse.known.fit_dataset)."""
     from madg.inverse.fit import InverseSettings
 
     spec = data.generation
     tau = spec.temperature if spec is not None and spec.temperature is not None else 0.2
-    lengths = getattr(spec.config, "path_length", None) if spec is not None else None
-    prior = None
-    if isinstance(lengths, list | tuple) and len(lengths) == 2:
-        lo, hi = float(lengths[0]), float(lengths[1])
-        prior = (0.5 * (lo + hi), max((hi - lo) / 12**0.5, 0.1))  # uniform on [lo, hi]
-    return InverseSettings(starts=starts, steps=steps, learning_rate=0.05, noise=0.05,
-                           temperature=float(tau), goal_distance_prior=prior)
+    return InverseSettings(starts=starts, steps=steps, noise=0.05, temperature=float(tau))
 
 
 def fit_method(name: str, data: Dataset, observed: int, seed: int = 0,
