@@ -26,8 +26,8 @@ Objective = Callable[[Tensor], tuple[Tensor, Tensor, Tensor]]
 @dataclass(frozen=True)
 class BFGSState:
     """Per-game state (batch-first): x, loss f, gradient g, inverse Hessian H, direction
-    d, step length alpha, whether H has been scaled (``scaled``), and the number of
-    accepted steps."""
+    d, step length alpha, whether H has been scaled (``scaled``), the number of
+    accepted steps, and the (P,) mask of the coordinates that move."""
 
     x: Tensor
     f: Tensor
@@ -37,6 +37,7 @@ class BFGSState:
     alpha: Tensor
     scaled: Tensor
     accepted: Tensor
+    mask: Tensor
 
 
 def _cap(step: Tensor, max_step: float) -> Tensor:
@@ -53,21 +54,21 @@ def bfgs_start(fun: Objective, x: Tensor, mask: Tensor | None = None,
     f, g, ok = fun(x)
     f = torch.where(ok, f, torch.full_like(f, float("inf")))
     B, P = x.shape
-    eye = torch.eye(P, dtype=x.dtype).expand(B, P, P).clone()
-    if mask is not None:
-        eye = eye * (mask.to(x).view(1, P, 1) * mask.to(x).view(1, 1, P))
-    g = torch.where(ok.view(-1, 1), g, torch.zeros_like(g))
+    mask = torch.ones(P, dtype=torch.bool) if mask is None else mask.bool()
+    m = mask.to(x)
+    eye = torch.eye(P, dtype=x.dtype).expand(B, P, P) * (m.view(1, P, 1) * m.view(1, 1, P))
+    g = torch.where(ok.view(-1, 1), g, torch.zeros_like(g)) * m
     d = -(eye @ g.unsqueeze(-1)).squeeze(-1)
     alpha = torch.clamp(first_step / d.norm(dim=-1).clamp(min=1e-300), max=1.0)
     return BFGSState(x, f, g, eye, d, alpha, torch.zeros(B, dtype=torch.bool),
-                     torch.zeros(B, dtype=torch.long))
+                     torch.zeros(B, dtype=torch.long), mask)
 
 
 def bfgs_reevaluate(fun: Objective, state: BFGSState) -> BFGSState:
     """Re-evaluate at the current points after the objective changed (keeping H)."""
     f, g, ok = fun(state.x)
     f = torch.where(ok, f, torch.full_like(f, float("inf")))
-    g = torch.where(ok.view(-1, 1), g, torch.zeros_like(g))
+    g = torch.where(ok.view(-1, 1), g, torch.zeros_like(g)) * state.mask.to(g)
     d = -(state.H @ g.unsqueeze(-1)).squeeze(-1)
     return replace(state, f=f, g=g, d=d, alpha=torch.ones_like(state.alpha))
 
@@ -77,6 +78,7 @@ def bfgs_iteration(fun: Objective, state: BFGSState, max_step: float = 1.0,
     """One batched iteration (see the module docstring)."""
     s = _cap(state.alpha.unsqueeze(-1) * state.d, max_step)
     ft, gt, ok = fun(state.x + s)
+    gt = gt * state.mask.to(gt)
     slope = (state.g * s).sum(-1)
     accept = ok & torch.isfinite(ft) & torch.isfinite(gt).all(-1) & (
         ft <= state.f + c1 * slope) & (s.norm(dim=-1) > 0)
@@ -106,4 +108,4 @@ def bfgs_iteration(fun: Objective, state: BFGSState, max_step: float = 1.0,
     d = torch.where(accept.view(-1, 1), d_new, state.d)
     alpha = torch.where(accept, torch.ones_like(state.alpha), state.alpha * shrink)
     return BFGSState(x, f, g, H, d, alpha, state.scaled | update,
-                     state.accepted + accept.long())
+                     state.accepted + accept.long(), state.mask)
