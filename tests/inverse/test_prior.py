@@ -55,12 +55,17 @@ def test_frames_round_trip_and_follow_the_heading():
     left = torch.stack([-axis[..., 1], axis[..., 0]], -1)
     assert torch.allclose(to_frame(origin + 2 * left, origin, axis)[..., 1],
                           torch.full_like(theta, 2.0))
-    # The frame follows the initial velocity; below min_speed, the displacement.
+    # The frame follows the initial velocity; below min_speed, the first fast one.
     obs = torch.zeros(1, 3, 2, 4, dtype=torch.float64)
     obs[0, :, 0, 2:] = torch.tensor([0.0, 0.3])  # agent 0 moves up at 0.3 m/s
-    obs[0, 1:, 1, 0] = torch.tensor([0.5, 1.0])  # agent 1 starts at rest, then moves right
+    obs[0, 1:, 1, 2:] = torch.tensor([[-0.2, 0.0], [0.0, 1.0]])  # agent 1: at rest, then left
+    obs[0, 1:, 1, 0] = torch.tensor([0.5, 1.0])
     _, ax = initial_frames(obs, torch.ones(1, 3, 2, dtype=torch.bool), "double_integrator")
-    assert torch.allclose(ax[0], torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=torch.float64))
+    assert torch.allclose(ax[0], torch.tensor([[0.0, 1.0], [-1.0, 0.0]], dtype=torch.float64))
+    # Never fast: the displacement from the first to the last observed position.
+    obs[0, :, 1, 2:] = 0.0
+    _, ax = initial_frames(obs, torch.ones(1, 3, 2, dtype=torch.bool), "double_integrator")
+    assert torch.allclose(ax[0, 1], torch.tensor([1.0, 0.0], dtype=torch.float64))
 
 
 def test_gaussian_matches_an_independent_log_density():

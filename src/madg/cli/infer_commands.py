@@ -39,9 +39,9 @@ class InferSettings:
     split's true parameters, goals in the agents' initial frames; an error if the data
     hold no training parameters), "none" (a weak log-weight prior, goals unconstrained),
     "auto" (empirical where the training split has parameters, else none, said so)."""
-    starts: int = 2
+    starts: int = 1
     """Starts per episode (the prior's mean and sigma points, or goal guesses)."""
-    steps: int = 16
+    steps: int = 32
     """Iterations (BFGS) or steps (Adam) per fit."""
     optimizer: Literal["bfgs", "adam"] = "bfgs"
     """Batched per-episode BFGS or Adam."""

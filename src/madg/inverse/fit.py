@@ -63,14 +63,14 @@ class InverseSettings:
     optimizer: str = "bfgs"
     """"bfgs" (batched per-game BFGS, one loss and gradient evaluation per iteration,
     :mod:`madg.inverse.optim`) or "adam"."""
-    starts: int = 2
+    starts: int = 1
     """Starts per episode: with an empirical prior its mean and sigma points
     (:meth:`madg.inverse.prior.ParameterPrior.sigma_points`); without one, goal guesses at
     ``start_distances`` ahead of the last observed position."""
     start_distances: tuple[float, ...] = (0.5, 2.0, 4.0, 6.0)
     """Without a prior: distances (m) of the goal guesses along the observed heading from
     the last observed position (the first ``starts`` are used; cycled if fewer)."""
-    steps: int = 16
+    steps: int = 32
     """Iterations (BFGS) or steps (Adam) per fit."""
     learning_rate: float = 0.05
     """Adam step size (on goals in metres and log-weights)."""
@@ -88,10 +88,14 @@ class InverseSettings:
     prior_floor: float = 0.02
     """Floor added to the empirical prior's standard deviations (see
     :func:`madg.inverse.prior.fit_prior`)."""
-    frame_min_speed: float = 0.05
-    """Slowest initial speed (m/s) whose direction defines an agent's initial frame."""
+    frame_min_speed: float = 1e-3
+    """Slowest speed (m/s) whose direction defines an agent's initial frame (the first
+    observed velocity at least this fast, see :func:`madg.inverse.prior.initial_frames`)."""
     temperature: float = 0.2
     """ECE temperature of the likelihood (the data's)."""
+    whiten: bool = True
+    """BFGS with a prior: optimise the whitened coordinates xi, z = mu + L xi (L L' = the
+    prior's covariance), rather than goals and log-weights as they are."""
     refresh: int = 4
     """Iterations between refreshes of the likelihood's completion of a prefix (k < T) by
     the current estimates' equilibrium mean path from x_k."""
@@ -348,8 +352,43 @@ def fit_private_parameters(
         return (fit + prior_nlp) / count, sol.converged & ~sol.failed
 
 
-    def split(x: Tensor) -> tuple[Tensor, Tensor]:
-        return x[:, : 2 * N].reshape(B, N, 2), x[:, 2 * N :].reshape(B, N, K)
+    # The optimiser's coordinates: with a prior, the whitened xi (z = mu + L xi per agent,
+    # L L' = Sigma over the goal and the free weights), so that the prior's Hessian is
+    # I / (kN) and H_0 = kN I is its exact inverse (the tight and the loose directions of
+    # the prior, e.g. the goal's lateral offset and its distance, no longer differ by
+    # orders of magnitude in curvature); else goals and log-weights as they are.
+    if prior is not None and settings.whiten:
+        D = 2 + K
+        keep = torch.cat([torch.ones(2, dtype=torch.bool), free_b])
+        idx = torch.nonzero(keep).flatten()
+        chol = torch.zeros(D, D, dtype=obs.dtype)
+        sub = prior.covariance.to(obs)[idx][:, idx]
+        chol[idx.unsqueeze(1), idx.unsqueeze(0)] = torch.linalg.cholesky(sub)
+        solvable = chol + torch.diag((~keep).to(obs))
+        mu = prior.mean.to(obs)
+        mask = keep.repeat(N)
+
+        def split(x: Tensor) -> tuple[Tensor, Tensor]:
+            z = mu + x.reshape(B, N, D) @ chol.T
+            return (from_frame(z[..., :2], origin_b, axis_b),
+                    torch.where(free_b, z[..., 2:], mean_log))
+
+        def join(goal: Tensor, lw: Tensor) -> Tensor:
+            z = torch.cat([to_frame(goal, origin_b, axis_b), lw], -1) - mu
+            xi = torch.linalg.solve_triangular(solvable, z.reshape(-1, D, 1), upper=False)
+            return (xi.reshape(B, N, D) * keep).flatten(1)
+
+        h0: float | None = None
+    else:
+        mask = torch.cat([torch.ones(2 * N, dtype=torch.bool), free_b.repeat(N)])
+
+        def split(x: Tensor) -> tuple[Tensor, Tensor]:
+            return x[:, : 2 * N].reshape(B, N, 2), x[:, 2 * N :].reshape(B, N, K)
+
+        def join(goal: Tensor, lw: Tensor) -> Tensor:
+            return torch.cat([goal.flatten(1), lw.flatten(1)], 1)
+
+        h0 = None
 
     def objective(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         x = x.detach().requires_grad_(True)
@@ -359,10 +398,7 @@ def fit_private_parameters(
 
     refresh(goal, logw)
     if settings.optimizer == "bfgs":
-        mask = torch.cat([torch.ones(2 * N, dtype=torch.bool),
-                          free_b.repeat(N)])
-        state = bfgs_start(objective, torch.cat([goal.flatten(1), logw.flatten(1)], 1),
-                           mask)
+        state = bfgs_start(objective, join(goal, logw), mask, h0=h0)
         for it in range(1, settings.steps + 1):
             state = bfgs_iteration(objective, state, settings.max_step)
             if it % settings.refresh == 0 and it < settings.steps and k < T:

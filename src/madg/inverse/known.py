@@ -81,7 +81,7 @@ def empirical_prior(
     missing: float = 0.0,
     seed: int = 0,
     floor: float = 0.02,
-    min_speed: float = 0.05,
+    min_speed: float = 1e-3,
 ) -> ParameterPrior:
     """The empirical prior (:mod:`madg.inverse.prior`) of the TRAINING episodes' true goals
     and weights, with each goal in its agent's initial frame computed from observations of

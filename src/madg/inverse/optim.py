@@ -46,21 +46,28 @@ def _cap(step: Tensor, max_step: float) -> Tensor:
 
 
 def bfgs_start(fun: Objective, x: Tensor, mask: Tensor | None = None,
-               first_step: float = 0.1) -> BFGSState:
+               first_step: float = 0.1, h0: float | None = None) -> BFGSState:
     """Evaluate at x (B, P) and start at H = I with a first step of length at most
     ``first_step`` along -g (before the scaling of H_0, the gradient's length says
-    nothing of the distance to the minimum); ``mask`` (P,) bool selects the coordinates
-    that move (the others keep a zero direction)."""
+    nothing of the distance to the minimum); or, with ``h0``, at H = h0 I (a known
+    inverse-Hessian scale, kept: no eq. 6.20 scaling) with a first step of length 1.
+    ``mask`` (P,) bool selects the coordinates that move (the others keep a zero
+    direction)."""
     f, g, ok = fun(x)
     f = torch.where(ok, f, torch.full_like(f, float("inf")))
     B, P = x.shape
     mask = torch.ones(P, dtype=torch.bool) if mask is None else mask.bool()
     m = mask.to(x)
     eye = torch.eye(P, dtype=x.dtype).expand(B, P, P) * (m.view(1, P, 1) * m.view(1, 1, P))
+    if h0 is not None:
+        eye = eye * h0
     g = torch.where(ok.view(-1, 1), g, torch.zeros_like(g)) * m
     d = -(eye @ g.unsqueeze(-1)).squeeze(-1)
     alpha = torch.clamp(first_step / d.norm(dim=-1).clamp(min=1e-300), max=1.0)
-    return BFGSState(x, f, g, eye, d, alpha, torch.zeros(B, dtype=torch.bool),
+    if h0 is not None:
+        alpha = torch.ones_like(alpha)
+    scaled = torch.full((B,), h0 is not None, dtype=torch.bool)
+    return BFGSState(x, f, g, eye, d, alpha, scaled,
                      torch.zeros(B, dtype=torch.long), mask)
 
 

@@ -11,9 +11,10 @@ direction the training data pin exactly (the crossing's goals lie on the initial
 line) stays a soft constraint.
 
 The frame is computed from the observations only, by the same rule at training and test
-time: the initial velocity's direction when full states are observed and the speed is at
-least ``min_speed`` (the unicycle state's heading whatever the speed), else the direction
-of the displacement from the first to the last observed position, else the world x axis.
+time: with full states, the direction of the first observed velocity of at least
+``min_speed`` (the initial velocity unless the agent starts at rest; the unicycle state's
+initial heading whatever the speed), else the direction of the displacement from the
+first to the last observed position, else the world x axis.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from madg.errors import DataError, ShapeError
 
 
 def initial_frames(obs: Tensor, observed: Tensor, dynamics: str,
-                   min_speed: float = 0.05) -> tuple[Tensor, Tensor]:
+                   min_speed: float = 1e-3) -> tuple[Tensor, Tensor]:
     """Origins (E, N, 2) and unit first axes (E, N, 2) of every agent's initial frame
     from observations (E, k+1, N, d) (d = 2: positions; else full states) with
     ``observed`` (E, k+1, N) marking the finite entries."""
@@ -48,9 +49,16 @@ def initial_frames(obs: Tensor, observed: Tensor, dynamics: str,
             head = x0[..., 3]
             axis = torch.stack([torch.cos(head), torch.sin(head)], -1)
         else:
-            v = x0[..., 2:4]
+            # The first observed velocity of at least min_speed (an agent that starts at
+            # rest: the direction of its first accelerations).
+            v = obs[..., 2:4]
             vn = v.norm(dim=-1, keepdim=True)
-            axis = torch.where(vn >= min_speed, v / vn.clamp(min=1e-12), axis)
+            fast = (vn.squeeze(-1) >= min_speed) & observed
+            first = torch.where(fast, t, torch.full_like(t, k1)).amin(1)  # (E, N)
+            pick = first.clamp(max=k1 - 1).view(E, 1, N, 1).expand(E, 1, N, 2)
+            vf = v.gather(1, pick).squeeze(1)
+            vf = vf / vf.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+            axis = torch.where((first < k1).unsqueeze(-1), vf, axis)
     return origin, axis
 
 
