@@ -18,8 +18,15 @@ from madg.data.dataset import TEST, TRAIN, VAL, Dataset
 from madg.data.generate import GenerateSettings, generate
 from madg.data.io import save
 from madg.errors import DataError
-from madg.inverse.fit import InverseSettings
-from madg.inverse.known import empirical_prior, fit_dataset, observations, recovery
+from madg.inverse.fit import InverseSettings, update_online
+from madg.inverse.known import (
+    builder_for,
+    empirical_prior,
+    fit_dataset,
+    observations,
+    prior_weights,
+    recovery,
+)
 from madg.inverse.prior import (
     ParameterPrior,
     fit_prior,
@@ -137,6 +144,13 @@ def test_the_prior_helps_from_a_short_prefix_and_a_wrong_one_hurts(crossing):
     wrong = ParameterPrior(right.mean + shift, right.covariance, right.episodes)
     shifted = recovery(fit_dataset(data, ep, obs, S, prior=wrong), data, ep)
     assert float(shifted.goal_error.median()) > 2 * float(with_prior.goal_error.median())
+    # Online: one more step, warm-started from these estimates with the same prior, moves
+    # little and stays as good.
+    res = fit_dataset(data, ep, obs, S, prior=right)
+    upd = update_online(res, builder_for(data), observations(data, ep, 11), data.dt,
+                        data.dynamics, prior_weights(data), S, steps=4, prior=right)
+    assert upd.observed == 11
+    assert float(recovery(upd, data, ep).goal_error.median()) < 0.8
     # Negative control: shuffled observations (the agents' prefixes of other episodes).
     mixed = fit_dataset(data, ep, obs.roll(1, 0), S, prior=right)
     assert float(recovery(mixed, data, ep).goal_error.median()) > 3 * float(
