@@ -27,10 +27,10 @@ class MethodSettings:
 
     quick: bool = False
     """Tiny budgets for smoke runs."""
-    inverse_starts: int = 4
+    inverse_starts: int = 1
     """Starts per episode of the inverse game's fit."""
-    inverse_steps: int = 20
-    """Adam steps per start of the inverse game's fit."""
+    inverse_steps: int = 32
+    """BFGS iterations per start of the inverse game's fit."""
     game_epochs: int = 30
     """Training epochs of the learned game cost."""
 

@@ -125,8 +125,9 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
     lines += _probe_lines(res)
     if "inverse_game" in res.values:
         lines += ["", "## The inverse game (known features, the ceiling)", "",
-                  f"Fit: {s.inverse_starts} starts x {s.inverse_steps} Adam steps per test "
-                  "episode (`madg infer`'s defaults are 4 x 60; `--full` uses 4 x 40 at "
+                  f"Fit: {s.inverse_starts} start(s) x {s.inverse_steps} BFGS iterations per "
+                  "test episode, with the empirical prior of the training split's goals and "
+                  "weights (`madg infer`'s defaults are 1 x 32; `--full` uses 4 x 40 at "
                   "least). Median goal error "
                   f"{_fmt(res.summary('inverse_game', 'goal_error_median'))} m, median weight "
                   f"cosine {_fmt(res.summary('inverse_game', 'weight_cosine_median'), 4)}.", ""]

@@ -123,11 +123,12 @@ class StudySettings:
     curve_ks: tuple[int, ...] = ()
     """The k of the curve against k for every method (seed 0, first data set; a method
     fitted for one k is fitted once per k); empty: no curve; ``full``: 5, 10, 20, 30."""
-    inverse_starts: int = 4
-    """Starts per episode of the inverse game's fit (``madg infer``'s 4)."""
-    inverse_steps: int = 20
-    """Adam steps per start of the inverse game's fit (``full``: 40; crossing seed 0,
-    test split: 4 x 20 took 29 CPU s, ADE 0.450; ``madg infer``'s 4 x 40, 0.535)."""
+    inverse_starts: int = 1
+    """Starts per episode of the inverse game's fit (``madg infer``'s 1: the empirical
+    prior's mean; ``full``: 4, the mean and sigma points)."""
+    inverse_steps: int = 32
+    """BFGS iterations per start of the inverse game's fit (``madg infer``'s 32;
+    ``full``: 40; crossing val split, k = 10: 1 x 32 ADE 0.291, 4 x 20 0.310)."""
     game_epochs: int = 30
     """Training epochs of the learned game cost (GameTrainSettings.epochs)."""
     full: bool = False
