@@ -40,6 +40,139 @@ def finite_rows(flat: np.ndarray, rows: np.ndarray) -> np.ndarray:
 
 
 
+@numba.njit(cache=True, nogil=True)
+def add_features(
+    X: np.ndarray,
+    U: np.ndarray,
+    t: int,
+    last: bool,
+    loc_int: np.ndarray,
+    loc_eps: np.ndarray,
+    loc_off: np.ndarray,
+    loc_w: np.ndarray,
+    pair_int: np.ndarray,
+    pair_flt: np.ndarray,
+    pair_w: np.ndarray,
+    pair_rad: np.ndarray,
+    terminal: np.ndarray,
+    convexify: bool,
+    tgt: np.ndarray,
+    lane: int,
+    d: np.ndarray,
+    zi: np.ndarray,
+    g: np.ndarray,
+    h: np.ndarray,
+) -> None:
+    """One game's step t of :func:`_expand_features_py`: its features' gradients and
+    Hessians added into tgt[:, :, :, lane] (N, D, D, lanes) over the homogeneous
+    (x, 1, u), the gradient into its row and its column. At the final step (``last``)
+    only the state features of agents with terminal costs count (then tgt's column n
+    holds l_T and its state block Q_T).
+
+    Args:
+        X: (T+1, n) the game's states; U: (T, M) its controls.
+        loc_off: (T+1, F, 4), loc_w: (F,), pair_w, pair_rad: (P,): the game's
+            parameters (the other arguments as in :func:`_expand_features_py`).
+        d, zi, g, h: work arrays (4,), (4,) int, (4,), (4, 4).
+    """
+    n = X.shape[1]
+    F = loc_int.shape[0]
+    P = pair_int.shape[0]
+    for f in range(F):
+        i, code, k = loc_int[f, 0], loc_int[f, 1], loc_int[f, 2]
+        has_u = False
+        for j in range(k):
+            c = loc_int[f, 3 + j]
+            if c >= n:
+                has_u = True
+        if last and (has_u or not terminal[i]):
+            continue
+        w = loc_w[f]
+        for j in range(k):
+            c = loc_int[f, 3 + j]
+            v = U[t, c - n] if c >= n else X[t, c]
+            d[j] = v - loc_off[t, f, j]
+            zi[j] = c + 1 if c >= n else c  # homogeneous (x, 1, u)
+        if code == SQUARED:
+            for j in range(k):
+                g[j] = 2.0 * w * d[j]
+                for j2 in range(k):
+                    h[j, j2] = 2.0 * w if j == j2 else 0.0
+        else:
+            s2 = loc_eps[f]
+            for j in range(k):
+                s2 += d[j] * d[j]
+            inv = 1.0 / np.sqrt(s2)
+            for j in range(k):
+                g[j] = d[j] * inv
+            for j in range(k):
+                for j2 in range(k):
+                    e = 1.0 if j == j2 else 0.0
+                    h[j, j2] = w * inv * (e - g[j] * g[j2])
+            for j in range(k):
+                g[j] *= w
+        for j in range(k):
+            tgt[i, zi[j], n, lane] += g[j]
+            tgt[i, n, zi[j], lane] += g[j]
+            for j2 in range(k):
+                tgt[i, zi[j], zi[j2], lane] += h[j, j2]
+    for p in range(P):
+        i, code, p0, J = pair_int[p, 0], pair_int[p, 1], pair_int[p, 2], pair_int[p, 3]
+        if last and not terminal[i]:
+            continue
+        w = pair_w[p]
+        for q in range(J):
+            o = pair_int[p, 4 + q]
+            dx = X[t, p0] - X[t, o]
+            dy = X[t, p0 + 1] - X[t, o + 1]
+            r = np.sqrt(dx * dx + dy * dy + 1e-12)
+            if code == INVERSE_DISTANCE:
+                iv = 1.0 / (r + pair_flt[p, 0])
+                f1 = -iv * iv
+                f2 = 2.0 * iv * iv * iv
+            else:
+                sc, pw = pair_flt[p, 1], pair_flt[p, 2]
+                raw = sc * (r - 2.0 * pair_rad[p]) + 1.0
+                if raw > 1e-3:
+                    f1 = -pw * sc * raw ** (-pw - 1.0)
+                    f2 = pw * (pw + 1.0) * sc * sc * raw ** (-pw - 2.0)
+                else:
+                    f1 = 0.0
+                    f2 = 0.0
+            ir = 1.0 / r
+            g0 = w * f1 * ir * dx
+            g1 = w * f1 * ir * dy
+            al = (f2 - f1 * ir) * ir * ir
+            h00 = w * (al * dx * dx + f1 * ir)
+            h01 = w * (al * dx * dy)
+            h11 = w * (al * dy * dy + f1 * ir)
+            if convexify:
+                m = 0.5 * (h00 + h11)
+                rad = np.sqrt((0.5 * (h00 - h11)) ** 2 + h01 * h01)
+                lo, hi = m - rad, m + rad
+                if lo < 0.0:
+                    if hi <= 0.0:
+                        h00 = h01 = h11 = 0.0
+                    else:
+                        sca = hi / max(2.0 * rad, 1e-300)
+                        h00 = sca * (h00 - lo)
+                        h01 = sca * h01
+                        h11 = sca * (h11 - lo)
+            tgt[i, p0, n, lane] += g0
+            tgt[i, n, p0, lane] += g0
+            tgt[i, p0 + 1, n, lane] += g1
+            tgt[i, n, p0 + 1, lane] += g1
+            tgt[i, o, n, lane] -= g0
+            tgt[i, n, o, lane] -= g0
+            tgt[i, o + 1, n, lane] -= g1
+            tgt[i, n, o + 1, lane] -= g1
+            for (ra, rb, sg) in ((p0, p0, 1.0), (p0, o, -1.0), (o, p0, -1.0), (o, o, 1.0)):
+                tgt[i, ra, rb, lane] += sg * h00
+                tgt[i, ra, rb + 1, lane] += sg * h01
+                tgt[i, ra + 1, rb, lane] += sg * h01
+                tgt[i, ra + 1, rb + 1, lane] += sg * h11
+
+
 def _expand_features_py(
     X: np.ndarray,
     U: np.ndarray,
@@ -78,8 +211,7 @@ def _expand_features_py(
     """
     Bsz, T1, n = X.shape
     T = T1 - 1
-    F = loc_int.shape[0]
-    P = pair_int.shape[0]
+    N = Q_T.shape[1]
     # Steps in parallel, games innermost: consecutive games write consecutive entries of
     # C (its games-innermost layout), and no two steps write the same entry.
     for t in numba.prange(T1):
@@ -88,119 +220,24 @@ def _expand_features_py(
         g = np.empty(4)
         h = np.empty((4, 4))
         last = t == T
+        end = np.zeros((N, n + 1, n + 1, 1))
         for b in range(Bsz):
-            for f in range(F):
-                i, code, k = loc_int[f, 0], loc_int[f, 1], loc_int[f, 2]
-                has_u = False
-                for j in range(k):
-                    c = loc_int[f, 3 + j]
-                    if c >= n:
-                        has_u = True
-                if last and (has_u or not terminal[i]):
-                    continue
-                w = loc_w[b, f]
-                for j in range(k):
-                    c = loc_int[f, 3 + j]
-                    v = U[b, t, c - n] if c >= n else X[b, t, c]
-                    d[j] = v - loc_off[b, t, f, j]
-                    zi[j] = c + 1 if c >= n else c  # homogeneous (x, 1, u)
-                if code == SQUARED:
-                    for j in range(k):
-                        g[j] = 2.0 * w * d[j]
-                        for j2 in range(k):
-                            h[j, j2] = 2.0 * w if j == j2 else 0.0
-                else:
-                    s2 = loc_eps[f]
-                    for j in range(k):
-                        s2 += d[j] * d[j]
-                    inv = 1.0 / np.sqrt(s2)
-                    for j in range(k):
-                        g[j] = d[j] * inv
-                    for j in range(k):
-                        for j2 in range(k):
-                            e = 1.0 if j == j2 else 0.0
-                            h[j, j2] = w * inv * (e - g[j] * g[j2])
-                    for j in range(k):
-                        g[j] *= w
-                if last:
-                    for j in range(k):
-                        l_T[b, i, zi[j]] += g[j]
-                        for j2 in range(k):
-                            Q_T[b, i, zi[j], zi[j2]] += h[j, j2]
-                else:
-                    for j in range(k):
-                        C[t, i, zi[j], n, b] += g[j]
-                        C[t, i, n, zi[j], b] += g[j]
-                        for j2 in range(k):
-                            C[t, i, zi[j], zi[j2], b] += h[j, j2]
-            for p in range(P):
-                i, code, p0, J = pair_int[p, 0], pair_int[p, 1], pair_int[p, 2], pair_int[p, 3]
-                if last and not terminal[i]:
-                    continue
-                w = pair_w[b, p]
-                for q in range(J):
-                    o = pair_int[p, 4 + q]
-                    dx = X[b, t, p0] - X[b, t, o]
-                    dy = X[b, t, p0 + 1] - X[b, t, o + 1]
-                    r = np.sqrt(dx * dx + dy * dy + 1e-12)
-                    if code == INVERSE_DISTANCE:
-                        iv = 1.0 / (r + pair_flt[p, 0])
-                        f1 = -iv * iv
-                        f2 = 2.0 * iv * iv * iv
-                    else:
-                        sc, pw = pair_flt[p, 1], pair_flt[p, 2]
-                        raw = sc * (r - 2.0 * pair_rad[b, p]) + 1.0
-                        if raw > 1e-3:
-                            f1 = -pw * sc * raw ** (-pw - 1.0)
-                            f2 = pw * (pw + 1.0) * sc * sc * raw ** (-pw - 2.0)
-                        else:
-                            f1 = 0.0
-                            f2 = 0.0
-                    ir = 1.0 / r
-                    g0 = w * f1 * ir * dx
-                    g1 = w * f1 * ir * dy
-                    al = (f2 - f1 * ir) * ir * ir
-                    h00 = w * (al * dx * dx + f1 * ir)
-                    h01 = w * (al * dx * dy)
-                    h11 = w * (al * dy * dy + f1 * ir)
-                    if convexify:
-                        m = 0.5 * (h00 + h11)
-                        rad = np.sqrt((0.5 * (h00 - h11)) ** 2 + h01 * h01)
-                        lo, hi = m - rad, m + rad
-                        if lo < 0.0:
-                            if hi <= 0.0:
-                                h00 = h01 = h11 = 0.0
-                            else:
-                                sca = hi / max(2.0 * rad, 1e-300)
-                                h00 = sca * (h00 - lo)
-                                h01 = sca * h01
-                                h11 = sca * (h11 - lo)
-                    if last:
-                        l_T[b, i, p0] += g0
-                        l_T[b, i, p0 + 1] += g1
-                        l_T[b, i, o] -= g0
-                        l_T[b, i, o + 1] -= g1
-                        for (ra, rb, sg) in ((p0, p0, 1.0), (p0, o, -1.0), (o, p0, -1.0),
-                                             (o, o, 1.0)):
-                            Q_T[b, i, ra, rb] += sg * h00
-                            Q_T[b, i, ra, rb + 1] += sg * h01
-                            Q_T[b, i, ra + 1, rb] += sg * h01
-                            Q_T[b, i, ra + 1, rb + 1] += sg * h11
-                    else:
-                        C[t, i, p0, n, b] += g0
-                        C[t, i, n, p0, b] += g0
-                        C[t, i, p0 + 1, n, b] += g1
-                        C[t, i, n, p0 + 1, b] += g1
-                        C[t, i, o, n, b] -= g0
-                        C[t, i, n, o, b] -= g0
-                        C[t, i, o + 1, n, b] -= g1
-                        C[t, i, n, o + 1, b] -= g1
-                        for (ra, rb, sg) in ((p0, p0, 1.0), (p0, o, -1.0), (o, p0, -1.0),
-                                             (o, o, 1.0)):
-                            C[t, i, ra, rb, b] += sg * h00
-                            C[t, i, ra, rb + 1, b] += sg * h01
-                            C[t, i, ra + 1, rb, b] += sg * h01
-                            C[t, i, ra + 1, rb + 1, b] += sg * h11
+            if not last:
+                add_features(X[b], U[b], t, False, loc_int, loc_eps, loc_off[b], loc_w[b],
+                             pair_int, pair_flt, pair_w[b], pair_rad[b], terminal, convexify,
+                             C[t], b, d, zi, g, h)
+            else:
+                add_features(X[b], U[b], t, True, loc_int, loc_eps, loc_off[b], loc_w[b],
+                             pair_int, pair_flt, pair_w[b], pair_rad[b], terminal, convexify,
+                             end, 0, d, zi, g, h)
+                for i in range(N):
+                    for r in range(n):
+                        l_T[b, i, r] += end[i, r, n, 0]
+                        for c in range(n):
+                            Q_T[b, i, r, c] += end[i, r, c, 0]
+                    for r in range(n + 1):
+                        for c in range(n + 1):
+                            end[i, r, c, 0] = 0.0
 
 
 expand_features = parallel_kernel(_expand_features_py)
@@ -232,24 +269,13 @@ def _known(feature: object) -> FeatureForm | None:
     return None if code is None else FeatureForm(code)
 
 
-def expand_costs(
-    game: Any,
-    x: Tensor,
-    u: Tensor,
-    convexify: bool,
-    C: Tensor,
-    Q_T: Tensor,
-    l_T: Tensor,
-) -> np.ndarray | None:
-    """Expand every agent's cost in the compiled kernel, adding into the stage storage C
-    (B, T, N, D, D) and the terminal Q_T (B, N, n, n), l_T (B, N, n); returns the
-    pattern (N, D, D) of the stage entries written. None (nothing written) where the
-    kernel does not serve: tensors that are not float64 CPU tensors outside autograd, or
-    a cost that is not a :class:`FeatureCost` of features the kernel knows. The kernel
-    writes what the torch expansion writes, per feature in closed form; the local
-    features must have non-negative weights (they are convex then; the torch path
-    projects other local blocks)."""
-    if not serves(x, u, *(v for p in game.params for v in p.values())):
+def describe_costs(game: Any, x: Tensor) -> tuple[tuple[np.ndarray, ...], np.ndarray] | None:
+    """The kernels' description of every agent's cost for the games of the states x
+    (B, T+1, n): the arguments ``loc_int`` .. ``terminal`` of :func:`_expand_features_py`
+    (a tuple of 9 arrays, the parameters batch-first over the B games) and the pattern
+    (N, D, D) of the stage entries the expansion writes; None where the kernel does not
+    serve (see :func:`expand_costs`)."""
+    if not serves(x, *(v for p in game.params for v in p.values())):
         return None
     b, T1, n = x.shape
     local: list[tuple[list[int], float, Tensor, Tensor]] = []
@@ -300,9 +326,7 @@ def expand_costs(
     def stack(vs: list[Tensor], dim: int, shape: tuple[int, ...]) -> np.ndarray:
         return (torch.stack(vs, dim=dim).contiguous() if vs else x.new_zeros(shape)).numpy()
 
-    expand_features(
-        x.contiguous().numpy(),
-        u.contiguous().numpy(),
+    arrays = (
         loc_int,
         np.asarray([q[1] for q in local], dtype=np.float64),
         stack([q[2] for q in local], 2, (b, T1, 0, 4)),
@@ -312,14 +336,9 @@ def expand_costs(
         stack([q[2] for q in pairs], 1, (b, 0)),
         stack([q[3] for q in pairs], 1, (b, 0)),
         np.asarray(terminal, dtype=np.bool_),
-        convexify,
-        C.permute(1, 2, 3, 4, 0).numpy(),
-        Q_T.numpy(),
-        l_T.numpy(),
-        threads=thread_count(),
     )
     # The stage entries written (homogeneous indices: controls at k + 1).
-    D = C.shape[-1]
+    D = n + 1 + game.control_dim
     pattern = np.zeros((game.num_agents, D, D), dtype=bool)
     for row, *_rest in local:
         i, k = row[0], row[2]
@@ -332,4 +351,40 @@ def expand_costs(
             zi = [p0, p0 + 1, o, o + 1]
             pattern[i][np.ix_(zi, zi)] = True
             pattern[i][zi, n] = pattern[i][n, zi] = True
+    return arrays, pattern
+
+
+def expand_costs(
+    game: Any,
+    x: Tensor,
+    u: Tensor,
+    convexify: bool,
+    C: Tensor,
+    Q_T: Tensor,
+    l_T: Tensor,
+) -> np.ndarray | None:
+    """Expand every agent's cost in the compiled kernel, adding into the stage storage C
+    (B, T, N, D, D) and the terminal Q_T (B, N, n, n), l_T (B, N, n); returns the
+    pattern (N, D, D) of the stage entries written. None (nothing written) where the
+    kernel does not serve: tensors that are not float64 CPU tensors outside autograd, or
+    a cost that is not a :class:`FeatureCost` of features the kernel knows. The kernel
+    writes what the torch expansion writes, per feature in closed form; the local
+    features must have non-negative weights (they are convex then; the torch path
+    projects other local blocks)."""
+    if not serves(u):
+        return None
+    described = describe_costs(game, x)
+    if described is None:
+        return None
+    arrays, pattern = described
+    expand_features(
+        x.contiguous().numpy(),
+        u.contiguous().numpy(),
+        *arrays,
+        convexify,
+        C.permute(1, 2, 3, 4, 0).numpy(),
+        Q_T.numpy(),
+        l_T.numpy(),
+        threads=thread_count(),
+    )
     return pattern

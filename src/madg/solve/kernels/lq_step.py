@@ -1,0 +1,223 @@
+"""One step of the LQ game's backward pass on a block of games side by side (numba),
+shared by the pass over stored stage matrices (:mod:`.lq_pass`) and the fused
+candidate evaluation (:mod:`.fused`); the recursion is in :mod:`.lq_pass`'s docstring.
+
+numba's cache keys a kernel on its own source file only: after editing this file,
+clear the kernels' cache (``src/madg/solve/kernels/__pycache__/*.nbi``) so the callers
+are compiled again.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def lq_step(
+    Qf: np.ndarray,
+    V: np.ndarray,
+    VW: np.ndarray,
+    Ab: np.ndarray,
+    Bb: np.ndarray,
+    Sw: np.ndarray,
+    X: np.ndarray,
+    QK: np.ndarray,
+    piv_ok: np.ndarray,
+    Sl: np.ndarray,
+    Lc: np.ndarray,
+    a_ptr: np.ndarray,
+    a_row: np.ndarray,
+    b_ptr: np.ndarray,
+    b_row: np.ndarray,
+    owner: np.ndarray,
+    ctrl_start: np.ndarray,
+    okb: np.ndarray,
+    Yo: np.ndarray,
+    Oo: np.ndarray,
+    So: np.ndarray,
+) -> None:
+    """One backward step for the L games of a block (games innermost).
+
+    Args:
+        Qf: (N, D, D, L) holds every agent's stage matrices C~ on entry (zero outside
+            what the expansion wrote) and Qf~ = C~ + W~'V~W~ on exit.
+        V: (N, n+1, n+1, L) the values V~ of the next step on entry, this step's on exit.
+        VW, Ab, Bb, Sw, X, QK, piv_ok, Sl, Lc: work arrays ((n+1, D, L), the block's
+            dynamics (n, n, L) and (n, M, L) at the entries a_ptr/a_row and b_ptr/b_row
+            name, (M, D, L), (M, n+1, L), (D, n+1, L), (L,), (M, D), (M, M)).
+        owner: (M,) agent of each control; ctrl_start: (N + 1,) the agents' controls.
+        okb: (L,) cleared where a coupled system is singular, an own-control block not
+            positive definite or a gain not finite.
+        Yo: out (L, M) y; Oo: out (L, M, M) the own-control blocks S^ii (only the block
+            entries are written); So: out (L, M, n+1) [P | a].
+    """
+    N, D, L = Qf.shape[0], Qf.shape[1], Qf.shape[3]
+    n = Ab.shape[0]
+    M = Bb.shape[1]
+    n1 = n + 1
+    for i in range(N):
+        # VW = V~ W~: x columns V A, the 1 column V's own, u columns V B.
+        for r in range(n1):
+            for c in range(D):
+                for l in range(L):
+                    VW[r, c, l] = 0.0
+            for l in range(L):
+                VW[r, n, l] = V[i, r, n, l]
+            for c in range(n):
+                for e in range(a_ptr[c], a_ptr[c + 1]):
+                    k = a_row[e]
+                    for l in range(L):
+                        VW[r, c, l] += V[i, r, k, l] * Ab[k, c, l]
+            for j in range(M):
+                for e in range(b_ptr[j], b_ptr[j + 1]):
+                    k = b_row[e]
+                    for l in range(L):
+                        VW[r, n1 + j, l] += V[i, r, k, l] * Bb[k, j, l]
+        # Qf += W~' VW: x rows A' VW, the 1 row VW's, u rows B' VW.
+        for c in range(D):
+            for l in range(L):
+                Qf[i, n, c, l] += VW[n, c, l]
+        for r in range(n):
+            for e in range(a_ptr[r], a_ptr[r + 1]):
+                k = a_row[e]
+                for c in range(D):
+                    for l in range(L):
+                        Qf[i, r, c, l] += Ab[k, r, l] * VW[k, c, l]
+        for j in range(M):
+            for e in range(b_ptr[j], b_ptr[j + 1]):
+                k = b_row[e]
+                for c in range(D):
+                    for l in range(L):
+                        Qf[i, n1 + j, c, l] += Bb[k, j, l] * VW[k, c, l]
+    # The coupled systems S [P | a] = [Y | y] (agent i's control rows of Qf~^i):
+    # elimination without pivoting across the block's games at once; a game
+    # whose pivot is small against its row is redone with partial pivoting.
+    for j in range(M):
+        ow = owner[j]
+        for c in range(D):
+            for l in range(L):
+                Sw[j, c, l] = Qf[ow, n1 + j, c, l]
+        for l in range(L):
+            Yo[l, j] = Qf[ow, n1 + j, n, l]
+        for j2 in range(ctrl_start[ow], ctrl_start[ow + 1]):
+            for l in range(L):
+                v = Qf[ow, n1 + j, n1 + j2, l] + Qf[ow, n1 + j2, n1 + j, l]
+                Oo[l, j, j2] = 0.5 * v
+    for l in range(L):
+        piv_ok[l] = True
+    for p in range(M):
+        for l in range(L):
+            d = Sw[p, n1 + p, l]
+            big = 0.0
+            for c in range(n1 + p, D):
+                big = max(big, abs(Sw[p, c, l]))
+            for q in range(p + 1, M):
+                big = max(big, abs(Sw[q, n1 + p, l]))
+            if not abs(d) > 1e-3 * big:
+                piv_ok[l] = False
+                Sw[p, n1 + p, l] = 1.0  # keeps this lane finite; it is redone
+        for q in range(p + 1, M):
+            for l in range(L):
+                X[0, 0, l] = Sw[q, n1 + p, l] / Sw[p, n1 + p, l]
+            for c in range(D):
+                for l in range(L):
+                    Sw[q, c, l] -= X[0, 0, l] * Sw[p, c, l]
+    for p in range(M - 1, -1, -1):
+        for c in range(n1):
+            for l in range(L):
+                QK[0, c, l] = Sw[p, c, l]
+            for q in range(p + 1, M):
+                for l in range(L):
+                    QK[0, c, l] -= Sw[p, n1 + q, l] * X[q, c, l]
+            for l in range(L):
+                X[p, c, l] = QK[0, c, l] / Sw[p, n1 + p, l]
+    for l in range(L):
+        if piv_ok[l]:
+            continue
+        for j in range(M):
+            for c in range(D):
+                Sl[j, c] = Qf[owner[j], n1 + j, c, l]
+        info = 0
+        for p in range(M):
+            piv = p
+            best = abs(Sl[p, n1 + p])
+            for q in range(p + 1, M):
+                cand = abs(Sl[q, n1 + p])
+                if cand > best:
+                    best = cand
+                    piv = q
+            if piv != p:
+                for c in range(D):
+                    tmp = Sl[p, c]
+                    Sl[p, c] = Sl[piv, c]
+                    Sl[piv, c] = tmp
+            d = Sl[p, n1 + p]
+            if d == 0.0:
+                if info == 0:
+                    info = p + 1
+                continue
+            for q in range(p + 1, M):
+                f = Sl[q, n1 + p] / d
+                if f != 0.0:
+                    for c in range(D):
+                        Sl[q, c] -= f * Sl[p, c]
+        for p in range(M - 1, -1, -1):
+            d = Sl[p, n1 + p]
+            for c in range(n1):
+                s = Sl[p, c]
+                for q in range(p + 1, M):
+                    s -= Sl[p, n1 + q] * X[q, c, l]
+                X[p, c, l] = s / d if d != 0.0 else np.nan
+        if info != 0:
+            okb[l] = False
+    for j in range(M):
+        for c in range(n1):
+            for l in range(L):
+                So[l, j, c] = X[j, c, l]
+    # Every agent's own-control Hessian must be positive definite (Cholesky) and
+    # every gain finite.
+    for l in range(L):
+        good = okb[l]
+        for j in range(M):
+            for c in range(n1):
+                if not np.isfinite(X[j, c, l]):
+                    good = False
+        for i in range(N):
+            s0 = ctrl_start[i]
+            for a in range(s0, ctrl_start[i + 1]):
+                for c in range(s0, a + 1):
+                    v = Oo[l, a, c]
+                    for k in range(s0, c):
+                        v -= Lc[a, k] * Lc[c, k]
+                    if a == c:
+                        if not v > 0.0:
+                            good = False
+                            v = 1.0
+                        Lc[a, a] = np.sqrt(v)
+                    else:
+                        Lc[a, c] = v / Lc[c, c]
+        okb[l] = good
+    # V~ <- K~' Qf~ K~ with K~ = [[I], [-X]]: QK = Qf~ K~ (its rows of x~ only
+    # on and above the diagonal, the symmetric part is all V~ needs), then V~.
+    for i in range(N):
+        for r in range(D):
+            c0 = r if r < n1 else 0
+            for c in range(c0, n1):
+                for l in range(L):
+                    QK[r, c, l] = Qf[i, r, c, l]
+            for j in range(M):
+                for c in range(c0, n1):
+                    for l in range(L):
+                        QK[r, c, l] -= Qf[i, r, n1 + j, l] * X[j, c, l]
+        for r in range(n1):
+            for c in range(r, n1):
+                for l in range(L):
+                    V[i, r, c, l] = QK[r, c, l]
+            for j in range(M):
+                for c in range(r, n1):
+                    for l in range(L):
+                        V[i, r, c, l] -= X[j, r, l] * QK[n1 + j, c, l]
+            for c in range(r + 1, n1):
+                for l in range(L):
+                    V[i, c, r, l] = V[i, r, c, l]
