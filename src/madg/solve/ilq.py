@@ -158,6 +158,8 @@ class _Iterate:
     own: Tensor
     res: Tensor
     mu: Tensor
+    Pa: Tensor | None = None
+    """[P | a] (B, T, M, n+1), of which P and a are views, on the fused path."""
 
 
 _FEW_CANDIDATES = 256
@@ -180,6 +182,7 @@ def _line_search_round(
     force_from: int = 0,
     bar: Tensor | None = None,
     bold: Tensor | None = None,
+    plan: kernels.FusedPlan | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
     groups of ``group`` candidates per game, longest step first). Accept, per game, the
@@ -191,20 +194,26 @@ def _line_search_round(
     candidate is more than 10x worse. ``bar`` (one per candidate), when given, is the
     residual a candidate must beat instead. Games flagged in ``bold`` (which have crept
     before) force the longest candidate within twice the residual instead of the lowest
-    (a watchdog step, not another creep)."""
+    (a watchdog step, not another creep). With a ``plan`` (the fused kernel serves the
+    game) each candidate is one step of one compiled call."""
     # Every game once, in order (idx comes sorted from nonzero): no gathers.
     whole = group == 1 and idx.numel() == it.x.shape[0]
-    if whole:
-        sub, mu_try = game, it.mu * 0.1
-        xc, uc = rollout(game, x0, it.x, it.u, it.P, it.a, alpha)
-    else:
-        sub = game.select(idx) if game.batch_size > 1 else game
-        mu_try = it.mu[idx] * 0.1
-        xc, uc = rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
+    mu_try = (it.mu if whole else it.mu[idx]) * 0.1
     mu_try = torch.where(
         mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
     )
-    csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
+    csol: LQSolution | kernels.Candidates
+    if plan is not None and it.Pa is not None:
+        csol = plan.evaluate(it.x, it.u, it.Pa, idx, alpha, mu_try)
+        xc, uc, cres, cmu = csol.x, csol.u, csol.residual, csol.mu
+    else:
+        if whole:
+            sub = game
+            xc, uc = rollout(game, x0, it.x, it.u, it.P, it.a, alpha)
+        else:
+            sub = game.select(idx) if game.batch_size > 1 else game
+            xc, uc = rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
+        csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
     if bar is None:
         bar = it.res if whole else it.res[idx]
     ok = (cres < bar).view(-1, group)
@@ -227,14 +236,21 @@ def _line_search_round(
         first = torch.where(take, best, first)
         any_ok = any_ok | take
     taken = torch.where(any_ok, first, torch.full_like(first, -1))
+    fused = isinstance(csol, kernels.Candidates)
     if whole and bool(any_ok.all()):  # every game takes its one candidate
         it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
         it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
+        if fused:
+            it.Pa = csol.Pa
         return games[:0], taken, attempted
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
-    it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
+    if fused and it.Pa is not None:
+        it.Pa[tgt] = csol.Pa[acc]  # P and a are its views
+    else:
+        it.P[tgt], it.a[tgt] = csol.P[acc], csol.a[acc]
+    it.Z[tgt] = csol.Z[acc]
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
     return games[~any_ok], taken, attempted
@@ -302,8 +318,27 @@ def _solve(
     mu = x0.new_full((b,), settings.state_regularization)
     # One stage buffer for every expansion of this solve (each is solved before the next).
     workspace = StageWorkspace()
-    sol, res, mu = _expand_and_solve(game, xbar, ubar, mu, settings, workspace)
-    failed = ~torch.isfinite(res)
+    # Games of built-in models and features: every candidate in one compiled call.
+    plan = kernels.FusedPlan.build(
+        game, x0, settings.convexify, settings.control_regularization,
+        settings.divergence_threshold, settings.max_regularization_increases,
+    )
+    state = None
+    if plan is not None:
+        M, n = game.control_dim, game.state_dim
+        first = plan.evaluate(xbar, ubar, x0.new_zeros(b, game.horizon, M, n + 1),
+                              torch.arange(b), x0.new_zeros(b), mu, replay=True)
+        if bool(torch.isfinite(first.residual).all()):
+            state = _Iterate(xbar, ubar, first.P, first.a, first.Z, first.zeta,
+                             first.own_hessian, first.residual, first.mu, first.Pa)
+    if state is None:
+        # (A game that fails at its first iterate keeps the placeholder solution of
+        # expand_game, which the fused kernel does not build.)
+        sol, res, mu = _expand_and_solve(game, xbar, ubar, mu, settings, workspace)
+        Pa = None if plan is None else torch.cat([sol.P, sol.a.unsqueeze(-1)], dim=-1)
+        P, a = (sol.P, sol.a) if Pa is None else (Pa[..., :-1], Pa[..., -1])
+        state = _Iterate(xbar, ubar, P, a, sol.Z, sol.zeta, sol.own_hessian, res, mu, Pa)
+    failed = ~torch.isfinite(state.res)
     iterations = torch.ones(b, dtype=torch.long, device=x0.device)
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
     forced = torch.zeros(b, dtype=torch.long, device=x0.device)
@@ -311,8 +346,6 @@ def _solve(
     # Residual ratios of the last two full steps (0: not a full step).
     ratio = x0.new_zeros(b)
     ratio_prev = x0.new_zeros(b)
-    # The current iterate and its LQ solution, kept per game.
-    state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.own_hessian, res, mu)
 
     worse = torch.zeros(b, dtype=torch.long, device=x0.device)  # iterations in a row
     for k in range(settings.max_iterations - 1):
@@ -335,7 +368,7 @@ def _solve(
             rejected, pick, attempted = _line_search_round(
                 game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
                 force=may_force if K > 0 else None, workspace=workspace, force_from=F,
-                bold=_watchdog(worse[idx], settings),
+                bold=_watchdog(worse[idx], settings), plan=plan,
             )
             iterations[idx] += 1
             # The rate a full step achieved, as the full-step path below records it (so a
@@ -362,6 +395,7 @@ def _solve(
             missed, _, _ = _line_search_round(
                 game, x0, sidx.repeat_interleave(2), alpha, state, settings, group=2,
                 workspace=workspace, bar=(r * state.res[sidx]).repeat_interleave(2),
+                plan=plan,
             )
             took = torch.ones(b, dtype=torch.bool, device=x0.device)
             took[missed] = False
@@ -379,7 +413,7 @@ def _solve(
         full = x0.new_ones(idx.numel())
         before = state.res[idx].clone()
         rejected, _, _ = _line_search_round(
-            game, x0, idx, full, state, settings, workspace=workspace
+            game, x0, idx, full, state, settings, workspace=workspace, plan=plan
         )
         iterations[idx] += 1
         damped[idx] = False
@@ -406,6 +440,7 @@ def _solve(
                 game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace,
                 force_from=max(F - lo, 0),
                 bold=None if force is None else _watchdog(worse[rejected], settings),
+                plan=plan,
             )
             forced[rejected] += attempted.long()
             rejected = still

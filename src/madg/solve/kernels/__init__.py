@@ -11,7 +11,9 @@ the reference the tests compare the kernels with:
   Jacobians of built-in models, and the finiteness and sparsity scan of any A and B;
 * :func:`expand_costs`, :func:`finite_stage` (:mod:`.features`): the expansion of the
   built-in feature costs, and the finiteness check of the stage entries written;
-* :func:`rollout` (:mod:`.rollout`): closed-loop rollouts of built-in models.
+* :func:`rollout` (:mod:`.rollout`): closed-loop rollouts of built-in models;
+* :class:`FusedPlan` (:mod:`.fused`): a line-search candidate of built-in models and
+  features (rollout, expansion, LQ pass, residual) in one call, the solver's usual path.
 
 :mod:`.runtime` holds what they share: the serial and parallel builds, the thread
 count (:func:`threads`, scoped to a block; no module state changes per call) and the
@@ -21,12 +23,15 @@ lock. numba compiles each kernel on first use and caches it beside its source
 
 from madg.solve.kernels.dynamics import builtin_dynamics, linearize, scan_dynamics
 from madg.solve.kernels.features import expand_costs, finite_stage
+from madg.solve.kernels.fused import Candidates, FusedPlan
 from madg.solve.kernels.lq_pass import LANES, lq_pass, serves_game
 from madg.solve.kernels.rollout import rollout
 from madg.solve.kernels.runtime import kernel_available, serves, thread_count, threads
 
 __all__ = [
     "LANES",
+    "Candidates",
+    "FusedPlan",
     "builtin_dynamics",
     "expand_costs",
     "finite_stage",
