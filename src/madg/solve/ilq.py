@@ -312,9 +312,7 @@ def _solve(
     """:func:`solve_game` with its settings resolved."""
     with torch.no_grad():
         x0 = game.check_state(x0)
-    b = x0.shape[0]
-    xbar, ubar = _initial_controls(game, x0, warm_start)
-    xbar, ubar = xbar.detach(), ubar.detach()
+    b, T, M, n = x0.shape[0], game.horizon, game.control_dim, game.state_dim
     mu = x0.new_full((b,), settings.state_regularization)
     # One stage buffer for every expansion of this solve (each is solved before the next).
     workspace = StageWorkspace()
@@ -323,15 +321,25 @@ def _solve(
         game, x0, settings.convexify, settings.control_regularization,
         settings.divergence_threshold, settings.max_regularization_increases,
     )
-    state = None
+    first = None
     if plan is not None:
-        M, n = game.control_dim, game.state_dim
-        first = plan.evaluate(xbar, ubar, x0.new_zeros(b, game.horizon, M, n + 1),
-                              torch.arange(b), x0.new_zeros(b), mu, replay=True)
-        if bool(torch.isfinite(first.residual).all()):
-            state = _Iterate(xbar, ubar, first.P, first.a, first.Z, first.zeta,
-                             first.own_hessian, first.residual, first.mu, first.Pa)
-    if state is None:
+        zero_gains = x0.new_zeros(b, T, M, n + 1)
+        if warm_start is None:  # the rollout of zero controls, in the same call
+            xbar, ubar = x0.new_zeros(b, T + 1, n), x0.new_zeros(b, T, M)
+            first = plan.evaluate(xbar, ubar, zero_gains, torch.arange(b), x0.new_zeros(b), mu)
+            xbar, ubar = first.x, first.u
+        else:
+            xbar, ubar = _initial_controls(game, x0, warm_start)
+            xbar, ubar = xbar.detach().contiguous(), ubar.detach().contiguous()
+            first = plan.evaluate(xbar, ubar, zero_gains, torch.arange(b), x0.new_zeros(b), mu,
+                                  replay=True)
+    else:
+        xbar, ubar = _initial_controls(game, x0, warm_start)
+        xbar, ubar = xbar.detach(), ubar.detach()
+    if first is not None and bool(torch.isfinite(first.residual).all()):
+        state = _Iterate(xbar, ubar, first.P, first.a, first.Z, first.zeta,
+                         first.own_hessian, first.residual, first.mu, first.Pa)
+    else:
         # (A game that fails at its first iterate keeps the placeholder solution of
         # expand_game, which the fused kernel does not build.)
         sol, res, mu = _expand_and_solve(game, xbar, ubar, mu, settings, workspace)

@@ -1,16 +1,20 @@
 """Compile the solver's kernels ahead of use (``madg warmup``, ``scripts/setup.sh``).
 
 numba compiles each kernel on its first call and caches it beside its source; solving
-tiny games of every built-in model and feature reaches every kernel once, so the user's
-first real command loads them instead of compiling them.
+tiny games of every built-in model and feature reaches every kernel once (the fused
+candidate evaluation that solves use, and the separate kernels of the expansion, the LQ
+pass and the rollout that other callers use), so the user's first real command loads
+them instead of compiling them.
 """
 
 from __future__ import annotations
 
 import torch
+from torch import Tensor
 
+from madg.game.game import Game
 from madg.game.library import maxent_madg_game, navigation_game
-from madg.solve.ilq import SolverSettings, solve_game
+from madg.solve.ilq import SolverSettings, _expand_and_solve, rollout, solve_game
 
 
 def warm_kernels(threads: int = 1) -> None:
@@ -29,9 +33,20 @@ def warm_kernels(threads: int = 1) -> None:
 def _solve_tiny(settings: SolverSettings) -> None:
     x0 = torch.tensor([[-4.0, 0.0, 1.33, 0.0, 0.0, -4.0, 1.33, 1.57]], dtype=torch.float64)
     with torch.no_grad():
-        solve_game(maxent_madg_game(x0, horizon=5), x0, settings)
+        uni = maxent_madg_game(x0, horizon=5)
+        solve_game(uni, x0, settings)
+        _separate_kernels(uni, x0, settings)
         goals = torch.tensor([[[4.0, 0.0], [0.0, 4.0]]], dtype=torch.float64)
         weights = torch.tensor([[[1.0, 0.5, 0.2], [1.0, 0.5, 0.2]]], dtype=torch.float64)
         nav = navigation_game(goals, weights, horizon=5, control_effort=0.1)
         xd = torch.tensor([[-4.0, 0.0, 0.0, 0.0, 0.0, -4.0, 0.0, 0.0]], dtype=torch.float64)
         solve_game(nav, xd, settings)
+        _separate_kernels(nav, xd, settings)
+
+
+def _separate_kernels(game: Game, x0: Tensor, settings: SolverSettings) -> None:
+    """One expansion, LQ pass and closed-loop rollout through the separate kernels."""
+    u = x0.new_zeros(1, game.horizon, game.control_dim)
+    x = game.rollout(x0, u)
+    sol, _, _ = _expand_and_solve(game, x, u, x0.new_zeros(1), settings)
+    rollout(game, x0, x, u, sol.P, sol.a, x0.new_ones(1))

@@ -315,13 +315,11 @@ class FusedPlan:
     """What :func:`evaluate_candidates` needs of one solve's games, built once per solve
     (:meth:`build`): the models, the costs' description and the sparsity patterns."""
 
-    def __init__(self, game: Any, x0: Tensor, convexify: bool, control_floor: float,
-                 divergence: float, max_increases: int) -> None:
+    def __init__(self, game: Any, x0: Tensor, models: tuple[np.ndarray, ...],
+                 described: tuple[tuple[np.ndarray, ...], np.ndarray], convexify: bool,
+                 control_floor: float, divergence: float, max_increases: int) -> None:
         self.x0 = x0.contiguous()
-        self.models = builtin_dynamics(game)
-        described = describe_costs(game, x0.new_zeros(x0.shape[0], game.horizon + 1,
-                                                      x0.shape[1]))
-        assert self.models is not None and described is not None
+        self.models = models
         self.costs, pattern = described
         n, N, M = x0.shape[1], game.num_agents, game.control_dim
         self.shape = (game.horizon, n, N, M)
@@ -353,14 +351,17 @@ class FusedPlan:
         feature with a negative weight)."""
         if not serves(x0):
             return None
-        if builtin_dynamics(game) is None or any(
+        models = builtin_dynamics(game)
+        if models is None or any(
             (a.dynamics.state_dim, a.dynamics.control_dim) != (4, 2) for a in game.agents
         ):
             return None
-        probe = x0.new_zeros(x0.shape[0], game.horizon + 1, x0.shape[1])
-        if describe_costs(game, probe) is None:
+        shape = (x0.shape[0], game.horizon + 1, x0.shape[1])  # only its shape is read
+        described = describe_costs(game, x0.new_empty(1, 1, 1).expand(*shape))
+        if described is None:
             return None
-        return FusedPlan(game, x0, convexify, control_floor, divergence, max_increases)
+        return FusedPlan(game, x0, models, described, convexify, control_floor, divergence,
+                         max_increases)
 
     def _call(self, xbar: Tensor, ubar: Tensor, Pa: Tensor, index: Tensor, alpha: Tensor,
               mu: Tensor, replay: bool) -> tuple[Tensor, ...]:

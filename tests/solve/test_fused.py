@@ -1,0 +1,83 @@
+"""The fused candidate evaluation (one compiled call: rollout, expansion, LQ pass,
+residual) against the separate kernels it replaces in the solver.
+
+It does the same arithmetic in the same order, so the numbers must be equal, not just
+close: the solver's line-search decisions compare residuals, and the generated data
+sets must not move."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from madg.solve import kernels, solve_game
+from madg.solve.benchmark import crossing_benchmark_game
+from madg.solve.ilq import _expand_and_solve, rollout
+from madg.solve.kernels import kernel_available
+from madg.solve.solution import SolverSettings
+
+pytestmark = pytest.mark.skipif(not kernel_available(), reason="numba kernel unavailable")
+
+
+def _plan(game, x0, settings: SolverSettings) -> kernels.FusedPlan:
+    plan = kernels.FusedPlan.build(
+        game, x0, settings.convexify, settings.control_regularization,
+        settings.divergence_threshold, settings.max_regularization_increases,
+    )
+    assert plan is not None
+    return plan
+
+
+@pytest.mark.parametrize("agents", [2, 3])
+def test_fused_candidates_equal_the_separate_kernels(agents: int) -> None:
+    settings = SolverSettings(max_iterations=4)
+    game, x0 = crossing_benchmark_game(agents, 7, horizon=12, seed=3)
+    sol = solve_game(game, x0, settings)  # a nominal with nonzero gains
+    xbar, ubar = sol.states.contiguous(), sol.controls.contiguous()
+    P = sol.gains.contiguous()
+    a = -(sol.offsets + (P @ xbar[:, :-1].unsqueeze(-1)).squeeze(-1))
+    Pa = torch.cat([P, a.unsqueeze(-1)], dim=-1).contiguous()
+    # Candidates of repeated games, several step sizes (one that diverges) and shifts.
+    idx = torch.tensor([0, 0, 1, 2, 3, 4, 5, 6, 6, 2])
+    alpha = torch.tensor([1.0, 0.5, 0.25, 2.0, 1.0, 1e9, 0.125, 1.0, 0.0, 1.0],
+                         dtype=torch.float64)
+    mu = torch.tensor([0.0, 0.0, 1e-3, 0.0, 0.1, 0.0, 0.0, 1.0, 0.0, 0.0],
+                      dtype=torch.float64)
+    fused = _plan(game, x0, settings).evaluate(xbar, ubar, Pa, idx, alpha, mu)
+    sub = game.select(idx)
+    xc, uc = rollout(sub, x0, xbar, ubar, Pa[..., :-1], Pa[..., -1], alpha, index=idx)
+    ref, res, mu_ref = _expand_and_solve(sub, xc, uc, mu, settings)
+    assert torch.equal(fused.x, xc) and torch.equal(fused.u, uc)
+    assert torch.equal(fused.residual, res)
+    assert torch.isinf(fused.residual[5])  # the diverged rollout is rejected
+    good = torch.isfinite(res)
+    assert int(good.sum()) == 9
+    assert torch.equal(fused.mu, mu_ref)
+    for name in ("P", "a", "Z", "zeta", "own_hessian"):
+        assert torch.equal(getattr(fused, name)[good], getattr(ref, name)[good]), name
+
+
+def test_fused_first_iterate_replays_the_nominal() -> None:
+    settings = SolverSettings()
+    game, x0 = crossing_benchmark_game(2, 3, horizon=10, seed=1)
+    u = 0.1 * torch.randn(3, 10, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    x = game.rollout(x0, u)
+    zeros = x0.new_zeros(3, 10, 4, 9)
+    fused = _plan(game, x0, settings).evaluate(x, u, zeros, torch.arange(3), x0.new_zeros(3),
+                                              x0.new_zeros(3), replay=True)
+    ref, res, _ = _expand_and_solve(game, x, u, x0.new_zeros(3), settings)
+    assert torch.equal(fused.x, x) and torch.equal(fused.u, u)
+    assert torch.equal(fused.residual, res)
+    assert torch.equal(fused.P, ref.P) and torch.equal(fused.Z, ref.Z)
+
+
+def test_solve_game_is_the_same_without_the_fused_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    game, x0 = crossing_benchmark_game(2, 20, horizon=30, seed=2)
+    fast = solve_game(game, x0)
+    with monkeypatch.context() as m:
+        m.setattr(kernels.FusedPlan, "build", staticmethod(lambda *a, **k: None))
+        ref = solve_game(game, x0)
+    assert torch.equal(fast.iterations, ref.iterations)
+    assert torch.equal(fast.converged, ref.converged)
+    for name in ("states", "controls", "gains", "offsets", "value_matrices", "residual"):
+        assert torch.equal(getattr(fast, name), getattr(ref, name)), name
