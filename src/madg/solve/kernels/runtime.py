@@ -71,17 +71,24 @@ def parallel_kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
     serial = numba.njit(cache=True, nogil=True)(plain)
     parallel = numba.njit(cache=True, parallel=True, nogil=True)(fn)
 
+    used: set[bool] = set()  # the builds called in this process (reading a dispatcher's
+    # ``signatures`` costs ~80 us, as much as a small game's whole kernel call)
+
     def call(*args: Any, threads: int) -> Any:
         with LOCK:
-            if threads > 1:
+            par = threads > 1
+            if par:
                 if numba.get_num_threads() != threads:
                     numba.set_num_threads(threads)
                 build = parallel
             else:
                 build = serial
-            if build.signatures:  # loaded or compiled in this process already
+            if par in used or build.signatures:  # loaded or compiled in this process
+                used.add(par)
                 return build(*args)
-            return _first_call(build, threads > 1, args)
+            out = _first_call(build, par, args)
+            used.add(par)
+            return out
 
     call.__doc__ = fn.__doc__
     return call
