@@ -78,6 +78,12 @@ def _expand_and_solve(
     return sol, residual, mu
 
 
+def _l2(sol: LQSolution, residual: Tensor) -> Tensor:
+    """The l2 merit sqrt(sum_t ||y_t||^2) of LQ solutions, inf where ``residual`` is."""
+    l2 = sol.control_gradient.square().flatten(1).sum(1).sqrt()
+    return torch.where(torch.isinf(residual), residual, l2)
+
+
 def rollout(
     game: Game,
     x0: Tensor,
@@ -160,6 +166,9 @@ class _Iterate:
     mu: Tensor
     Pa: Tensor | None = None
     """[P | a] (B, T, M, n+1), of which P and a are views, on the fused path."""
+    conv: Tensor | None = None
+    """The equilibrium residual max_t ||y_t||_inf where ``res`` is another merit
+    (``SolverSettings.merit``); None: ``res`` is it."""
 
 
 _FEW_CANDIDATES = 256
@@ -206,6 +215,7 @@ def _line_search_round(
     if plan is not None and it.Pa is not None:
         csol = plan.evaluate(it.x, it.u, it.Pa, idx, alpha, mu_try)
         xc, uc, cres, cmu = csol.x, csol.u, csol.residual, csol.mu
+        cl2 = csol.residual_l2
     else:
         if whole:
             sub = game
@@ -214,6 +224,10 @@ def _line_search_round(
             sub = game.select(idx) if game.batch_size > 1 else game
             xc, uc = rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
         csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
+        cl2 = _l2(csol, cres) if it.conv is not None else cres
+    cconv = None
+    if it.conv is not None:  # decisions on the l2 merit, convergence on the max
+        cconv, cres = cres, cl2
     if bar is None:
         bar = it.res if whole else it.res[idx]
     ok = (cres < bar).view(-1, group)
@@ -236,23 +250,26 @@ def _line_search_round(
         first = torch.where(take, best, first)
         any_ok = any_ok | take
     taken = torch.where(any_ok, first, torch.full_like(first, -1))
-    fused = isinstance(csol, kernels.Candidates)
     if whole and bool(any_ok.all()):  # every game takes its one candidate
         it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
         it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
-        if fused:
+        if cconv is not None:
+            it.conv = cconv
+        if isinstance(csol, kernels.Candidates):
             it.Pa = csol.Pa
         return games[:0], taken, attempted
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
-    if fused and it.Pa is not None:
+    if isinstance(csol, kernels.Candidates) and it.Pa is not None:
         it.Pa[tgt] = csol.Pa[acc]  # P and a are its views
     else:
         it.P[tgt], it.a[tgt] = csol.P[acc], csol.a[acc]
     it.Z[tgt] = csol.Z[acc]
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
+    if it.conv is not None and cconv is not None:
+        it.conv[tgt] = cconv[acc]
     return games[~any_ok], taken, attempted
 
 
@@ -339,6 +356,7 @@ def _solve(
     if first is not None and bool(torch.isfinite(first.residual).all()):
         state = _Iterate(xbar, ubar, first.P, first.a, first.Z, first.zeta,
                          first.own_hessian, first.residual, first.mu, first.Pa)
+        l2_first = first.residual_l2
     else:
         # (A game that fails at its first iterate keeps the placeholder solution of
         # expand_game, which the fused kernel does not build.)
@@ -346,6 +364,9 @@ def _solve(
         Pa = None if plan is None else torch.cat([sol.P, sol.a.unsqueeze(-1)], dim=-1)
         P, a = (sol.P, sol.a) if Pa is None else (Pa[..., :-1], Pa[..., -1])
         state = _Iterate(xbar, ubar, P, a, sol.Z, sol.zeta, sol.own_hessian, res, mu, Pa)
+        l2_first = _l2(sol, res)
+    if settings.merit == "l2":  # decisions on the l2 merit, convergence on the max
+        state.conv, state.res = state.res, l2_first
     failed = ~torch.isfinite(state.res)
     iterations = torch.ones(b, dtype=torch.long, device=x0.device)
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
@@ -357,7 +378,8 @@ def _solve(
 
     worse = torch.zeros(b, dtype=torch.long, device=x0.device)  # iterations in a row
     for k in range(settings.max_iterations - 1):
-        active = (state.res >= settings.tolerance) & ~failed & ~stalled
+        conv = state.res if state.conv is None else state.conv
+        active = (conv >= settings.tolerance) & ~failed & ~stalled
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
@@ -455,7 +477,8 @@ def _solve(
         stalled[rejected] = True
         worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
 
-    xbar, ubar, P, res = state.x, state.u, state.P, state.res
+    xbar, ubar, P = state.x, state.u, state.P
+    res = state.res if state.conv is None else state.conv
     Z, zeta = state.Z, state.zeta
     cov = ece_covariance(state.own, settings.temperature)
     converged = res < settings.tolerance

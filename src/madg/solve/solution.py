@@ -58,6 +58,11 @@ class SolverSettings:
     """Tenfold increases of the shift before a game counts as failed."""
     divergence_threshold: float = 1e6
     """A rollout with any |state| above this counts as diverged."""
+    merit: str = "max"
+    """What a step must lower to be accepted: ``"max"``, the equilibrium residual
+    max_t ||y_t||_inf itself, or ``"l2"``, sqrt(sum_t ||y_t||^2) of the same gradients
+    (smoother: the LQ step of a nearly symmetric many-agent game lowers it where the max
+    stalls). Convergence is max_t ||y_t||_inf < tolerance either way."""
 
     def __post_init__(self) -> None:
         if not self.max_extrapolation >= 1.0:
@@ -85,6 +90,8 @@ class SolverSettings:
             raise InvalidValueError("control_regularization must be > 0")
         if self.state_regularization < 0:
             raise InvalidValueError("state_regularization must be >= 0")
+        if self.merit not in ("max", "l2"):
+            raise InvalidValueError(f"merit must be 'max' or 'l2', got {self.merit!r}")
 
 
 @dataclass(frozen=True)

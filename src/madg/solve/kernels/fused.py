@@ -76,6 +76,7 @@ def _evaluate_py(
     own: np.ndarray,
     V0: np.ndarray,
     res: np.ndarray,
+    ss: np.ndarray,
     ok: np.ndarray,
     bad: np.ndarray,
 ) -> None:
@@ -99,7 +100,8 @@ def _evaluate_py(
         lanes: candidates per block.
         xs: out (K, T+1, n); us: out (K, T, M); sol: out (K, T, M, n+1) [P | a];
         own: out, zero on entry, (K, T, M, M) S^ii; V0: out (1, K, n+1, N, n+1) the
-        values at step 0; res: out (K,) max_t |y_t| (NaN if any y is); ok: out (K,)
+        values at step 0; res: out (K,) max_t |y_t| (NaN if any y is); ss: out (K,)
+        sum_t ||y_t||^2; ok: out (K,)
         whether the LQ game was well-posed; bad: out (K,) a rollout not finite or
         diverged, or an expansion not finite.
     """
@@ -128,6 +130,7 @@ def _evaluate_py(
         okb = np.empty(L, dtype=np.bool_)
         fin = np.zeros(L)
         rmax = np.zeros(L)
+        rss = np.zeros(L)
         x = np.empty(n)
         d = np.empty(4)
         zi = np.empty(4, dtype=np.int64)
@@ -257,6 +260,7 @@ def _evaluate_py(
             for l in range(L):
                 for j in range(M):
                     y = abs(Yo[l, j])
+                    rss[l] += Yo[l, j] * Yo[l, j]
                     r0 = rmax[l]
                     if r0 == r0 and not y <= r0:  # a NaN y sets NaN, which sticks
                         rmax[l] = y
@@ -269,6 +273,7 @@ def _evaluate_py(
         for l in range(L):
             q = b0 + l
             res[q] = rmax[l]
+            ss[q] = rss[l]
             ok[q] = okb[l]
             if fin[l] != 0.0:  # NaN too
                 bad[q] = True
@@ -281,8 +286,9 @@ evaluate_candidates = parallel_kernel(_evaluate_py)
 class Candidates:
     """The evaluated candidates of one call (K of them): what the solver keeps of an
     accepted one. ``P``, ``a`` are views of ``Pa``; ``Z``, ``zeta`` (K, 1, N, n, n),
-    (K, 1, N, n) views of the step-0 values; ``residual`` is inf where the rollout or
-    expansion was bad or the LQ game stayed ill-posed; ``mu`` the shifts used."""
+    (K, 1, N, n) views of the step-0 values; ``residual`` (max_t ||y_t||_inf) and
+    ``residual_l2`` (sqrt(sum_t ||y_t||^2)) are inf where the rollout or expansion was
+    bad or the LQ game stayed ill-posed; ``mu`` the shifts used."""
 
     x: Tensor
     u: Tensor
@@ -290,6 +296,7 @@ class Candidates:
     own_hessian: Tensor
     V0: Tensor
     residual: Tensor
+    residual_l2: Tensor
     mu: Tensor
 
     @property
@@ -371,7 +378,7 @@ class FusedPlan:
         xs, us = x0.new_empty(K, T + 1, n), x0.new_empty(K, T, M)
         sol, own = x0.new_empty(K, T, M, n + 1), x0.new_zeros(K, T, M, M)
         V0 = x0.new_empty(1, K, n + 1, N, n + 1)
-        res = x0.new_empty(K)
+        res, ss = x0.new_empty(K), x0.new_empty(K)
         ok = torch.empty(K, dtype=torch.bool)
         bad = torch.empty(K, dtype=torch.bool)
         evaluate_candidates(
@@ -380,10 +387,10 @@ class FusedPlan:
             *self.models, *self.costs, self.convexify, self.c_ptr, self.c_idx, *self.dyn,
             self.owner, self.ctrl_start, self.control_floor, self.divergence, replay, LANES,
             xs.numpy(), us.numpy(), sol.numpy(), own.numpy(), V0.numpy(), res.numpy(),
-            ok.numpy(), bad.numpy(),
+            ss.numpy(), ok.numpy(), bad.numpy(),
             threads=thread_count(),
         )
-        return xs, us, sol, own, V0, res, ok, bad
+        return xs, us, sol, own, V0, res, ss, ok, bad
 
     def evaluate(self, xbar: Tensor, ubar: Tensor, Pa: Tensor, index: Tensor, alpha: Tensor,
                  mu: Tensor, replay: bool = False) -> Candidates:
@@ -394,7 +401,7 @@ class FusedPlan:
         times. With ``replay`` the candidates are the nominals themselves (x0[g] must be
         xbar[g, 0])."""
         index = index.to(torch.int64)
-        xs, us, sol, own, V0, res, ok, bad = self._call(xbar, ubar, Pa, index, alpha, mu,
+        xs, us, sol, own, V0, res, ss, ok, bad = self._call(xbar, ubar, Pa, index, alpha, mu,
                                                         replay)
         mu = mu.clone()
         for _ in range(self.max_increases):
@@ -406,7 +413,9 @@ class FusedPlan:
             for full, part in zip((xs, us, sol, own), sub[:4], strict=True):
                 full[redo] = part
             V0[:, redo] = sub[4]
-            for full, part in zip((res, ok, bad), sub[5:], strict=True):
+            for full, part in zip((res, ss, ok, bad), sub[5:], strict=True):
                 full[redo] = part
-        res = torch.where(bad | ~ok, torch.full_like(res, float("inf")), res)
-        return Candidates(xs, us, sol, own, V0, res, mu)
+        inf = torch.full_like(res, float("inf"))
+        res = torch.where(bad | ~ok, inf, res)
+        l2 = torch.where(bad | ~ok, inf, ss.sqrt())
+        return Candidates(xs, us, sol, own, V0, res, l2, mu)
