@@ -89,3 +89,26 @@ def test_watchdog_steps_unstall_a_creeping_eight_agent_game():
     sol = solve_game(game, x0, SolverSettings(watchdog_after=10))
     assert bool(sol.converged.all())
     assert float(sol.residual[0]) < 1e-3
+
+
+def test_l2_merit_converges_a_game_the_max_merit_stalls():
+    # Game 47 of the benchmark's 100 8-agent circle games: with steps that must lower the
+    # max-norm residual it stalls near 1 (the negative control); with the l2 merit the
+    # LQ steps keep making progress and it reaches the tolerance in the max norm.
+    import pytest
+
+    from madg.errors import InvalidValueError
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    with pytest.raises(InvalidValueError, match="merit"):
+        SolverSettings(merit="sum")
+    game, x0 = crossing_benchmark_game(agents=8, batch=100, horizon=60, seed=0)
+    one = torch.tensor([47])
+    game, x0 = game.select(one), x0[one]
+    stalled = solve_game(game, x0, SolverSettings())
+    assert not bool(stalled.converged.all()) and float(stalled.residual[0]) > 0.1
+    sol = solve_game(game, x0, SolverSettings(merit="l2"))
+    assert bool(sol.converged.all())
+    # Converged means the max norm, whatever the merit.
+    y = float(sol.residual[0])
+    assert y < 1e-3
