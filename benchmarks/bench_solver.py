@@ -7,6 +7,7 @@ game and 500 games; 3, 4 and 8 agents) and prints one JSON line per configuratio
 Usage:
 
     .venv/bin/python benchmarks/bench_solver.py [--quick] [--threads 1] [--runs 5]
+        [--agents 8] [--merit l2] [--watchdog-after 10]
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 import torch
 
 from madg.solve.benchmark import run_solver_benchmark
+from madg.solve.solution import SolverSettings
 
 CONFIGS = [
     {"agents": 2, "batch": 1},
@@ -34,6 +36,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: default)")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--agents", type=int, nargs="*", default=None, help="only these counts")
+    ap.add_argument("--merit", choices=("max", "l2"), default="max",
+                    help="SolverSettings.merit (the line search's merit)")
+    ap.add_argument("--watchdog-after", type=int, default=0, help="SolverSettings.watchdog_after")
     args = ap.parse_args()
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -41,9 +46,11 @@ def main() -> None:
         if args.agents and cfg["agents"] not in args.agents:
             continue
         batch = min(cfg["batch"], 20) if args.quick else cfg["batch"]
+        settings = SolverSettings(merit=args.merit, watchdog_after=args.watchdog_after)
         res = run_solver_benchmark(agents=cfg["agents"], batch=batch, horizon=60,
-                                   runs=2 if args.quick else args.runs)
+                                   runs=2 if args.quick else args.runs, settings=settings)
         row = res.as_dict()
+        row["merit"], row["watchdog_after"] = args.merit, args.watchdog_after
         row["load_average_1min"] = round(os.getloadavg()[0], 2)
         print(json.dumps(row), flush=True)
 

@@ -81,3 +81,21 @@ def test_solve_game_is_the_same_without_the_fused_path(monkeypatch: pytest.Monke
     assert torch.equal(fast.converged, ref.converged)
     for name in ("states", "controls", "gains", "offsets", "value_matrices", "residual"):
         assert torch.equal(getattr(fast, name), getattr(ref, name)), name
+
+
+def test_fused_parallel_build_equals_the_serial_one() -> None:
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:  # type: ignore[attr-defined]
+        pytest.skip("numba has one thread")
+    game, x0 = crossing_benchmark_game(2, 70, horizon=20, seed=4)  # two blocks of 64
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        serial = solve_game(game, x0)
+        torch.set_num_threads(2)
+        parallel = solve_game(game, x0)
+    finally:
+        torch.set_num_threads(before)
+    for name in ("states", "controls", "gains", "covariances", "residual", "iterations"):
+        assert torch.equal(getattr(serial, name), getattr(parallel, name)), name

@@ -404,10 +404,13 @@ class FusedPlan:
         xs, us, sol, own, V0, res, ss, ok, bad = self._call(xbar, ubar, Pa, index, alpha, mu,
                                                         replay)
         mu = mu.clone()
+        # The bookkeeping on numpy views (a torch call costs several times a numpy one).
+        okn, badn = ok.numpy(), bad.numpy()
         for _ in range(self.max_increases):
-            redo = torch.nonzero(~ok & ~bad).flatten()
-            if redo.numel() == 0:
+            redo_n = np.flatnonzero(~okn & ~badn)
+            if redo_n.size == 0:
                 break
+            redo = torch.from_numpy(redo_n)
             mu[redo] = torch.clamp(mu[redo] * 10.0, min=1e-3)
             sub = self._call(xbar, ubar, Pa, index[redo], alpha[redo], mu[redo], replay)
             for full, part in zip((xs, us, sol, own), sub[:4], strict=True):
@@ -415,7 +418,9 @@ class FusedPlan:
             V0[:, redo] = sub[4]
             for full, part in zip((res, ss, ok, bad), sub[5:], strict=True):
                 full[redo] = part
-        inf = torch.full_like(res, float("inf"))
-        res = torch.where(bad | ~ok, inf, res)
-        l2 = torch.where(bad | ~ok, inf, ss.sqrt())
+        l2 = ss.sqrt_()
+        reject = badn | ~okn
+        if reject.any():
+            res.numpy()[reject] = np.inf
+            l2.numpy()[reject] = np.inf
         return Candidates(xs, us, sol, own, V0, res, l2, mu)
