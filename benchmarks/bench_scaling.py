@@ -8,7 +8,7 @@ log-log. One JSON line per N, then one with the fitted exponents and the load av
 Usage:
 
     .venv/bin/python benchmarks/bench_scaling.py [--batch 50] [--runs 3] [--agents 2 3 4 6 8]
-        [--lq-only]
+        [--lq-only] [--cpu]
 """
 
 from __future__ import annotations
@@ -24,19 +24,24 @@ from functools import partial
 
 import torch
 
+from madg.solve import kernels
 from madg.solve.benchmark import crossing_benchmark_game
 from madg.solve.expand import expand_game
 from madg.solve.ilq import SolverSettings, solve_game
 from madg.solve.lq import solve_lq_game
+
+CLOCK = time.perf_counter
+"""The clock of :func:`_median_time` (``--cpu``: the process's CPU time, which a loaded
+machine's preemption does not inflate)."""
 
 
 def _median_time(fn: Callable[[], object], runs: int) -> float:
     fn()  # warm-up
     times = []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(CLOCK() - t0)
     return statistics.median(times)
 
 
@@ -53,11 +58,16 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--agents", type=int, nargs="*", default=[2, 3, 4, 6, 8])
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--lq-only", action="store_true", help="time only the LQ pass")
+    ap.add_argument("--lq-only", action="store_true",
+                    help="time only the LQ pass and the fused candidate evaluation")
+    ap.add_argument("--cpu", action="store_true", help="CPU seconds instead of wall seconds")
     args = ap.parse_args()
+    global CLOCK
+    if args.cpu:
+        CLOCK = time.process_time
     torch.set_num_threads(args.threads)
     settings = SolverSettings()
-    ns, solve_ms, lq_ms, iter_ms = [], [], [], []
+    ns, solve_ms, lq_ms, iter_ms, fused_ms = [], [], [], [], []
     for n_agents in args.agents:
         game, x0 = crossing_benchmark_game(n_agents, args.batch, 60, 0)
         u = x0.new_zeros(args.batch, game.horizon, game.control_dim)
@@ -68,12 +78,24 @@ def main() -> None:
             lq_pass = partial(solve_lq_game, lq, settings.temperature, check=False,
                               keep_values=False, covariance=False)
             t_lq = _median_time(lq_pass, args.runs)
+            # One fused candidate evaluation (rollout, expansion, LQ pass) of every game
+            # at the zero-control nominal, as a line-search round runs it.
+            plan = kernels.FusedPlan.build(game, x0, True, settings.control_regularization,
+                                           settings.divergence_threshold, 0)
+            t_fused = math.nan
+            if plan is not None:
+                b, M, n = args.batch, game.control_dim, game.state_dim
+                evaluate = partial(plan.evaluate, x, u, x0.new_zeros(b, game.horizon, M, n + 1),
+                                   torch.arange(b), x0.new_zeros(b), x0.new_zeros(b))
+                t_fused = _median_time(evaluate, args.runs)
             if args.lq_only:
                 print(json.dumps({"agents": n_agents, "batch": args.batch,
                                   "lq_pass_ms_per_game": 1e3 * t_lq / args.batch,
+                                  "fused_ms_per_game": 1e3 * t_fused / args.batch,
                                   "load_average_1min": round(os.getloadavg()[0], 2)}))
                 ns.append(n_agents)
                 lq_ms.append(1e3 * t_lq / args.batch)
+                fused_ms.append(1e3 * t_fused / args.batch)
                 continue
             sol = solve_game(game, x0, settings)
             t_solve = _median_time(partial(solve_game, game, x0, settings), args.runs)
@@ -94,6 +116,7 @@ def main() -> None:
         iter_ms.append(row["solve_ms_per_game_iteration"])
     if len(ns) >= 2 and args.lq_only:
         print(json.dumps({"exponent_lq_pass": round(_slope(ns, lq_ms), 2),
+                          "exponent_fused": round(_slope(ns, fused_ms), 2),
                           "load_average_1min": round(os.getloadavg()[0], 2)}))
     elif len(ns) >= 2:
         print(json.dumps({
