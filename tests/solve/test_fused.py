@@ -12,7 +12,8 @@ import torch
 
 from madg.solve import kernels, solve_game
 from madg.solve.benchmark import crossing_benchmark_game
-from madg.solve.ilq import _expand_and_solve, rollout
+from madg.solve.expand import expand_and_solve
+from madg.solve.ilq import rollout
 from madg.solve.kernels import kernel_available
 from madg.solve.solution import SolverSettings
 
@@ -46,7 +47,7 @@ def test_fused_candidates_equal_the_separate_kernels(agents: int) -> None:
     fused = _plan(game, x0, settings).evaluate(xbar, ubar, Pa, idx, alpha, mu)
     sub = game.select(idx)
     xc, uc = rollout(sub, x0, xbar, ubar, Pa[..., :-1], Pa[..., -1], alpha, index=idx)
-    ref, res, mu_ref = _expand_and_solve(sub, xc, uc, mu, settings)
+    ref, res, mu_ref = expand_and_solve(sub, xc, uc, mu, settings)
     assert torch.equal(fused.x, xc) and torch.equal(fused.u, uc)
     assert torch.equal(fused.residual, res)
     assert torch.isinf(fused.residual[5])  # the diverged rollout is rejected
@@ -65,7 +66,7 @@ def test_fused_first_iterate_replays_the_nominal() -> None:
     zeros = x0.new_zeros(3, 10, 4, 9)
     fused = _plan(game, x0, settings).evaluate(x, u, zeros, torch.arange(3), x0.new_zeros(3),
                                               x0.new_zeros(3), replay=True)
-    ref, res, _ = _expand_and_solve(game, x, u, x0.new_zeros(3), settings)
+    ref, res, _ = expand_and_solve(game, x, u, x0.new_zeros(3), settings)
     assert torch.equal(fused.x, x) and torch.equal(fused.u, u)
     assert torch.equal(fused.residual, res)
     assert torch.equal(fused.P, ref.P) and torch.equal(fused.Z, ref.Z)

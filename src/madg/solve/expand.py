@@ -1,5 +1,6 @@
 """Linearize dynamics and quadratize costs along a trajectory: the LQ game of one
-iteration (:func:`expand_game`).
+iteration (:func:`expand_game`), and its regularized solution and residual
+(:func:`expand_and_solve`, the solver's separate-kernel path).
 
 Built-in models and feature costs are differentiated in closed form (in the compiled
 kernels where they serve, :mod:`madg.solve.kernels`); any other dynamics or cost by
@@ -11,7 +12,7 @@ was not a stationary point of each agent's cost). The torch path is differentiab
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -20,9 +21,12 @@ from torch import Tensor
 from madg.game.game import Game
 from madg.solve import kernels
 from madg.solve.derivatives import batched_gradient_hessian, batched_jacobian
-from madg.solve.lq import LQGame
-from madg.solve.regularize import project_psd
+from madg.solve.lq import LQGame, LQSolution
+from madg.solve.regularize import project_psd, solve_regularized
 from madg.solve.structured import ExpansionTarget, is_structured, structured_expansion
+
+if TYPE_CHECKING:
+    from madg.solve.solution import SolverSettings
 
 
 def flat_params(
@@ -303,3 +307,39 @@ def expand_game(
     lq = LQGame.from_stage(A, Bm, C, Q_T, l_T, game.control_dims, pattern,
                            None if any_bad else dyn_patterns)
     return lq, bad
+
+
+def expand_and_solve(
+    game: Game,
+    x: Tensor,
+    u: Tensor,
+    mu: Tensor,
+    settings: SolverSettings,
+    workspace: StageWorkspace | None = None,
+) -> tuple[LQSolution, Tensor, Tensor]:
+    """LQ expansion at (x, u), its solution, the residual (B,) (inf where the rollout
+    diverged or the game stayed ill-posed) and the regularization shifts used (the
+    expansion lives in ``workspace`` until the next call)."""
+    bad = ~torch.isfinite(x).flatten(1).all(1)
+    bad |= x.abs().flatten(1).amax(1) > settings.divergence_threshold
+    bad |= ~torch.isfinite(u).flatten(1).all(1)
+    if bad.any():
+        # Keep the arithmetic finite; these games are rejected below.
+        x = torch.where(bad[:, None, None], torch.zeros_like(x), x)
+        u = torch.where(bad[:, None, None], torch.zeros_like(u), u)
+    lq, nonfinite = expand_game(
+        game, x, u, settings.convexify, settings.control_regularization, workspace
+    )
+    bad |= nonfinite
+    sol, mu = solve_regularized(lq, mu, settings.temperature,
+                                settings.max_regularization_increases)
+    bad |= ~sol.ok
+    residual = sol.control_gradient.abs().flatten(1).amax(1)
+    residual = torch.where(bad, torch.full_like(residual, float("inf")), residual)
+    return sol, residual, mu
+
+
+def l2_merit(sol: LQSolution, residual: Tensor) -> Tensor:
+    """The l2 merit sqrt(sum_t ||y_t||^2) of LQ solutions, inf where ``residual`` is."""
+    l2 = sol.control_gradient.square().flatten(1).sum(1).sqrt()
+    return torch.where(torch.isinf(residual), residual, l2)

@@ -40,48 +40,11 @@ from torch import Tensor
 from madg.errors import ShapeError
 from madg.game.game import Game
 from madg.solve import kernels
-from madg.solve.expand import StageWorkspace, expand_game
+from madg.solve.expand import StageWorkspace, expand_and_solve, l2_merit
 from madg.solve.lq import LQSolution, ece_covariance
-from madg.solve.regularize import solve_regularized
 from madg.solve.solution import GameSolution, SolverSettings, total_costs
 
 __all__ = ["GameSolution", "SolverSettings", "solve_game", "total_costs"]
-
-
-def _expand_and_solve(
-    game: Game,
-    x: Tensor,
-    u: Tensor,
-    mu: Tensor,
-    settings: SolverSettings,
-    workspace: StageWorkspace | None = None,
-) -> tuple[LQSolution, Tensor, Tensor]:
-    """LQ expansion at (x, u), its solution, the residual (B,) (inf where the rollout
-    diverged or the game stayed ill-posed) and the regularization shifts used (the
-    expansion lives in ``workspace`` until the next call)."""
-    bad = ~torch.isfinite(x).flatten(1).all(1)
-    bad |= x.abs().flatten(1).amax(1) > settings.divergence_threshold
-    bad |= ~torch.isfinite(u).flatten(1).all(1)
-    if bad.any():
-        # Keep the arithmetic finite; these games are rejected below.
-        x = torch.where(bad[:, None, None], torch.zeros_like(x), x)
-        u = torch.where(bad[:, None, None], torch.zeros_like(u), u)
-    lq, nonfinite = expand_game(
-        game, x, u, settings.convexify, settings.control_regularization, workspace
-    )
-    bad |= nonfinite
-    sol, mu = solve_regularized(lq, mu, settings.temperature,
-                                settings.max_regularization_increases)
-    bad |= ~sol.ok
-    residual = sol.control_gradient.abs().flatten(1).amax(1)
-    residual = torch.where(bad, torch.full_like(residual, float("inf")), residual)
-    return sol, residual, mu
-
-
-def _l2(sol: LQSolution, residual: Tensor) -> Tensor:
-    """The l2 merit sqrt(sum_t ||y_t||^2) of LQ solutions, inf where ``residual`` is."""
-    l2 = sol.control_gradient.square().flatten(1).sum(1).sqrt()
-    return torch.where(torch.isinf(residual), residual, l2)
 
 
 def rollout(
@@ -223,8 +186,8 @@ def _line_search_round(
         else:
             sub = game.select(idx) if game.batch_size > 1 else game
             xc, uc = rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
-        csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
-        cl2 = _l2(csol, cres) if it.conv is not None else cres
+        csol, cres, cmu = expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
+        cl2 = l2_merit(csol, cres) if it.conv is not None else cres
     cconv = None
     if it.conv is not None:  # decisions on the l2 merit, convergence on the max
         cconv, cres = cres, cl2
@@ -360,11 +323,11 @@ def _solve(
     else:
         # (A game that fails at its first iterate keeps the placeholder solution of
         # expand_game, which the fused kernel does not build.)
-        sol, res, mu = _expand_and_solve(game, xbar, ubar, mu, settings, workspace)
+        sol, res, mu = expand_and_solve(game, xbar, ubar, mu, settings, workspace)
         Pa = None if plan is None else torch.cat([sol.P, sol.a.unsqueeze(-1)], dim=-1)
         P, a = (sol.P, sol.a) if Pa is None else (Pa[..., :-1], Pa[..., -1])
         state = _Iterate(xbar, ubar, P, a, sol.Z, sol.zeta, sol.own_hessian, res, mu, Pa)
-        l2_first = _l2(sol, res)
+        l2_first = l2_merit(sol, res)
     if settings.merit == "l2":  # decisions on the l2 merit, convergence on the max
         state.conv, state.res = state.res, l2_first
     failed = ~torch.isfinite(state.res)

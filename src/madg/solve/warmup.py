@@ -14,7 +14,8 @@ from torch import Tensor
 
 from madg.game.game import Game
 from madg.game.library import maxent_madg_game, navigation_game
-from madg.solve.ilq import SolverSettings, _expand_and_solve, rollout, solve_game
+from madg.solve.expand import expand_and_solve
+from madg.solve.ilq import SolverSettings, rollout, solve_game
 
 
 def warm_kernels(threads: int = 1) -> None:
@@ -48,5 +49,5 @@ def _separate_kernels(game: Game, x0: Tensor, settings: SolverSettings) -> None:
     """One expansion, LQ pass and closed-loop rollout through the separate kernels."""
     u = x0.new_zeros(1, game.horizon, game.control_dim)
     x = game.rollout(x0, u)
-    sol, _, _ = _expand_and_solve(game, x, u, x0.new_zeros(1), settings)
+    sol, _, _ = expand_and_solve(game, x, u, x0.new_zeros(1), settings)
     rollout(game, x0, x, u, sol.P, sol.a, x0.new_ones(1))
