@@ -40,42 +40,11 @@ from torch import Tensor
 from madg.errors import ShapeError
 from madg.game.game import Game
 from madg.solve import kernels
-from madg.solve.expand import StageWorkspace, expand_game
+from madg.solve.expand import StageWorkspace, expand_and_solve, l2_merit
 from madg.solve.lq import LQSolution, ece_covariance
-from madg.solve.regularize import solve_regularized
 from madg.solve.solution import GameSolution, SolverSettings, total_costs
 
 __all__ = ["GameSolution", "SolverSettings", "solve_game", "total_costs"]
-
-
-def _expand_and_solve(
-    game: Game,
-    x: Tensor,
-    u: Tensor,
-    mu: Tensor,
-    settings: SolverSettings,
-    workspace: StageWorkspace | None = None,
-) -> tuple[LQSolution, Tensor, Tensor]:
-    """LQ expansion at (x, u), its solution, the residual (B,) (inf where the rollout
-    diverged or the game stayed ill-posed) and the regularization shifts used (the
-    expansion lives in ``workspace`` until the next call)."""
-    bad = ~torch.isfinite(x).flatten(1).all(1)
-    bad |= x.abs().flatten(1).amax(1) > settings.divergence_threshold
-    bad |= ~torch.isfinite(u).flatten(1).all(1)
-    if bad.any():
-        # Keep the arithmetic finite; these games are rejected below.
-        x = torch.where(bad[:, None, None], torch.zeros_like(x), x)
-        u = torch.where(bad[:, None, None], torch.zeros_like(u), u)
-    lq, nonfinite = expand_game(
-        game, x, u, settings.convexify, settings.control_regularization, workspace
-    )
-    bad |= nonfinite
-    sol, mu = solve_regularized(lq, mu, settings.temperature,
-                                settings.max_regularization_increases)
-    bad |= ~sol.ok
-    residual = sol.control_gradient.abs().flatten(1).amax(1)
-    residual = torch.where(bad, torch.full_like(residual, float("inf")), residual)
-    return sol, residual, mu
 
 
 def rollout(
@@ -158,6 +127,11 @@ class _Iterate:
     own: Tensor
     res: Tensor
     mu: Tensor
+    Pa: Tensor | None = None
+    """[P | a] (B, T, M, n+1), of which P and a are views, on the fused path."""
+    conv: Tensor | None = None
+    """The equilibrium residual max_t ||y_t||_inf where ``res`` is another merit
+    (``SolverSettings.merit``); None: ``res`` is it."""
 
 
 _FEW_CANDIDATES = 256
@@ -180,6 +154,7 @@ def _line_search_round(
     force_from: int = 0,
     bar: Tensor | None = None,
     bold: Tensor | None = None,
+    plan: kernels.FusedPlan | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Try the steps ``alpha`` for the games ``idx`` (which may repeat, in consecutive
     groups of ``group`` candidates per game, longest step first). Accept, per game, the
@@ -191,20 +166,31 @@ def _line_search_round(
     candidate is more than 10x worse. ``bar`` (one per candidate), when given, is the
     residual a candidate must beat instead. Games flagged in ``bold`` (which have crept
     before) force the longest candidate within twice the residual instead of the lowest
-    (a watchdog step, not another creep)."""
+    (a watchdog step, not another creep). With a ``plan`` (the fused kernel serves the
+    game) each candidate is one step of one compiled call."""
     # Every game once, in order (idx comes sorted from nonzero): no gathers.
     whole = group == 1 and idx.numel() == it.x.shape[0]
-    if whole:
-        sub, mu_try = game, it.mu * 0.1
-        xc, uc = rollout(game, x0, it.x, it.u, it.P, it.a, alpha)
-    else:
-        sub = game.select(idx) if game.batch_size > 1 else game
-        mu_try = it.mu[idx] * 0.1
-        xc, uc = rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
+    mu_try = (it.mu if whole else it.mu[idx]) * 0.1
     mu_try = torch.where(
         mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
     )
-    csol, cres, cmu = _expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
+    csol: LQSolution | kernels.Candidates
+    if plan is not None and it.Pa is not None:
+        csol = plan.evaluate(it.x, it.u, it.Pa, idx, alpha, mu_try)
+        xc, uc, cres, cmu = csol.x, csol.u, csol.residual, csol.mu
+        cl2 = csol.residual_l2
+    else:
+        if whole:
+            sub = game
+            xc, uc = rollout(game, x0, it.x, it.u, it.P, it.a, alpha)
+        else:
+            sub = game.select(idx) if game.batch_size > 1 else game
+            xc, uc = rollout(sub, x0, it.x, it.u, it.P, it.a, alpha, index=idx)
+        csol, cres, cmu = expand_and_solve(sub, xc, uc, mu_try, settings, workspace)
+        cl2 = l2_merit(csol, cres) if it.conv is not None else cres
+    cconv = None
+    if it.conv is not None:  # decisions on the l2 merit, convergence on the max
+        cconv, cres = cres, cl2
     if bar is None:
         bar = it.res if whole else it.res[idx]
     ok = (cres < bar).view(-1, group)
@@ -230,13 +216,23 @@ def _line_search_round(
     if whole and bool(any_ok.all()):  # every game takes its one candidate
         it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
         it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
+        if cconv is not None:
+            it.conv = cconv
+        if isinstance(csol, kernels.Candidates):
+            it.Pa = csol.Pa
         return games[:0], taken, attempted
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
-    it.P[tgt], it.a[tgt], it.Z[tgt] = csol.P[acc], csol.a[acc], csol.Z[acc]
+    if isinstance(csol, kernels.Candidates) and it.Pa is not None:
+        it.Pa[tgt] = csol.Pa[acc]  # P and a are its views
+    else:
+        it.P[tgt], it.a[tgt] = csol.P[acc], csol.a[acc]
+    it.Z[tgt] = csol.Z[acc]
     it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
     it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
+    if it.conv is not None and cconv is not None:
+        it.conv[tgt] = cconv[acc]
     return games[~any_ok], taken, attempted
 
 
@@ -296,14 +292,45 @@ def _solve(
     """:func:`solve_game` with its settings resolved."""
     with torch.no_grad():
         x0 = game.check_state(x0)
-    b = x0.shape[0]
-    xbar, ubar = _initial_controls(game, x0, warm_start)
-    xbar, ubar = xbar.detach(), ubar.detach()
+    b, T, M, n = x0.shape[0], game.horizon, game.control_dim, game.state_dim
     mu = x0.new_full((b,), settings.state_regularization)
     # One stage buffer for every expansion of this solve (each is solved before the next).
     workspace = StageWorkspace()
-    sol, res, mu = _expand_and_solve(game, xbar, ubar, mu, settings, workspace)
-    failed = ~torch.isfinite(res)
+    # Games of built-in models and features: every candidate in one compiled call.
+    plan = kernels.FusedPlan.build(
+        game, x0, settings.convexify, settings.control_regularization,
+        settings.divergence_threshold, settings.max_regularization_increases,
+    )
+    first = None
+    if plan is not None:
+        zero_gains = x0.new_zeros(b, T, M, n + 1)
+        if warm_start is None:  # the rollout of zero controls, in the same call
+            xbar, ubar = x0.new_zeros(b, T + 1, n), x0.new_zeros(b, T, M)
+            first = plan.evaluate(xbar, ubar, zero_gains, torch.arange(b), x0.new_zeros(b), mu)
+            xbar, ubar = first.x, first.u
+        else:
+            xbar, ubar = _initial_controls(game, x0, warm_start)
+            xbar, ubar = xbar.detach().contiguous(), ubar.detach().contiguous()
+            first = plan.evaluate(xbar, ubar, zero_gains, torch.arange(b), x0.new_zeros(b), mu,
+                                  replay=True)
+    else:
+        xbar, ubar = _initial_controls(game, x0, warm_start)
+        xbar, ubar = xbar.detach(), ubar.detach()
+    if first is not None and bool(torch.isfinite(first.residual).all()):
+        state = _Iterate(xbar, ubar, first.P, first.a, first.Z, first.zeta,
+                         first.own_hessian, first.residual, first.mu, first.Pa)
+        l2_first = first.residual_l2
+    else:
+        # (A game that fails at its first iterate keeps the placeholder solution of
+        # expand_game, which the fused kernel does not build.)
+        sol, res, mu = expand_and_solve(game, xbar, ubar, mu, settings, workspace)
+        Pa = None if plan is None else torch.cat([sol.P, sol.a.unsqueeze(-1)], dim=-1)
+        P, a = (sol.P, sol.a) if Pa is None else (Pa[..., :-1], Pa[..., -1])
+        state = _Iterate(xbar, ubar, P, a, sol.Z, sol.zeta, sol.own_hessian, res, mu, Pa)
+        l2_first = l2_merit(sol, res)
+    if settings.merit == "l2":  # decisions on the l2 merit, convergence on the max
+        state.conv, state.res = state.res, l2_first
+    failed = ~torch.isfinite(state.res)
     iterations = torch.ones(b, dtype=torch.long, device=x0.device)
     stalled = torch.zeros(b, dtype=torch.bool, device=x0.device)
     forced = torch.zeros(b, dtype=torch.long, device=x0.device)
@@ -311,12 +338,11 @@ def _solve(
     # Residual ratios of the last two full steps (0: not a full step).
     ratio = x0.new_zeros(b)
     ratio_prev = x0.new_zeros(b)
-    # The current iterate and its LQ solution, kept per game.
-    state = _Iterate(xbar, ubar, sol.P, sol.a, sol.Z, sol.zeta, sol.own_hessian, res, mu)
 
     worse = torch.zeros(b, dtype=torch.long, device=x0.device)  # iterations in a row
     for k in range(settings.max_iterations - 1):
-        active = (state.res >= settings.tolerance) & ~failed & ~stalled
+        conv = state.res if state.conv is None else state.conv
+        active = (conv >= settings.tolerance) & ~failed & ~stalled
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
@@ -335,7 +361,7 @@ def _solve(
             rejected, pick, attempted = _line_search_round(
                 game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
                 force=may_force if K > 0 else None, workspace=workspace, force_from=F,
-                bold=_watchdog(worse[idx], settings),
+                bold=_watchdog(worse[idx], settings), plan=plan,
             )
             iterations[idx] += 1
             # The rate a full step achieved, as the full-step path below records it (so a
@@ -362,6 +388,7 @@ def _solve(
             missed, _, _ = _line_search_round(
                 game, x0, sidx.repeat_interleave(2), alpha, state, settings, group=2,
                 workspace=workspace, bar=(r * state.res[sidx]).repeat_interleave(2),
+                plan=plan,
             )
             took = torch.ones(b, dtype=torch.bool, device=x0.device)
             took[missed] = False
@@ -379,7 +406,7 @@ def _solve(
         full = x0.new_ones(idx.numel())
         before = state.res[idx].clone()
         rejected, _, _ = _line_search_round(
-            game, x0, idx, full, state, settings, workspace=workspace
+            game, x0, idx, full, state, settings, workspace=workspace, plan=plan
         )
         iterations[idx] += 1
         damped[idx] = False
@@ -406,13 +433,15 @@ def _solve(
                 game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace,
                 force_from=max(F - lo, 0),
                 bold=None if force is None else _watchdog(worse[rejected], settings),
+                plan=plan,
             )
             forced[rejected] += attempted.long()
             rejected = still
         stalled[rejected] = True
         worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
 
-    xbar, ubar, P, res = state.x, state.u, state.P, state.res
+    xbar, ubar, P = state.x, state.u, state.P
+    res = state.res if state.conv is None else state.conv
     Z, zeta = state.Z, state.zeta
     cov = ece_covariance(state.own, settings.temperature)
     converged = res < settings.tolerance
