@@ -30,6 +30,7 @@ from madg.learn.game_train import GameTrainSettings
 MODEL_FILE = "game_model.pt"
 METRICS_FILE = "metrics.csv"
 SETTINGS_FILE = "settings.json"
+ENCODER_FILE = "encoder.json"
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,7 @@ class TrainGameSettings:
     data: tyro.conf.Positional[Path]
     """Data file (its train split trains the game)."""
     out: Path
-    """Run directory: settings.json, game_model.pt and metrics.csv."""
+    """Run directory: settings.json, game_model.pt, metrics.csv (and encoder.json)."""
     train: Annotated[GameTrainSettings, tyro.conf.arg(name="")] = field(
         default_factory=GameTrainSettings)
     """The training settings (written resolved to settings.json)."""
@@ -51,6 +52,11 @@ class TrainGameSettings:
     sequential in time), so only "cpu" is accepted for now."""
     threads: int | None = None
     """torch CPU threads (default torch's)."""
+    encoder: bool = True
+    """After the cost, train the amortised embedding encoder of new agents' prefixes
+    (:mod:`madg.learn.game_encoder`, seeded by --seed; saved in game_model.pt, its
+    held-out errors in encoder.json); --no-encoder: the predictor starts from candidate
+    training embeddings instead."""
     overwrite: bool = False
     """Replace a model already in --out (else an error)."""
     progress: bool = True
@@ -157,6 +163,15 @@ def run_train_game(s: TrainGameSettings) -> int:
                 print(line)
 
         model = train_game_cost(data, resolved, log=log, on_epoch=on_epoch)
+    if s.encoder:
+        from madg.learn.game_encoder import EncoderSettings, train_embedding_encoder
+
+        enc = train_embedding_encoder(model, data, EncoderSettings(seed=resolved.seed),
+                                      log=None if s.progress else print)
+        model.encoder = enc.encoder
+        write_json(out / ENCODER_FILE, _jsonable(dataclasses.asdict(enc.metrics)))
+        print(f"encoder: held-out embedding mse {enc.metrics.holdout_mse:.4f} (the mean "
+              f"embedding's {enc.metrics.mean_embedding_mse:.4f})")
     save_game_model(model, out / MODEL_FILE)
     last = model.history[-1] if model.history else None
     print(f"trained {len(model.history)} epochs ({model.dynamics_name} dynamics, "

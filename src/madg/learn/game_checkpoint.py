@@ -1,8 +1,10 @@
 """A safe checkpoint of a trained learned game (:class:`madg.learn.game_train.GameModel`).
 
 The file holds only what ``torch.load(weights_only=True)`` accepts: state dicts of the
-cost networks and of a learned dynamics model, the training embeddings, and the cost
-spec, the training settings and the per-epoch metrics as plain dicts. Nothing is
+cost networks, of a learned dynamics model and of the amortised embedding encoder (when
+the model has one), the training embeddings, and the cost spec, the training settings
+and the per-epoch metrics as plain dicts. Version 1 files (written before the encoder)
+load with ``encoder=None``: the predictor then falls back to its candidate starts. Nothing is
 unpickled as code, so loading a file from elsewhere runs nothing. It is written to a
 temporary file in the same folder and renamed, so an interrupted save leaves the old
 file (or none), never half a file.
@@ -20,10 +22,12 @@ import torch
 from madg.errors import DataError
 from madg.game.dynamics import Dynamics, dynamics_by_name
 from madg.learn.game_cost import GameCostNet, GameCostSpec
+from madg.learn.game_encoder import encoder_from_state, encoder_state
 from madg.learn.game_train import EpochMetrics, GameModel, GameTrainSettings, LearnedDynamics
 
 FORMAT = "madg-game-model"
-VERSION = 1
+VERSION = 2
+"""2: the optional embedding encoder (``"encoder"``: None or its config and state)."""
 
 
 def game_model_state(model: GameModel) -> dict[str, Any]:
@@ -49,6 +53,7 @@ def game_model_state(model: GameModel) -> dict[str, Any]:
         "embeddings": model.embeddings.detach().cpu(),
         "settings": asdict(model.settings),
         "history": [asdict(h) for h in model.history],
+        "encoder": None if model.encoder is None else encoder_state(model.encoder),
     }
 
 
@@ -105,5 +110,8 @@ def load_game_model(path: Path, device: str | torch.device = "cpu") -> GameModel
     settings_d = dict(state["settings"])
     settings = _dataclass_from(GameTrainSettings, settings_d)
     history = [_dataclass_from(EpochMetrics, dict(h)) for h in state["history"]]
+    enc_state = state.get("encoder")  # absent in version 1
+    encoder = None if enc_state is None else encoder_from_state(enc_state).to(device)
     return GameModel(cost=net, dynamics=dyn, dynamics_name=str(d["name"]), dt=dt,
-                     embeddings=state["embeddings"], settings=settings, history=history)
+                     embeddings=state["embeddings"], settings=settings, history=history,
+                     encoder=encoder)

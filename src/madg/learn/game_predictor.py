@@ -1,11 +1,18 @@
 """Prediction by solving the learned game (issue 12, part 3).
 
-For the new agents of each episode: fit their embeddings on the observed steps 0..k by
-the equilibrium likelihood (networks frozen, all episodes at once: each embedding only
-affects its own episode and Adam is per coordinate, so this equals fitting them one by
-one), starting from the mean training embedding; then solve the learned game from x_k
+For the new agents of each episode: infer their embeddings from the observed steps 0..k,
+then solve the learned game from x_k
 with :func:`madg.solve.ilq.solve_game` (the full remaining horizon T - k, or a receding
 horizon as an option); the mean equilibrium is the prediction.
+
+The embeddings: with the model's amortised encoder (:mod:`madg.learn.game_encoder`, the
+default when the model has one) the encoder's embedding of the prefix is both the start
+and the mean of a Gaussian prior (scale: the encoder's held-out residuals at this k) of
+a short fit by the prefix's equilibrium likelihood; without an encoder (checkpoints
+written before it) the start is the most likely of ``candidates`` training embeddings
+and the fit is pulled to it by ``prior_weight``. The fit runs on all episodes at once
+(networks frozen; each embedding only affects its own episode and Adam is per
+coordinate, so this equals fitting them one by one).
 
 The fitting game: the observed prefix is continued by a zero-control rollout of
 ``pad`` steps (default: to the end of the episode) so that the game expanded around it
@@ -27,7 +34,7 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError
+from madg.errors import DataError, InvalidValueError
 from madg.evaluate.protocol import PredictionInfo
 from madg.game.dynamics import invert_controls
 from madg.learn.game_likelihood import game_log_likelihood
@@ -40,8 +47,18 @@ from madg.solve.ilq import GameSolution, SolverSettings, solve_game
 class GamePredictorSettings:
     """Settings of :class:`GamePredictor`."""
 
-    fit_steps: int = 30
-    """Adam steps fitting the new agents' embeddings."""
+    start: str = "auto"
+    """Where the embeddings start: "encoder" (the model's amortised encoder; the fit's
+    prior is Gaussian around it), "candidates" (the most likely training embedding,
+    pulled to by ``prior_weight``) or "auto" (the encoder when the model has one)."""
+    fit_steps: int | None = None
+    """Adam steps of the likelihood fit (None: 0 from the encoder, 30 from the
+    candidates; 0: the start is the embedding). Crossing val split, k = 10: the encoder
+    alone ADE 0.314; + 10 steps under its prior (weight 1) 0.377, (weight 30) 0.321;
+    candidates + 30 steps 0.500."""
+    encoder_prior: float = 1.0
+    """Weight of the encoder's Gaussian prior, 1/2 ||(e - e_enc) / std_k||^2 per agent,
+    against the prefix's log-likelihood summed over its k steps (1: the MAP estimate)."""
     fit_lr: float = 0.05
     """Adam learning rate of the fit."""
     embedding_weight: float = 0.1
@@ -56,9 +73,9 @@ class GamePredictorSettings:
     game's mean path from x_k with the starting embeddings, solved once) or "zero"
     (a zero-control rollout)."""
     prior_weight: float = 3.0
-    """Weight of a pull (||e - e_0||^2) of the fitted embeddings to their start (the
-    prefix's likelihood alone over-fits the first steps: crossing val ADE 0.630 without,
-    0.500 at 3, 0.502 at 10)."""
+    """Candidates' start: weight of a pull (||e - e_0||^2) of the fitted embeddings to
+    their start (the prefix's likelihood alone over-fits the first steps: crossing val
+    ADE 0.630 without, 0.500 at 3, 0.502 at 10)."""
     receding: int | None = None
     """Re-solve every this many steps (None: one solve of the whole remaining horizon)."""
     window: int | None = None
@@ -66,6 +83,13 @@ class GamePredictorSettings:
     solver: SolverSettings = field(
         default_factory=lambda: SolverSettings(max_iterations=30, tolerance=1e-3))
     """Settings of the learned-game solves."""
+
+    def __post_init__(self) -> None:
+        if self.start not in ("auto", "encoder", "candidates"):
+            raise InvalidValueError(f"start must be auto, encoder or candidates, got "
+                                    f"{self.start!r}")
+        if self.fit_steps is not None and self.fit_steps < 0:
+            raise InvalidValueError(f"fit_steps must be >= 0, got {self.fit_steps}")
 
 
 @dataclass
@@ -140,8 +164,19 @@ class GamePredictor:
                 raise DataError(f"no controls for the observed steps and dynamics "
                                 f"{info.dynamics!r} that cannot be inverted")
             latent = torch.zeros(E, k, N, model.control_dim, dtype=x.dtype, requires_grad=True)
+        use_encoder = self.uses_encoder()
+        steps = s.fit_steps if s.fit_steps is not None else (0 if use_encoder else 30)
+        prior_std = None
+        if use_encoder:
+            assert model.encoder is not None
+            with torch.no_grad():
+                e0 = model.encoder(x).float()
+            prior_std = model.encoder.prior_std(k).to(e0)
+            if steps == 0:
+                return e0
+        else:
+            e0 = model.mean_embedding().expand(E, N, -1).clone()
         pad = info.steps if s.pad is None else min(s.pad, info.steps)
-        e0 = model.mean_embedding().expand(E, N, -1).clone()
         zero_u = x.new_zeros(E, pad, N, model.control_dim)
         with torch.no_grad():  # the zero-control continuation of the prefix
             xs = [x[:, -1]]
@@ -155,7 +190,7 @@ class GamePredictor:
         if latent is None:
             assert controls is not None
             u_fixed = torch.cat([controls.float(), tail_u], dim=1)
-        if s.candidates > 0 and u_fixed is not None:
+        if not use_encoder and s.candidates > 0 and u_fixed is not None:
             e0 = self._best_candidates(xfit, u_fixed, k, goals, e0)
         if s.continuation == "equilibrium" and pad > 0:
             sol = self.solve(x[:, -1], e0, pad, goals)
@@ -168,7 +203,7 @@ class GamePredictor:
         cost = model.cost
         self.report.fit_losses = []
         with _frozen(cost, dyn):
-            for _ in range(s.fit_steps):
+            for _ in range(steps):
                 u_obs = latent if latent is not None else controls.float()  # type: ignore[union-attr]
                 u = torch.cat([u_obs, tail_u], dim=1)
                 lik = game_log_likelihood(cost, dyn.jacobians,  # type: ignore[attr-defined]
@@ -176,7 +211,10 @@ class GamePredictor:
                 lp = lik.log_prob[:, :k]
                 count = max(int(lik.ok.sum()) * k * N, 1)
                 loss = -lp.sum() / count + s.embedding_weight * embedding_loss(e)[0]
-                if s.prior_weight > 0:
+                if prior_std is not None:  # the encoder's Gaussian prior, per step
+                    z = (e - e0) / prior_std
+                    loss = loss + s.encoder_prior * 0.5 * (z ** 2).sum(-1).mean() / max(k, 1)
+                elif s.prior_weight > 0:
                     loss = loss + s.prior_weight * ((e - e0) ** 2).sum(-1).mean()
                 if latent is not None and isinstance(dyn, LearnedDynamics):
                     pred = dyn(x[:, :-1], latent)
@@ -188,6 +226,15 @@ class GamePredictor:
                 opt.step()
                 self.report.fit_losses.append(float(loss.detach()))
         return e.detach()
+
+    def uses_encoder(self) -> bool:
+        """Whether the embeddings start from the model's encoder (``start`` and whether
+        the model has one: a checkpoint without it falls back to the candidates)."""
+        has = self.model.encoder is not None
+        if self.settings.start == "encoder" and not has:
+            raise DataError("start='encoder' asked for, but the model has no embedding "
+                            "encoder (train one: madg.learn.game_encoder)")
+        return has and self.settings.start != "candidates"
 
     @torch.no_grad()
     def _best_candidates(self, xfit: Tensor, u: Tensor, k: int, goals: Tensor | None,

@@ -34,7 +34,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
@@ -47,6 +47,9 @@ from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
 from madg.learn.game_likelihood import Jacobians, game_log_likelihood
 from madg.learn.losses import embedding_loss
 from madg.learn.networks import DynamicsNet
+
+if TYPE_CHECKING:
+    from madg.learn.game_encoder import EmbeddingEncoder
 
 
 @dataclass(frozen=True)
@@ -197,6 +200,8 @@ class GameModel:
         embeddings: (E_train, N, d) embeddings of the training agents.
         settings: the training settings.
         history: per-epoch metrics.
+        encoder: the amortised embedding encoder of new agents' prefixes
+            (:func:`madg.learn.game_encoder.train_embedding_encoder`), or None.
     """
 
     cost: GameCostNet
@@ -206,6 +211,7 @@ class GameModel:
     embeddings: Tensor
     settings: GameTrainSettings
     history: list[EpochMetrics] = field(default_factory=list)
+    encoder: EmbeddingEncoder | None = None
 
     @property
     def learned_dynamics(self) -> bool:

@@ -1,0 +1,311 @@
+"""Amortised inference of a new agent's private embedding from an observed prefix
+(issue 12: guided cost learning's amortised inference).
+
+After the learned game is trained (:func:`madg.learn.game_train.train_game_cost`), a small
+encoder regresses each training agent's learned embedding from the states of steps
+0..k of its episode, over random k in [``min_observed``, ``max_observed``], so one
+encoder serves every k. The game's networks are frozen (only the encoder learns).
+
+Agent i's input is expressed in its own frame: origin at its first observed position
+p_i(0), first axis along its displacement over the prefix p_i(k) - p_i(0) (the heading;
+the x axis when it has not moved):
+
+    ego_t    = (R (p_i(t) - p_i(0)) / L, R v_i(t) / V, t / max_observed)
+    pair_tj  = (R (p_j(t) - p_i(t)) / L, R (v_j(t) - v_i(t)) / V, (1 + |.|^2)^-1/2)
+    static   = ((x_i(0) - mu) / sigma, (x_i(k) - mu) / sigma, k / max_observed)
+
+with v the finite-difference velocity of the positions, L and V the training data's
+position and velocity scales. The pairs are embedded by one MLP and summed over the
+other agents (permutation invariant, any N; zero for a lone agent), a GRU runs over the
+steps of [ego_t, sum_j phi(pair_tj)], and an MLP maps its last state and ``static`` to
+the embedding. The absolute states enter ``static`` because the learned cost sees them.
+
+``residual_std`` (per k, per entry) is the encoder's error on training episodes held
+out from its fit: the scale of the Gaussian prior N(encoder(prefix), diag(std^2)) of the
+predictor's likelihood fit (:class:`madg.learn.game_predictor.GamePredictor`).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor, nn
+
+from madg.data.dataset import Dataset
+from madg.errors import DataError
+
+if TYPE_CHECKING:
+    from madg.learn.game_train import GameModel
+
+PAIR_FEATURES = 5
+EGO_FEATURES = 5
+
+
+@dataclass(frozen=True)
+class EncoderSettings:
+    """Settings of :func:`train_embedding_encoder`."""
+
+    hidden: int = 64
+    """Width of the pair MLP, the GRU and the head."""
+    min_observed: int = 5
+    """Smallest k (steps 0..k observed) drawn in training."""
+    max_observed: int = 30
+    """Largest k drawn in training (k above it is cut to its last steps' window)."""
+    epochs: int = 400
+    """Passes over the encoder's training episodes (early-stopped)."""
+    patience: int = 40
+    """Epochs without a better held-out error before stopping."""
+    batch_size: int = 64
+    """Episodes per Adam step (all agents of each)."""
+    lr: float = 3e-3
+    """Adam learning rate."""
+    weight_decay: float = 1e-4
+    """Adam weight decay."""
+    holdout: float = 0.15
+    """Fraction of the training episodes held out for early stopping and the residual
+    scale (their embeddings are targets the encoder never fits)."""
+    seed: int = 0
+    """Seed of the initialisation, the held-out choice and the k draws."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.min_observed <= self.max_observed:
+            raise ValueError("need 1 <= min_observed <= max_observed")
+        if not 0.0 < self.holdout < 1.0:
+            raise ValueError("holdout must be in (0, 1)")
+        if self.epochs < 1 or self.batch_size < 1 or self.patience < 1:
+            raise ValueError("epochs, batch_size and patience must be >= 1")
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+        layers += [nn.Linear(a, b), nn.SiLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class EmbeddingEncoder(nn.Module):
+    """Embeddings (E, N, d) of the agents of observed states (E, k+1, N, n)."""
+
+    state_mean: Tensor
+    state_std: Tensor
+    scales: Tensor
+    residual_std: Tensor
+
+    def __init__(self, state_dim: int, embedding_dim: int, dt: float, hidden: int = 64,
+                 min_observed: int = 5, max_observed: int = 30,
+                 position: tuple[int, int] = (0, 1)) -> None:
+        super().__init__()
+        self.state_dim, self.embedding_dim, self.dt = state_dim, embedding_dim, dt
+        self.hidden, self.min_observed, self.max_observed = hidden, min_observed, max_observed
+        self.position = (int(position[0]), int(position[1]))
+        self.pair = _mlp([PAIR_FEATURES, hidden, hidden])
+        self.gru = nn.GRU(EGO_FEATURES + hidden, hidden, batch_first=True)
+        self.head = _mlp([hidden + 2 * state_dim + 1, hidden, embedding_dim])
+        self.register_buffer("state_mean", torch.zeros(state_dim))
+        self.register_buffer("state_std", torch.ones(state_dim))
+        self.register_buffer("scales", torch.ones(2))  # L (positions), V (velocities)
+        self.register_buffer("residual_std", torch.ones(max_observed - min_observed + 1,
+                                                        embedding_dim))
+
+    def config(self) -> dict[str, Any]:
+        """The constructor's arguments (to rebuild it from a checkpoint)."""
+        return {"state_dim": self.state_dim, "embedding_dim": self.embedding_dim,
+                "dt": self.dt, "hidden": self.hidden, "min_observed": self.min_observed,
+                "max_observed": self.max_observed, "position": list(self.position)}
+
+    @torch.no_grad()
+    def fit_normalisation(self, states: Tensor) -> None:
+        """Scales from training states (E, T+1, N, n)."""
+        s = states.reshape(-1, self.state_dim).to(self.state_mean)
+        self.state_mean.copy_(s.mean(0))
+        self.state_std.copy_(s.std(0).clamp(min=1e-3))
+        p = states[..., list(self.position)].to(self.state_mean)
+        v = (p[:, 1:] - p[:, :-1]) / self.dt
+        self.scales.copy_(torch.stack([p.std().clamp(min=1e-3), v.std().clamp(min=1e-3)]))
+
+    def prior_std(self, k: int) -> Tensor:
+        """(d,) the held-out residual scale at k observed steps (clamped to the trained
+        range)."""
+        j = min(max(k, self.min_observed), self.max_observed) - self.min_observed
+        return self.residual_std[j]
+
+    def features(self, observed: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(E N, K, 5) ego steps, (E N, K, N-1, 5) pair steps and (E N, 2n+1) static
+        inputs of observed states (E, k+1, N, n); K = min(k, max_observed) + 1 (the
+        last steps)."""
+        E, k1, N, n = observed.shape
+        if n != self.state_dim:
+            raise DataError(f"the encoder was trained on states of {self.state_dim} entries, "
+                            f"the data has {n}")
+        x = observed.to(self.state_mean)[:, -(self.max_observed + 1):]
+        K = x.shape[1]
+        L, V = self.scales[0], self.scales[1]
+        p = x[..., list(self.position)]  # (E, K, N, 2)
+        v = torch.cat([torch.zeros_like(p[:, :1]), (p[:, 1:] - p[:, :-1]) / self.dt], dim=1)
+        if K > 1:
+            v[:, 0] = v[:, 1]
+        h = p[:, -1] - p[:, 0]  # (E, N, 2) heading
+        norm = h.norm(dim=-1, keepdim=True)
+        moved = norm > 1e-6 * L
+        h = torch.where(moved, h / norm.clamp(min=1e-12), torch.tensor([1.0, 0.0]).to(h))
+        R = torch.stack([h, torch.stack([-h[..., 1], h[..., 0]], -1)], dim=-2)  # (E, N, 2, 2)
+
+        def rot(a: Tensor) -> Tensor:  # a (E, K, N, ..., 2) -> agent i's frame
+            extra = a.ndim - 4
+            Ri = R.reshape(E, 1, N, *([1] * extra), 2, 2)
+            return (Ri @ a.unsqueeze(-1)).squeeze(-1)
+
+        t = torch.arange(K).to(x) / self.max_observed
+        ego = torch.cat([rot(p - p[:, :1]) / L, rot(v) / V,
+                         t.reshape(1, K, 1, 1).expand(E, K, N, 1)], dim=-1)
+        others = torch.tensor([[j for j in range(N) if j != i] for i in range(N)],
+                              dtype=torch.long).reshape(N, N - 1)
+        dp = p[:, :, others] - p.unsqueeze(3)  # (E, K, N, N-1, 2)
+        dv = v[:, :, others] - v.unsqueeze(3)
+        dpr, dvr = rot(dp) / L, rot(dv) / V
+        prox = (1 + (dpr ** 2).sum(-1, keepdim=True)).rsqrt()
+        pair = torch.cat([dpr, dvr, prox], dim=-1)
+        z = (x - self.state_mean) / self.state_std
+        kk = torch.full((E, N, 1), (K - 1) / self.max_observed).to(x)
+        static = torch.cat([z[:, 0], z[:, -1], kk], dim=-1)
+        return (ego.transpose(1, 2).reshape(E * N, K, EGO_FEATURES),
+                pair.transpose(1, 2).reshape(E * N, K, N - 1, PAIR_FEATURES),
+                static.reshape(E * N, -1))
+
+    def forward(self, observed: Tensor) -> Tensor:
+        E, _, N, _ = observed.shape
+        ego, pair, static = self.features(observed)
+        pooled = self.pair(pair).sum(2)  # (E N, K, H); zeros for a lone agent
+        _, hN = self.gru(torch.cat([ego, pooled], dim=-1))
+        out = self.head(torch.cat([hN[-1], static], dim=-1))
+        return out.reshape(E, N, self.embedding_dim).to(observed.dtype)
+
+
+@dataclass(frozen=True)
+class EncoderMetrics:
+    """The encoder's held-out errors (mean squared error per embedding entry)."""
+
+    epochs: int
+    """Epochs run (early stopping included)."""
+    best_epoch: int
+    holdout_mse: float
+    """Encoder, averaged over k in the trained range."""
+    mean_embedding_mse: float
+    """The mean training embedding as the guess (the negative control)."""
+    mse_by_k: dict[int, float] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+@dataclass
+class EncoderResult:
+    """The trained encoder and its held-out metrics."""
+
+    encoder: EmbeddingEncoder
+    metrics: EncoderMetrics
+
+
+def _prefix_mse(enc: EmbeddingEncoder, states: Tensor, target: Tensor, k: int) -> Tensor:
+    """(d,) mean squared error per entry at k."""
+    with torch.no_grad():
+        pred = enc(states[:, : k + 1])
+    return ((pred - target) ** 2).reshape(-1, target.shape[-1]).mean(0)
+
+
+def train_embedding_encoder(model: GameModel, data: Dataset,
+                            settings: EncoderSettings | None = None,
+                            log: Callable[[str], None] | None = None) -> EncoderResult:
+    """Train an :class:`EmbeddingEncoder` on the training split of ``data`` (the episodes
+    ``model`` was trained on, in order) to regress ``model.embeddings``; same seed, same
+    numbers. The game's networks are not touched."""
+    s = settings or EncoderSettings()
+    train = data.split_subset("train")
+    target = model.embeddings.detach().float()
+    if train.num_episodes != target.shape[0] or train.num_agents != target.shape[1]:
+        raise DataError(f"the model has embeddings of {target.shape[0]} episodes x "
+                        f"{target.shape[1]} agents, the data's training split "
+                        f"{train.num_episodes} x {train.num_agents}: not the data it was "
+                        f"trained on")
+    E = train.num_episodes
+    if E < 4:
+        raise DataError("the encoder needs at least 4 training episodes")
+    kmax = min(s.max_observed, train.horizon - 1)
+    kmin = min(s.min_observed, kmax)
+    states = train.states.float()
+    start = time.perf_counter()
+    gen = torch.Generator().manual_seed(s.seed)
+    with torch.random.fork_rng():
+        torch.manual_seed(s.seed)
+        enc = EmbeddingEncoder(train.state_dim, target.shape[-1], float(train.dt), s.hidden,
+                               kmin, kmax,
+                               getattr(model.dynamics, "position_indices", (0, 1))).float()
+    enc.fit_normalisation(states)
+    perm = torch.randperm(E, generator=gen)
+    n_hold = max(1, int(round(s.holdout * E)))
+    hold, fit = perm[:n_hold], perm[n_hold:]
+    ks_eval = sorted({kmin, (kmin + kmax) // 2, kmax, min(max(10, kmin), kmax)})
+    opt = torch.optim.Adam(enc.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+
+    def holdout_mse() -> float:
+        return float(torch.stack([_prefix_mse(enc, states[hold], target[hold], k).mean()
+                                  for k in ks_eval]).mean())
+
+    best, best_epoch, best_state = math.inf, -1, copy.deepcopy(enc.state_dict())
+    epoch = 0
+    for epoch in range(s.epochs):
+        order = fit[torch.randperm(fit.numel(), generator=gen)]
+        for chunk in torch.split(order, s.batch_size):
+            k = int(torch.randint(kmin, kmax + 1, (1,), generator=gen))
+            pred = enc(states[chunk, : k + 1])
+            loss = ((pred - target[chunk]) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        err = holdout_mse()
+        if err < best:
+            best, best_epoch, best_state = err, epoch, copy.deepcopy(enc.state_dict())
+        if log and epoch % 20 == 0:
+            log(f"encoder epoch {epoch}: held-out mse {err:.4f} (best {best:.4f})")
+        if epoch - best_epoch >= s.patience:
+            break
+    enc.load_state_dict(best_state)
+    with torch.no_grad():
+        for j, k in enumerate(range(kmin, kmax + 1)):
+            enc.residual_std[j] = _prefix_mse(enc, states[hold], target[hold], k).sqrt()
+    mean_guess = target[fit].reshape(-1, target.shape[-1]).mean(0)
+    mean_mse = float(((target[hold] - mean_guess) ** 2).mean())
+    by_k = {k: float(_prefix_mse(enc, states[hold], target[hold], k).mean()) for k in ks_eval}
+    metrics = EncoderMetrics(epochs=epoch + 1, best_epoch=best_epoch, holdout_mse=best,
+                             mean_embedding_mse=mean_mse, mse_by_k=by_k,
+                             seconds=time.perf_counter() - start)
+    if log:
+        log(f"encoder: held-out mse {best:.4f} against the mean embedding's {mean_mse:.4f} "
+            f"(epoch {best_epoch + 1} of {epoch + 1}, {metrics.seconds:.0f} s)")
+    enc.eval()
+    return EncoderResult(encoder=enc, metrics=metrics)
+
+
+def encoder_state(enc: EmbeddingEncoder) -> dict[str, Any]:
+    """The encoder as plain dicts and tensors (for ``torch.load(weights_only=True)``)."""
+    return {"config": enc.config(),
+            "state": {k: v.detach().cpu() for k, v in enc.state_dict().items()}}
+
+
+def encoder_from_state(state: dict[str, Any]) -> EmbeddingEncoder:
+    """Rebuild an encoder written by :func:`encoder_state`."""
+    c = dict(state["config"])
+    c["position"] = tuple(c["position"])
+    enc = EmbeddingEncoder(**c)
+    enc.load_state_dict(state["state"])
+    enc = enc.to(state["state"]["state_mean"].dtype)
+    enc.eval()
+    return enc
+
+
+def metrics_dict(m: EncoderMetrics) -> dict[str, Any]:
+    return asdict(m)
