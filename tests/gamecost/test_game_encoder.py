@@ -67,8 +67,8 @@ def test_encoding_is_permutation_invariant_over_the_others_and_serves_any_n() ->
     torch.testing.assert_close(swapped[:, 1:], out[:, [2, 1]])  # the others follow
     assert enc(x[:, :4, :1]).shape == (3, 1, 3)  # a lone agent
     assert enc(goal_seeking(E=2, T=8, N=4, seed=5).states[:, :5]).shape == (2, 4, 3)
-    # a longer prefix than trained uses its last max_observed + 1 steps
-    torch.testing.assert_close(enc(x), enc(x[:, -7:]))
+    # a longer prefix than trained uses its first max_observed + 1 steps
+    torch.testing.assert_close(enc(x), enc(x[:, :7]))
     # negative control: moving another agent changes agent 0's encoding
     moved = x[:, :7].clone()
     moved[:, :, 1, :2] += 1.0

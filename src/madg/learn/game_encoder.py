@@ -56,7 +56,9 @@ class EncoderSettings:
     min_observed: int = 5
     """Smallest k (steps 0..k observed) drawn in training."""
     max_observed: int = 30
-    """Largest k drawn in training (k above it is cut to its last steps' window)."""
+    """Largest k drawn in training (a longer prefix is cut to its first max_observed + 1
+    steps: the embedding is constant over the episode, and those are what it was trained
+    on)."""
     epochs: int = 400
     """Passes over the encoder's training episodes (early-stopped)."""
     patience: int = 40
@@ -138,12 +140,12 @@ class EmbeddingEncoder(nn.Module):
     def features(self, observed: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(E N, K, 5) ego steps, (E N, K, N-1, 5) pair steps and (E N, 2n+1) static
         inputs of observed states (E, k+1, N, n); K = min(k, max_observed) + 1 (the
-        last steps)."""
+        first steps)."""
         E, k1, N, n = observed.shape
         if n != self.state_dim:
             raise DataError(f"the encoder was trained on states of {self.state_dim} entries, "
                             f"the data has {n}")
-        x = observed.to(self.state_mean)[:, -(self.max_observed + 1):]
+        x = observed.to(self.state_mean)[:, : self.max_observed + 1]
         K = x.shape[1]
         L, V = self.scales[0], self.scales[1]
         p = x[..., list(self.position)]  # (E, K, N, 2)
