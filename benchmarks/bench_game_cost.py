@@ -32,7 +32,12 @@ from madg.data.dataset import Dataset
 from madg.data.io import load
 from madg.errors import DataError
 from madg.evaluate.baselines import BCSettings, ConstantVelocity, train_behaviour_cloning
-from madg.evaluate.protocol import EvaluationSettings, Predictor, evaluate_predictor
+from madg.evaluate.protocol import (
+    EvaluationSettings,
+    PredictionInfo,
+    Predictor,
+    evaluate_predictor,
+)
 from madg.learn.game_checkpoint import load_game_model, save_game_model
 from madg.learn.game_encoder import EncoderSettings, train_embedding_encoder
 from madg.learn.game_predictor import GamePredictor, GamePredictorSettings
@@ -54,6 +59,29 @@ def _score(name: str, predictor: Predictor, data: Dataset, k: int,
     print(f"{name:>28}: ADE {ev.ade:.3f}  FDE {ev.fde:.3f}  goal reach "
           f"{ev.goal_reach_rate}  {ev.runtime_s:.1f} s ({ev.num_episodes} episodes){extra}",
           flush=True)
+
+
+def _interaction(model: GameModel, data: Dataset, k: int, out: dict[str, Any]) -> None:
+    """How much the other agents move the learned game's predictions: the joint solve
+    against each agent's game solved alone with the same embeddings (test split)."""
+    te = torch.nonzero(data.split == 2).flatten()
+    obs = data.states[te, : k + 1]
+    E, _, N, n = obs.shape
+    info = PredictionInfo(observed=k, steps=data.horizon - k, dt=data.dt,
+                          dynamics=data.dynamics, scenario=data.scenario, episodes=te,
+                          controls=None if data.controls is None else data.controls[te, :k])
+    p = GamePredictor(model, GamePredictorSettings(), data=data)
+    goals = p._goals(info)
+    e = p.fit_embeddings(obs, info, goals)
+    joint = p.predict_from(obs, e, info.steps, goals)
+    alone = p.predict_from(obs.transpose(1, 2).reshape(E * N, k + 1, 1, n),
+                           e.reshape(E * N, 1, -1), info.steps,
+                           None if goals is None else goals.reshape(E * N, 1, -1))
+    alone = alone.reshape(E, N, -1, n).transpose(1, 2)
+    shift = float((joint[..., :2] - alone[..., :2]).norm(dim=-1).mean())
+    out["interaction_shift_m"] = shift
+    print(f"{'interaction':>28}: the others move the predicted paths by {shift:.3f} m on "
+          f"average (joint solve against each agent alone)", flush=True)
 
 
 def main() -> None:
@@ -136,6 +164,8 @@ def main() -> None:
         print("-- test split", flush=True)
     res["scores"] = {}
     _score("learned game", GamePredictor(model, ps, data=data), data, k, res["scores"])
+    if data.num_agents > 1:
+        _interaction(model, data, k, res["scores"]["learned game"])
     if model.encoder is not None:
         _score("learned game (candidates + fit)", GamePredictor(model, cand, data=data), data,
                k, res["scores"])
