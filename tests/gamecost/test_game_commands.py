@@ -39,6 +39,10 @@ def test_train_game_on_state_only_data_with_known_dynamics(tmp_path: Path, capsy
     assert all(torch.isfinite(torch.tensor(float(r["nll"]))) for r in rows)
     model = load_game_model(run / "game_model.pt")
     assert not model.learned_dynamics and len(model.history) == 2
+    assert model.encoder is not None  # trained by default, its held-out errors beside it
+    enc = json.loads((run / "encoder.json").read_text())
+    assert enc["holdout_mse"] >= 0 and enc["mean_embedding_mse"] >= 0
+    assert "held-out embedding mse" in out
     # a second run into the same folder needs --overwrite (one-line error otherwise)
     assert main(["train-game", str(path), "--out", str(run), *TINY]) == 1
     assert "--overwrite" in capsys.readouterr().err
@@ -58,6 +62,11 @@ def test_train_game_on_unknown_dynamics_learns_latent_controls(tmp_path: Path, c
     assert settings["dynamics"] == "learned" and settings["control_dim"] == 3
     model = load_game_model(run / "game_model.pt")
     assert model.learned_dynamics and model.control_dim == 3
+    assert main(["train-game", str(path), "--out", str(tmp_path / "plain"), "--no-encoder",
+                 "--control-dim", "3", *TINY]) == 0
+    plain = tmp_path / "plain"
+    assert load_game_model(plain / "game_model.pt").encoder is None
+    assert not (plain / "encoder.json").exists()
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 2 and all(float(r["dynamics"]) == float(r["dynamics"]) for r in rows)
     png = tmp_path / "cost.png"
