@@ -20,7 +20,7 @@ from madg.solve.ilq import SolverSettings
 from madg.testing import goal_seeking
 
 ENC = EncoderSettings(hidden=16, min_observed=4, max_observed=10, epochs=120, patience=30,
-                      batch_size=16, lr=1e-2, holdout=0.25)
+                      batch_size=16, lr=1e-2, holdout=0.25, likelihood_epochs=0)
 
 
 def _model_with_known_embeddings(seed: int = 0, shuffle: bool = False) -> tuple:
@@ -134,3 +134,39 @@ def test_predictor_uses_the_encoder_by_default_and_falls_back_without() -> None:
     model.encoder = None
     with pytest.raises(DataError, match="no embedding encoder"):
         GamePredictor(model, GamePredictorSettings(start="encoder")).uses_encoder()
+
+
+def _prefix_nll(model: GameModel, data, enc: EmbeddingEncoder, k: int) -> float:
+    """-log p per entry of the whole demonstrations of ``data`` with e = enc(prefix)."""
+    from madg.learn.game_likelihood import game_log_likelihood
+    from madg.learn.game_train import demonstrated_controls
+
+    x = data.states.float()
+    u = demonstrated_controls(data).float()
+    with torch.no_grad():
+        lik = game_log_likelihood(model.cost, model.jacobians(), x, u, enc(x[:, : k + 1]),
+                                  None, model.settings.temperature)
+    assert bool(lik.ok.all())
+    return float(-lik.log_prob.sum() / lik.log_prob.numel() / u.shape[-1])
+
+
+def test_likelihood_fine_tuning_lowers_the_held_out_episodes_nll() -> None:
+    """Fine-tuning the encoder through the game (its equilibrium likelihood of the whole
+    demonstrations) beats regression only on episodes neither saw; it starts from the
+    regression's encoder, and with zero epochs it is the regression."""
+    data = goal_seeking(E=120, T=12, N=2, seed=3, val=0.2, test=0.0)
+    model = train_game_cost(data, GameTrainSettings(epochs=15, hidden=16, embedding_dim=2,
+                                                    batch_size=16))
+    reg = train_embedding_encoder(model, data, ENC)
+    tuned = train_embedding_encoder(model, data, EncoderSettings(
+        **{**ENC.__dict__, "likelihood_epochs": 15, "likelihood_lr": 3e-3}))
+    m = tuned.metrics
+    assert reg.metrics.holdout_nll is None and m.likelihood_epochs == 15
+    assert m.regression_nll is not None and m.holdout_nll is not None
+    assert m.holdout_nll < m.regression_nll, m  # the encoder's own held-out episodes
+    val = data.split_subset("val")
+    before = _prefix_nll(model, val, reg.encoder, 6)
+    after = _prefix_nll(model, val, tuned.encoder, 6)
+    assert after < before - 0.01, (before, after)
+    # the game's networks are untouched and remain trainable
+    assert all(p.requires_grad for p in model.cost.parameters())

@@ -74,6 +74,16 @@ class EncoderSettings:
     scale (their embeddings are targets the encoder never fits)."""
     seed: int = 0
     """Seed of the initialisation, the held-out choice and the k draws."""
+    likelihood_epochs: int = 20
+    """Epochs of fine-tuning by the learned game's equilibrium likelihood after the
+    regression (0: regression only). Crossing val split, model seed 0: ADE at k = 5 / 10 /
+    20 0.397 / 0.314 / 0.203 by regression, 0.377 / 0.299 / 0.197 after 20 epochs."""
+    likelihood_weight: float = 0.1
+    """Weight of the regression term (the regulariser) in the fine-tuning loss."""
+    likelihood_lr: float = 1e-3
+    """Adam learning rate of the fine-tuning."""
+    likelihood_batch: int = 32
+    """Episodes per fine-tuning step (one LQ pass each)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_observed <= self.max_observed:
@@ -82,6 +92,10 @@ class EncoderSettings:
             raise ValueError("holdout must be in (0, 1)")
         if self.epochs < 1 or self.batch_size < 1 or self.patience < 1:
             raise ValueError("epochs, batch_size and patience must be >= 1")
+        if self.likelihood_epochs < 0 or self.likelihood_batch < 1:
+            raise ValueError("likelihood_epochs must be >= 0 and likelihood_batch >= 1")
+        if self.likelihood_weight < 0 or not self.likelihood_lr > 0:
+            raise ValueError("likelihood_weight must be >= 0 and likelihood_lr > 0")
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -202,6 +216,12 @@ class EncoderMetrics:
     """The mean training embedding as the guess (the negative control)."""
     mse_by_k: dict[int, float] = field(default_factory=dict)
     seconds: float = 0.0
+    regression_nll: float | None = None
+    """Held-out -log p per agent, step and control entry of the whole demonstrations
+    with the regression's embeddings (averaged over k); None: no fine-tuning."""
+    holdout_nll: float | None = None
+    """The same after the likelihood fine-tuning (its best epoch, kept)."""
+    likelihood_epochs: int = 0
 
 
 @dataclass
@@ -217,6 +237,78 @@ def _prefix_mse(enc: EmbeddingEncoder, states: Tensor, target: Tensor, k: int) -
     with torch.no_grad():
         pred = enc(states[:, : k + 1])
     return ((pred - target) ** 2).reshape(-1, target.shape[-1]).mean(0)
+
+
+def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset,
+                         states: Tensor, target: Tensor, fit: Tensor, hold: Tensor,
+                         ks_eval: list[int], s: EncoderSettings, gen: torch.Generator,
+                         log: Callable[[str], None] | None) -> tuple[float, float, int] | None:
+    """Fine-tune ``enc`` by the equilibrium likelihood of each fit episode's whole
+    demonstration with e = enc(prefix of k+1 steps), random k, plus ``likelihood_weight``
+    times the regression term; the game's networks frozen. Keeps the epoch of the best
+    held-out NLL (the regression's state included). Returns (NLL before, after, epochs
+    run), or None where the data has no controls to score (latent controls)."""
+    from madg.learn.game_likelihood import game_log_likelihood
+    from madg.learn.game_train import demonstrated_controls
+
+    controls = train.controls if model.learned_dynamics else demonstrated_controls(train)
+    if controls is None:
+        if log:
+            log("encoder: no demonstrated controls (latent controls): likelihood "
+                "fine-tuning skipped")
+        return None
+    u = controls.float()
+    goals = train.params["goal"].float() if model.settings.goal_conditioned else None
+    T, N, m = u.shape[1], u.shape[2], u.shape[3]
+    jac, tau = model.jacobians(), model.settings.temperature
+    kmin, kmax = enc.min_observed, enc.max_observed
+
+    def nll(idx: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        e = enc(states[idx, : k + 1])
+        lik = game_log_likelihood(model.cost, jac, states[idx], u[idx], e,
+                                  None if goals is None else goals[idx], tau)
+        count = int(lik.ok.sum()) * T * N * m
+        return -lik.log_prob.sum() / max(count, 1), e
+
+    def holdout_nll() -> float:
+        with torch.no_grad():
+            return float(sum(float(nll(hold, k)[0]) for k in ks_eval) / len(ks_eval))
+
+    frozen = [p for p in (*model.cost.parameters(),
+                          *getattr(model.dynamics, "parameters", lambda: [])())]
+    flags = [p.requires_grad for p in frozen]
+    for p in frozen:
+        p.requires_grad_(False)
+    try:
+        opt = torch.optim.Adam(enc.parameters(), lr=s.likelihood_lr)
+        before = best = holdout_nll()
+        best_state = copy.deepcopy(enc.state_dict())
+        for epoch in range(s.likelihood_epochs):
+            enc.train()
+            order = fit[torch.randperm(fit.numel(), generator=gen)]
+            for chunk in torch.split(order, s.likelihood_batch):
+                k = int(torch.randint(kmin, kmax + 1, (1,), generator=gen))
+                lik_loss, e = nll(chunk, k)
+                loss = lik_loss + s.likelihood_weight * ((e - target[chunk]) ** 2).mean()
+                if not torch.isfinite(loss):
+                    continue
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gn = torch.nn.utils.clip_grad_norm_(list(enc.parameters()), 1.0)
+                if torch.isfinite(gn):
+                    opt.step()
+            enc.eval()
+            err = holdout_nll()
+            if err < best:
+                best, best_state = err, copy.deepcopy(enc.state_dict())
+            if log and epoch % 5 == 0:
+                log(f"encoder likelihood epoch {epoch}: held-out nll {err:.4f} "
+                    f"(regression {before:.4f})")
+    finally:
+        for p, f in zip(frozen, flags, strict=True):
+            p.requires_grad_(f)
+    enc.load_state_dict(best_state)
+    return before, best, s.likelihood_epochs
 
 
 def train_embedding_encoder(model: GameModel, data: Dataset,
@@ -276,18 +368,30 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
         if epoch - best_epoch >= s.patience:
             break
     enc.load_state_dict(best_state)
+    enc.eval()
+    tuned = None
+    if s.likelihood_epochs > 0:
+        tuned = _likelihood_finetune(enc, model, train, states, target, fit, hold, ks_eval,
+                                     s, gen, log)
     with torch.no_grad():
         for j, k in enumerate(range(kmin, kmax + 1)):
             enc.residual_std[j] = _prefix_mse(enc, states[hold], target[hold], k).sqrt()
     mean_guess = target[fit].reshape(-1, target.shape[-1]).mean(0)
     mean_mse = float(((target[hold] - mean_guess) ** 2).mean())
     by_k = {k: float(_prefix_mse(enc, states[hold], target[hold], k).mean()) for k in ks_eval}
+    if tuned is not None:  # the fine-tuned encoder's own error
+        best = float(torch.tensor(list(by_k.values())).mean())
     metrics = EncoderMetrics(epochs=epoch + 1, best_epoch=best_epoch, holdout_mse=best,
                              mean_embedding_mse=mean_mse, mse_by_k=by_k,
-                             seconds=time.perf_counter() - start)
+                             seconds=time.perf_counter() - start,
+                             regression_nll=None if tuned is None else tuned[0],
+                             holdout_nll=None if tuned is None else tuned[1],
+                             likelihood_epochs=0 if tuned is None else tuned[2])
     if log:
         log(f"encoder: held-out mse {best:.4f} against the mean embedding's {mean_mse:.4f} "
-            f"(epoch {best_epoch + 1} of {epoch + 1}, {metrics.seconds:.0f} s)")
+            f"(epoch {best_epoch + 1} of {epoch + 1}, {metrics.seconds:.0f} s)"
+            + ("" if tuned is None else f"; held-out nll {tuned[1]:.4f} after likelihood "
+               f"fine-tuning ({tuned[0]:.4f} by regression)"))
     enc.eval()
     return EncoderResult(encoder=enc, metrics=metrics)
 
