@@ -20,6 +20,12 @@ other agents (permutation invariant, any N; zero for a lone agent), a GRU runs o
 steps of [ego_t, sum_j phi(pair_tj)], and an MLP maps its last state and ``static`` to
 the embedding. The absolute states enter ``static`` because the learned cost sees them.
 
+After the regression, ``likelihood_epochs`` of fine-tuning train the encoder through the
+game: the learned game's equilibrium likelihood of each training episode's whole
+demonstration with e = encoder(prefix), random k, plus a small regression term (the
+regression target is not aligned with prediction error: embedding directions differ in
+how much they move the equilibrium). The best held-out NLL's state is kept.
+
 ``residual_std`` (per k, per entry) is the encoder's error on training episodes held
 out from its fit: the scale of the Gaussian prior N(encoder(prefix), diag(std^2)) of the
 predictor's likelihood fit (:class:`madg.learn.game_predictor.GamePredictor`).
