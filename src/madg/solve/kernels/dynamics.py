@@ -23,6 +23,28 @@ DOUBLE_INTEGRATOR, UNICYCLE = DoubleIntegrator.kernel_code, Unicycle.kernel_code
 """Model codes of the kernels (the built-in dynamics, forward Euler)."""
 
 
+@numba.njit(cache=True, nogil=True)
+def step_agents(x: np.ndarray, u: np.ndarray, models: np.ndarray, dts: np.ndarray,
+                x_start: np.ndarray, u_start: np.ndarray) -> None:
+    """One forward-Euler step of every agent's built-in model, in place: the joint state
+    x (n,) under the joint control u (M,); each agent has 4 states and 2 controls from
+    ``x_start`` / ``u_start`` (the rollouts of :mod:`.rollout` and :mod:`.fused`)."""
+    for i in range(models.shape[0]):
+        o, c, dt = x_start[i], u_start[i], dts[i]
+        a0, a1 = u[c], u[c + 1]
+        if models[i] == DOUBLE_INTEGRATOR:
+            x[o] += dt * x[o + 2]
+            x[o + 1] += dt * x[o + 3]
+            x[o + 2] += dt * a0
+            x[o + 3] += dt * a1
+        else:
+            v, th = x[o + 2], x[o + 3]
+            x[o] += dt * (v * np.cos(th))
+            x[o + 1] += dt * (v * np.sin(th))
+            x[o + 2] += dt * a0
+            x[o + 3] += dt * a1
+
+
 def builtin_dynamics(game: Any) -> tuple[np.ndarray, ...] | None:
     """The kernels' description of a game whose agents all have models the kernels know
     (a class that declares ``kernel_code`` itself: a subclass, which may change the

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from madg.solve.kernels.dynamics import DOUBLE_INTEGRATOR, builtin_dynamics
+from madg.solve.kernels.dynamics import DOUBLE_INTEGRATOR, builtin_dynamics, step_agents
 from madg.solve.kernels.features import add_features, describe_costs
 from madg.solve.kernels.lq_pass import LANES, sparse_columns
 from madg.solve.kernels.lq_step import lq_step
@@ -161,20 +161,7 @@ def _evaluate_py(
                     us[q, t, j] = s
                     if not np.isfinite(s):
                         broke = True
-                for i in range(N):
-                    o, c, dt = x_start[i], u_start[i], dts[i]
-                    a0, a1 = us[q, t, c], us[q, t, c + 1]
-                    if models[i] == DOUBLE_INTEGRATOR:
-                        x[o] += dt * x[o + 2]
-                        x[o + 1] += dt * x[o + 3]
-                        x[o + 2] += dt * a0
-                        x[o + 3] += dt * a1
-                    else:
-                        v, th = x[o + 2], x[o + 3]
-                        x[o] += dt * (v * np.cos(th))
-                        x[o + 1] += dt * (v * np.sin(th))
-                        x[o + 2] += dt * a0
-                        x[o + 3] += dt * a1
+                step_agents(x, us[q, t], models, dts, x_start, u_start)
                 for k in range(n):
                     xs[q, t + 1, k] = x[k]
             for t in range(T + 1):

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from madg.solve.kernels.dynamics import DOUBLE_INTEGRATOR, builtin_dynamics
+from madg.solve.kernels.dynamics import builtin_dynamics, step_agents
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 
 
@@ -44,7 +44,6 @@ def _rollout_feedback_py(
     K = index.shape[0]
     T, M = ubar.shape[1], ubar.shape[2]
     n = x0.shape[1]
-    N = models.shape[0]
     for q in numba.prange(K):
         g = index[q]
         al = alpha[q]
@@ -58,20 +57,7 @@ def _rollout_feedback_py(
                 for k in range(n):
                     s -= P[g, t, j, k] * (x[k] - xbar[g, t, k])
                 us[q, t, j] = s
-            for i in range(N):
-                o, c, dt = x_start[i], u_start[i], dts[i]
-                a0, a1 = us[q, t, c], us[q, t, c + 1]
-                if models[i] == DOUBLE_INTEGRATOR:
-                    x[o] += dt * x[o + 2]
-                    x[o + 1] += dt * x[o + 3]
-                    x[o + 2] += dt * a0
-                    x[o + 3] += dt * a1
-                else:
-                    v, th = x[o + 2], x[o + 3]
-                    x[o] += dt * (v * np.cos(th))
-                    x[o + 1] += dt * (v * np.sin(th))
-                    x[o + 2] += dt * a0
-                    x[o + 3] += dt * a1
+            step_agents(x, us[q, t], models, dts, x_start, u_start)
             for k in range(n):
                 xs[q, t + 1, k] = x[k]
 
