@@ -133,3 +133,22 @@ def test_full_baseline_job_adds_the_k_curve_and_the_shift_tests() -> None:
     for name in SHIFTS:
         assert res.summary(f"shift:{name}", "ade:constant_velocity")[0] > 0
     assert len(res.episodes["constant_velocity"]["ade"][0]) > 0
+
+
+def test_pooled_seed_spread_is_over_seeds_not_data_sets() -> None:
+    """Two data sets of different difficulty, two seeds that agree on each: the pooled
+    seed spread is zero (it was the spread of four per-run means, mixing data sets)."""
+    from madg.evaluate.study.intervals import fmt_spread
+    from madg.evaluate.study.results import Results
+    from madg.evaluate.study.run import pool_data_seeds
+
+    parts = []
+    for level in (0.2, 0.6):
+        r = Results()
+        for _ in range(2):
+            r.add("m", "ade", level)
+            r.add_episodes("m", "ade", [level] * 5)
+        parts.append(r)
+    pooled = pool_data_seeds(parts)
+    assert fmt_spread(pooled, "m", "ade") == "± 0.000 (n=2)"
+    assert fmt_spread(parts[0], "m", "ade") == "± 0.000 (n=2)"

@@ -171,19 +171,63 @@ def evaluate(s: EvaluateSettings) -> int:
         fitted = fit_method(name, data, k, s.seed)
         settings[name] = fitted.settings
         evs.append(evaluate_predictor(fitted.predictor, data, ev_s, name))
-    table = Table(title=f"madg evaluate ({s.split} split, k = {k})")
+    stats = interval_summary(evs, data, s.split)
+    table = Table(title=f"madg evaluate ({s.split} split, k = {k}; 95 % intervals over "
+                        f"its episodes)")
     for col in ("method", "ADE", "FDE", "collision", "goal reach"):
         table.add_column(col)
     for ev in evs:
-        table.add_row(ev.method, f"{ev.ade:.3f}", f"{ev.fde:.3f}",
-                      "-" if ev.collision_rate is None else f"{ev.collision_rate:.3f}",
-                      "-" if ev.goal_reach_rate is None else f"{ev.goal_reach_rate:.3f}")
+        iv = stats["intervals"].get(ev.method, {})
+        table.add_row(ev.method, *(_cell(iv.get(m)) for m in
+                                   ("ade", "fde", "collision", "goal_reach")))
     Console().print(table)
+    if stats["comparisons"]:
+        cmp = Table(title=f"{evs[0].method} (a) against each method (b): paired ADE "
+                          f"difference a - b")
+        for col in ("b", "a - b [95 %]", "verdict"):
+            cmp.add_column(col)
+        for row in stats["comparisons"]:
+            cmp.add_row(row["against"], row["value"], row["verdict"])
+        Console().print(cmp)
     write_json(out, {"settings": {k2: str(v) for k2, v in vars(s).items()},
                      "method_settings": settings,
-                     "results": [ev.metrics() for ev in evs]})
+                     "results": [ev.metrics() for ev in evs], **stats})
     print(f"wrote {out}")
     return 0
+
+
+def _cell(iv: list[float] | None) -> str:
+    return "-" if iv is None else f"{iv[0]:.3f} [{iv[1]:.3f}, {iv[2]:.3f}]"
+
+
+def interval_summary(evs: list[Any], data: Any, split: str) -> dict[str, Any]:
+    """Per-episode values of each evaluation, the 95 % interval of each metric's mean
+    ([estimate, low, high]: bootstrap over the episodes, Wilson's for proportions) and the
+    first method against each other one (paired ADE difference and verdict)."""
+    import torch
+
+    from madg.evaluate import statistics as S
+    from madg.evaluate.study.intervals import episode_metrics, values_interval
+
+    episodes = {ev.method: episode_metrics(ev, data, split) for ev in evs}
+    intervals: dict[str, dict[str, list[float]]] = {}
+    for method, metrics in episodes.items():
+        for metric, vals in metrics.items():
+            if metric in ("collision_excess", "data_goal_reach") or not vals:
+                continue
+            iv = values_interval(torch.tensor(vals, dtype=torch.float64), metric)
+            intervals.setdefault(method, {})[metric] = [
+                float(iv.estimate), float(iv.low), float(iv.high)]
+    comparisons = []
+    first = episodes[evs[0].method].get("ade") if evs else None
+    for ev in evs[1:]:
+        other = episodes[ev.method].get("ade")
+        if first and other and len(other) == len(first):
+            c = S.compare(first, other)
+            comparisons.append({"against": ev.method, "measure": "ADE difference (a - b)",
+                                "value": S.format_interval(c.difference),
+                                "verdict": str(c.verdict)})
+    return {"episodes": episodes, "intervals": intervals, "comparisons": comparisons}
 
 
 COMMANDS = {

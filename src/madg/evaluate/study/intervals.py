@@ -23,13 +23,13 @@ from madg.evaluate.study.results import Results
 COLLISION_BAND = 0.05
 
 
-def episode_metrics(ev: Any, data: Dataset) -> dict[str, list[float]]:
-    """Per-episode values of an Evaluation on the test split of ``data``: ADE, FDE,
+def episode_metrics(ev: Any, data: Dataset, split: str = "test") -> dict[str, list[float]]:
+    """Per-episode values of an Evaluation on the ``split`` of ``data``: ADE, FDE,
     collision (0/1, the prediction's minus the data's as ``collision_excess``) and the
     fraction of agents reaching their goals."""
     from madg.evaluate.protocol import EvaluationSettings, collision_radius, select_split
 
-    test = data.subset(select_split(data, "test"))
+    test = data.subset(select_split(data, split))
     if test.num_episodes != ev.num_episodes:  # evaluated on another split: no intervals
         return {}
     pred, target = ev.predicted.to(torch.float64), ev.target.to(torch.float64)
@@ -55,21 +55,27 @@ def episode_values(res: Results, method: str, metric: str) -> Tensor | None:
     return torch.tensor(per_seed, dtype=torch.float64).mean(0)
 
 
-#: Per-episode 0/1 metrics (seed-averaged): their rate's interval is Wilson's score
-#: interval, which keeps a width where the bootstrap of a sample without (or with only)
-#: events collapses to a point.
-INDICATORS = ("collision",)
+#: Per-episode proportions (a 0/1 collision, the fraction of an episode's agents reaching
+#: their goals; seed-averaged): their rate's interval is Wilson's score interval with the
+#: episode as the trial, which keeps a width where the bootstrap of a sample without (or
+#: with only) events collapses to a point, and is conservative for a fraction of
+#: several agents (its variance is at most p (1 - p)).
+PROPORTIONS = ("collision", "goal_reach", "data_goal_reach")
 
 
-def interval(res: Results, method: str, metric: str) -> S.Interval | None:
-    x = episode_values(res, method, metric)
-    if x is None:
-        return None
-    if metric in INDICATORS:
+def values_interval(x: Tensor, metric: str) -> S.Interval:
+    """The 95 % interval of the mean of per-episode values ``x`` (E,) of ``metric``:
+    Wilson's for a proportion (:data:`PROPORTIONS`), else the percentile bootstrap."""
+    if metric in PROPORTIONS:
         low, high = S.wilson_interval(float(x.sum()), float(x.numel()))
         return S.Interval(estimate=x.mean(), low=torch.tensor(low, dtype=x.dtype),
                           high=torch.tensor(high, dtype=x.dtype), level=0.95)
     return S.percentile_interval(x)
+
+
+def interval(res: Results, method: str, metric: str) -> S.Interval | None:
+    x = episode_values(res, method, metric)
+    return None if x is None else values_interval(x, metric)
 
 
 def fmt_interval(res: Results, method: str, metric: str) -> str:
@@ -85,7 +91,14 @@ def fmt_interval(res: Results, method: str, metric: str) -> str:
 
 
 def fmt_spread(res: Results, method: str, metric: str) -> str:
-    vals = res.values.get(method, {}).get(metric)
+    """"± 0.012 (n=3)": the standard deviation over seeds of the per-seed means over all
+    the test episodes (of every data set, where several are pooled, so that a seed's
+    mean spans the same episodes as the interval), else of the per-seed values."""
+    per_seed = res.episodes.get(method, {}).get(metric)
+    if per_seed and len({len(v) for v in per_seed}) == 1 and per_seed[0]:
+        vals = [sum(v) / len(v) for v in per_seed]
+    else:
+        vals = res.values.get(method, {}).get(metric, [])
     if not vals:
         return "–"
     sp = S.seed_spread(vals)

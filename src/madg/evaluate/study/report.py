@@ -100,10 +100,12 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
         "", f"Tuning: {HYGIENE}", "",
         "## Held-out agents (test split)", "",
         "Intervals: 95 % percentile bootstrap over the test episodes (4000 resamples), "
-        "each episode's value averaged over the seeds first; the seed spread is the "
-        "standard deviation of the per-seed means."
-        + (" Pooled over the data sets: the test episodes of all of them, the seeds of "
-           "all (each data set's table follows)." if parts else ""), "",
+        "each episode's value averaged over the seeds first; goal reach and collision: "
+        "Wilson's score interval with the episode as the trial. The seed spread is the "
+        "standard deviation of the per-seed means over the test episodes."
+        + (" Pooled over the data sets: the test episodes of all of them; a seed's mean "
+           "spans seed i's runs on every data set (each data set's table follows)."
+           if parts else ""), "",
         *_method_rows(res)]
     for j, part in enumerate(parts or []):
         lines += ["", f"### Data set {j} (generator seed {s.seed + j}) alone", "",
