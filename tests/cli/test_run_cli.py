@@ -29,7 +29,7 @@ def test_madg_run_quick_writes_report(tmp_path: Path) -> None:
     for row in metrics["rows"]:
         assert {"method", "metric", "mean", "std", "seeds"} <= set(row)
     for fig in ("fig2_episode", "fig3_all_episodes", "fig4_losses", "fig5_predictions",
-                "error_by_horizon", "adaptation_k"):
+                "fig5_learned_game", "fig5_inverse_game", "error_by_horizon", "adaptation_k"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000
     assert json.loads((out / "settings.json").read_text())["study"]["quick"] is True
     # An existing report is not overwritten without --overwrite.

@@ -201,6 +201,27 @@ def _in_sample(model: Any, data: Dataset, s: StudySettings, res: Results, method
     res.add(method, "fde_in_sample", ev.fde)
 
 
+#: Methods whose predictions of the first test episodes the report draws (Fig. 5 of
+#: the learned game beside the ceiling's; madg's policy model has its run's Fig. 5).
+FIGURE_METHODS = ("learned_game", "inverse_game")
+FIGURE_EPISODES = 4
+
+
+def figure_data(ev: Any, data: Dataset, episodes: int = FIGURE_EPISODES) -> dict[str, Any]:
+    """Fig. 5's data of an evaluation on the test split: its first ``episodes`` episodes'
+    true states and the prediction after the k observed steps (observed steps prepended,
+    so that the prediction starts at x_k)."""
+    from madg.evaluate.protocol import select_split
+
+    test = data.subset(select_split(data, "test"))
+    e = min(episodes, test.num_episodes)
+    states = test.states[:e].detach().cpu()
+    k = int(ev.observed)
+    predicted = torch.cat([states[:, : k + 1], ev.predicted[:e].detach().cpu().to(
+        states.dtype)], dim=1)
+    return {"states": states, "predicted": predicted, "observed": k, "split": "test"}
+
+
 def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
     """Fit and evaluate one method other than madg's model (seed ``s.seed + key.seed``
     where it trains) on the test split (:func:`madg.evaluate.study.methods.fit_method`);
@@ -226,6 +247,8 @@ def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
             predictor, data, "test", start=s.observed, quantity="velocity").mean()))
     if name == "inverse_game":
         _inverse_recovery(predictor, data, res)
+    if key.seed == 0 and key.data == 0 and name in FIGURE_METHODS:
+        res.figures[name] = figure_data(ev, data)
     if key.seed == 0 and key.data == 0:
         ks = curve_ks(s, data)
         for kk in ks if name not in K_FITTED else [k for k in ks if k == s.observed]:

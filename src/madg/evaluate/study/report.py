@@ -26,6 +26,10 @@ def figures(data: Dataset, out: Path, res: Results, main_runs: Sequence[Path]) -
     pdata.plot_all(data, fig / "fig3_all_episodes.png")
     if main_runs:
         plearn.plot_run(main_runs[0], fig)
+    for method, pred in res.figures.items():
+        plearn.plot_predictions(pred, fig / f"fig5_{method}.png",
+                                f"{method}: predicted against true (test, k = "
+                                f"{pred['observed']})")
     preport.plot_error_by_horizon(res.curves, fig / "error_by_horizon.png")
     if any("adaptation_k" in cs for cs in res.curves.values()):
         preport.plot_adaptation(res.curves, fig / "adaptation_k.png")

@@ -69,6 +69,10 @@ class Results:
     """Resolved settings of each method's fit (name -> JSON-ready settings)."""
     cpu: dict[str, float] = field(default_factory=dict)
     """CPU seconds of each job (one torch thread), by the job's name."""
+    figures: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per method, Fig. 5's data of its first test episodes (seed 0, first data set):
+    ``states``, ``predicted`` (E, T + 1, N, n; the observed steps then the prediction),
+    ``observed`` and ``split`` (:func:`madg.plotting.learn.plot_predictions`)."""
 
     def merge(self, other: Results) -> None:
         """Append another job's values, curves, notes and stage times."""
@@ -85,6 +89,7 @@ class Results:
         self.stages.update(other.stages)
         self.settings.update(other.settings)
         self.cpu.update(other.cpu)
+        self.figures.update(other.figures)
 
     def add(self, method: str, metric: str, value: float | None) -> None:
         if value is None or (isinstance(value, float) and math.isnan(value)):
