@@ -215,3 +215,29 @@ def test_prior_goals_lie_ahead_at_the_populations_distance():
     alone = straight_line_data(episodes=3, horizon=20, split=[2, 2, 2])
     g2 = prior_goals(alone, alone.states[:, : k + 1])
     torch.testing.assert_close(g2, alone.states[:, -1, :, :2])  # straight lines: exact
+
+
+def test_prior_start_reuses_the_inverse_games_prior_and_beats_the_heading_rule():
+    """MA-IRL's goal learning starts from the inverse games' empirical prior: on held-out
+    crossing agents after k = 10 steps its goals lie nearer the true ones than the
+    heading rule's, and its weights are the prior's mean; a data set without training
+    parameters has no prior (None: the heading rule is used)."""
+    from madg.data.generate import GenerateSettings, generate
+    from madg.evaluate.baselines.mairl_predictor import prior_goals, prior_start
+    from madg.inverse.known import empirical_prior
+
+    data = generate(GenerateSettings(scenario="crossing", episodes=40, seed=5))
+    k = 10
+    held = torch.nonzero(data.split != 0).flatten()
+    obs = data.states[held, : k + 1]
+    start = prior_start(data, obs)
+    assert start is not None
+    goals, weights = start
+    true = data.params["goal"][held].to(goals)
+    err_prior = (goals - true).norm(dim=-1).median()
+    err_heading = (prior_goals(data, obs) - true).norm(dim=-1).median()
+    assert err_prior < err_heading and err_prior < 0.5  # 0.37 m against 0.41 m
+    mean_w = empirical_prior(data, k).mean[2:].exp()
+    torch.testing.assert_close(weights, mean_w.to(weights).expand_as(weights))
+    no_params = data.subset(held)  # no training split: no prior
+    assert prior_start(no_params, no_params.states[:, : k + 1]) is None

@@ -91,6 +91,30 @@ def prior_goals(data: Dataset, observed: Tensor, split: str = "train") -> Tensor
     return p + dist * unit
 
 
+def prior_start(data: Dataset, observed: Tensor) -> tuple[Tensor, Tensor] | None:
+    """The inverse games' empirical prior (:func:`madg.inverse.known.empirical_prior`,
+    the training split's true parameters with each goal in its agent's initial frame) as
+    MA-IRL's start for agents observed for k steps (E, k+1, N, n): its mean goal placed
+    in each agent's initial frame (E, N, 2) and its mean weights exp(mean log w)
+    (E, N, K); None where the data set has no known scenario or no training parameters."""
+    from madg.errors import DataError
+    from madg.inverse.known import empirical_prior
+    from madg.inverse.prior import from_frame, initial_frames
+
+    k = observed.shape[1] - 1
+    try:
+        prior = empirical_prior(data, k)
+    except DataError:
+        return None
+    obs = observed.to(torch.float64)
+    origin, axis = initial_frames(obs, torch.isfinite(obs).all(-1), data.dynamics)
+    E, _, N, _ = observed.shape
+    mean = prior.mean.to(torch.float64)
+    goals = from_frame(mean[:2].expand(E, N, 2), origin, axis)
+    weights = mean[2:].exp().expand(E, N, -1).clone()
+    return goals.to(observed), weights.to(observed)
+
+
 @dataclass(frozen=True, eq=False)
 class MAIRLPredictor:
     """MA-IRL as an online predictor: for each episode, fit its agents' weights (and
@@ -115,7 +139,11 @@ class MAIRLPredictor:
     (plain MA-IRL given that goal: the prior work's blind spot) or "true" (plain MA-IRL
     given the true goals: privileged)."""
     initial_weights: tuple[float, ...] | None = None
-    """Starting weights of every agent (default all ones)."""
+    """Starting weights of every agent (default: the prior's, else all ones)."""
+    start: str = "prior"
+    """Where the goals and weights start: "prior" (the inverse games' empirical prior of
+    the training split, :func:`prior_start`; the heading rule where the data set has no
+    training parameters) or "heading" (:func:`prior_goals` and ``initial_weights``)."""
     match_data: bool = True
     """Sample the model's rollouts as the data were generated (mode, window, noise, read
     from the data's settings) instead of as ``settings.rollout`` says."""
@@ -123,6 +151,8 @@ class MAIRLPredictor:
     def __post_init__(self) -> None:
         if self.goals not in ("learn", "prior", "true"):
             raise InvalidValueError(f"unknown goals {self.goals!r}; choose learn, prior or true")
+        if self.start not in ("prior", "heading"):
+            raise InvalidValueError(f"unknown start {self.start!r}; choose prior or heading")
 
     def __call__(self, observed: Tensor, info: PredictionInfo) -> Tensor:
         E, k1, N, n = observed.shape
@@ -136,12 +166,13 @@ class MAIRLPredictor:
         make = dataset_game_builder(self.data, info.episodes)
         episodes = info.episodes
 
+        start = prior_start(self.data, observed) if self.start == "prior" else None
         goals: Tensor | None = None
         if "goal" in self.data.params:
             if self.goals == "true":
                 goals = self.data.params["goal"][episodes].to(observed)
             else:
-                goals = prior_goals(self.data, observed)
+                goals = start[0] if start is not None else prior_goals(self.data, observed)
         K = int(self.data.params["weights"].shape[-1]) if "weights" in self.data.params else 3
         init = list(self.initial_weights or (1.0,) * K)
         fixed = self.settings.fixed_features
@@ -151,6 +182,8 @@ class MAIRLPredictor:
             init.append(effort)
             fixed = (*fixed, "control_effort")
         w0 = torch.tensor(init, dtype=observed.dtype).expand(E, N, -1).clone()
+        if start is not None and self.initial_weights is None and start[1].shape[-1] == K:
+            w0[..., :K] = start[1]
         rollout = self.settings.rollout
         if self.match_data:
             noise, tau = generation_noise(self.data)
