@@ -25,13 +25,16 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from madg.game.game import Game
 from madg.solve.differentiable import differentiable_expansion, solve_regularized
 from madg.solve.ilq import GameSolution, SolverSettings, solve_game, total_costs
-from madg.solve.lq import ece_covariance
+from madg.solve.kernels.lq_adjoint import lq_adjoint, lq_record
+from madg.solve.kernels.runtime import kernel_available
+from madg.solve.lq import LQGame, ece_covariance, homogeneous_stage
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,10 @@ class AdjointSettings:
     policies: bool = True
     """Also differentiate the gains, offsets, covariances and values (one more torch
     expansion and LQ solve at the equilibrium); else those fields are detached."""
+    compiled: bool = True
+    """On the CPU (float64 or float32, kernels on), run the LQ recursion's adjoint and the
+    rollout's in compiled form (:class:`_CompiledAdjoint`); else (or on CUDA) the torch
+    reference: vector-Jacobian products through the torch step F."""
 
 
 def _tensors(obj: Any, depth: int = 0) -> list[Tensor]:
@@ -127,6 +134,186 @@ class _AdjointHook:
         return torch.where(torch.isfinite(w).all(1, keepdim=True), w, g)
 
 
+_LQ_FIELDS = ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T")
+
+
+class _CompiledAdjoint:
+    """The backward pass of the equilibrium with the LQ recursion and the rollout reversed
+    in compiled form: one torch expansion at z* (in the graph), the LQ recursion recorded
+    once (numba), then per vector-Jacobian product v -> (dF/dz)'v, v'dF/dtheta: the
+    rollout's adjoint (torch, no graph; at the fixed point the rollout runs on the
+    nominal, so the gains' own adjoint vanishes), the LQ adjoint (numba) and one
+    autograd pass through the expansion only."""
+
+    def __init__(self, game: Game, sol: GameSolution, x0: Tensor, thetas: list[Tensor],
+                 settings: SolverSettings, adjoint: AdjointSettings) -> None:
+        self.game, self.settings, self.adjoint = game, settings, adjoint
+        self.x0, self.thetas = x0, thetas
+        states, controls = sol.states.detach(), sol.controls.detach()
+        self.dtype = states.dtype
+        b, T1, n = states.shape
+        self.shape = (b, T1 - 1, n, controls.shape[-1])
+        self.z0 = torch.cat([states.flatten(1), controls.flatten(1)], 1).requires_grad_(True)
+        self.z_states, self.z_controls = states, controls
+        self.lq: LQGame | None = None
+
+    def _setup(self) -> None:
+        b, T, n, M = self.shape
+        z0 = self.z0
+        with torch.enable_grad():  # (backward passes run with grad mode off)
+            x = z0[:, : (T + 1) * n].view(b, T + 1, n)
+            u = z0[:, (T + 1) * n :].view(b, T, M)
+            lq, bad = differentiable_expansion(self.game, x, u, self.settings)
+        self.lq, self.bad = lq, bad
+        plain = {k: getattr(lq, k).detach() for k in _LQ_FIELDS}
+        C = homogeneous_stage(LQGame.trusted(control_dims=lq.control_dims, **plain))
+        VT = torch.cat([torch.cat([plain["Q_T"], plain["l_T"].unsqueeze(-1)], -1),
+                        torch.nn.functional.pad(plain["l_T"].unsqueeze(-2), (0, 1))], -2)
+        f64 = {k: v.to(torch.float64).contiguous().numpy() for k, v in plain.items()}
+        self.A_np, self.B_np = f64["A"], f64["B"]
+        self.C_np = C.to(torch.float64).contiguous().numpy()
+        VT_np = VT.to(torch.float64).contiguous().numpy()
+        self.owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
+        s = self.settings
+        mu = np.full(b, s.state_regularization)
+        V, X, ok = lq_record(self.A_np, self.B_np, self.C_np, VT_np, self.owner, mu)
+        for _ in range(s.max_regularization_increases):  # the solver's shift rule
+            if ok.all():
+                break
+            mu = np.where(ok, mu, np.maximum(mu * 10.0, 1e-3))
+            redo = ~ok
+            V2, X2, ok2 = lq_record(self.A_np[redo], self.B_np[redo], self.C_np[redo],
+                                    VT_np[redo], self.owner, mu[redo])
+            V[redo], X[redo], ok[redo] = V2, X2, ok2
+        self.mu, self.V, self.X = mu, V, X
+        self.P = torch.from_numpy(X[..., :n]).to(self.dtype)
+        self.A, self.B = plain["A"], plain["B"]
+        # games whose LQ approximation failed get no gradient (as the solver flags them)
+        self.dead = torch.from_numpy(~ok) | bad
+
+    def vjp(self, vx: Tensor, vu: Tensor, need_z: bool) -> tuple[Tensor | None, list[Tensor | None]]:
+        """(dF/dz)'v (B, dim z) (when ``need_z``) and v'dF/dtheta for v = (vx, vu)."""
+        if self.lq is None:
+            self._setup()
+        assert self.lq is not None
+        b, T, n, M = self.shape
+        live = (~self.dead).to(vx.dtype)
+        vx, vu = vx * live[:, None, None], vu * live[:, None, None]
+        A, B, P = self.A, self.B, self.P
+        lam = vx[:, T]
+        nus, dxb, lams = [], [], []
+        for t in range(T - 1, -1, -1):  # the closed-loop rollout's adjoint
+            lams.append(lam)
+            nu = vu[:, t] + (B[:, t].mT @ lam.unsqueeze(-1)).squeeze(-1)
+            pn = (P[:, t].mT @ nu.unsqueeze(-1)).squeeze(-1)
+            lam = vx[:, t] + (A[:, t].mT @ lam.unsqueeze(-1)).squeeze(-1) - pn
+            nus.append(nu)
+            dxb.append(pn)
+        nu_all = torch.stack(nus[::-1], 1)  # (b, T, M): d u_bar; da = -nu
+        dsol = np.zeros(self.X.shape)
+        dsol[..., n] = -nu_all.to(torch.float64).numpy()
+        dC, dVT, dA, dB = lq_adjoint(self.A_np, self.B_np, self.C_np, self.owner, self.mu,
+                                     self.V, self.X, dsol)
+        c = torch.from_numpy(dC).to(self.dtype)
+        vt = torch.from_numpy(dVT).to(self.dtype)
+        n1 = n + 1
+        seeds = {
+            "A": torch.from_numpy(dA).to(self.dtype), "B": torch.from_numpy(dB).to(self.dtype),
+            "Q": c[..., :n, :n], "l": c[..., :n, n] + c[..., n, :n],
+            "R": c[..., n1:, n1:], "H": c[..., n1:, :n] + c[..., :n, n1:].mT,
+            "r": c[..., n1:, n] + c[..., n, n1:],
+            "Q_T": vt[..., :n, :n], "l_T": vt[..., :n, n] + vt[..., n, :n],
+        }
+        lq = self.lq
+        outs, grads = [], []
+        for k in _LQ_FIELDS:
+            v = getattr(lq, k)
+            if v is not None and v.requires_grad:
+                outs.append(v)
+                grads.append(seeds[k])
+        inputs = ([self.z0] if need_z else []) + self.thetas
+        got: list[Tensor | None] = [None] * len(inputs)
+        if outs:
+            got = list(torch.autograd.grad(outs, inputs, grads, retain_graph=True,
+                                           allow_unused=True))
+        dz = None
+        if need_z:
+            dz = got.pop(0)
+            roll = torch.cat([torch.stack(dxb[::-1] + [torch.zeros_like(lam)], 1).flatten(1),
+                              nu_all.flatten(1)], 1)
+            dz = roll if dz is None else dz + roll
+        # theta's pull-back through the rollout: x0, and the dynamics' own tensors
+        dth = got
+        for j, th in enumerate(self.thetas):
+            if th is self.x0:
+                dth[j] = lam if dth[j] is None else dth[j] + lam
+        dyn = [j for j, th in enumerate(self.thetas) if th is not self.x0
+               and any(th is q for a in self.game.agents for q in _tensors(a.dynamics))]
+        if dyn:
+            lam_next = torch.stack(lams[::-1], 1)  # lambda_{t+1}, (b, T, n)
+            with torch.enable_grad():
+                xs = self.z_states[:, :T].reshape(b * T, n)
+                us = self.z_controls.reshape(b * T, M)
+                nxt = self.game.step(xs, us)
+                gd = torch.autograd.grad(nxt, [self.thetas[j] for j in dyn],
+                                         lam_next.reshape(b * T, n), allow_unused=True)
+            for j, gj in zip(dyn, gd, strict=True):
+                if gj is not None:
+                    dth[j] = gj if dth[j] is None else dth[j] + gj
+        return dz, dth
+
+    def backward(self, gx: Tensor, gu: Tensor) -> list[Tensor | None]:
+        b, T, n, M = self.shape
+        g = torch.cat([gx.flatten(1), gu.flatten(1)], 1)
+        scale = g.abs().amax(1).clamp(min=1e-300)
+        total: list[Tensor | None] = [None] * len(self.thetas)
+        v = g
+        for k in range(self.adjoint.iterations + 1):
+            last = k == self.adjoint.iterations
+            vx = v[:, : (T + 1) * n].view(b, T + 1, n)
+            vu = v[:, (T + 1) * n :].view(b, T, M)
+            dz, dth = self.vjp(vx, vu, need_z=not last)
+            for j, d in enumerate(dth):
+                if d is not None:
+                    t_j = total[j]
+                    total[j] = d if t_j is None else t_j + d
+            if last or dz is None:
+                break
+            # a game's series stops where it does not stay finite
+            dz = torch.where(torch.isfinite(dz).all(1, keepdim=True), dz, torch.zeros_like(dz))
+            if float((dz.abs().amax(1) / scale).max()) <= self.adjoint.tolerance:
+                break
+            v = dz
+        return total
+
+
+class _Equilibrium(torch.autograd.Function):
+    """Identity on the converged (states, controls) whose backward is the adjoint."""
+
+    @staticmethod
+    def forward(ctx: Any, engine: _CompiledAdjoint, *thetas: Tensor) -> tuple[Tensor, Tensor]:
+        ctx.engine = engine
+        return engine.z_states.clone(), engine.z_controls.clone()
+
+    @staticmethod
+    def backward(ctx: Any, gx: Tensor, gu: Tensor) -> tuple[Tensor | None, ...]:
+        grads = ctx.engine.backward(gx, gu)
+        return (None, *grads)
+
+
+def _thetas(game: Game, x0: Tensor) -> list[Tensor]:
+    """Every tensor the solution depends on that requires gradients (x0 first)."""
+    out: list[Tensor] = []
+    seen: set[int] = set()
+    cands = [x0, *(v for p in game.params for v in p.values()),
+             *(t for a in game.agents for m in (a.cost, a.dynamics) for t in _tensors(m))]
+    for t in cands:
+        if isinstance(t, Tensor) and t.requires_grad and id(t) not in seen:
+            seen.add(id(t))
+            out.append(t)
+    return out
+
+
 def solve_game_differentiable(
     game: Game,
     x0: Tensor,
@@ -148,6 +335,11 @@ def solve_game_differentiable(
     with torch.no_grad():
         sol = solve_game(_detached_game(game), x0.detach(), settings, warm_start)
     x0g = game.check_state(x0)
+    if adjoint.compiled and kernel_available() and x0g.device.type == "cpu":
+        thetas = _thetas(game, x0g)
+        engine = _CompiledAdjoint(game, sol, x0g, thetas, settings, adjoint)
+        states, controls = _Equilibrium.apply(engine, *thetas)
+        return _finish(game, sol, states, controls, settings, adjoint, None)
     b, T1, n = sol.states.shape
     T, M = T1 - 1, sol.controls.shape[-1]
     # z = (x_bar, u_bar) flattened per game, a leaf at the equilibrium.
@@ -160,6 +352,13 @@ def solve_game_differentiable(
         out = zF.clone()
         out.register_hook(_AdjointHook(zF, z0, adjoint))
     states, controls = out[:, : T1 * n].view(b, T1, n), out[:, T1 * n :].view(b, T, M)
+    return _finish(game, sol, states, controls, settings, adjoint, shift)
+
+
+def _finish(game: Game, sol: GameSolution, states: Tensor, controls: Tensor,
+            settings: SolverSettings, adjoint: AdjointSettings,
+            shift: Tensor | None) -> GameSolution:
+    """The solution with differentiable states and controls, costs (and policies)."""
     fields: dict[str, Any] = {f.name: getattr(sol, f.name) for f in dataclasses.fields(sol)}
     fields["states"], fields["controls"] = states, controls
     costs = total_costs(game, states, controls)

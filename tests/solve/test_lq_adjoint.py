@@ -1,0 +1,98 @@
+"""The compiled LQ recursion and its adjoint (madg.solve.kernels.lq_adjoint) against
+torch autograd through the reference recursion (solve_lq_autograd), in float64, and the
+compiled backward of the equilibrium against the torch reference path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from madg.solve import SolverSettings
+from madg.solve.benchmark import crossing_benchmark_game
+from madg.solve.differentiable import shift_states, solve_lq_autograd
+from madg.solve.implicit import AdjointSettings, solve_game_differentiable
+from madg.solve.kernels.lq_adjoint import lq_adjoint, lq_record
+from madg.solve.lq import LQGame, homogeneous_stage
+
+
+def _random_lq(rng, b=3, T=5, n=4, dims=(1, 2)):
+    M, N = sum(dims), len(dims)
+
+    def t(*s):
+        return torch.as_tensor(rng.standard_normal(s))
+
+    def spd(*s):
+        a = t(*s, s[-1])
+        return a @ a.mT + s[-1] * torch.eye(s[-1], dtype=torch.float64)
+
+    H = 0.1 * t(b, T, N, M, n)
+    return LQGame.trusted(
+        A=torch.eye(n, dtype=torch.float64) + 0.1 * t(b, T, n, n), B=0.3 * t(b, T, n, M),
+        Q=spd(b, T, N, n), l=t(b, T, N, n), R=spd(b, T, N, M), H=H, r=t(b, T, N, M),
+        Q_T=spd(b, N, n), l_T=t(b, N, n), control_dims=dims,
+    )
+
+
+def _numpy(lq):
+    C = homogeneous_stage(lq).numpy()
+    VT = torch.cat([torch.cat([lq.Q_T, lq.l_T.unsqueeze(-1)], -1),
+                    torch.nn.functional.pad(lq.l_T.unsqueeze(-2), (0, 1))], -2).numpy()
+    owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
+    return lq.A.numpy(), lq.B.numpy(), np.ascontiguousarray(C), np.ascontiguousarray(VT), owner
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.3])
+def test_record_and_adjoint_match_autograd(rng, mu):
+    lq = _random_lq(rng)
+    A, B, C, VT, owner = _numpy(lq)
+    b, T, n = A.shape[:3]
+    mus = np.full(b, mu)
+    V, X, ok = lq_record(A, B, C, VT, owner, mus)
+    assert ok.all()
+    leaves = {k: getattr(lq, k).clone().requires_grad_(True)
+              for k in ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T")}
+    g = LQGame.trusted(control_dims=lq.control_dims, **leaves)
+    ref = solve_lq_autograd(shift_states(g, torch.full((b,), mu, dtype=torch.float64)))
+    torch.testing.assert_close(torch.from_numpy(X[..., :n]), ref.P.detach(), rtol=1e-10,
+                               atol=1e-12)
+    torch.testing.assert_close(torch.from_numpy(X[..., n]), ref.a.detach(), rtol=1e-10,
+                               atol=1e-12)
+    dP, da = rng.standard_normal(X[..., :n].shape), rng.standard_normal(X[..., n].shape)
+    loss = (ref.P * torch.as_tensor(dP)).sum() + (ref.a * torch.as_tensor(da)).sum()
+    want = dict(zip(leaves, torch.autograd.grad(loss, list(leaves.values())), strict=True))
+    dC, dVT, dA, dB = lq_adjoint(A, B, C, owner, mus, V, X,
+                                 np.concatenate([dP, da[..., None]], -1))
+    c, vt = torch.from_numpy(dC), torch.from_numpy(dVT)
+    got = {"A": torch.from_numpy(dA), "B": torch.from_numpy(dB), "Q": c[..., :n, :n],
+           "l": c[..., :n, n] + c[..., n, :n], "R": c[..., n + 1:, n + 1:],
+           "H": c[..., n + 1:, :n] + c[..., :n, n + 1:].mT,
+           "r": c[..., n + 1:, n] + c[..., n, n + 1:],
+           "Q_T": vt[..., :n, :n], "l_T": vt[..., :n, n] + vt[..., n, :n]}
+    for k in leaves:
+        # autograd gives the gradient of the matrices as used (Q symmetric: compare the
+        # symmetric parts, which are all a symmetric perturbation sees)
+        w, h = want[k], got[k]
+        if k in ("Q", "R", "Q_T"):
+            w, h = 0.5 * (w + w.mT), 0.5 * (h + h.mT)
+        torch.testing.assert_close(h, w, rtol=1e-9, atol=1e-10, msg=k)
+
+
+def test_compiled_backward_matches_the_torch_reference():
+    game, x0 = crossing_benchmark_game(batch=4, horizon=20, seed=2)
+    s = SolverSettings(tolerance=1e-10, max_iterations=200)
+    grads = {}
+    for compiled in (True, False):
+        w = game.params[0]["weights"].clone().requires_grad_(True)
+        goal = game.params[1]["reference"].clone().requires_grad_(True)
+        x = x0.clone().requires_grad_(True)
+        g = game.with_params([{**game.params[0], "weights": w},
+                              {**game.params[1], "reference": goal}])
+        sol = solve_game_differentiable(
+            g, x, s, adjoint=AdjointSettings(iterations=30, policies=False, compiled=compiled))
+        torch.manual_seed(0)
+        loss = (sol.states * torch.randn_like(sol.states)).sum() + \
+            (sol.controls * torch.randn_like(sol.controls)).sum()
+        grads[compiled] = torch.autograd.grad(loss, [w, goal, x])
+    for a, b in zip(grads[True], grads[False], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-8)
