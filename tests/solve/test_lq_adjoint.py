@@ -11,9 +11,9 @@ import torch
 from madg.solve import SolverSettings
 from madg.solve.benchmark import crossing_benchmark_game
 from madg.solve.differentiable import shift_states, solve_lq_autograd
-from madg.solve.implicit import AdjointSettings, solve_game_differentiable
-from madg.solve.kernels.lq_adjoint import lq_adjoint, lq_record
-from madg.solve.lq import LQGame, homogeneous_stage
+from madg.solve.implicit import AdjointSettings, _record, solve_game_differentiable
+from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes
+from madg.solve.lq import LQGame
 
 
 def _random_lq(rng, b=3, T=5, n=4, dims=(1, 2)):
@@ -34,22 +34,16 @@ def _random_lq(rng, b=3, T=5, n=4, dims=(1, 2)):
     )
 
 
-def _numpy(lq):
-    C = homogeneous_stage(lq).numpy()
-    VT = torch.cat([torch.cat([lq.Q_T, lq.l_T.unsqueeze(-1)], -1),
-                    torch.nn.functional.pad(lq.l_T.unsqueeze(-2), (0, 1))], -2).numpy()
+@pytest.mark.parametrize(("mu", "b"), [(0.0, 3), (0.3, 70)])
+def test_record_and_adjoint_match_autograd(rng, mu, b):
+    """(70 games: two blocks of lanes, the last overlapping the first.)"""
+    lq = _random_lq(rng, b=b)
+    b, T, n = lq.A.shape[:3]
+    rec = _record(lq, torch.full((b,), mu, dtype=torch.float64))
+    assert rec is not None
+    C, X, V_all, ok = rec
+    assert bool(ok.all())
     owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
-    return lq.A.numpy(), lq.B.numpy(), np.ascontiguousarray(C), np.ascontiguousarray(VT), owner
-
-
-@pytest.mark.parametrize("mu", [0.0, 0.3])
-def test_record_and_adjoint_match_autograd(rng, mu):
-    lq = _random_lq(rng)
-    A, B, C, VT, owner = _numpy(lq)
-    b, T, n = A.shape[:3]
-    mus = np.full(b, mu)
-    V, X, ok = lq_record(A, B, C, VT, owner, mus)
-    assert ok.all()
     leaves = {k: getattr(lq, k).clone().requires_grad_(True)
               for k in ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T")}
     g = LQGame.trusted(control_dims=lq.control_dims, **leaves)
@@ -61,8 +55,8 @@ def test_record_and_adjoint_match_autograd(rng, mu):
     dP, da = rng.standard_normal(X[..., :n].shape), rng.standard_normal(X[..., n].shape)
     loss = (ref.P * torch.as_tensor(dP)).sum() + (ref.a * torch.as_tensor(da)).sum()
     want = dict(zip(leaves, torch.autograd.grad(loss, list(leaves.values())), strict=True))
-    dC, dVT, dA, dB = lq_adjoint(A, B, C, owner, mus, V, X,
-                                 np.concatenate([dP, da[..., None]], -1))
+    dC, dVT, dA, dB = lq_adjoint_lanes(lq.A.numpy(), lq.B.numpy(), C, owner, np.zeros(b),
+                                       V_all, X, np.concatenate([dP, da[..., None]], -1))
     c, vt = torch.from_numpy(dC), torch.from_numpy(dVT)
     got = {"A": torch.from_numpy(dA), "B": torch.from_numpy(dB), "Q": c[..., :n, :n],
            "l": c[..., :n, n] + c[..., n, :n], "R": c[..., n + 1:, n + 1:],

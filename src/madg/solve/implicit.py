@@ -30,9 +30,14 @@ import torch
 from torch import Tensor
 
 from madg.game.game import Game
-from madg.solve.differentiable import differentiable_expansion, solve_regularized
+from madg.solve.differentiable import (
+    differentiable_expansion,
+    shift_states,
+    solve_regularized,
+)
 from madg.solve.ilq import GameSolution, SolverSettings, solve_game, total_costs
-from madg.solve.kernels.lq_adjoint import lq_adjoint, lq_record
+from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes
+from madg.solve.kernels.lq_pass import lq_pass
 from madg.solve.kernels.runtime import kernel_available
 from madg.solve.lq import LQGame, ece_covariance, homogeneous_stage
 
@@ -165,31 +170,27 @@ class _CompiledAdjoint:
             u = z0[:, (T + 1) * n :].view(b, T, M)
             lq, bad = differentiable_expansion(self.game, x, u, self.settings)
         self.lq, self.bad = lq, bad
-        plain = {k: getattr(lq, k).detach() for k in _LQ_FIELDS}
-        C = homogeneous_stage(LQGame.trusted(control_dims=lq.control_dims, **plain))
-        VT = torch.cat([torch.cat([plain["Q_T"], plain["l_T"].unsqueeze(-1)], -1),
-                        torch.nn.functional.pad(plain["l_T"].unsqueeze(-2), (0, 1))], -2)
-        f64 = {k: v.to(torch.float64).contiguous().numpy() for k, v in plain.items()}
-        self.A_np, self.B_np = f64["A"], f64["B"]
-        self.C_np = C.to(torch.float64).contiguous().numpy()
-        VT_np = VT.to(torch.float64).contiguous().numpy()
-        self.owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
+        plain = {k: getattr(lq, k).detach().to(torch.float64) for k in _LQ_FIELDS}
+        base = LQGame.trusted(control_dims=lq.control_dims, **plain)
         s = self.settings
-        mu = np.full(b, s.state_regularization)
-        V, X, ok = lq_record(self.A_np, self.B_np, self.C_np, VT_np, self.owner, mu)
+        mu = torch.full((b,), s.state_regularization, dtype=torch.float64)
+        rec = _record(base, mu)
         for _ in range(s.max_regularization_increases):  # the solver's shift rule
-            if ok.all():
+            if rec is None or bool(rec[3].all()):
                 break
-            mu = np.where(ok, mu, np.maximum(mu * 10.0, 1e-3))
-            redo = ~ok
-            V2, X2, ok2 = lq_record(self.A_np[redo], self.B_np[redo], self.C_np[redo],
-                                    VT_np[redo], self.owner, mu[redo])
-            V[redo], X[redo], ok[redo] = V2, X2, ok2
-        self.mu, self.V, self.X = mu, V, X
+            mu = torch.where(rec[3], mu, torch.clamp(mu * 10.0, min=1e-3))
+            rec = _record(base, mu)
+        if rec is None:
+            raise RuntimeError("the compiled LQ pass did not serve the adjoint's LQ game")
+        C, X, V_all, ok = rec
+        self.C_np, self.X, self.V_all = C, X, V_all
+        self.A_np, self.B_np = plain["A"].contiguous().numpy(), plain["B"].contiguous().numpy()
+        self.owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
+        ok = ok.clone()
         self.P = torch.from_numpy(X[..., :n]).to(self.dtype)
-        self.A, self.B = plain["A"], plain["B"]
+        self.A, self.B = plain["A"].to(self.dtype), plain["B"].to(self.dtype)
         # games whose LQ approximation failed get no gradient (as the solver flags them)
-        self.dead = torch.from_numpy(~ok) | bad
+        self.dead = ~ok | bad
 
     def vjp(self, vx: Tensor, vu: Tensor, need_z: bool) -> tuple[Tensor | None, list[Tensor | None]]:
         """(dF/dz)'v (B, dim z) (when ``need_z``) and v'dF/dtheta for v = (vx, vu)."""
@@ -212,8 +213,8 @@ class _CompiledAdjoint:
         nu_all = torch.stack(nus[::-1], 1)  # (b, T, M): d u_bar; da = -nu
         dsol = np.zeros(self.X.shape)
         dsol[..., n] = -nu_all.to(torch.float64).numpy()
-        dC, dVT, dA, dB = lq_adjoint(self.A_np, self.B_np, self.C_np, self.owner, self.mu,
-                                     self.V, self.X, dsol)
+        dC, dVT, dA, dB = lq_adjoint_lanes(self.A_np, self.B_np, self.C_np, self.owner,
+                                           np.zeros(b), self.V_all, self.X, dsol)
         c = torch.from_numpy(dC).to(self.dtype)
         vt = torch.from_numpy(dVT).to(self.dtype)
         n1 = n + 1
@@ -285,6 +286,25 @@ class _CompiledAdjoint:
                 break
             v = dz
         return total
+
+
+def _record(lq: LQGame, mu: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, Tensor] | None:
+    """The compiled LQ pass of ``lq`` shifted by mu (:func:`shift_states`), every step's
+    values kept: (C (b, T, N, D, D), [P a] (b, T, M, n+1), V_all (T+1, b, n+1, N, n+1),
+    ok (b,)) as the adjoint kernel reads them; None where the kernel does not serve."""
+    g = lq if bool((mu == 0).all()) else shift_states(lq, mu)
+    A, Bm = g.A, g.B
+    b, T, n, _ = A.shape
+    N = g.num_agents
+    C = homogeneous_stage(g).contiguous()
+    VT = A.new_zeros(b, N, n + 1, n + 1)
+    VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = g.Q_T, g.l_T, g.l_T
+    out = lq_pass(g, C, A.transpose(0, 1), Bm.transpose(0, 1), VT.transpose(1, 2).contiguous(),
+                  True)
+    if out is None:
+        return None
+    sol_t, _, _, ok, V_all = out
+    return C.numpy(), sol_t.transpose(0, 1).contiguous().numpy(), V_all.numpy(), ok
 
 
 class _Equilibrium(torch.autograd.Function):

@@ -1,12 +1,13 @@
-"""The LQ game's backward recursion and its reverse-mode adjoint, compiled (numba): the
+"""The reverse-mode adjoint of the LQ game's backward recursion, compiled (numba): the
 backward pass of the implicit gradient (:mod:`madg.solve.implicit`) on the CPU.
 
-:func:`lq_record` runs the homogeneous recursion of :func:`madg.solve.lq.solve_lq_game`
-(the one :func:`madg.solve.differentiable.solve_lq_autograd` writes for autograd) and keeps
-every step's value matrices V_t and solutions [P_t a_t]; :func:`lq_adjoint` takes
-adjoints of P and a and returns those of the homogeneous stage matrices C_t, of the
-terminal values and of the dynamics (A_t, B_t), exactly what autograd through
-``solve_lq_autograd`` gives (tests/solve/test_lq_adjoint.py compares them). Per step, with
+The compiled LQ pass (:func:`madg.solve.kernels.lq_pass.lq_pass`, every step's values
+kept) records the homogeneous recursion of :func:`madg.solve.lq.solve_lq_game` (the one
+:func:`madg.solve.differentiable.solve_lq_autograd` writes for autograd);
+:func:`lq_adjoint_lanes` takes adjoints of the gains P and offsets a and returns those of
+the homogeneous stage matrices C_t, of the terminal values and of the dynamics (A_t, B_t),
+what autograd through ``solve_lq_autograd`` gives (tests/solve/test_lq_adjoint.py
+compares them in float64). Per step, with
 W = [[A, 0, B], [0, 1, 0]] and agent i's Q^i = W'V^i_{t+1}W + C^i_t:
 
     rows_m = Q^{owner(m)}_{n+1+m, :},  [P a] = S^-1 Y  (S, Y: the control and the state
@@ -18,294 +19,272 @@ dY = S^-T d[P a], dS = -dY [P a]', dV^i_{t+1} = W dQ^i W', dW = V^i W (dQ^i + dQ
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-from madg.solve.kernels.runtime import parallel_kernel
+from madg.solve.kernels.lq_pass import LANES, nonzero_pattern, sparse_columns
+from madg.solve.kernels.runtime import parallel_kernel, thread_count
 
 
-def _lq_record_py(
-    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, VT: np.ndarray, owner: np.ndarray,
-    mu: np.ndarray, V: np.ndarray, sol: np.ndarray, ok: np.ndarray,
-) -> None:
-    """The recursion for every game b, the state Hessians shifted by mu[b].
-
-    Args:
-        A: (b, T, n, n), Bm: (b, T, n, M) dynamics; C: (b, T, N, D, D) homogeneous stage
-            matrices (D = n + 1 + M); VT: (b, N, n+1, n+1) homogeneous terminal values;
-            owner: (M,) each control's agent; mu: (b,) state shifts.
-        V: out (b, T+1, N, n+1, n+1) value matrices (shifted); sol: out (b, T, M, n+1)
-            [P_t a_t]; ok: out (b,) every step's own-control blocks positive definite.
-    """
-    nb, T, n = A.shape[0], A.shape[1], A.shape[2]
-    M = Bm.shape[3]
-    N = C.shape[2]
-    n1 = n + 1
-    D = n1 + M
-    for b in range(nb):
-        good = True
-        for i in range(N):
-            for p in range(n1):
-                for q in range(n1):
-                    V[b, T, i, p, q] = VT[b, i, p, q]
-            for p in range(n):
-                V[b, T, i, p, p] += mu[b]
-        G = np.empty((n1, D))
-        Qf = np.empty((N, D, D))
-        S = np.empty((M, M))
-        Y = np.empty((M, n1))
-        for t in range(T - 1, -1, -1):
-            for i in range(N):
-                Vi = V[b, t + 1, i]
-                # G = V W
-                for p in range(n1):
-                    for q in range(n):
-                        s = 0.0
-                        for k in range(n):
-                            s += Vi[p, k] * A[b, t, k, q]
-                        G[p, q] = s
-                    G[p, n] = Vi[p, n]
-                    for q in range(M):
-                        s = 0.0
-                        for k in range(n):
-                            s += Vi[p, k] * Bm[b, t, k, q]
-                        G[p, n1 + q] = s
-                # Qf = W' G + C
-                for q in range(D):
-                    for p in range(n):
-                        s = 0.0
-                        for k in range(n):
-                            s += A[b, t, k, p] * G[k, q]
-                        Qf[i, p, q] = s + C[b, t, i, p, q]
-                    Qf[i, n, q] = G[n, q] + C[b, t, i, n, q]
-                    for p in range(M):
-                        s = 0.0
-                        for k in range(n):
-                            s += Bm[b, t, k, p] * G[k, q]
-                        Qf[i, n1 + p, q] = s + C[b, t, i, n1 + p, q]
-                for p in range(n):
-                    Qf[i, p, p] += mu[b]
-            for m in range(M):
-                o = owner[m]
-                for q in range(M):
-                    S[m, q] = Qf[o, n1 + m, n1 + q]
-                for q in range(n1):
-                    Y[m, q] = Qf[o, n1 + m, q]
-            # own-control blocks positive definite (the solver's well-posedness)
-            for i in range(N):
-                idx = np.nonzero(owner == i)[0]
-                k = idx.shape[0]
-                Sb = np.empty((k, k))
-                for p in range(k):
-                    for q in range(k):
-                        Sb[p, q] = 0.5 * (S[idx[p], idx[q]] + S[idx[q], idx[p]])
-                for p in range(k):  # Cholesky test
-                    for q in range(p + 1):
-                        s = Sb[p, q]
-                        for r in range(q):
-                            s -= Sb[p, r] * Sb[q, r]
-                        if p == q:
-                            if not (s > 0.0):
-                                good = False
-                                s = 1.0
-                            Sb[p, p] = np.sqrt(s)
-                        else:
-                            Sb[p, q] = s / Sb[q, q]
-            X = np.linalg.solve(S, Y)
-            for m in range(M):
-                for q in range(n1):
-                    sol[b, t, m, q] = X[m, q]
-                    if not np.isfinite(X[m, q]):
-                        good = False
-            # V_t = sym(K' Qf K), K = [I; -X]
-            for i in range(N):
-                # H = Qf K (D x n1)
-                Hm = np.empty((D, n1))
-                for p in range(D):
-                    for q in range(n1):
-                        s = Qf[i, p, q]
-                        for m in range(M):
-                            s -= Qf[i, p, n1 + m] * X[m, q]
-                        Hm[p, q] = s
-                for p in range(n1):
-                    for q in range(n1):
-                        s = Hm[p, q]
-                        for m in range(M):
-                            s -= X[m, p] * Hm[n1 + m, q]
-                        G[p, q] = s
-                for p in range(n1):
-                    for q in range(n1):
-                        V[b, t, i, p, q] = 0.5 * (G[p, q] + G[q, p])
-        ok[b] = good
-
-
-def _lq_adjoint_py(
+def _lq_adjoint_lanes_py(
     A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, mu: np.ndarray,
-    V: np.ndarray, sol: np.ndarray, dsol: np.ndarray,
+    V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray, a_ptr: np.ndarray,
+    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray, lanes: int,
     dC: np.ndarray, dVT: np.ndarray, dA: np.ndarray, dB: np.ndarray,
 ) -> None:
-    """The adjoint of :func:`_lq_record_py` for seeds dsol (b, T, M, n+1) = [dP da]:
-    writes dC (b, T, N, D, D), dVT (b, N, n+1, n+1), dA (b, T, n, n), dB (b, T, n, M)
-    (the gradient of the shift is that of the state Hessians: dC's and dVT's blocks)."""
+    """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes dC (b, T, N, D, D),
+    dVT (b, N, n+1, n+1), dA (b, T, n, n), dB (b, T, n, M), with games in blocks of ``lanes`` side by side, innermost
+    (SIMD), the products with W skipping the entries of A and B that are zero in every
+    game and step (a_ptr, a_row / b_ptr, b_row: compressed sparse columns, as
+    :mod:`.lq_pass`), reading the recursion :mod:`.lq_pass` recorded: V_all (T+1, b,
+    n+1, N, n+1) and sol (b, T, M, n+1). dA and dB are dense (a Jacobian entry zero at
+    this nominal may still move with it)."""
     nb, T, n = A.shape[0], A.shape[1], A.shape[2]
     M = Bm.shape[3]
     N = C.shape[2]
     n1 = n + 1
     D = n1 + M
-    for b in range(nb):
-        dV = np.zeros((N, n1, n1))  # adjoint of V_t (none for V_0)
-        G = np.empty((N, n1, D))
-        Qf = np.empty((N, D, D))
-        dQ = np.empty((N, D, D))
-        S = np.empty((M, M))
+    L = min(lanes, nb)
+    nblocks = (nb + L - 1) // L
+    for blk in numba.prange(nblocks):
+        b0 = min(blk * L, nb - L)
+        Vb = np.empty((N, n1, n1, L))
+        G = np.empty((N, n1, D, L))
+        Qf = np.empty((N, D, D, L))
+        dQ = np.empty((N, D, D, L))
+        dV = np.zeros((N, n1, n1, L))
+        dVs = np.empty((n1, n1, L))
+        KdV = np.empty((D, n1, L))
+        X = np.empty((M, n1, L))
+        dX = np.empty((M, n1, L))
+        E = np.empty((n1, D, L))
+        dQs = np.empty((D, D, L))
+        Ab = np.zeros((n, n, L))
+        Bb = np.zeros((n, M, L))
+        Sl = np.empty((M, M))
+        rl = np.empty((M, n1))
         for t in range(T):
-            X = sol[b, t]
-            # recompute Qf^i = W' V_{t+1} W + C (+ mu on the state block)
+            for c in range(n):
+                for e in range(a_ptr[c], a_ptr[c + 1]):
+                    k = a_row[e]
+                    for l in range(L):
+                        Ab[k, c, l] = A[b0 + l, t, k, c]
+            for j in range(M):
+                for e in range(b_ptr[j], b_ptr[j + 1]):
+                    k = b_row[e]
+                    for l in range(L):
+                        Bb[k, j, l] = Bm[b0 + l, t, k, j]
+            for m in range(M):
+                for q in range(n1):
+                    for l in range(L):
+                        X[m, q, l] = sol[b0 + l, t, m, q]
+                        dX[m, q, l] = dsol[b0 + l, t, m, q]
             for i in range(N):
-                Vi = V[b, t + 1, i]
                 for p in range(n1):
+                    for q in range(n1):
+                        for l in range(L):
+                            Vb[i, p, q, l] = V_all[t + 1, b0 + l, p, i, q]
+                # G = V W (sparse columns of A and B)
+                for p in range(n1):
+                    for q in range(D):
+                        for l in range(L):
+                            G[i, p, q, l] = 0.0
+                    for l in range(L):
+                        G[i, p, n, l] = Vb[i, p, n, l]
                     for q in range(n):
-                        s = 0.0
-                        for k in range(n):
-                            s += Vi[p, k] * A[b, t, k, q]
-                        G[i, p, q] = s
-                    G[i, p, n] = Vi[p, n]
-                    for q in range(M):
-                        s = 0.0
-                        for k in range(n):
-                            s += Vi[p, k] * Bm[b, t, k, q]
-                        G[i, p, n1 + q] = s
+                        for e in range(a_ptr[q], a_ptr[q + 1]):
+                            k = a_row[e]
+                            for l in range(L):
+                                G[i, p, q, l] += Vb[i, p, k, l] * Ab[k, q, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                G[i, p, n1 + j, l] += Vb[i, p, k, l] * Bb[k, j, l]
+                # Qf = W' G + C (+ mu on the state block)
+                for p in range(D):
+                    for q in range(D):
+                        for l in range(L):
+                            Qf[i, p, q, l] = C[b0 + l, t, i, p, q]
                 for q in range(D):
                     for p in range(n):
-                        s = 0.0
-                        for k in range(n):
-                            s += A[b, t, k, p] * G[i, k, q]
-                        Qf[i, p, q] = s + C[b, t, i, p, q]
-                    Qf[i, n, q] = G[i, n, q] + C[b, t, i, n, q]
-                    for p in range(M):
-                        s = 0.0
-                        for k in range(n):
-                            s += Bm[b, t, k, p] * G[i, k, q]
-                        Qf[i, n1 + p, q] = s + C[b, t, i, n1 + p, q]
+                        for e in range(a_ptr[p], a_ptr[p + 1]):
+                            k = a_row[e]
+                            for l in range(L):
+                                Qf[i, p, q, l] += Ab[k, p, l] * G[i, k, q, l]
+                    for l in range(L):
+                        Qf[i, n, q, l] += G[i, n, q, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                Qf[i, n1 + j, q, l] += Bb[k, j, l] * G[i, k, q, l]
                 for p in range(n):
-                    Qf[i, p, p] += mu[b]
-            dX = np.empty((M, n1))
-            for m in range(M):
-                for q in range(n1):
-                    dX[m, q] = dsol[b, t, m, q]
+                    for l in range(L):
+                        Qf[i, p, p, l] += mu[b0 + l]
             for i in range(N):
-                # symmetrised seed, dQ = K dV K', dX -= (2 Qf K dV)[n1:]
-                dVs = 0.5 * (dV[i] + dV[i].T)
-                KdV = np.empty((D, n1))  # K dVs
-                for q in range(n1):
-                    for p in range(n1):
-                        KdV[p, q] = dVs[p, q]
-                    for m in range(M):
-                        s = 0.0
-                        for r in range(n1):
-                            s -= X[m, r] * dVs[r, q]
-                        KdV[n1 + m, q] = s
-                for p in range(D):
+                for p in range(n1):
                     for q in range(n1):
-                        dQ[i, p, q] = KdV[p, q]
-                    for m in range(M):
-                        s = 0.0
-                        for r in range(n1):
-                            s -= KdV[p, r] * X[m, r]
-                        dQ[i, p, n1 + m] = s
-                # (Qf K dV)[n1 + m, q] = sum_p Qf[n1 + m, p] KdV[p, q]
+                        for l in range(L):
+                            dVs[p, q, l] = 0.5 * (dV[i, p, q, l] + dV[i, q, p, l])
+                for p in range(n1):
+                    for q in range(n1):
+                        for l in range(L):
+                            KdV[p, q, l] = dVs[p, q, l]
                 for m in range(M):
                     for q in range(n1):
-                        s = 0.0
+                        for l in range(L):
+                            KdV[n1 + m, q, l] = 0.0
+                        for r in range(n1):
+                            for l in range(L):
+                                KdV[n1 + m, q, l] -= X[m, r, l] * dVs[r, q, l]
+                for p in range(D):
+                    for q in range(n1):
+                        for l in range(L):
+                            dQ[i, p, q, l] = KdV[p, q, l]
+                    for m in range(M):
+                        for l in range(L):
+                            dQ[i, p, n1 + m, l] = 0.0
+                        for r in range(n1):
+                            for l in range(L):
+                                dQ[i, p, n1 + m, l] -= KdV[p, r, l] * X[m, r, l]
+                for m in range(M):
+                    for q in range(n1):
                         for p in range(D):
-                            s += Qf[i, n1 + m, p] * KdV[p, q]
-                        dX[m, q] -= 2.0 * s
-            for m in range(M):
-                o = owner[m]
-                for q in range(M):
-                    S[m, q] = Qf[o, n1 + m, n1 + q]
-            dY = np.linalg.solve(np.ascontiguousarray(S.T), dX)  # (M, n1)
-            for m in range(M):
-                o = owner[m]
-                for q in range(n1):
-                    dQ[o, n1 + m, q] += dY[m, q]
-                for q in range(M):
-                    s = 0.0
-                    for r in range(n1):
-                        s += dY[m, r] * X[q, r]
-                    dQ[o, n1 + m, n1 + q] -= s
-            # dC = dQ; dV_{t+1} = W dQ W'; dW = V W (dQ + dQ')
+                            for l in range(L):
+                                dX[m, q, l] -= 2.0 * Qf[i, n1 + m, p, l] * KdV[p, q, l]
+            # S' dY = dX per game (partial pivoting); dS = -dY X'
+            for l in range(L):
+                for m in range(M):
+                    o = owner[m]
+                    for q in range(M):
+                        Sl[q, m] = Qf[o, n1 + m, n1 + q, l]  # S transposed
+                    for q in range(n1):
+                        rl[m, q] = dX[m, q, l]
+                for c in range(M):
+                    piv = c
+                    big = abs(Sl[c, c])
+                    for r in range(c + 1, M):
+                        if abs(Sl[r, c]) > big:
+                            big, piv = abs(Sl[r, c]), r
+                    if piv != c:
+                        for q in range(M):
+                            Sl[c, q], Sl[piv, q] = Sl[piv, q], Sl[c, q]
+                        for q in range(n1):
+                            rl[c, q], rl[piv, q] = rl[piv, q], rl[c, q]
+                    d = Sl[c, c]
+                    for r in range(c + 1, M):
+                        f = Sl[r, c] / d
+                        for q in range(c, M):
+                            Sl[r, q] -= f * Sl[c, q]
+                        for q in range(n1):
+                            rl[r, q] -= f * rl[c, q]
+                for c in range(M - 1, -1, -1):
+                    for q in range(n1):
+                        s = rl[c, q]
+                        for r in range(c + 1, M):
+                            s -= Sl[c, r] * rl[r, q]
+                        rl[c, q] = s / Sl[c, c]
+                for m in range(M):
+                    o = owner[m]
+                    for q in range(n1):
+                        dQ[o, n1 + m, q, l] += rl[m, q]
+                    for q in range(M):
+                        s = 0.0
+                        for r in range(n1):
+                            s += rl[m, r] * X[q, r, l]
+                        dQ[o, n1 + m, n1 + q, l] -= s
             for i in range(N):
                 for p in range(D):
                     for q in range(D):
-                        dC[b, t, i, p, q] = dQ[i, p, q]
-                # E = W dQ (n1 x D): rows k<n: A[k,:] dQ[:n] + B[k,:] dQ[n1:]; row n: dQ[n]
-                E = np.empty((n1, D))
-                for k in range(n):
-                    for q in range(D):
-                        s = 0.0
-                        for p in range(n):
-                            s += A[b, t, k, p] * dQ[i, p, q]
-                        for p in range(M):
-                            s += Bm[b, t, k, p] * dQ[i, n1 + p, q]
-                        E[k, q] = s
-                for q in range(D):
-                    E[n, q] = dQ[i, n, q]
+                        for l in range(L):
+                            dC[b0 + l, t, i, p, q] = dQ[i, p, q, l]
+                # E = W dQ
                 for k in range(n1):
-                    for r in range(n):
-                        s = 0.0
-                        for q in range(n):
-                            s += E[k, q] * A[b, t, r, q]
-                        for q in range(M):
-                            s += E[k, n1 + q] * Bm[b, t, r, q]
-                        dV[i, k, r] = s
-                    dV[i, k, n] = E[k, n]
-                # dW[:n, :] = (V W (dQ + dQ'))[:n, :] = G[:n] (dQ + dQ')
+                    for q in range(D):
+                        for l in range(L):
+                            E[k, q, l] = 0.0
+                for q in range(D):
+                    for p in range(n):
+                        for e in range(a_ptr[p], a_ptr[p + 1]):
+                            k = a_row[e]
+                            for l in range(L):
+                                E[k, q, l] += Ab[k, p, l] * dQ[i, p, q, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                E[k, q, l] += Bb[k, j, l] * dQ[i, n1 + j, q, l]
+                    for l in range(L):
+                        E[n, q, l] = dQ[i, n, q, l]
+                # dV_{t+1} = E W'
+                for k in range(n1):
+                    for r in range(n1):
+                        for l in range(L):
+                            dV[i, k, r, l] = 0.0
+                    for l in range(L):
+                        dV[i, k, n, l] = E[k, n, l]
+                    for q in range(n):
+                        for e in range(a_ptr[q], a_ptr[q + 1]):
+                            r = a_row[e]
+                            for l in range(L):
+                                dV[i, k, r, l] += E[k, q, l] * Ab[r, q, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            r = b_row[e]
+                            for l in range(L):
+                                dV[i, k, r, l] += E[k, n1 + j, l] * Bb[r, j, l]
+                # dW = G (dQ + dQ'), dense in A's and B's entries
+                for p in range(D):
+                    for q in range(D):
+                        for l in range(L):
+                            dQs[p, q, l] = dQ[i, p, q, l] + dQ[i, q, p, l]
                 for k in range(n):
                     for q in range(D):
                         if q == n:
                             continue
-                        s = 0.0
+                        acc = np.zeros(L)
                         for p in range(D):
-                            s += G[i, k, p] * (dQ[i, p, q] + dQ[i, q, p])
+                            for l in range(L):
+                                acc[l] += G[i, k, p, l] * dQs[p, q, l]
                         if q < n:
-                            dA[b, t, k, q] += s
+                            for l in range(L):
+                                if i == 0:
+                                    dA[b0 + l, t, k, q] = acc[l]
+                                else:
+                                    dA[b0 + l, t, k, q] += acc[l]
                         else:
-                            dB[b, t, k, q - n1] += s
+                            for l in range(L):
+                                if i == 0:
+                                    dB[b0 + l, t, k, q - n1] = acc[l]
+                                else:
+                                    dB[b0 + l, t, k, q - n1] += acc[l]
         for i in range(N):
             for p in range(n1):
                 for q in range(n1):
-                    dVT[b, i, p, q] = dV[i, p, q]
+                    for l in range(L):
+                        dVT[b0 + l, i, p, q] = dV[i, p, q, l]
 
 
-_record = parallel_kernel(_lq_record_py)
-_adjoint = parallel_kernel(_lq_adjoint_py)
+_adjoint_lanes = parallel_kernel(_lq_adjoint_lanes_py)
 
 
-def lq_record(
-    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, VT: np.ndarray, owner: np.ndarray,
-    mu: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Value matrices V (b, T+1, N, n+1, n+1), solutions [P a] (b, T, M, n+1) and
-    well-posedness (b,) of the LQ games (float64 arrays; :func:`_lq_record_py`)."""
-    nb, T, n = A.shape[:3]
-    N, M = C.shape[2], Bm.shape[3]
-    V = np.empty((nb, T + 1, N, n + 1, n + 1))
-    sol = np.empty((nb, T, M, n + 1))
-    ok = np.empty(nb, dtype=np.bool_)
-    _record(A, Bm, C, VT, owner, mu, V, sol, ok, threads=1)
-    return V, sol, ok
-
-
-def lq_adjoint(
+def lq_adjoint_lanes(
     A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, mu: np.ndarray,
-    V: np.ndarray, sol: np.ndarray, dsol: np.ndarray,
+    V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Adjoints (dC, dVT, dA, dB) of the recorded recursion for seeds dsol = [dP da]."""
+    """Adjoints (dC, dVT, dA, dB) of the recursion :func:`madg.solve.kernels.lq_pass.lq_pass`
+    recorded (V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1); C (b, T, N, D, D) with any
+    state shift included, mu a further shift) for seeds dsol = [dP da]
+    (:func:`_lq_adjoint_lanes_py`)."""
     nb, T, n = A.shape[:3]
     N, M = C.shape[2], Bm.shape[3]
+    a_ptr, a_row = sparse_columns(nonzero_pattern(A.reshape(nb * T, n, n)))
+    b_ptr, b_row = sparse_columns(nonzero_pattern(Bm.reshape(nb * T, n, M)))
     dC = np.empty_like(C)
     dVT = np.empty((nb, N, n + 1, n + 1))
-    dA = np.zeros_like(A)
-    dB = np.zeros_like(Bm)
-    _adjoint(A, Bm, C, owner, mu, V, sol, dsol, dC, dVT, dA, dB, threads=1)
+    dA = np.empty_like(A)
+    dB = np.empty_like(Bm)
+    _adjoint_lanes(A, Bm, C, owner, mu, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row,
+                   LANES, dC, dVT, dA, dB, threads=thread_count())
     return dC, dVT, dA, dB
