@@ -26,6 +26,8 @@ agree. Gradients through a projection are those of the projected (regularised) o
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -183,11 +185,14 @@ def _generic_cost_blocks(
     }
 
 
-def _selector(ins: list[int], d: int, like: Tensor) -> Tensor:
-    """(k, d) rows of the identity: v (.., k) @ E scatters v into coordinates ins."""
-    E = like.new_zeros(len(ins), d)
-    E[torch.arange(len(ins)), torch.tensor(ins)] = 1.0
-    return E
+def _scatter(parts: list[tuple[Tensor, list[int]]], S: int, size: int, like: Tensor) -> Tensor:
+    """sum_k of values (S, K_k) added at flat coordinates idx_k (K_k,) of a (S, size)
+    zero tensor, in one out-of-place ``index_add`` (its backward is one gather)."""
+    if not parts:
+        return like.new_zeros(S, size)
+    vals = torch.cat([v for v, _ in parts], dim=1)
+    idx = torch.tensor([k for _, ix in parts for k in ix], device=like.device)
+    return like.new_zeros(S, size).index_add(1, idx, vals)
 
 
 def _feature_blocks(
@@ -198,36 +203,41 @@ def _feature_blocks(
     control) of a feature cost whose features have closed-form derivatives, out of place
     (autograd-friendly), projected per feature as the forward solver does: the local
     block where some local feature is not convex (or its weight negative), each pair's
-    2x2 Hessian in closed form."""
+    2x2 Hessian in closed form; returned as the blocks of :func:`_split`."""
     n = x.shape[-1]
     z = x if u is None else torch.cat([x, u], dim=-1)
-    d = z.shape[-1]
+    S, d = z.shape
     w = params["weights"]
-    g = z.new_zeros(z.shape[0], d)
-    h = z.new_zeros(z.shape[0], d, d)
     if u is None and not cost.terminal:
-        return g, h
+        return _split([], [], S, n, d, z)
     local = [(k, f) for k, f in enumerate(cost.features) if hasattr(f, "inputs")]
     pairs = [(k, f) for k, f in enumerate(cost.features) if not hasattr(f, "inputs")]
     if u is None:
         local = [(k, f) for k, f in local if all(c < n for c in f.inputs(n))]
+    gparts: list[tuple[Tensor, list[int]]] = []
+    hparts: list[tuple[Tensor, list[int]]] = []
     if local:
         coords = sorted({c for _, f in local for c in f.inputs(n)})
         pos = {c: j for j, c in enumerate(coords)}
         convex = all(getattr(f, "convex", False) for _, f in local) and bool(
             (w[:, [k for k, _ in local]] >= 0).all()
         )
+        project = convexify and not convex
         xx, uu = z[:, :n], (None if u is None else z[:, n:])
-        Ec = _selector(coords, d, z)
-        block = z.new_zeros(z.shape[0], len(coords), len(coords))
+        c = len(coords)
+        block_parts: list[tuple[Tensor, list[int]]] = []
         for k, f in local:
             gk, hk = f.derivatives(xx, uu, t, params)
-            El = _selector([pos[c] for c in f.inputs(n)], len(coords), z)
-            g = g + (w[:, k, None] * gk) @ El @ Ec
-            block = block + El.T @ (w[:, k, None, None] * hk) @ El
-        if convexify and not convex:
-            block = project_psd(block)
-        h = h + Ec.T @ block @ Ec
+            ins = list(f.inputs(n))
+            gparts.append((w[:, k, None] * gk, ins))
+            hk = (w[:, k, None, None] * hk).flatten(1)
+            if project:
+                block_parts.append((hk, [pos[a] * c + pos[e] for a in ins for e in ins]))
+            else:
+                hparts.append((hk, [a * d + e for a in ins for e in ins]))
+        if project:
+            block = project_psd(_scatter(block_parts, S, c * c, z).view(S, c, c))
+            hparts.append((block.flatten(1), [a * d + e for a in coords for e in coords]))
     for k, f in pairs:
         p0 = f.position[0]
         others = [o[0] for o in f.others]
@@ -239,13 +249,47 @@ def _feature_blocks(
         hd = w[:, k, None, None, None] * hd
         if convexify:
             hd = project_psd2(hd)  # out of place, as autograd needs
-        Ep = _selector([p0, p0 + 1], d, z)
         for j, o in enumerate(others):
             # d/dp_i = gd, d/dp_j = -gd; Hessian [[h, -h], [-h, h]].
-            Ed = Ep - _selector([o, o + 1], d, z)
-            g = g + gd[:, j] @ Ed
-            h = h + Ed.T @ hd[:, j] @ Ed
-    return g, h
+            pi, oj = [p0, p0 + 1], [o, o + 1]
+            gj, hj = gd[:, j], hd[:, j].flatten(1)
+            gparts += [(gj, pi), (-gj, oj)]
+            hparts += [(hj, [a * d + e for a in pi for e in pi]),
+                       (-hj, [a * d + e for a in pi for e in oj]),
+                       (-hj, [a * d + e for a in oj for e in pi]),
+                       (hj, [a * d + e for a in oj for e in oj])]
+    return _split(gparts, hparts, S, n, d, z)
+
+
+def _split(gparts: list[tuple[Tensor, list[int]]], hparts: list[tuple[Tensor, list[int]]],
+           S: int, n: int, d: int, like: Tensor) -> dict[str, Tensor]:
+    """The blocks l (S, n), r (S, d-n), Q (S, n, n), H (S, d-n, n), R (S, d-n, d-n) of the
+    gradient and Hessian terms (values at flat coordinates of z and z z'), each placed by
+    its own ``index_add`` (no slices of a whole Hessian: their backward would write a
+    zero Hessian per slice)."""
+    m = d - n
+    out: dict[str, list[tuple[Tensor, list[int]]]] = {k: [] for k in ("l", "r", "Q", "H", "R")}
+    for v, ix in gparts:
+        for key, keep, place in (("l", lambda a: a < n, lambda a: a),
+                                 ("r", lambda a: a >= n, lambda a: a - n)):
+            sel = [j for j, a in enumerate(ix) if keep(a)]
+            if sel:
+                vv = v if len(sel) == len(ix) else v[:, sel]
+                out[key].append((vv, [place(ix[j]) for j in sel]))
+    for v, ix in hparts:
+        rc = [divmod(k, d) for k in ix]
+        for key, keep, place in (
+            ("Q", lambda a, e: a < n and e < n, lambda a, e: a * n + e),
+            ("H", lambda a, e: a >= n and e < n, lambda a, e: (a - n) * n + e),
+            ("R", lambda a, e: a >= n and e >= n, lambda a, e: (a - n) * m + e - n),
+        ):
+            sel = [j for j, (a, e) in enumerate(rc) if keep(a, e)]
+            if sel:
+                vv = v if len(sel) == len(ix) else v[:, sel]
+                out[key].append((vv, [place(*rc[j]) for j in sel]))
+    sizes = {"l": (n,), "r": (m,), "Q": (n, n), "H": (m, n), "R": (m, m)}
+    return {k: _scatter(out[k], S, math.prod(sizes[k]), like).view(S, *sizes[k])
+            for k in out if m > 0 or k in ("l", "Q")}
 
 
 def _structured_blocks(
@@ -261,20 +305,20 @@ def _structured_blocks(
     t_run = torch.arange(T, device=x.device, dtype=x.dtype).repeat(b)
     t_end = torch.full((b,), float(T), device=x.device, dtype=x.dtype)
     p_run, p_end = _flat(game, i, b, T), _flat(game, i, b, 1, offset=T)
-    g, h = _feature_blocks(cost, xf, u.reshape(b * T, M), t_run, p_run, convexify)
-    gT, hT = _feature_blocks(cost, x[:, T], None, t_end, p_end, convexify)
+    run = _feature_blocks(cost, xf, u.reshape(b * T, M), t_run, p_run, convexify)
+    end = _feature_blocks(cost, x[:, T], None, t_end, p_end, convexify)
     us = game.control_slices[i]
     floor = torch.zeros(M, dtype=x.dtype, device=x.device)
     floor[us] = control_floor
-    R = h[:, n:, n:] + torch.diag(floor)
+    R = run["R"] + torch.diag(floor)
     return {
-        "Q": h[:, :n, :n].reshape(b, T, n, n),
-        "l": g[:, :n].reshape(b, T, n),
+        "Q": run["Q"].reshape(b, T, n, n),
+        "l": run["l"].reshape(b, T, n),
         "R": R.reshape(b, T, M, M),
-        "H": h[:, n:, :n].reshape(b, T, M, n),
-        "r": g[:, n:].reshape(b, T, M),
-        "Q_T": hT,
-        "l_T": gT,
+        "H": run["H"].reshape(b, T, M, n),
+        "r": run["r"].reshape(b, T, M),
+        "Q_T": end["Q"],
+        "l_T": end["l"],
     }
 
 
@@ -301,7 +345,8 @@ def differentiable_expansion(
                    for k, v in fields.items()}
     nonfinite = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
     for v in (A, Bm, *stacked.values()):
-        nonfinite |= ~torch.isfinite(v.detach().flatten(1)).all(1)
+        # a sum is NaN or infinite where any entry is (one reduction, no mask tensor)
+        nonfinite |= ~torch.isfinite(v.detach().flatten(1).sum(1))
     out: dict[str, Tensor] = {"A": A, "B": Bm, **stacked}
     if bool(nonfinite.any()):
         keep = ~nonfinite
