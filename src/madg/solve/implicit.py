@@ -31,12 +31,13 @@ from torch import Tensor
 
 from madg.game.game import Game
 from madg.solve.differentiable import (
+    _dynamics_jacobians,
     differentiable_expansion,
     shift_states,
     solve_regularized,
 )
 from madg.solve.ilq import GameSolution, SolverSettings, solve_game, total_costs
-from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes
+from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes, rollout_adjoint
 from madg.solve.kernels.lq_pass import lq_pass
 from madg.solve.kernels.runtime import kernel_available
 from madg.solve.lq import LQGame, ece_covariance, homogeneous_stage
@@ -170,6 +171,7 @@ class _CompiledAdjoint:
             u = z0[:, (T + 1) * n :].view(b, T, M)
             lq, bad = differentiable_expansion(self.game, x, u, self.settings)
         self.lq, self.bad = lq, bad
+        self.moving = _moving(self.game, lq, x.detach(), u.detach())
         plain = {k: getattr(lq, k).detach().to(torch.float64) for k in _LQ_FIELDS}
         base = LQGame.trusted(control_dims=lq.control_dims, **plain)
         s = self.settings
@@ -187,7 +189,8 @@ class _CompiledAdjoint:
         self.A_np, self.B_np = plain["A"].contiguous().numpy(), plain["B"].contiguous().numpy()
         self.owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
         ok = ok.clone()
-        self.P = torch.from_numpy(X[..., :n]).to(self.dtype)
+        self.P_np = np.ascontiguousarray(X[..., :n])
+        self.P = torch.from_numpy(self.P_np).to(self.dtype)
         self.A, self.B = plain["A"].to(self.dtype), plain["B"].to(self.dtype)
         # games whose LQ approximation failed get no gradient (as the solver flags them)
         self.dead = ~ok | bad
@@ -200,22 +203,16 @@ class _CompiledAdjoint:
         b, T, n, M = self.shape
         live = (~self.dead).to(vx.dtype)
         vx, vu = vx * live[:, None, None], vu * live[:, None, None]
-        A, B, P = self.A, self.B, self.P
-        lam = vx[:, T]
-        nus, dxb, lams = [], [], []
-        for t in range(T - 1, -1, -1):  # the closed-loop rollout's adjoint
-            lams.append(lam)
-            nu = vu[:, t] + (B[:, t].mT @ lam.unsqueeze(-1)).squeeze(-1)
-            pn = (P[:, t].mT @ nu.unsqueeze(-1)).squeeze(-1)
-            lam = vx[:, t] + (A[:, t].mT @ lam.unsqueeze(-1)).squeeze(-1) - pn
-            nus.append(nu)
-            dxb.append(pn)
-        nu_all = torch.stack(nus[::-1], 1)  # (b, T, M): d u_bar; da = -nu
+        lam_np, nu_np = rollout_adjoint(self.A_np, self.B_np, self.P_np,
+                                        vx.to(torch.float64).contiguous().numpy(),
+                                        vu.to(torch.float64).contiguous().numpy())
+        lam_all = torch.from_numpy(lam_np).to(self.dtype)  # (b, T+1, n)
+        nu_all = torch.from_numpy(nu_np).to(self.dtype)  # (b, T, M): d u_bar; da = -nu
         dsol = np.zeros(self.X.shape)
-        dsol[..., n] = -nu_all.to(torch.float64).numpy()
+        dsol[..., n] = -nu_np
         dC, dVT, dA, dB = lq_adjoint_lanes(self.A_np, self.B_np, self.C_np, self.owner,
-                                           np.zeros(b), self.V_all, self.X, dsol)
-        c = torch.from_numpy(dC).to(self.dtype)
+                                           self.V_all, self.X, dsol, self.moving)
+        c = torch.from_numpy(dC).to(self.dtype).permute(4, 0, 1, 2, 3)  # (b, T, N, D, D)
         vt = torch.from_numpy(dVT).to(self.dtype)
         n1 = n + 1
         seeds = {
@@ -240,18 +237,21 @@ class _CompiledAdjoint:
         dz = None
         if need_z:
             dz = got.pop(0)
-            roll = torch.cat([torch.stack(dxb[::-1] + [torch.zeros_like(lam)], 1).flatten(1),
-                              nu_all.flatten(1)], 1)
+            # u_t = u_bar_t - P_t (x_t - x_bar_t) - a_t: d x_bar_t = P_t' nu_t
+            dxb = torch.nn.functional.pad((self.P.mT @ nu_all.unsqueeze(-1)).squeeze(-1),
+                                          (0, 0, 0, 1))
+            roll = torch.cat([dxb.flatten(1), nu_all.flatten(1)], 1)
             dz = roll if dz is None else dz + roll
         # theta's pull-back through the rollout: x0, and the dynamics' own tensors
         dth = got
         for j, th in enumerate(self.thetas):
             if th is self.x0:
-                dth[j] = lam if dth[j] is None else dth[j] + lam
+                lam0 = lam_all[:, 0]
+                dth[j] = lam0 if dth[j] is None else dth[j] + lam0
         dyn = [j for j, th in enumerate(self.thetas) if th is not self.x0
                and any(th is q for a in self.game.agents for q in _tensors(a.dynamics))]
         if dyn:
-            lam_next = torch.stack(lams[::-1], 1)  # lambda_{t+1}, (b, T, n)
+            lam_next = lam_all[:, 1:]  # lambda_{t+1}, (b, T, n)
             with torch.enable_grad():
                 xs = self.z_states[:, :T].reshape(b * T, n)
                 us = self.z_controls.reshape(b * T, M)
@@ -288,15 +288,38 @@ class _CompiledAdjoint:
         return total
 
 
+def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (n, n), (n, M) of the entries of A and B whose adjoint the pull-back needs:
+    those in the graph and nonzero in some game and step, at the nominal or at a randomly
+    moved one (an entry zero at both is zero as a function, almost surely: a Jacobian
+    entry such as -v sin(heading) vanishes at heading 0 but not nearby)."""
+    b, T1, n = x.shape
+    M = u.shape[-1]
+    masks = []
+    with torch.no_grad():
+        gen = torch.Generator(device=x.device).manual_seed(0)
+        dx = 0.1 * torch.randn(x[:, :-1].shape, generator=gen, dtype=x.dtype, device=x.device)
+        du = 0.1 * torch.randn(u.shape, generator=gen, dtype=u.dtype, device=u.device)
+        A2, B2 = _dynamics_jacobians(game, x[:, :-1] + dx, u + du)
+    for v, v2, shape in ((lq.A, A2, (n, n)), (lq.B, B2, (n, M))):
+        if not v.requires_grad:
+            masks.append(np.zeros(shape, dtype=np.bool_))
+            continue
+        nz = (v.detach() != 0).flatten(0, 1).any(0) | (v2.detach() != 0).flatten(0, 1).any(0)
+        masks.append(nz.numpy())
+    return masks[0], masks[1]
+
+
 def _record(lq: LQGame, mu: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, Tensor] | None:
     """The compiled LQ pass of ``lq`` shifted by mu (:func:`shift_states`), every step's
-    values kept: (C (b, T, N, D, D), [P a] (b, T, M, n+1), V_all (T+1, b, n+1, N, n+1),
+    values kept: (C (T, N, D, D, b), [P a] (b, T, M, n+1), V_all (T+1, b, n+1, N, n+1),
     ok (b,)) as the adjoint kernel reads them; None where the kernel does not serve."""
     g = lq if bool((mu == 0).all()) else shift_states(lq, mu)
     A, Bm = g.A, g.B
     b, T, n, _ = A.shape
     N = g.num_agents
-    C = homogeneous_stage(g).contiguous()
+    Cs = homogeneous_stage(g).permute(1, 2, 3, 4, 0).contiguous()  # (T, N, D, D, b)
+    C = Cs.permute(4, 0, 1, 2, 3)  # lq_pass's own permutation of it is then free
     VT = A.new_zeros(b, N, n + 1, n + 1)
     VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = g.Q_T, g.l_T, g.l_T
     out = lq_pass(g, C, A.transpose(0, 1), Bm.transpose(0, 1), VT.transpose(1, 2).contiguous(),
@@ -304,7 +327,7 @@ def _record(lq: LQGame, mu: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     if out is None:
         return None
     sol_t, _, _, ok, V_all = out
-    return C.numpy(), sol_t.transpose(0, 1).contiguous().numpy(), V_all.numpy(), ok
+    return Cs.numpy(), sol_t.transpose(0, 1).contiguous().numpy(), V_all.numpy(), ok
 
 
 class _Equilibrium(torch.autograd.Function):

@@ -27,9 +27,10 @@ from madg.solve.kernels.runtime import parallel_kernel, thread_count
 
 
 def _lq_adjoint_lanes_py(
-    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, mu: np.ndarray,
+    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
     V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray, a_ptr: np.ndarray,
-    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray, lanes: int,
+    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray, ga_ptr: np.ndarray,
+    ga_row: np.ndarray, gb_ptr: np.ndarray, gb_row: np.ndarray, lanes: int,
     dC: np.ndarray, dVT: np.ndarray, dA: np.ndarray, dB: np.ndarray,
 ) -> None:
     """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes dC (b, T, N, D, D),
@@ -37,17 +38,24 @@ def _lq_adjoint_lanes_py(
     (SIMD), the products with W skipping the entries of A and B that are zero in every
     game and step (a_ptr, a_row / b_ptr, b_row: compressed sparse columns, as
     :mod:`.lq_pass`), reading the recursion :mod:`.lq_pass` recorded: V_all (T+1, b,
-    n+1, N, n+1) and sol (b, T, M, n+1). dA and dB are dense (a Jacobian entry zero at
-    this nominal may still move with it)."""
+    n+1, N, n+1) and sol (b, T, M, n+1). dA and dB are written on the entries ga_*, gb_*
+    (compressed sparse columns: the entries of A and B that may move with the nominal or
+    the parameters, a superset of a_*, b_*), zero elsewhere. C and dC are (T, N, D, D, b), games innermost
+    (the layout :mod:`.lq_pass` reads)."""
     nb, T, n = A.shape[0], A.shape[1], A.shape[2]
     M = Bm.shape[3]
-    N = C.shape[2]
+    N = C.shape[1]
     n1 = n + 1
     D = n1 + M
     L = min(lanes, nb)
     nblocks = (nb + L - 1) // L
     for blk in numba.prange(nblocks):
         b0 = min(blk * L, nb - L)
+        # views of the block's games: their indices are provably non-negative, which lets
+        # the compiler drop negative-index handling and vectorize (as in .lq_pass)
+        Av, Bv, solv, dsolv = A[b0 : b0 + L], Bm[b0 : b0 + L], sol[b0 : b0 + L], dsol[b0 : b0 + L]
+        dAv, dBv, dVTv = dA[b0 : b0 + L], dB[b0 : b0 + L], dVT[b0 : b0 + L]
+        Vv, Cv, dCv = V_all[:, b0 : b0 + L], C[..., b0 : b0 + L], dC[..., b0 : b0 + L]
         Vb = np.empty((N, n1, n1, L))
         G = np.empty((N, n1, D, L))
         Qf = np.empty((N, D, D, L))
@@ -63,27 +71,28 @@ def _lq_adjoint_lanes_py(
         Bb = np.zeros((n, M, L))
         Sl = np.empty((M, M))
         rl = np.empty((M, n1))
+        acc = np.empty(L)
         for t in range(T):
             for c in range(n):
                 for e in range(a_ptr[c], a_ptr[c + 1]):
                     k = a_row[e]
                     for l in range(L):
-                        Ab[k, c, l] = A[b0 + l, t, k, c]
+                        Ab[k, c, l] = Av[l, t, k, c]
             for j in range(M):
                 for e in range(b_ptr[j], b_ptr[j + 1]):
                     k = b_row[e]
                     for l in range(L):
-                        Bb[k, j, l] = Bm[b0 + l, t, k, j]
+                        Bb[k, j, l] = Bv[l, t, k, j]
             for m in range(M):
                 for q in range(n1):
                     for l in range(L):
-                        X[m, q, l] = sol[b0 + l, t, m, q]
-                        dX[m, q, l] = dsol[b0 + l, t, m, q]
+                        X[m, q, l] = solv[l, t, m, q]
+                        dX[m, q, l] = dsolv[l, t, m, q]
             for i in range(N):
                 for p in range(n1):
                     for q in range(n1):
                         for l in range(L):
-                            Vb[i, p, q, l] = V_all[t + 1, b0 + l, p, i, q]
+                            Vb[i, p, q, l] = Vv[t + 1, l, p, i, q]
                 # G = V W (sparse columns of A and B)
                 for p in range(n1):
                     for q in range(D):
@@ -101,27 +110,15 @@ def _lq_adjoint_lanes_py(
                             k = b_row[e]
                             for l in range(L):
                                 G[i, p, n1 + j, l] += Vb[i, p, k, l] * Bb[k, j, l]
-                # Qf = W' G + C (+ mu on the state block)
-                for p in range(D):
+                # Qf = W' G + C: only its control rows are read below
+                for j in range(M):
                     for q in range(D):
                         for l in range(L):
-                            Qf[i, p, q, l] = C[b0 + l, t, i, p, q]
-                for q in range(D):
-                    for p in range(n):
-                        for e in range(a_ptr[p], a_ptr[p + 1]):
-                            k = a_row[e]
-                            for l in range(L):
-                                Qf[i, p, q, l] += Ab[k, p, l] * G[i, k, q, l]
-                    for l in range(L):
-                        Qf[i, n, q, l] += G[i, n, q, l]
-                    for j in range(M):
+                            Qf[i, n1 + j, q, l] = Cv[t, i, n1 + j, q, l]
                         for e in range(b_ptr[j], b_ptr[j + 1]):
                             k = b_row[e]
                             for l in range(L):
                                 Qf[i, n1 + j, q, l] += Bb[k, j, l] * G[i, k, q, l]
-                for p in range(n):
-                    for l in range(L):
-                        Qf[i, p, p, l] += mu[b0 + l]
             for i in range(N):
                 for p in range(n1):
                     for q in range(n1):
@@ -198,7 +195,7 @@ def _lq_adjoint_lanes_py(
                 for p in range(D):
                     for q in range(D):
                         for l in range(L):
-                            dC[b0 + l, t, i, p, q] = dQ[i, p, q, l]
+                            dCv[t, i, p, q, l] = dQ[i, p, q, l]
                 # E = W dQ
                 for k in range(n1):
                     for q in range(D):
@@ -239,52 +236,105 @@ def _lq_adjoint_lanes_py(
                     for q in range(D):
                         for l in range(L):
                             dQs[p, q, l] = dQ[i, p, q, l] + dQ[i, q, p, l]
-                for k in range(n):
-                    for q in range(D):
-                        if q == n:
-                            continue
-                        acc = np.zeros(L)
+                # dW[k, c] = (G (dQ + dQ'))[k, c] on the entries of A and B that may move
+                for c in range(n + M):
+                    cc = c if c < n else c + 1
+                    ptr, rows = (ga_ptr, ga_row) if c < n else (gb_ptr, gb_row)
+                    cj = c if c < n else c - n
+                    for e in range(ptr[cj], ptr[cj + 1]):
+                        k = rows[e]
+                        for l in range(L):
+                            acc[l] = 0.0
                         for p in range(D):
                             for l in range(L):
-                                acc[l] += G[i, k, p, l] * dQs[p, q, l]
-                        if q < n:
+                                acc[l] += G[i, k, p, l] * dQs[p, cc, l]
+                        if c < n:
                             for l in range(L):
                                 if i == 0:
-                                    dA[b0 + l, t, k, q] = acc[l]
+                                    dAv[l, t, k, cj] = acc[l]
                                 else:
-                                    dA[b0 + l, t, k, q] += acc[l]
+                                    dAv[l, t, k, cj] += acc[l]
                         else:
                             for l in range(L):
                                 if i == 0:
-                                    dB[b0 + l, t, k, q - n1] = acc[l]
+                                    dBv[l, t, k, cj] = acc[l]
                                 else:
-                                    dB[b0 + l, t, k, q - n1] += acc[l]
+                                    dBv[l, t, k, cj] += acc[l]
         for i in range(N):
             for p in range(n1):
                 for q in range(n1):
                     for l in range(L):
-                        dVT[b0 + l, i, p, q] = dV[i, p, q, l]
+                        dVTv[l, i, p, q] = dV[i, p, q, l]
 
 
 _adjoint_lanes = parallel_kernel(_lq_adjoint_lanes_py)
 
 
 def lq_adjoint_lanes(
-    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, mu: np.ndarray,
+    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
     V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray,
+    moving: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Adjoints (dC, dVT, dA, dB) of the recursion :func:`madg.solve.kernels.lq_pass.lq_pass`
-    recorded (V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1); C (b, T, N, D, D) with any
-    state shift included, mu a further shift) for seeds dsol = [dP da]
-    (:func:`_lq_adjoint_lanes_py`)."""
+    recorded (V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1); C (T, N, D, D, b) with any
+    state shift included: the adjoint reads only the control rows, which it leaves alone)
+    for seeds dsol = [dP da]
+    (:func:`_lq_adjoint_lanes_py`). ``moving``: (n, n), (n, M) masks of the entries of A
+    and B whose adjoints are wanted (the others are returned as 0); all by default."""
     nb, T, n = A.shape[:3]
-    N, M = C.shape[2], Bm.shape[3]
+    N, M = C.shape[1], Bm.shape[3]
     a_ptr, a_row = sparse_columns(nonzero_pattern(A.reshape(nb * T, n, n)))
     b_ptr, b_row = sparse_columns(nonzero_pattern(Bm.reshape(nb * T, n, M)))
+    if moving is None:
+        moving = (np.ones((n, n), dtype=np.bool_), np.ones((n, M), dtype=np.bool_))
+    ga_ptr, ga_row = sparse_columns(moving[0])
+    gb_ptr, gb_row = sparse_columns(moving[1])
     dC = np.empty_like(C)
     dVT = np.empty((nb, N, n + 1, n + 1))
-    dA = np.empty_like(A)
-    dB = np.empty_like(Bm)
-    _adjoint_lanes(A, Bm, C, owner, mu, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row,
-                   LANES, dC, dVT, dA, dB, threads=thread_count())
+    dA = np.zeros_like(A)
+    dB = np.zeros_like(Bm)
+    _adjoint_lanes(A, Bm, C, owner, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row,
+                   ga_ptr, ga_row, gb_ptr, gb_row, LANES, dC, dVT, dA, dB,
+                   threads=thread_count())
     return dC, dVT, dA, dB
+
+
+def _rollout_adjoint_py(
+    A: np.ndarray, Bm: np.ndarray, P: np.ndarray, vx: np.ndarray, vu: np.ndarray,
+    lam: np.ndarray, nu: np.ndarray,
+) -> None:
+    """The adjoint of the closed-loop rollout x_{t+1} = f(x_t, u_t), u_t = u_bar_t -
+    P_t (x_t - x_bar_t) - a_t on the nominal (A_t, B_t its Jacobians) for seeds vx
+    (b, T+1, n), vu (b, T, M): lam (b, T+1, n) out, lam_t = vx_t + A_t' lam_{t+1} -
+    P_t' nu_t; nu (b, T, M) out, nu_t = vu_t + B_t' lam_{t+1} (the adjoint of u_t)."""
+    nb, T, n = A.shape[0], A.shape[1], A.shape[2]
+    M = Bm.shape[3]
+    for b in numba.prange(nb):
+        for k in range(n):
+            lam[b, T, k] = vx[b, T, k]
+        for t in range(T - 1, -1, -1):
+            for j in range(M):
+                s = vu[b, t, j]
+                for k in range(n):
+                    s += Bm[b, t, k, j] * lam[b, t + 1, k]
+                nu[b, t, j] = s
+            for k in range(n):
+                s = vx[b, t, k]
+                for r in range(n):
+                    s += A[b, t, r, k] * lam[b, t + 1, r]
+                for j in range(M):
+                    s -= P[b, t, j, k] * nu[b, t, j]
+                lam[b, t, k] = s
+
+
+_rollout_adjoint = parallel_kernel(_rollout_adjoint_py)
+
+
+def rollout_adjoint(
+    A: np.ndarray, Bm: np.ndarray, P: np.ndarray, vx: np.ndarray, vu: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lam (b, T+1, n), nu (b, T, M)) of :func:`_rollout_adjoint_py` (float64 arrays)."""
+    lam = np.empty(vx.shape)
+    nu = np.empty(vu.shape)
+    _rollout_adjoint(A, Bm, P, vx, vu, lam, nu, threads=thread_count())
+    return lam, nu
