@@ -55,14 +55,9 @@ def test_record_and_adjoint_match_autograd(rng, mu, b):
     dP, da = rng.standard_normal(X[..., :n].shape), rng.standard_normal(X[..., n].shape)
     loss = (ref.P * torch.as_tensor(dP)).sum() + (ref.a * torch.as_tensor(da)).sum()
     want = dict(zip(leaves, torch.autograd.grad(loss, list(leaves.values())), strict=True))
-    dC, dVT, dA, dB = lq_adjoint_lanes(lq.A.numpy(), lq.B.numpy(), C, owner, V_all, X,
-                                       np.concatenate([dP, da[..., None]], -1))
-    c, vt = torch.from_numpy(dC).permute(4, 0, 1, 2, 3), torch.from_numpy(dVT)
-    got = {"A": torch.from_numpy(dA), "B": torch.from_numpy(dB), "Q": c[..., :n, :n],
-           "l": c[..., :n, n] + c[..., n, :n], "R": c[..., n + 1:, n + 1:],
-           "H": c[..., n + 1:, :n] + c[..., :n, n + 1:].mT,
-           "r": c[..., n + 1:, n] + c[..., n, n + 1:],
-           "Q_T": vt[..., :n, :n], "l_T": vt[..., :n, n] + vt[..., n, :n]}
+    adj = lq_adjoint_lanes(lq.A.numpy(), lq.B.numpy(), C, owner, V_all, X,
+                           np.concatenate([dP, da[..., None]], -1))
+    got = {k: torch.from_numpy(v) for k, v in adj.items()}
     for k in leaves:
         # autograd gives the gradient of the matrices as used (Q symmetric: compare the
         # symmetric parts, which are all a symmetric perturbation sees)

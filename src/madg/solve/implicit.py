@@ -210,18 +210,9 @@ class _CompiledAdjoint:
         nu_all = torch.from_numpy(nu_np).to(self.dtype)  # (b, T, M): d u_bar; da = -nu
         dsol = np.zeros(self.X.shape)
         dsol[..., n] = -nu_np
-        dC, dVT, dA, dB = lq_adjoint_lanes(self.A_np, self.B_np, self.C_np, self.owner,
-                                           self.V_all, self.X, dsol, self.moving)
-        c = torch.from_numpy(dC).to(self.dtype).permute(4, 0, 1, 2, 3)  # (b, T, N, D, D)
-        vt = torch.from_numpy(dVT).to(self.dtype)
-        n1 = n + 1
-        seeds = {
-            "A": torch.from_numpy(dA).to(self.dtype), "B": torch.from_numpy(dB).to(self.dtype),
-            "Q": c[..., :n, :n], "l": c[..., :n, n] + c[..., n, :n],
-            "R": c[..., n1:, n1:], "H": c[..., n1:, :n] + c[..., :n, n1:].mT,
-            "r": c[..., n1:, n] + c[..., n, n1:],
-            "Q_T": vt[..., :n, :n], "l_T": vt[..., :n, n] + vt[..., n, :n],
-        }
+        adj = lq_adjoint_lanes(self.A_np, self.B_np, self.C_np, self.owner, self.V_all,
+                               self.X, dsol, self.moving)
+        seeds = {k: torch.from_numpy(v).to(self.dtype) for k, v in adj.items()}
         lq = self.lq
         outs, grads = [], []
         for k in _LQ_FIELDS:

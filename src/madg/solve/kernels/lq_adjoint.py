@@ -31,7 +31,8 @@ def _lq_adjoint_lanes_py(
     V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray, a_ptr: np.ndarray,
     a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray, ga_ptr: np.ndarray,
     ga_row: np.ndarray, gb_ptr: np.ndarray, gb_row: np.ndarray, lanes: int,
-    dC: np.ndarray, dVT: np.ndarray, dA: np.ndarray, dB: np.ndarray,
+    dQo: np.ndarray, dlo: np.ndarray, dRo: np.ndarray, dHo: np.ndarray, dro: np.ndarray,
+    dQT: np.ndarray, dlT: np.ndarray, dA: np.ndarray, dB: np.ndarray,
 ) -> None:
     """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes dC (b, T, N, D, D),
     dVT (b, N, n+1, n+1), dA (b, T, n, n), dB (b, T, n, M), with games in blocks of ``lanes`` side by side, innermost
@@ -54,8 +55,11 @@ def _lq_adjoint_lanes_py(
         # views of the block's games: their indices are provably non-negative, which lets
         # the compiler drop negative-index handling and vectorize (as in .lq_pass)
         Av, Bv, solv, dsolv = A[b0 : b0 + L], Bm[b0 : b0 + L], sol[b0 : b0 + L], dsol[b0 : b0 + L]
-        dAv, dBv, dVTv = dA[b0 : b0 + L], dB[b0 : b0 + L], dVT[b0 : b0 + L]
-        Vv, Cv, dCv = V_all[:, b0 : b0 + L], C[..., b0 : b0 + L], dC[..., b0 : b0 + L]
+        dAv, dBv = dA[b0 : b0 + L], dB[b0 : b0 + L]
+        dQv, dlv, dRv = dQo[b0 : b0 + L], dlo[b0 : b0 + L], dRo[b0 : b0 + L]
+        dHv, drv = dHo[b0 : b0 + L], dro[b0 : b0 + L]
+        dQTv, dlTv = dQT[b0 : b0 + L], dlT[b0 : b0 + L]
+        Vv, Cv = V_all[:, b0 : b0 + L], C[..., b0 : b0 + L]
         Vb = np.empty((N, n1, n1, L))
         G = np.empty((N, n1, D, L))
         Qf = np.empty((N, D, D, L))
@@ -191,11 +195,22 @@ def _lq_adjoint_lanes_py(
                         for r in range(n1):
                             s += rl[m, r] * X[q, r, l]
                         dQ[o, n1 + m, n1 + q, l] -= s
-            for i in range(N):
-                for p in range(D):
-                    for q in range(D):
+            for i in range(N):  # the blocks of C: [[Q, l, H'], [l', 0, r'], [H, r, R]]
+                for p in range(n):
+                    for q in range(n):
                         for l in range(L):
-                            dCv[t, i, p, q, l] = dQ[i, p, q, l]
+                            dQv[l, t, i, p, q] = dQ[i, p, q, l]
+                    for l in range(L):
+                        dlv[l, t, i, p] = dQ[i, p, n, l] + dQ[i, n, p, l]
+                for j in range(M):
+                    for q in range(M):
+                        for l in range(L):
+                            dRv[l, t, i, j, q] = dQ[i, n1 + j, n1 + q, l]
+                    for q in range(n):
+                        for l in range(L):
+                            dHv[l, t, i, j, q] = dQ[i, n1 + j, q, l] + dQ[i, q, n1 + j, l]
+                    for l in range(L):
+                        drv[l, t, i, j] = dQ[i, n1 + j, n, l] + dQ[i, n, n1 + j, l]
                 # E = W dQ
                 for k in range(n1):
                     for q in range(D):
@@ -261,10 +276,12 @@ def _lq_adjoint_lanes_py(
                                 else:
                                     dBv[l, t, k, cj] += acc[l]
         for i in range(N):
-            for p in range(n1):
-                for q in range(n1):
+            for p in range(n):
+                for q in range(n):
                     for l in range(L):
-                        dVTv[l, i, p, q] = dV[i, p, q, l]
+                        dQTv[l, i, p, q] = dV[i, p, q, l]
+                for l in range(L):
+                    dlTv[l, i, p] = dV[i, p, n, l] + dV[i, n, p, l]
 
 
 _adjoint_lanes = parallel_kernel(_lq_adjoint_lanes_py)
@@ -273,9 +290,10 @@ _adjoint_lanes = parallel_kernel(_lq_adjoint_lanes_py)
 def lq_adjoint_lanes(
     A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
     V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray,
-    moving: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Adjoints (dC, dVT, dA, dB) of the recursion :func:`madg.solve.kernels.lq_pass.lq_pass`
+    moving: tuple[np.ndarray, np.ndarray] | None = None, lanes: int = LANES,
+) -> dict[str, np.ndarray]:
+    """Adjoints of the LQ game's fields (A, B, Q, l, R, H, r, Q_T, l_T, by name) of the
+    recursion :func:`madg.solve.kernels.lq_pass.lq_pass`
     recorded (V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1); C (T, N, D, D, b) with any
     state shift included: the adjoint reads only the control rows, which it leaves alone)
     for seeds dsol = [dP da]
@@ -289,14 +307,17 @@ def lq_adjoint_lanes(
         moving = (np.ones((n, n), dtype=np.bool_), np.ones((n, M), dtype=np.bool_))
     ga_ptr, ga_row = sparse_columns(moving[0])
     gb_ptr, gb_row = sparse_columns(moving[1])
-    dC = np.empty_like(C)
-    dVT = np.empty((nb, N, n + 1, n + 1))
-    dA = np.zeros_like(A)
-    dB = np.zeros_like(Bm)
+    out = {
+        "Q": np.empty((nb, T, N, n, n)), "l": np.empty((nb, T, N, n)),
+        "R": np.empty((nb, T, N, M, M)), "H": np.empty((nb, T, N, M, n)),
+        "r": np.empty((nb, T, N, M)), "Q_T": np.empty((nb, N, n, n)),
+        "l_T": np.empty((nb, N, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
+    }
     _adjoint_lanes(A, Bm, C, owner, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row,
-                   ga_ptr, ga_row, gb_ptr, gb_row, LANES, dC, dVT, dA, dB,
+                   ga_ptr, ga_row, gb_ptr, gb_row, lanes, out["Q"], out["l"], out["R"],
+                   out["H"], out["r"], out["Q_T"], out["l_T"], out["A"], out["B"],
                    threads=thread_count())
-    return dC, dVT, dA, dB
+    return out
 
 
 def _rollout_adjoint_py(
