@@ -6,15 +6,12 @@ the predictor, `madg infer`, and bad input."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
 from madg.cli.main import main
 from madg.data.dataset import Dataset
-from madg.data.generate import GenerateSettings, generate
-from madg.data.io import save
 from madg.errors import MadgError
 from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
 from madg.inverse.fit import InverseSettings, fit_private_parameters, update_online
@@ -28,13 +25,8 @@ from madg.inverse.known import (
 from madg.inverse.predictor import InversePredictor
 from madg.solve import SolverSettings
 
-
-@pytest.fixture(scope="module")
-def crossing(tmp_path_factory) -> tuple[Dataset, Path]:
-    out = tmp_path_factory.mktemp("inv") / "crossing.h5"
-    data = generate(GenerateSettings(scenario="crossing", episodes=40, seed=3))
-    save(data, out)
-    return data, out
+CROSSING_SEED = 3
+"""The seed of this module's data set (the ``crossing`` fixture, conftest.py)."""
 
 
 FULL = InverseSettings(steps=100, starts=1, start_distances=(0.0,), learning_rate=0.05)

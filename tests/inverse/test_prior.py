@@ -8,14 +8,12 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
 
 from madg.cli.main import main
 from madg.data.dataset import TEST, TRAIN, VAL, Dataset
-from madg.data.generate import GenerateSettings, generate
 from madg.data.io import save
 from madg.errors import DataError
 from madg.inverse.fit import InverseSettings, update_online
@@ -35,13 +33,8 @@ from madg.inverse.prior import (
     to_frame,
 )
 
-
-@pytest.fixture(scope="module")
-def crossing(tmp_path_factory) -> tuple[Dataset, Path]:
-    out = tmp_path_factory.mktemp("prior") / "crossing.h5"
-    data = generate(GenerateSettings(scenario="crossing", episodes=40, seed=5))
-    save(data, out)
-    return data, out
+CROSSING_SEED = 5
+"""The seed of this module's data set (the ``crossing`` fixture, conftest.py)."""
 
 
 def _held_out(data: Dataset) -> torch.Tensor:

@@ -162,6 +162,7 @@ class _CompiledAdjoint:
         self.z0 = torch.cat([states.flatten(1), controls.flatten(1)], 1).requires_grad_(True)
         self.z_states, self.z_controls = states, controls
         self.lq: LQGame | None = None
+        self.buffers: dict[str, np.ndarray] | None = None  # the LQ adjoint's outputs
 
     def _setup(self) -> None:
         b, T, n, M = self.shape
@@ -211,7 +212,8 @@ class _CompiledAdjoint:
         dsol = np.zeros(self.X.shape)
         dsol[..., n] = -nu_np
         adj = lq_adjoint_lanes(self.A_np, self.B_np, self.C_np, self.owner, self.V_all,
-                               self.X, dsol, self.moving)
+                               self.X, dsol, self.moving, out=self.buffers)
+        self.buffers = adj
         seeds = {k: torch.from_numpy(v).to(self.dtype) for k, v in adj.items()}
         lq = self.lq
         outs, grads = [], []
@@ -301,6 +303,31 @@ def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor) -> tuple[np.ndarray, n
     return masks[0], masks[1]
 
 
+def _stage_games_last(g: LQGame) -> Tensor:
+    """:func:`homogeneous_stage` of ``g`` laid out (T, N, D, D, b), games innermost (the
+    compiled LQ pass's layout), written block by block (no concatenation, no copy)."""
+    b, T, N, n, _ = g.Q.shape
+    M = g.R.shape[-1]
+    n1 = n + 1
+    Cs = g.Q.new_zeros(T, N, n1 + M, n1 + M, b)
+
+    def put(rows: slice, cols: slice, v: Tensor) -> None:
+        Cs[:, :, rows, cols, :] = v.permute(1, 2, 3, 4, 0)
+
+    x, one, u = slice(0, n), slice(n, n1), slice(n1, n1 + M)
+    put(x, x, g.Q)
+    put(x, one, g.l.unsqueeze(-1))
+    put(one, x, g.l.unsqueeze(-2))
+    put(u, u, g.R)
+    if g.H is not None:
+        put(u, x, g.H)
+        put(x, u, g.H.mT)
+    if g.r is not None:
+        put(u, one, g.r.unsqueeze(-1))
+        put(one, u, g.r.unsqueeze(-2))
+    return Cs
+
+
 def _record(lq: LQGame, mu: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, Tensor] | None:
     """The compiled LQ pass of ``lq`` shifted by mu (:func:`shift_states`), every step's
     values kept: (C (T, N, D, D, b), [P a] (b, T, M, n+1), V_all (T+1, b, n+1, N, n+1),
@@ -309,7 +336,7 @@ def _record(lq: LQGame, mu: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     A, Bm = g.A, g.B
     b, T, n, _ = A.shape
     N = g.num_agents
-    Cs = homogeneous_stage(g).permute(1, 2, 3, 4, 0).contiguous()  # (T, N, D, D, b)
+    Cs = _stage_games_last(g)  # (T, N, D, D, b)
     C = Cs.permute(4, 0, 1, 2, 3)  # lq_pass's own permutation of it is then free
     VT = A.new_zeros(b, N, n + 1, n + 1)
     VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = g.Q_T, g.l_T, g.l_T

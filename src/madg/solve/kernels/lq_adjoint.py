@@ -195,22 +195,21 @@ def _lq_adjoint_lanes_py(
                         for r in range(n1):
                             s += rl[m, r] * X[q, r, l]
                         dQ[o, n1 + m, n1 + q, l] -= s
-            for i in range(N):  # the blocks of C: [[Q, l, H'], [l', 0, r'], [H, r, R]]
-                for p in range(n):
-                    for q in range(n):
-                        for l in range(L):
+            # the blocks of C ([[Q, l, H'], [l', 0, r'], [H, r, R]]), game by game: each
+            # game's entries are contiguous in the outputs
+            for l in range(L):
+                for i in range(N):
+                    for p in range(n):
+                        for q in range(n):
                             dQv[l, t, i, p, q] = dQ[i, p, q, l]
-                    for l in range(L):
                         dlv[l, t, i, p] = dQ[i, p, n, l] + dQ[i, n, p, l]
-                for j in range(M):
-                    for q in range(M):
-                        for l in range(L):
+                    for j in range(M):
+                        for q in range(M):
                             dRv[l, t, i, j, q] = dQ[i, n1 + j, n1 + q, l]
-                    for q in range(n):
-                        for l in range(L):
+                        for q in range(n):
                             dHv[l, t, i, j, q] = dQ[i, n1 + j, q, l] + dQ[i, q, n1 + j, l]
-                    for l in range(L):
                         drv[l, t, i, j] = dQ[i, n1 + j, n, l] + dQ[i, n, n1 + j, l]
+            for i in range(N):
                 # E = W dQ
                 for k in range(n1):
                     for q in range(D):
@@ -291,6 +290,7 @@ def lq_adjoint_lanes(
     A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
     V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray,
     moving: tuple[np.ndarray, np.ndarray] | None = None, lanes: int = LANES,
+    out: dict[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """Adjoints of the LQ game's fields (A, B, Q, l, R, H, r, Q_T, l_T, by name) of the
     recursion :func:`madg.solve.kernels.lq_pass.lq_pass`
@@ -298,7 +298,9 @@ def lq_adjoint_lanes(
     state shift included: the adjoint reads only the control rows, which it leaves alone)
     for seeds dsol = [dP da]
     (:func:`_lq_adjoint_lanes_py`). ``moving``: (n, n), (n, M) masks of the entries of A
-    and B whose adjoints are wanted (the others are returned as 0); all by default."""
+    and B whose adjoints are wanted (the others are returned as 0); all by default.
+    ``out``: the arrays of an earlier call on games of the same shape and masks, reused
+    (fresh arrays cost page faults on every call)."""
     nb, T, n = A.shape[:3]
     N, M = C.shape[1], Bm.shape[3]
     a_ptr, a_row = sparse_columns(nonzero_pattern(A.reshape(nb * T, n, n)))
@@ -307,12 +309,13 @@ def lq_adjoint_lanes(
         moving = (np.ones((n, n), dtype=np.bool_), np.ones((n, M), dtype=np.bool_))
     ga_ptr, ga_row = sparse_columns(moving[0])
     gb_ptr, gb_row = sparse_columns(moving[1])
-    out = {
-        "Q": np.empty((nb, T, N, n, n)), "l": np.empty((nb, T, N, n)),
-        "R": np.empty((nb, T, N, M, M)), "H": np.empty((nb, T, N, M, n)),
-        "r": np.empty((nb, T, N, M)), "Q_T": np.empty((nb, N, n, n)),
-        "l_T": np.empty((nb, N, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
-    }
+    if out is None:
+        out = {
+            "Q": np.empty((nb, T, N, n, n)), "l": np.empty((nb, T, N, n)),
+            "R": np.empty((nb, T, N, M, M)), "H": np.empty((nb, T, N, M, n)),
+            "r": np.empty((nb, T, N, M)), "Q_T": np.empty((nb, N, n, n)),
+            "l_T": np.empty((nb, N, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
+        }
     _adjoint_lanes(A, Bm, C, owner, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row,
                    ga_ptr, ga_row, gb_ptr, gb_row, lanes, out["Q"], out["l"], out["R"],
                    out["H"], out["r"], out["Q_T"], out["l_T"], out["A"], out["B"],
