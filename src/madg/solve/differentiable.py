@@ -27,7 +27,6 @@ agree. Gradients through a projection are those of the projected (regularised) o
 from __future__ import annotations
 
 import math
-
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -198,7 +197,7 @@ def _scatter(parts: list[tuple[Tensor, list[int]]], S: int, size: int, like: Ten
 def _feature_blocks(
     cost: Any, x: Tensor, u: Tensor | None, t: Tensor, params: dict[str, Tensor],
     convexify: bool,
-) -> tuple[Tensor, Tensor]:
+) -> dict[str, Tensor]:
     """Gradient (S, d) and Hessian (S, d, d) over z = (x, u) (d = n, or n + M with a
     control) of a feature cost whose features have closed-form derivatives, out of place
     (autograd-friendly), projected per feature as the forward solver does: the local
@@ -270,23 +269,21 @@ def _split(gparts: list[tuple[Tensor, list[int]]], hparts: list[tuple[Tensor, li
     m = d - n
     out: dict[str, list[tuple[Tensor, list[int]]]] = {k: [] for k in ("l", "r", "Q", "H", "R")}
     for v, ix in gparts:
-        for key, keep, place in (("l", lambda a: a < n, lambda a: a),
-                                 ("r", lambda a: a >= n, lambda a: a - n)):
-            sel = [j for j, a in enumerate(ix) if keep(a)]
+        for key, lo, hi in (("l", 0, n), ("r", n, d)):
+            sel = [j for j, a in enumerate(ix) if lo <= a < hi]
             if sel:
                 vv = v if len(sel) == len(ix) else v[:, sel]
-                out[key].append((vv, [place(ix[j]) for j in sel]))
+                out[key].append((vv, [ix[j] - lo for j in sel]))
     for v, ix in hparts:
         rc = [divmod(k, d) for k in ix]
-        for key, keep, place in (
-            ("Q", lambda a, e: a < n and e < n, lambda a, e: a * n + e),
-            ("H", lambda a, e: a >= n and e < n, lambda a, e: (a - n) * n + e),
-            ("R", lambda a, e: a >= n and e >= n, lambda a, e: (a - n) * m + e - n),
-        ):
-            sel = [j for j, (a, e) in enumerate(rc) if keep(a, e)]
+        # (block, its rows, its columns, its width): Q = xx, H = ux, R = uu
+        for key, (r0, r1), (c0, c1) in (("Q", (0, n), (0, n)), ("H", (n, d), (0, n)),
+                                         ("R", (n, d), (n, d))):
+            sel = [j for j, (a, e) in enumerate(rc) if r0 <= a < r1 and c0 <= e < c1]
             if sel:
                 vv = v if len(sel) == len(ix) else v[:, sel]
-                out[key].append((vv, [place(*rc[j]) for j in sel]))
+                out[key].append((vv, [(rc[j][0] - r0) * (c1 - c0) + rc[j][1] - c0
+                                      for j in sel]))
     sizes = {"l": (n,), "r": (m,), "Q": (n, n), "H": (m, n), "R": (m, m)}
     return {k: _scatter(out[k], S, math.prod(sizes[k]), like).view(S, *sizes[k])
             for k in out if m > 0 or k in ("l", "Q")}

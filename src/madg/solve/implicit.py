@@ -40,7 +40,7 @@ from madg.solve.ilq import GameSolution, SolverSettings, solve_game, total_costs
 from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes, rollout_adjoint
 from madg.solve.kernels.lq_pass import lq_pass
 from madg.solve.kernels.runtime import kernel_available
-from madg.solve.lq import LQGame, ece_covariance, homogeneous_stage
+from madg.solve.lq import LQGame, ece_covariance
 
 
 @dataclass(frozen=True)
@@ -196,7 +196,9 @@ class _CompiledAdjoint:
         # games whose LQ approximation failed get no gradient (as the solver flags them)
         self.dead = ~ok | bad
 
-    def vjp(self, vx: Tensor, vu: Tensor, need_z: bool) -> tuple[Tensor | None, list[Tensor | None]]:
+    def vjp(
+        self, vx: Tensor, vu: Tensor, need_z: bool
+    ) -> tuple[Tensor | None, list[Tensor | None]]:
         """(dF/dz)'v (B, dim z) (when ``need_z``) and v'dF/dtheta for v = (vx, vu)."""
         if self.lq is None:
             self._setup()
@@ -239,8 +241,8 @@ class _CompiledAdjoint:
         dth = got
         for j, th in enumerate(self.thetas):
             if th is self.x0:
-                lam0 = lam_all[:, 0]
-                dth[j] = lam0 if dth[j] is None else dth[j] + lam0
+                lam0, prev = lam_all[:, 0], dth[j]
+                dth[j] = lam0 if prev is None else prev + lam0
         dyn = [j for j, th in enumerate(self.thetas) if th is not self.x0
                and any(th is q for a in self.game.agents for q in _tensors(a.dynamics))]
         if dyn:
@@ -252,8 +254,9 @@ class _CompiledAdjoint:
                 gd = torch.autograd.grad(nxt, [self.thetas[j] for j in dyn],
                                          lam_next.reshape(b * T, n), allow_unused=True)
             for j, gj in zip(dyn, gd, strict=True):
+                prev = dth[j]
                 if gj is not None:
-                    dth[j] = gj if dth[j] is None else dth[j] + gj
+                    dth[j] = gj if prev is None else prev + gj
         return dz, dth
 
     def backward(self, gx: Tensor, gu: Tensor) -> list[Tensor | None]:

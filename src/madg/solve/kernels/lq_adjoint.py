@@ -34,15 +34,16 @@ def _lq_adjoint_lanes_py(
     dQo: np.ndarray, dlo: np.ndarray, dRo: np.ndarray, dHo: np.ndarray, dro: np.ndarray,
     dQT: np.ndarray, dlT: np.ndarray, dA: np.ndarray, dB: np.ndarray,
 ) -> None:
-    """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes dC (b, T, N, D, D),
-    dVT (b, N, n+1, n+1), dA (b, T, n, n), dB (b, T, n, M), with games in blocks of ``lanes`` side by side, innermost
-    (SIMD), the products with W skipping the entries of A and B that are zero in every
-    game and step (a_ptr, a_row / b_ptr, b_row: compressed sparse columns, as
-    :mod:`.lq_pass`), reading the recursion :mod:`.lq_pass` recorded: V_all (T+1, b,
-    n+1, N, n+1) and sol (b, T, M, n+1). dA and dB are written on the entries ga_*, gb_*
-    (compressed sparse columns: the entries of A and B that may move with the nominal or
-    the parameters, a superset of a_*, b_*), zero elsewhere. C and dC are (T, N, D, D, b), games innermost
-    (the layout :mod:`.lq_pass` reads)."""
+    """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes the adjoints of the
+    stage blocks (dQo, dlo, dRo, dHo, dro: (b, T, N, ...)), of the terminal values (dQT,
+    dlT: (b, N, ...)) and of the dynamics (dA (b, T, n, n), dB (b, T, n, M)), with games
+    in blocks of ``lanes`` side by side, innermost (SIMD), the products with W skipping
+    the entries of A and B that are zero in every game and step (a_ptr, a_row / b_ptr,
+    b_row: compressed sparse columns, as :mod:`.lq_pass`), reading the recursion
+    :mod:`.lq_pass` recorded: V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1) and C
+    (T, N, D, D, b), games innermost (only its control rows). dA and dB are written on
+    the entries ga_*, gb_* (compressed sparse columns: the entries of A and B that may
+    move with the nominal or the parameters), and left as they are elsewhere."""
     nb, T, n = A.shape[0], A.shape[1], A.shape[2]
     M = Bm.shape[3]
     N = C.shape[1]
