@@ -6,6 +6,7 @@ the predictor, `madg infer`, and bad input."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 import torch
@@ -17,6 +18,7 @@ from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
 from madg.inverse.fit import InverseSettings, fit_private_parameters, update_online
 from madg.inverse.known import (
     builder_for,
+    empirical_prior,
     fit_dataset,
     observations,
     prior_weights,
@@ -37,8 +39,10 @@ def _test_episodes(data: Dataset, count: int = 6) -> torch.Tensor:
 
 
 def test_recovery_with_the_whole_trajectory_observed(crossing):
-    """Goals are identified to a few cm; weights only loosely per episode (one noisy
-    demonstration): their cosine to the truth is high but below 0.99."""
+    """Goals are identified to a few cm and the weights' direction to a median cosine of
+    0.99 (what one noisy demonstration identifies: the fit is at least as likely as the
+    truth on most episodes, so the optimiser is not what separates them;
+    benchmarks/weight_identifiability.py --recovery)."""
     data, _ = crossing
     ep = _test_episodes(data)
     obs = observations(data, ep, data.horizon)
@@ -46,7 +50,15 @@ def test_recovery_with_the_whole_trajectory_observed(crossing):
     assert res.loss_kind == "likelihood" and bool(res.converged.all())
     rec = recovery(res, data, ep)
     assert float(rec.goal_error.median()) <= 0.05
-    assert float(rec.weight_cosine.median()) >= 0.9
+    assert float(rec.weight_cosine.median()) >= 0.99
+    # The objective at the true parameters (no step from them), with the fit's prior.
+    prior = empirical_prior(data, data.horizon, floor=FULL.prior_floor,
+                            min_speed=FULL.frame_min_speed)
+    truth = (data.params["goal"][ep], data.params["weights"][ep])
+    at_truth = fit_private_parameters(builder_for(data), obs, data.dt, data.dynamics,
+                                      prior_weights(data), replace(FULL, steps=0),
+                                      initial=truth, prior=prior)
+    assert float((res.loss <= at_truth.loss).double().mean()) >= 2 / 3
     # Negative control: shuffled observations (another episode's trajectory) give
     # estimates far from these episodes' truths.
     shuffled = fit_dataset(data, ep, obs.roll(1, 0), FULL)
