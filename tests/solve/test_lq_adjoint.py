@@ -85,3 +85,23 @@ def test_compiled_backward_matches_the_torch_reference():
         grads[compiled] = torch.autograd.grad(loss, [w, goal, x])
     for a, b in zip(grads[True], grads[False], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-8)
+
+
+def test_moving_entries_include_jacobian_entries_zero_at_the_nominal():
+    """At rest with heading 0 the unicycle's Jacobian entries s = sin(theta) dt, -v s and
+    v c are exactly zero in every game and step, yet move with the nominal: the LQ
+    adjoint must still form their adjoints (else their gradients would be dropped)."""
+    from madg.solve.differentiable import differentiable_expansion
+    from madg.solve.implicit import _moving
+
+    game, x0 = crossing_benchmark_game(batch=3, horizon=4)
+    b, n = x0.shape
+    x = torch.zeros(b, 5, n, dtype=torch.float64, requires_grad=True)
+    u = torch.zeros(b, 4, game.control_dim, dtype=torch.float64)
+    lq, _ = differentiable_expansion(game, x, u)
+    at_nominal = (lq.A.detach() != 0).flatten(0, 1).any(0)
+    mask_a, mask_b = _moving(game, lq, x.detach(), u)
+    for r, c in ((1, 2), (0, 3), (1, 3), (5, 6), (4, 7), (5, 7)):
+        assert not bool(at_nominal[r, c]) and bool(mask_a[r, c]), (r, c)
+    assert bool(torch.from_numpy(mask_a)[at_nominal].all())
+    assert not mask_b.any()  # B is constant: nothing in the graph

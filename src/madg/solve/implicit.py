@@ -287,16 +287,18 @@ class _CompiledAdjoint:
 def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor) -> tuple[np.ndarray, np.ndarray]:
     """Masks (n, n), (n, M) of the entries of A and B whose adjoint the pull-back needs:
     those in the graph and nonzero in some game and step, at the nominal or at a randomly
-    moved one (an entry zero at both is zero as a function, almost surely: a Jacobian
-    entry such as -v sin(heading) vanishes at heading 0 but not nearby)."""
+    moved one of the first 16 games (an entry zero at both is zero as a function, almost
+    surely: a Jacobian entry such as -v sin(heading) vanishes at heading 0 but not
+    nearby)."""
     b, T1, n = x.shape
     M = u.shape[-1]
     masks = []
-    with torch.no_grad():
+    with torch.no_grad():  # a few games' moved nominals (the models are the same for all)
+        s = min(b, 16)
         gen = torch.Generator(device=x.device).manual_seed(0)
-        dx = 0.1 * torch.randn(x[:, :-1].shape, generator=gen, dtype=x.dtype, device=x.device)
-        du = 0.1 * torch.randn(u.shape, generator=gen, dtype=u.dtype, device=u.device)
-        A2, B2 = _dynamics_jacobians(game, x[:, :-1] + dx, u + du)
+        dx = 0.1 * torch.randn(x[:s, :-1].shape, generator=gen, dtype=x.dtype, device=x.device)
+        du = 0.1 * torch.randn(u[:s].shape, generator=gen, dtype=u.dtype, device=u.device)
+        A2, B2 = _dynamics_jacobians(game, x[:s, :-1] + dx, u[:s] + du)
     for v, v2, shape in ((lq.A, A2, (n, n)), (lq.B, B2, (n, M))):
         if not v.requires_grad:
             masks.append(np.zeros(shape, dtype=np.bool_))
@@ -312,7 +314,14 @@ def _stage_games_last(g: LQGame) -> Tensor:
     b, T, N, n, _ = g.Q.shape
     M = g.R.shape[-1]
     n1 = n + 1
-    Cs = g.Q.new_zeros(T, N, n1 + M, n1 + M, b)
+    Cs = g.Q.new_empty(T, N, n1 + M, n1 + M, b)
+    Cs[:, :, n, n, :] = 0.0
+    if g.H is None:
+        Cs[:, :, n1:, :n, :] = 0.0
+        Cs[:, :, :n, n1:, :] = 0.0
+    if g.r is None:
+        Cs[:, :, n1:, n, :] = 0.0
+        Cs[:, :, n, n1:, :] = 0.0
 
     def put(rows: slice, cols: slice, v: Tensor) -> None:
         Cs[:, :, rows, cols, :] = v.permute(1, 2, 3, 4, 0)
