@@ -16,7 +16,11 @@ and state shift). The converged equilibrium is a fixed point z* = F(z*, theta), 
 and a loss g = dL/dz* pulls back to theta as w' dF/dtheta with the adjoint w solving
 w = g + (dF/dz)' w: a few fixed-point iterations of vector-Jacobian products through F
 (deep equilibrium models, Bai, Kolter & Koltun 2019). For LQ games dF/dz = 0 and the first
-iterate is exact. The forward solve keeps its compiled path; only F is evaluated in torch.
+iterate is exact. The forward solve keeps its compiled path. On the CPU the backward
+(:class:`_CompiledAdjoint`) differentiates only the expansion with autograd and reverses
+the LQ recursion and the rollout in compiled kernels (:mod:`madg.solve.kernels.lq_adjoint`);
+elsewhere (CUDA, kernels off, ``AdjointSettings.compiled=False``) F is evaluated in torch
+and its products are autograd's, the reference the tests compare the compiled path with.
 """
 
 from __future__ import annotations
