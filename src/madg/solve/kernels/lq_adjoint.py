@@ -1,0 +1,365 @@
+"""The reverse-mode adjoint of the LQ game's backward recursion, compiled (numba): the
+backward pass of the implicit gradient (:mod:`madg.solve.implicit`) on the CPU.
+
+The compiled LQ pass (:func:`madg.solve.kernels.lq_pass.lq_pass`, every step's values
+kept) records the homogeneous recursion of :func:`madg.solve.lq.solve_lq_game` (the one
+:func:`madg.solve.differentiable.solve_lq_autograd` writes for autograd);
+:func:`lq_adjoint_lanes` takes adjoints of the gains P and offsets a and returns those of
+the homogeneous stage matrices C_t, of the terminal values and of the dynamics (A_t, B_t),
+what autograd through ``solve_lq_autograd`` gives (tests/solve/test_lq_adjoint.py
+compares them in float64). Per step, with
+W = [[A, 0, B], [0, 1, 0]] and agent i's Q^i = W'V^i_{t+1}W + C^i_t:
+
+    rows_m = Q^{owner(m)}_{n+1+m, :},  [P a] = S^-1 Y  (S, Y: the control and the state
+    columns of the rows),  K = [I; -[P a]],  V^i_t = sym(K'Q^iK);
+
+the adjoint runs it backwards in t (dQ^i = K dV^i K', dK = 2 sum_i Q^i K dV^i,
+dY = S^-T d[P a], dS = -dY [P a]', dV^i_{t+1} = W dQ^i W', dW = V^i W (dQ^i + dQ^i')).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from madg.solve.kernels.lq_pass import LANES, nonzero_pattern, sparse_columns
+from madg.solve.kernels.runtime import parallel_kernel, thread_count
+
+
+def _lq_adjoint_lanes_py(
+    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
+    V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray, a_ptr: np.ndarray,
+    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray, ga_ptr: np.ndarray,
+    ga_row: np.ndarray, gb_ptr: np.ndarray, gb_row: np.ndarray, lanes: int,
+    dQo: np.ndarray, dlo: np.ndarray, dRo: np.ndarray, dHo: np.ndarray, dro: np.ndarray,
+    dQT: np.ndarray, dlT: np.ndarray, dA: np.ndarray, dB: np.ndarray,
+) -> None:
+    """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes the adjoints of the
+    stage blocks (dQo, dlo, dRo, dHo, dro: (b, T, N, ...)), of the terminal values (dQT,
+    dlT: (b, N, ...)) and of the dynamics (dA (b, T, n, n), dB (b, T, n, M)), with games
+    in blocks of ``lanes`` side by side, innermost (SIMD), the products with W skipping
+    the entries of A and B that are zero in every game and step (a_ptr, a_row / b_ptr,
+    b_row: compressed sparse columns, as :mod:`.lq_pass`), reading the recursion
+    :mod:`.lq_pass` recorded: V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1) and C
+    (T, N, D, D, b), games innermost (only its control rows). dA and dB are written on
+    the entries ga_*, gb_* (compressed sparse columns: the entries of A and B that may
+    move with the nominal or the parameters), and left as they are elsewhere."""
+    nb, T, n = A.shape[0], A.shape[1], A.shape[2]
+    M = Bm.shape[3]
+    N = C.shape[1]
+    n1 = n + 1
+    D = n1 + M
+    L = min(lanes, nb)
+    nblocks = (nb + L - 1) // L
+    for blk in numba.prange(nblocks):
+        b0 = min(blk * L, nb - L)
+        # views of the block's games: their indices are provably non-negative, which lets
+        # the compiler drop negative-index handling and vectorize (as in .lq_pass)
+        Av, Bv, solv, dsolv = A[b0 : b0 + L], Bm[b0 : b0 + L], sol[b0 : b0 + L], dsol[b0 : b0 + L]
+        dAv, dBv = dA[b0 : b0 + L], dB[b0 : b0 + L]
+        dQv, dlv, dRv = dQo[b0 : b0 + L], dlo[b0 : b0 + L], dRo[b0 : b0 + L]
+        dHv, drv = dHo[b0 : b0 + L], dro[b0 : b0 + L]
+        dQTv, dlTv = dQT[b0 : b0 + L], dlT[b0 : b0 + L]
+        Vv, Cv = V_all[:, b0 : b0 + L], C[..., b0 : b0 + L]
+        Vb = np.empty((N, n1, n1, L))
+        G = np.empty((N, n1, D, L))
+        Qf = np.empty((N, D, D, L))
+        dQ = np.empty((N, D, D, L))
+        dV = np.zeros((N, n1, n1, L))
+        dVs = np.empty((n1, n1, L))
+        KdV = np.empty((D, n1, L))
+        X = np.empty((M, n1, L))
+        dX = np.empty((M, n1, L))
+        E = np.empty((n1, D, L))
+        dQs = np.empty((D, D, L))
+        Ab = np.zeros((n, n, L))
+        Bb = np.zeros((n, M, L))
+        Sl = np.empty((M, M))
+        rl = np.empty((M, n1))
+        acc = np.empty(L)
+        for t in range(T):
+            for c in range(n):
+                for e in range(a_ptr[c], a_ptr[c + 1]):
+                    k = a_row[e]
+                    for l in range(L):
+                        Ab[k, c, l] = Av[l, t, k, c]
+            for j in range(M):
+                for e in range(b_ptr[j], b_ptr[j + 1]):
+                    k = b_row[e]
+                    for l in range(L):
+                        Bb[k, j, l] = Bv[l, t, k, j]
+            for m in range(M):
+                for q in range(n1):
+                    for l in range(L):
+                        X[m, q, l] = solv[l, t, m, q]
+                        dX[m, q, l] = dsolv[l, t, m, q]
+            for i in range(N):
+                for p in range(n1):
+                    for q in range(n1):
+                        for l in range(L):
+                            Vb[i, p, q, l] = Vv[t + 1, l, p, i, q]
+                # G = V W (sparse columns of A and B)
+                for p in range(n1):
+                    for q in range(D):
+                        for l in range(L):
+                            G[i, p, q, l] = 0.0
+                    for l in range(L):
+                        G[i, p, n, l] = Vb[i, p, n, l]
+                    for q in range(n):
+                        for e in range(a_ptr[q], a_ptr[q + 1]):
+                            k = a_row[e]
+                            for l in range(L):
+                                G[i, p, q, l] += Vb[i, p, k, l] * Ab[k, q, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                G[i, p, n1 + j, l] += Vb[i, p, k, l] * Bb[k, j, l]
+                # Qf = W' G + C: only its control rows are read below
+                for j in range(M):
+                    for q in range(D):
+                        for l in range(L):
+                            Qf[i, n1 + j, q, l] = Cv[t, i, n1 + j, q, l]
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                Qf[i, n1 + j, q, l] += Bb[k, j, l] * G[i, k, q, l]
+            for i in range(N):
+                for p in range(n1):
+                    for q in range(n1):
+                        for l in range(L):
+                            dVs[p, q, l] = 0.5 * (dV[i, p, q, l] + dV[i, q, p, l])
+                for p in range(n1):
+                    for q in range(n1):
+                        for l in range(L):
+                            KdV[p, q, l] = dVs[p, q, l]
+                for m in range(M):
+                    for q in range(n1):
+                        for l in range(L):
+                            KdV[n1 + m, q, l] = 0.0
+                        for r in range(n1):
+                            for l in range(L):
+                                KdV[n1 + m, q, l] -= X[m, r, l] * dVs[r, q, l]
+                for p in range(D):
+                    for q in range(n1):
+                        for l in range(L):
+                            dQ[i, p, q, l] = KdV[p, q, l]
+                    for m in range(M):
+                        for l in range(L):
+                            dQ[i, p, n1 + m, l] = 0.0
+                        for r in range(n1):
+                            for l in range(L):
+                                dQ[i, p, n1 + m, l] -= KdV[p, r, l] * X[m, r, l]
+                for m in range(M):
+                    for q in range(n1):
+                        for p in range(D):
+                            for l in range(L):
+                                dX[m, q, l] -= 2.0 * Qf[i, n1 + m, p, l] * KdV[p, q, l]
+            # S' dY = dX per game (partial pivoting); dS = -dY X'
+            for l in range(L):
+                for m in range(M):
+                    o = owner[m]
+                    for q in range(M):
+                        Sl[q, m] = Qf[o, n1 + m, n1 + q, l]  # S transposed
+                    for q in range(n1):
+                        rl[m, q] = dX[m, q, l]
+                for c in range(M):
+                    piv = c
+                    big = abs(Sl[c, c])
+                    for r in range(c + 1, M):
+                        if abs(Sl[r, c]) > big:
+                            big, piv = abs(Sl[r, c]), r
+                    if piv != c:
+                        for q in range(M):
+                            Sl[c, q], Sl[piv, q] = Sl[piv, q], Sl[c, q]
+                        for q in range(n1):
+                            rl[c, q], rl[piv, q] = rl[piv, q], rl[c, q]
+                    d = Sl[c, c]
+                    for r in range(c + 1, M):
+                        f = Sl[r, c] / d
+                        for q in range(c, M):
+                            Sl[r, q] -= f * Sl[c, q]
+                        for q in range(n1):
+                            rl[r, q] -= f * rl[c, q]
+                for c in range(M - 1, -1, -1):
+                    for q in range(n1):
+                        s = rl[c, q]
+                        for r in range(c + 1, M):
+                            s -= Sl[c, r] * rl[r, q]
+                        rl[c, q] = s / Sl[c, c]
+                for m in range(M):
+                    o = owner[m]
+                    for q in range(n1):
+                        dQ[o, n1 + m, q, l] += rl[m, q]
+                    for q in range(M):
+                        s = 0.0
+                        for r in range(n1):
+                            s += rl[m, r] * X[q, r, l]
+                        dQ[o, n1 + m, n1 + q, l] -= s
+            # the blocks of C ([[Q, l, H'], [l', 0, r'], [H, r, R]]), game by game: each
+            # game's entries are contiguous in the outputs
+            for l in range(L):
+                for i in range(N):
+                    for p in range(n):
+                        for q in range(n):
+                            dQv[l, t, i, p, q] = dQ[i, p, q, l]
+                        dlv[l, t, i, p] = dQ[i, p, n, l] + dQ[i, n, p, l]
+                    for j in range(M):
+                        for q in range(M):
+                            dRv[l, t, i, j, q] = dQ[i, n1 + j, n1 + q, l]
+                        for q in range(n):
+                            dHv[l, t, i, j, q] = dQ[i, n1 + j, q, l] + dQ[i, q, n1 + j, l]
+                        drv[l, t, i, j] = dQ[i, n1 + j, n, l] + dQ[i, n, n1 + j, l]
+            for i in range(N):
+                # E = W dQ
+                for k in range(n1):
+                    for q in range(D):
+                        for l in range(L):
+                            E[k, q, l] = 0.0
+                for q in range(D):
+                    for p in range(n):
+                        for e in range(a_ptr[p], a_ptr[p + 1]):
+                            k = a_row[e]
+                            for l in range(L):
+                                E[k, q, l] += Ab[k, p, l] * dQ[i, p, q, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                E[k, q, l] += Bb[k, j, l] * dQ[i, n1 + j, q, l]
+                    for l in range(L):
+                        E[n, q, l] = dQ[i, n, q, l]
+                # dV_{t+1} = E W'
+                for k in range(n1):
+                    for r in range(n1):
+                        for l in range(L):
+                            dV[i, k, r, l] = 0.0
+                    for l in range(L):
+                        dV[i, k, n, l] = E[k, n, l]
+                    for q in range(n):
+                        for e in range(a_ptr[q], a_ptr[q + 1]):
+                            r = a_row[e]
+                            for l in range(L):
+                                dV[i, k, r, l] += E[k, q, l] * Ab[r, q, l]
+                    for j in range(M):
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            r = b_row[e]
+                            for l in range(L):
+                                dV[i, k, r, l] += E[k, n1 + j, l] * Bb[r, j, l]
+                # dW = G (dQ + dQ'), dense in A's and B's entries
+                for p in range(D):
+                    for q in range(D):
+                        for l in range(L):
+                            dQs[p, q, l] = dQ[i, p, q, l] + dQ[i, q, p, l]
+                # dW[k, c] = (G (dQ + dQ'))[k, c] on the entries of A and B that may move
+                for c in range(n + M):
+                    cc = c if c < n else c + 1
+                    ptr, rows = (ga_ptr, ga_row) if c < n else (gb_ptr, gb_row)
+                    cj = c if c < n else c - n
+                    for e in range(ptr[cj], ptr[cj + 1]):
+                        k = rows[e]
+                        for l in range(L):
+                            acc[l] = 0.0
+                        for p in range(D):
+                            for l in range(L):
+                                acc[l] += G[i, k, p, l] * dQs[p, cc, l]
+                        if c < n:
+                            for l in range(L):
+                                if i == 0:
+                                    dAv[l, t, k, cj] = acc[l]
+                                else:
+                                    dAv[l, t, k, cj] += acc[l]
+                        else:
+                            for l in range(L):
+                                if i == 0:
+                                    dBv[l, t, k, cj] = acc[l]
+                                else:
+                                    dBv[l, t, k, cj] += acc[l]
+        for i in range(N):
+            for p in range(n):
+                for q in range(n):
+                    for l in range(L):
+                        dQTv[l, i, p, q] = dV[i, p, q, l]
+                for l in range(L):
+                    dlTv[l, i, p] = dV[i, p, n, l] + dV[i, n, p, l]
+
+
+_adjoint_lanes = parallel_kernel(_lq_adjoint_lanes_py)
+
+
+def lq_adjoint_lanes(
+    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
+    V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray,
+    moving: tuple[np.ndarray, np.ndarray] | None = None, lanes: int = LANES,
+    out: dict[str, np.ndarray] | None = None,
+) -> dict[str, np.ndarray]:
+    """Adjoints of the LQ game's fields (A, B, Q, l, R, H, r, Q_T, l_T, by name) of the
+    recursion :func:`madg.solve.kernels.lq_pass.lq_pass`
+    recorded (V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1); C (T, N, D, D, b) with any
+    state shift included: the adjoint reads only the control rows, which it leaves alone)
+    for seeds dsol = [dP da]
+    (:func:`_lq_adjoint_lanes_py`). ``moving``: (n, n), (n, M) masks of the entries of A
+    and B whose adjoints are wanted (the others are returned as 0); all by default.
+    ``out``: the arrays of an earlier call on games of the same shape and masks, reused
+    (fresh arrays cost page faults on every call)."""
+    nb, T, n = A.shape[:3]
+    N, M = C.shape[1], Bm.shape[3]
+    a_ptr, a_row = sparse_columns(nonzero_pattern(A.reshape(nb * T, n, n)))
+    b_ptr, b_row = sparse_columns(nonzero_pattern(Bm.reshape(nb * T, n, M)))
+    if moving is None:
+        moving = (np.ones((n, n), dtype=np.bool_), np.ones((n, M), dtype=np.bool_))
+    ga_ptr, ga_row = sparse_columns(moving[0])
+    gb_ptr, gb_row = sparse_columns(moving[1])
+    if out is None:
+        out = {
+            "Q": np.empty((nb, T, N, n, n)), "l": np.empty((nb, T, N, n)),
+            "R": np.empty((nb, T, N, M, M)), "H": np.empty((nb, T, N, M, n)),
+            "r": np.empty((nb, T, N, M)), "Q_T": np.empty((nb, N, n, n)),
+            "l_T": np.empty((nb, N, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
+        }
+    _adjoint_lanes(A, Bm, C, owner, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row,
+                   ga_ptr, ga_row, gb_ptr, gb_row, lanes, out["Q"], out["l"], out["R"],
+                   out["H"], out["r"], out["Q_T"], out["l_T"], out["A"], out["B"],
+                   threads=thread_count())
+    return out
+
+
+def _rollout_adjoint_py(
+    A: np.ndarray, Bm: np.ndarray, P: np.ndarray, vx: np.ndarray, vu: np.ndarray,
+    lam: np.ndarray, nu: np.ndarray,
+) -> None:
+    """The adjoint of the closed-loop rollout x_{t+1} = f(x_t, u_t), u_t = u_bar_t -
+    P_t (x_t - x_bar_t) - a_t on the nominal (A_t, B_t its Jacobians) for seeds vx
+    (b, T+1, n), vu (b, T, M): lam (b, T+1, n) out, lam_t = vx_t + A_t' lam_{t+1} -
+    P_t' nu_t; nu (b, T, M) out, nu_t = vu_t + B_t' lam_{t+1} (the adjoint of u_t)."""
+    nb, T, n = A.shape[0], A.shape[1], A.shape[2]
+    M = Bm.shape[3]
+    for b in numba.prange(nb):
+        for k in range(n):
+            lam[b, T, k] = vx[b, T, k]
+        for t in range(T - 1, -1, -1):
+            for j in range(M):
+                s = vu[b, t, j]
+                for k in range(n):
+                    s += Bm[b, t, k, j] * lam[b, t + 1, k]
+                nu[b, t, j] = s
+            for k in range(n):
+                s = vx[b, t, k]
+                for r in range(n):
+                    s += A[b, t, r, k] * lam[b, t + 1, r]
+                for j in range(M):
+                    s -= P[b, t, j, k] * nu[b, t, j]
+                lam[b, t, k] = s
+
+
+_rollout_adjoint = parallel_kernel(_rollout_adjoint_py)
+
+
+def rollout_adjoint(
+    A: np.ndarray, Bm: np.ndarray, P: np.ndarray, vx: np.ndarray, vu: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lam (b, T+1, n), nu (b, T, M)) of :func:`_rollout_adjoint_py` (float64 arrays)."""
+    lam = np.empty(vx.shape)
+    nu = np.empty(vu.shape)
+    _rollout_adjoint(A, Bm, P, vx, vu, lam, nu, threads=thread_count())
+    return lam, nu

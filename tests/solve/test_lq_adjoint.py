@@ -1,0 +1,107 @@
+"""The compiled LQ recursion and its adjoint (madg.solve.kernels.lq_adjoint) against
+torch autograd through the reference recursion (solve_lq_autograd), in float64, and the
+compiled backward of the equilibrium against the torch reference path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from madg.solve import SolverSettings
+from madg.solve.benchmark import crossing_benchmark_game
+from madg.solve.differentiable import shift_states, solve_lq_autograd
+from madg.solve.implicit import AdjointSettings, _record, solve_game_differentiable
+from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes
+from madg.solve.lq import LQGame
+
+
+def _random_lq(rng, b=3, T=5, n=4, dims=(1, 2)):
+    M, N = sum(dims), len(dims)
+
+    def t(*s):
+        return torch.as_tensor(rng.standard_normal(s))
+
+    def spd(*s):
+        a = t(*s, s[-1])
+        return a @ a.mT + s[-1] * torch.eye(s[-1], dtype=torch.float64)
+
+    H = 0.1 * t(b, T, N, M, n)
+    return LQGame.trusted(
+        A=torch.eye(n, dtype=torch.float64) + 0.1 * t(b, T, n, n), B=0.3 * t(b, T, n, M),
+        Q=spd(b, T, N, n), l=t(b, T, N, n), R=spd(b, T, N, M), H=H, r=t(b, T, N, M),
+        Q_T=spd(b, N, n), l_T=t(b, N, n), control_dims=dims,
+    )
+
+
+@pytest.mark.parametrize(("mu", "b"), [(0.0, 3), (0.3, 70)])
+def test_record_and_adjoint_match_autograd(rng, mu, b):
+    """(70 games: two blocks of lanes, the last overlapping the first.)"""
+    lq = _random_lq(rng, b=b)
+    b, T, n = lq.A.shape[:3]
+    rec = _record(lq, torch.full((b,), mu, dtype=torch.float64))
+    assert rec is not None
+    C, X, V_all, ok = rec
+    assert bool(ok.all())
+    owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
+    leaves = {k: getattr(lq, k).clone().requires_grad_(True)
+              for k in ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T")}
+    g = LQGame.trusted(control_dims=lq.control_dims, **leaves)
+    ref = solve_lq_autograd(shift_states(g, torch.full((b,), mu, dtype=torch.float64)))
+    torch.testing.assert_close(torch.from_numpy(X[..., :n]), ref.P.detach(), rtol=1e-10,
+                               atol=1e-12)
+    torch.testing.assert_close(torch.from_numpy(X[..., n]), ref.a.detach(), rtol=1e-10,
+                               atol=1e-12)
+    dP, da = rng.standard_normal(X[..., :n].shape), rng.standard_normal(X[..., n].shape)
+    loss = (ref.P * torch.as_tensor(dP)).sum() + (ref.a * torch.as_tensor(da)).sum()
+    want = dict(zip(leaves, torch.autograd.grad(loss, list(leaves.values())), strict=True))
+    adj = lq_adjoint_lanes(lq.A.numpy(), lq.B.numpy(), C, owner, V_all, X,
+                           np.concatenate([dP, da[..., None]], -1))
+    got = {k: torch.from_numpy(v) for k, v in adj.items()}
+    for k in leaves:
+        # autograd gives the gradient of the matrices as used (Q symmetric: compare the
+        # symmetric parts, which are all a symmetric perturbation sees)
+        w, h = want[k], got[k]
+        if k in ("Q", "R", "Q_T"):
+            w, h = 0.5 * (w + w.mT), 0.5 * (h + h.mT)
+        torch.testing.assert_close(h, w, rtol=1e-9, atol=1e-10, msg=k)
+
+
+def test_compiled_backward_matches_the_torch_reference():
+    game, x0 = crossing_benchmark_game(batch=4, horizon=20, seed=2)
+    s = SolverSettings(tolerance=1e-10, max_iterations=200)
+    grads = {}
+    for compiled in (True, False):
+        w = game.params[0]["weights"].clone().requires_grad_(True)
+        goal = game.params[1]["reference"].clone().requires_grad_(True)
+        x = x0.clone().requires_grad_(True)
+        g = game.with_params([{**game.params[0], "weights": w},
+                              {**game.params[1], "reference": goal}])
+        sol = solve_game_differentiable(
+            g, x, s, adjoint=AdjointSettings(iterations=30, policies=False, compiled=compiled))
+        torch.manual_seed(0)
+        loss = (sol.states * torch.randn_like(sol.states)).sum() + \
+            (sol.controls * torch.randn_like(sol.controls)).sum()
+        grads[compiled] = torch.autograd.grad(loss, [w, goal, x])
+    for a, b in zip(grads[True], grads[False], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-8)
+
+
+def test_moving_entries_include_jacobian_entries_zero_at_the_nominal():
+    """At rest with heading 0 the unicycle's Jacobian entries s = sin(theta) dt, -v s and
+    v c are exactly zero in every game and step, yet move with the nominal: the LQ
+    adjoint must still form their adjoints (else their gradients would be dropped)."""
+    from madg.solve.differentiable import differentiable_expansion
+    from madg.solve.implicit import _moving
+
+    game, x0 = crossing_benchmark_game(batch=3, horizon=4)
+    b, n = x0.shape
+    x = torch.zeros(b, 5, n, dtype=torch.float64, requires_grad=True)
+    u = torch.zeros(b, 4, game.control_dim, dtype=torch.float64)
+    lq, _ = differentiable_expansion(game, x, u)
+    at_nominal = (lq.A.detach() != 0).flatten(0, 1).any(0)
+    mask_a, mask_b = _moving(game, lq, x.detach(), u)
+    for r, c in ((1, 2), (0, 3), (1, 3), (5, 6), (4, 7), (5, 7)):
+        assert not bool(at_nominal[r, c]) and bool(mask_a[r, c]), (r, c)
+    assert bool(torch.from_numpy(mask_a)[at_nominal].all())
+    assert not mask_b.any()  # B is constant: nothing in the graph
