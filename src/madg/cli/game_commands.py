@@ -48,8 +48,9 @@ class TrainGameSettings:
         default_factory=GameTrainSettings)
     """The training settings (written resolved to settings.json)."""
     device: str = "cpu"
-    """torch device; the learned game trains on the CPU (its LQ passes are small and
-    sequential in time), so only "cpu" is accepted for now."""
+    """torch device of the training ("cpu", "cuda", "cuda:1", ...): the networks, the
+    embeddings and the data live there (the seeds' draws are made on the CPU). The CPU is
+    the default: the LQ passes are small and sequential in time."""
     threads: int | None = None
     """torch CPU threads (default torch's)."""
     encoder: bool = True
@@ -107,6 +108,24 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def _device(name: str) -> Any:
+    """The torch device named ``name``; a one-line error for a malformed or absent one."""
+    import torch
+
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError) as e:
+        raise InvalidValueError(f"--device {name!r} is not a torch device ({e})") from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InvalidValueError(f"--device {name}: CUDA is not available on this machine")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise InvalidValueError(f"--device {name}: this machine has "
+                                f"{torch.cuda.device_count()} CUDA devices")
+    if dev.type not in ("cpu", "cuda"):
+        raise InvalidValueError(f"--device {name}: only cpu and cuda devices are supported")
+    return dev
+
+
 def run_train_game(s: TrainGameSettings) -> int:
     """Train the learned N-agent game cost through the equilibrium likelihood."""
     import torch
@@ -117,8 +136,7 @@ def run_train_game(s: TrainGameSettings) -> int:
     from madg.learn.game_train import EpochMetrics, train_game_cost
     from madg.progress import Progress
 
-    if s.device != "cpu":
-        raise InvalidValueError(f"train-game runs on the CPU only, got --device {s.device}")
+    device = _device(s.device)
     if s.threads is not None:
         if s.threads < 1:
             raise InvalidValueError(f"threads must be >= 1, got {s.threads}")
@@ -162,12 +180,12 @@ def run_train_game(s: TrainGameSettings) -> int:
             elif not s.progress:
                 print(line)
 
-        model = train_game_cost(data, resolved, log=log, on_epoch=on_epoch)
+        model = train_game_cost(data, resolved, log=log, on_epoch=on_epoch, device=device)
     if s.encoder:
         from madg.learn.game_encoder import EncoderSettings, train_embedding_encoder
 
         enc = train_embedding_encoder(model, data, EncoderSettings(seed=resolved.seed),
-                                      log=None if s.progress else print)
+                                      log=None if s.progress else print, device=device)
         model.encoder = enc.encoder
         write_json(out / ENCODER_FILE, _jsonable(dataclasses.asdict(enc.metrics)))
         print(f"encoder: held-out embedding mse {enc.metrics.holdout_mse:.4f} (the mean "

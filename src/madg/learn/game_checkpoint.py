@@ -47,6 +47,7 @@ def game_model_state(model: GameModel) -> dict[str, Any]:
             "state_dim": int(dyn.state_dim),
             "control_dim": int(dyn.control_dim),
             "hidden": int(model.settings.dynamics_hidden),
+            "control_affine": bool(getattr(dyn, "control_affine", False)),
             "state": dyn_state,
         },
         "dt": float(model.dt),
@@ -102,7 +103,8 @@ def load_game_model(path: Path, device: str | torch.device = "cpu") -> GameModel
     dt = float(state["dt"])
     dyn: Dynamics
     if d["learned"]:
-        ld = LearnedDynamics(int(d["state_dim"]), int(d["control_dim"]), dt, int(d["hidden"]))
+        ld = LearnedDynamics(int(d["state_dim"]), int(d["control_dim"]), dt, int(d["hidden"]),
+                             bool(d.get("control_affine", False)))  # absent: the earlier net
         ld.load_state_dict(d["state"])
         dyn = ld.to(device).to(d["state"]["x_mean"].dtype)
     else:

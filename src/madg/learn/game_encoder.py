@@ -90,6 +90,9 @@ class EncoderSettings:
     """Adam learning rate of the fine-tuning."""
     likelihood_batch: int = 32
     """Episodes per fine-tuning step (one LQ pass each)."""
+    likelihood_future: bool = False
+    """Score only the steps after the prefix (k..T-1, what a prediction from x_k is made
+    of) in the fine-tuning and its held-out NLL; False: all T steps."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_observed <= self.max_observed:
@@ -175,7 +178,7 @@ class EmbeddingEncoder(nn.Module):
         h = p[:, -1] - p[:, 0]  # (E, N, 2) heading
         norm = h.norm(dim=-1, keepdim=True)
         moved = norm > 1e-6 * L
-        h = torch.where(moved, h / norm.clamp(min=1e-12), torch.tensor([1.0, 0.0]).to(h))
+        h = torch.where(moved, h / norm.clamp(min=1e-12), h.new_tensor([1.0, 0.0]))
         R = torch.stack([h, torch.stack([-h[..., 1], h[..., 0]], -1)], dim=-2)  # (E, N, 2, 2)
 
         def rot(a: Tensor) -> Tensor:  # a (E, K, N, ..., 2) -> agent i's frame
@@ -187,7 +190,7 @@ class EmbeddingEncoder(nn.Module):
         ego = torch.cat([rot(p - p[:, :1]) / L, rot(v) / V,
                          t.reshape(1, K, 1, 1).expand(E, K, N, 1)], dim=-1)
         others = torch.tensor([[j for j in range(N) if j != i] for i in range(N)],
-                              dtype=torch.long).reshape(N, N - 1)
+                              dtype=torch.long, device=x.device).reshape(N, N - 1)
         dp = p[:, :, others] - p.unsqueeze(3)  # (E, K, N, N-1, 2)
         dv = v[:, :, others] - v.unsqueeze(3)
         dpr, dvr = rot(dp) / L, rot(dv) / V
@@ -263,8 +266,9 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
             log("encoder: no demonstrated controls (latent controls): likelihood "
                 "fine-tuning skipped")
         return None
-    u = controls.float()
-    goals = train.params["goal"].float() if model.settings.goal_conditioned else None
+    u = controls.float().to(states.device)
+    goals = (train.params["goal"].float().to(states.device)
+             if model.settings.goal_conditioned else None)
     T, N, m = u.shape[1], u.shape[2], u.shape[3]
     jac, tau = model.jacobians(), model.settings.temperature
     kmin, kmax = enc.min_observed, enc.max_observed
@@ -273,8 +277,9 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
         e = enc(states[idx, : k + 1])
         lik = game_log_likelihood(model.cost, jac, states[idx], u[idx], e,
                                   None if goals is None else goals[idx], tau)
-        count = int(lik.ok.sum()) * T * N * m
-        return -lik.log_prob.sum() / max(count, 1), e
+        first = k if s.likelihood_future else 0
+        count = int(lik.ok.sum()) * (T - first) * N * m
+        return -lik.log_prob[:, first:].sum() / max(count, 1), e
 
     def holdout_nll() -> float:
         with torch.no_grad():
@@ -291,7 +296,7 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
         best_state = copy.deepcopy(enc.state_dict())
         for epoch in range(s.likelihood_epochs):
             enc.train()
-            order = fit[torch.randperm(fit.numel(), generator=gen)]
+            order = fit[torch.randperm(fit.numel(), generator=gen).to(fit.device)]
             for chunk in torch.split(order, s.likelihood_batch):
                 k = int(torch.randint(kmin, kmax + 1, (1,), generator=gen))
                 lik_loss, e = nll(chunk, k)
@@ -319,13 +324,16 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
 
 def train_embedding_encoder(model: GameModel, data: Dataset,
                             settings: EncoderSettings | None = None,
-                            log: Callable[[str], None] | None = None) -> EncoderResult:
+                            log: Callable[[str], None] | None = None,
+                            device: str | torch.device | None = None) -> EncoderResult:
     """Train an :class:`EmbeddingEncoder` on the training split of ``data`` (the episodes
     ``model`` was trained on, in order) to regress ``model.embeddings``; same seed, same
-    numbers. The game's networks are not touched."""
+    numbers. The game's networks are not touched. ``device``: where the encoder trains
+    (None: the model's; the random draws are made on the CPU)."""
     s = settings or EncoderSettings()
+    dev = model.device if device is None else torch.device(device)
     train = data.split_subset("train")
-    target = model.embeddings.detach().float()
+    target = model.embeddings.detach().float().to(dev)
     if train.num_episodes != target.shape[0] or train.num_agents != target.shape[1]:
         raise DataError(f"the model has embeddings of {target.shape[0]} episodes x "
                         f"{target.shape[1]} agents, the data's training split "
@@ -336,7 +344,7 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
         raise DataError("the encoder needs at least 4 training episodes")
     kmax = min(s.max_observed, train.horizon - 1)
     kmin = min(s.min_observed, kmax)
-    states = train.states.float()
+    states = train.states.float().to(dev)
     start = time.perf_counter()
     gen = torch.Generator().manual_seed(s.seed)
     with torch.random.fork_rng():
@@ -344,8 +352,9 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
         enc = EmbeddingEncoder(train.state_dim, target.shape[-1], float(train.dt), s.hidden,
                                kmin, kmax,
                                getattr(model.dynamics, "position_indices", (0, 1))).float()
+    enc = enc.to(dev)
     enc.fit_normalisation(states)
-    perm = torch.randperm(E, generator=gen)
+    perm = torch.randperm(E, generator=gen).to(dev)
     n_hold = max(1, int(round(s.holdout * E)))
     hold, fit = perm[:n_hold], perm[n_hold:]
     ks_eval = sorted({kmin, (kmin + kmax) // 2, kmax, min(max(10, kmin), kmax)})
@@ -358,7 +367,7 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
     best, best_epoch, best_state = math.inf, -1, copy.deepcopy(enc.state_dict())
     epoch = 0
     for epoch in range(s.epochs):
-        order = fit[torch.randperm(fit.numel(), generator=gen)]
+        order = fit[torch.randperm(fit.numel(), generator=gen).to(dev)]
         for chunk in torch.split(order, s.batch_size):
             k = int(torch.randint(kmin, kmax + 1, (1,), generator=gen))
             pred = enc(states[chunk, : k + 1])

@@ -23,7 +23,7 @@ student out through the game's dynamics instead of solving the game.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor, nn
@@ -100,7 +100,7 @@ class GuidedPolicy(nn.Module):
         e = e.to(x)
         out = []
         for t in range(steps):
-            to_go = torch.full((x.shape[0],), steps - t, dtype=x.dtype)
+            to_go = torch.full((x.shape[0],), steps - t, dtype=x.dtype, device=x.device)
             x = model.dynamics(x, self(x, e, to_go))
             out.append(x)
         return torch.stack(out, dim=1)
@@ -126,10 +126,11 @@ def teacher_labels(model: GameModel, data: Dataset, settings: GuidedSettings,
     if model.embeddings.shape[:2] != (E, N):
         raise DataError(f"the model's embeddings {tuple(model.embeddings.shape[:2])} are "
                         f"not those of this data's {split} split ({E} episodes, {N} agents)")
-    goals = train.params["goal"].float() if model.cost.spec.goal_conditioned else None
+    goals = (train.params["goal"].float().to(model.device)
+             if model.cost.spec.goal_conditioned else None)
     game = model.game(model.embeddings, T, goals)
-    sol = solve_game(game, train.states[:, 0].reshape(E, N * n).to(torch.float64),
-                     settings.solver)
+    x0 = train.states[:, 0].reshape(E, N * n).to(model.device, torch.float64)
+    sol = solve_game(game, x0, settings.solver)
     xb = sol.states[:, :T].float()  # (E, T, N n)
     ub = sol.controls.float()  # (E, T, M)
     P = sol.gains.float()  # (E, T, M, N n)
@@ -137,7 +138,8 @@ def teacher_labels(model: GameModel, data: Dataset, settings: GuidedSettings,
     scale = model.cost.state_std.repeat(N).float()
     xs, us = [xb], [ub]
     for _ in range(settings.copies if settings.perturbation > 0 else 0):
-        dx = settings.perturbation * scale * torch.randn(xb.shape, generator=g, dtype=xb.dtype)
+        dx = settings.perturbation * scale * torch.randn(xb.shape, generator=g,
+                                                         dtype=xb.dtype).to(xb.device)
         xs.append(xb + dx)
         us.append(ub - (P @ dx.unsqueeze(-1)).squeeze(-1))
     C = len(xs)
@@ -145,7 +147,7 @@ def teacher_labels(model: GameModel, data: Dataset, settings: GuidedSettings,
     u = torch.stack(us).reshape(C * E * T, N, -1)
     e = model.embeddings.float().unsqueeze(1).expand(E, T, N, -1).reshape(1, E * T, N, -1)
     e = e.expand(C, -1, -1, -1).reshape(C * E * T, N, -1)
-    to_go = (T - torch.arange(T)).to(x.dtype).repeat(C * E)
+    to_go = (T - torch.arange(T, device=x.device)).to(x.dtype).repeat(C * E)
     return x, e, to_go, u, int((~sol.converged).sum())
 
 
@@ -160,13 +162,15 @@ def train_guided_policy(model: GameModel, data: Dataset,
     with torch.random.fork_rng():
         torch.manual_seed(s.seed)
         policy = GuidedPolicy(model, data.horizon, s.hidden, s.layers).float()
+    policy = policy.to(x.device)
     target = u / policy.control_std
     opt = torch.optim.Adam(policy.parameters(), lr=s.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(s.steps, 1), eta_min=0.1 * s.lr)
     g = torch.Generator().manual_seed(s.seed + 1)
     losses = []
     for _ in range(s.steps):
-        idx = torch.randint(0, x.shape[0], (min(s.batch_size, x.shape[0]),), generator=g)
+        idx = torch.randint(0, x.shape[0], (min(s.batch_size, x.shape[0]),),
+                            generator=g).to(x.device)
         loss = ((policy.normalised(x[idx], e[idx], to_go[idx]) - target[idx]) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -190,7 +194,10 @@ class GuidedPredictor:
         self.fitter = fitter or GamePredictor(model)
 
     def __call__(self, observed: Tensor, info: PredictionInfo) -> Tensor:
-        goals = self.fitter._goals(info)
-        e = self.fitter.fit_embeddings(observed, info, goals)
-        pred = self.policy.rollout(self.model, observed[:, -1], e, info.steps)
-        return pred.to(observed.dtype)
+        dev = self.model.device
+        if info.controls is not None:
+            info = replace(info, controls=info.controls.to(dev))
+        obs = observed.to(dev)
+        e = self.fitter.fit_embeddings(obs, info, None)
+        pred = self.policy.rollout(self.model, obs[:, -1], e, info.steps)
+        return pred.to(device=observed.device, dtype=observed.dtype)

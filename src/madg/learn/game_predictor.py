@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor
@@ -163,7 +163,8 @@ class GamePredictor:
             if not model.learned_dynamics:
                 raise DataError(f"no controls for the observed steps and dynamics "
                                 f"{info.dynamics!r} that cannot be inverted")
-            latent = torch.zeros(E, k, N, model.control_dim, dtype=x.dtype, requires_grad=True)
+            latent = torch.zeros(E, k, N, model.control_dim, dtype=x.dtype, device=x.device,
+                                 requires_grad=True)
         use_encoder = self.uses_encoder()
         steps = s.fit_steps if s.fit_steps is not None else (0 if use_encoder else 30)
         prior_std = None
@@ -244,7 +245,7 @@ class GamePredictor:
         model = self.model
         table = model.embeddings.reshape(-1, model.embeddings.shape[-1]).to(e0)
         C = min(self.settings.candidates, table.shape[0])
-        cand = table[torch.linspace(0, table.shape[0] - 1, C).long()]
+        cand = table[torch.linspace(0, table.shape[0] - 1, C, device=table.device).long()]
         E, N = e0.shape[:2]
         best = e0.clone()
         lp0 = game_log_likelihood(model.cost, model.jacobians(), xfit, u, e0, goals,
@@ -300,7 +301,12 @@ class GamePredictor:
 
     def __call__(self, observed: Tensor, info: PredictionInfo) -> Tensor:
         self.report = PredictionReport()
+        dev = self.model.device  # computed where the model lives, returned where asked
         goals = self._goals(info)
-        e = self.fit_embeddings(observed, info, goals)
-        pred = self.predict_from(observed, e, info.steps, goals)
-        return pred.to(observed.dtype)
+        goals = None if goals is None else goals.to(dev)
+        if info.controls is not None:
+            info = replace(info, controls=info.controls.to(dev))
+        obs = observed.to(dev)
+        e = self.fit_embeddings(obs, info, goals)
+        pred = self.predict_from(obs, e, info.steps, goals)
+        return pred.to(device=observed.device, dtype=observed.dtype)

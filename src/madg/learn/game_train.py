@@ -93,6 +93,13 @@ class GameTrainSettings:
     """Weight of the one-step dynamics loss (learned dynamics)."""
     dynamics_hidden: int = 64
     """Hidden width of the learned dynamics network (two layers)."""
+    dynamics_affine: bool = True
+    """Learned dynamics with latent controls: x' = x + sigma_dx (f(x) + G(x) u) with unit
+    columns of G (:class:`madg.learn.networks.DynamicsNet`'s ``control_affine``), so a
+    unit latent control moves the state by one step-std whatever the weights, and the
+    latent controls enter the cost unnormalised. False: the earlier unconstrained
+    network, whose control response shrank to singular values ~0.01 (the agents then
+    ignored each other and their embeddings)."""
     clip: float = 1.0
     """Global gradient-norm clipping."""
     seed: int = 0
@@ -116,18 +123,22 @@ class GameTrainSettings:
 class LearnedDynamics(nn.Module):
     """Per-agent learned dynamics x' = x + sigma_dx * DynamicsNet((x - mu)/sigma, u/sigma_u)
     (madg's :class:`madg.learn.networks.DynamicsNet`, two SiLU layers, residual), a madg
-    ``Dynamics`` (shared by all agents; Jacobians by autograd, differentiable)."""
+    ``Dynamics`` (shared by all agents; Jacobians by autograd, differentiable). With
+    ``control_affine`` the step is f(z) + G(z) u / sigma_u with unit columns of G."""
 
     x_mean: Tensor
     x_std: Tensor
     dx_std: Tensor
     u_std: Tensor
 
-    def __init__(self, n: int, m: int, dt: float, hidden: int = 64) -> None:
+    def __init__(self, n: int, m: int, dt: float, hidden: int = 64,
+                 control_affine: bool = False) -> None:
         super().__init__()
         self._n, self._m, self.dt = n, m, dt
+        self.control_affine = control_affine
         self.position_indices = (0, 1)
-        self.net = DynamicsNet(n, m, hidden, 2, "silu", layer_norm=False, residual=True)
+        self.net = DynamicsNet(n, m, hidden, 2, "silu", layer_norm=False, residual=True,
+                               control_affine=control_affine)
         for k, v in (("x_mean", torch.zeros(n)), ("x_std", torch.ones(n)),
                      ("dx_std", torch.ones(n)), ("u_std", torch.ones(m))):
             self.register_buffer(k, v)
@@ -214,6 +225,11 @@ class GameModel:
     encoder: EmbeddingEncoder | None = None
 
     @property
+    def device(self) -> torch.device:
+        """Where the cost networks live (the model's device)."""
+        return next(self.cost.parameters()).device
+
+    @property
     def learned_dynamics(self) -> bool:
         return isinstance(self.dynamics, LearnedDynamics)
 
@@ -280,23 +296,29 @@ def train_game_cost(
     split: str = "train",
     log: Callable[[str], None] | None = None,
     on_epoch: Callable[[EpochMetrics], None] | None = None,
+    device: str | torch.device = "cpu",
 ) -> GameModel:
     """Train the learned game cost on the ``split`` episodes of ``data``; same seed,
     same numbers. ``log`` gets one line per epoch (and one per recovery);
-    ``on_epoch`` each finished epoch's metrics (a command writes them as they come)."""
+    ``on_epoch`` each finished epoch's metrics (a command writes them as they come).
+    ``device``: where the networks, embeddings and data live (the random draws are made
+    on the CPU, so a seed gives the same initialisation on every device)."""
     s = settings or GameTrainSettings()
+    dev = torch.device(device)
     train = data.split_subset(split) if split != "all" else data
     if train.num_episodes == 0:
         raise DataError(f"the {split} split is empty: nothing to train the game cost on")
     E, T, N, n = train.num_episodes, train.horizon, train.num_agents, train.state_dim
-    states = train.states.float()
+    states = train.states.float().to(dev)
     goals = None
     if s.goal_conditioned:
         if "goal" not in train.params:
             raise DataError("goal_conditioned training needs the data's goals (params['goal'])")
-        goals = train.params["goal"].float()
+        goals = train.params["goal"].float().to(dev)
     mode = resolve_dynamics(train, s)
     controls = demonstrated_controls(train) if mode == "known" else train.controls
+    if controls is not None:
+        controls = controls.float().to(dev)
     gen = torch.Generator().manual_seed(s.seed)
     with torch.random.fork_rng():
         torch.manual_seed(s.seed)
@@ -308,21 +330,29 @@ def train_game_cost(
         else:
             m = int(controls.shape[-1]) if controls is not None else (
                 s.control_dim or 2)
-            ld = LearnedDynamics(n, m, train.dt, s.dynamics_hidden).float()
+            # Unit control response by construction for latent controls (their scale is
+            # otherwise free and the likelihood shrinks them); recorded controls keep the
+            # unconstrained network (their scale is the data's).
+            affine = s.dynamics_affine and controls is None
+            ld = LearnedDynamics(n, m, train.dt, s.dynamics_hidden, affine).float()
+            ld = ld.to(dev)
             ld.fit_normalisation(states)
             dyn = ld
             latent = None
             if controls is None:  # latent controls, learned with the dynamics
-                latent = nn.Parameter(0.1 * torch.randn(E, T, N, m, generator=gen,
-                                                        dtype=torch.float32))
+                latent = nn.Parameter((0.1 * torch.randn(E, T, N, m, generator=gen,
+                                                         dtype=torch.float32)).to(dev))
         spec = GameCostSpec(state_dim=n, control_dim=m, embedding_dim=s.embedding_dim,
                             hidden=s.hidden, layers=s.layers, activation=s.activation,
                             goal_conditioned=s.goal_conditioned, terminal=s.terminal)
-        net = GameCostNet(spec).float()  # float32 whatever the default dtype
-    ctrl_stats = controls.float() if controls is not None else torch.ones(2, m)
-    net.fit_normalisation(states, ctrl_stats, goals)
+        net = GameCostNet(spec).float().to(dev)  # float32 whatever the default dtype
+    net.fit_normalisation(states, controls if controls is not None
+                          else torch.ones(2, m, device=dev), goals)
+    if controls is None and isinstance(dyn, LearnedDynamics) and dyn.control_affine:
+        with torch.no_grad():  # latent controls are in unit scale by construction
+            net.control_std.fill_(1.0)
     emb = torch.randn(E, N, s.embedding_dim, generator=gen, dtype=torch.float32)
-    emb = nn.Parameter(emb / emb.norm(dim=-1, keepdim=True))
+    emb = nn.Parameter((emb / emb.norm(dim=-1, keepdim=True)).to(dev))
 
     groups: list[dict[str, Any]] = [{"params": list(net.parameters()), "lr": s.lr},
               {"params": [emb], "lr": s.embedding_lr}]
@@ -334,20 +364,20 @@ def train_game_cost(
     base_lrs = [g["lr"] for g in groups]
     params = [p for g in groups for p in g["params"]]
 
-    windows = _windows(E, T, s.window)
+    windows = _windows(E, T, s.window).to(dev)
     W = windows.shape[0]
     model = GameModel(cost=net, dynamics=dyn, dynamics_name=train.dynamics if mode == "known"
                       else "unknown", dt=float(train.dt), embeddings=emb.data, settings=s)
 
     def batch_loss(idx: Tensor) -> tuple[Tensor, dict[str, float], int]:
         ep, st, L = windows[idx, 0], windows[idx, 1], int(windows[idx[0], 2])
-        steps = st.unsqueeze(1) + torch.arange(L + 1)
+        steps = st.unsqueeze(1) + torch.arange(L + 1, device=dev)
         x = states[ep.unsqueeze(1), steps]  # (b, L+1, N, n)
         if latent is not None:
             u = latent[ep.unsqueeze(1), steps[:, :-1]]
         else:
             assert controls is not None
-            u = controls[ep.unsqueeze(1), steps[:, :-1]].float()
+            u = controls[ep.unsqueeze(1), steps[:, :-1]]
         e = emb[ep]
         g = None if goals is None else goals[ep]
         lik = game_log_likelihood(net, dyn.jacobians, x, u, e, g,  # type: ignore[attr-defined]
@@ -357,7 +387,7 @@ def train_game_cost(
         nll = -lik.log_prob.sum() / max(count, 1)
         emb_l, _ = embedding_loss(e)
         loss = nll + s.embedding_weight * emb_l
-        dyn_l = torch.zeros((), dtype=torch.float32)
+        dyn_l = torch.zeros((), dtype=torch.float32, device=dev)
         if isinstance(dyn, LearnedDynamics):
             pred = dyn(x[:, :-1], u)
             dyn_l = (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()
@@ -373,7 +403,8 @@ def train_game_cost(
         start = time.perf_counter()
         for g_, base in zip(opt.param_groups, base_lrs, strict=True):
             g_["lr"] = base * _cosine(epoch, s.epochs) * lr_scale
-        order = torch.randperm(W, generator=torch.Generator().manual_seed(s.seed * 1000 + epoch))
+        order = torch.randperm(W, generator=torch.Generator().manual_seed(
+            s.seed * 1000 + epoch)).to(dev)
         sums = {"nll": 0.0, "embedding": 0.0, "dynamics": 0.0}
         steps_done = skipped = nonfinite = 0
         for chunk in torch.split(order, s.batch_size):

@@ -380,16 +380,38 @@ def _act(name: str, z: Tensor) -> Tensor:
 
 class DynamicsNet(nn.Module):
     """DynamicsNet: normalised (x_i (..., n), u_i (..., m)) -> (..., n), shared by all
-    agents; the model turns the output into the next state (residual or absolute)."""
+    agents; the model turns the output into the next state (residual or absolute).
+
+    ``control_affine``: the output is f(x) + G(x) u with every column of G(x) of unit
+    norm (G = G_raw / ||G_raw||, G_raw = G_0 + MLP(x)), so a unit control moves the
+    output by exactly one unit whatever the weights: the control response has unit scale
+    by construction (latent controls cannot shrink into a tiny Jacobian while f(x)
+    absorbs the motion). Twice differentiable where no column of G_raw vanishes."""
 
     def __init__(self, n: int, m: int, hidden: int, layers: int, activation: Activation,
-                 layer_norm: bool, residual: bool) -> None:
+                 layer_norm: bool, residual: bool, control_affine: bool = False) -> None:
         super().__init__()
         self.residual = residual
-        self.net = MLP(n + m, hidden, layers, n, activation, layer_norm,
-                       out_scale=0.1 if residual else 1.0)
+        self.control_affine = control_affine
+        self.n, self.m = n, m
+        if control_affine:
+            self.net = MLP(n, hidden, layers, n, activation, layer_norm,
+                           out_scale=0.1 if residual else 1.0)
+            self.gain = MLP(n, hidden, layers, n * m, activation, layer_norm, out_scale=0.1)
+            g0 = torch.randn(n, m)
+            self.gain0 = nn.Parameter(g0 / g0.norm(dim=0, keepdim=True))
+        else:
+            self.net = MLP(n + m, hidden, layers, n, activation, layer_norm,
+                           out_scale=0.1 if residual else 1.0)
+
+    def control_matrix(self, x: Tensor) -> Tensor:
+        """(..., n, m) G(x), columns of unit norm (``control_affine`` only)."""
+        G = self.gain0 + self.gain(x).reshape(*x.shape[:-1], self.n, self.m)
+        return G / G.norm(dim=-2, keepdim=True).clamp(min=1e-6)
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
+        if self.control_affine:
+            return self.net(x) + (self.control_matrix(x) @ u.unsqueeze(-1)).squeeze(-1)
         return self.net(torch.cat([x, u], dim=-1))
 
 
