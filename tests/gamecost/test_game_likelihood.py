@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from madg.game.dynamics import DoubleIntegrator
@@ -35,14 +36,15 @@ def test_one_step_likelihood_is_the_closed_form_gaussian() -> None:
     assert math.isfinite(float(lik.log_prob.detach().sum()))
 
 
-def test_every_parameter_gets_a_gradient_and_a_detached_cost_none() -> None:
+@pytest.mark.parametrize("affine", [False, True])
+def test_every_parameter_gets_a_gradient_and_a_detached_cost_none(affine: bool) -> None:
     """Every parameter of the cost, the embeddings and the learned dynamics
     (DynamicsNet) gets a non-zero finite gradient from the equilibrium likelihood,
     except the networks' output biases: constant offsets of a cost, and of the dynamics'
     step, which the expansion only sees through its derivatives (they get none, and
     must get none)."""
     net = GameCostNet(GameCostSpec(terminal=True))
-    dyn = LearnedDynamics(4, 2, 0.1)
+    dyn = LearnedDynamics(4, 2, 0.1, control_affine=affine)  # unit control response too
     B, T, N = 3, 6, 2
     x, u = torch.randn(B, T + 1, N, 4), torch.randn(B, T, N, 2)
     e = torch.randn(B, N, 8, requires_grad=True)

@@ -90,9 +90,6 @@ class EncoderSettings:
     """Adam learning rate of the fine-tuning."""
     likelihood_batch: int = 32
     """Episodes per fine-tuning step (one LQ pass each)."""
-    likelihood_future: bool = False
-    """Score only the steps after the prefix (k..T-1, what a prediction from x_k is made
-    of) in the fine-tuning and its held-out NLL; False: all T steps."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_observed <= self.max_observed:
@@ -277,9 +274,8 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
         e = enc(states[idx, : k + 1])
         lik = game_log_likelihood(model.cost, jac, states[idx], u[idx], e,
                                   None if goals is None else goals[idx], tau)
-        first = k if s.likelihood_future else 0
-        count = int(lik.ok.sum()) * (T - first) * N * m
-        return -lik.log_prob[:, first:].sum() / max(count, 1), e
+        count = int(lik.ok.sum()) * T * N * m
+        return -lik.log_prob.sum() / max(count, 1), e
 
     def holdout_nll() -> float:
         with torch.no_grad():
