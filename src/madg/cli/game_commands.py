@@ -51,8 +51,10 @@ class TrainGameSettings:
     """torch device of the training ("cpu", "cuda", "cuda:1", ...): the networks, the
     embeddings and the data live there (the seeds' draws are made on the CPU). The CPU is
     the default: the LQ passes are small and sequential in time."""
-    threads: int | None = None
-    """torch CPU threads (default torch's)."""
+    threads: int | None = 1
+    """torch CPU threads (default 1, as `madg infer`: the learned game's small batched
+    matrices gain nothing from more, and an epoch took 215 s instead of 5 s with torch's
+    2 threads on the 2-core machine at load 8 to 10; None: torch's default)."""
     encoder: bool = True
     """After the cost, train the amortised embedding encoder of new agents' prefixes
     (:mod:`madg.learn.game_encoder`, seeded by --seed; saved in game_model.pt, its
