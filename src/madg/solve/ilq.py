@@ -242,19 +242,14 @@ def _watchdog(worse: Tensor, settings: SolverSettings) -> Tensor | None:
         return None
     return worse >= settings.watchdog_after
 
-_EXTRAPOLATE_FROM = 15
-"""Iterations before a game may extrapolate: games that converge in fewer (nearly every
-two-agent game) keep the plain iteration and its numbers."""
-
-
-def _steady(r: Tensor, r_prev: Tensor, iterations: Tensor, longest: float) -> Tensor:
-    """Games in a steady linear regime after :data:`_EXTRAPOLATE_FROM` iterations: their
-    last two full steps shrank the residual by nearly the same ratio, in [0.7, 0.99]
-    (below 0.7 is fast enough)."""
-    if longest <= 1.0:
+def _steady(r: Tensor, r_prev: Tensor, iterations: Tensor, settings: SolverSettings) -> Tensor:
+    """Games in a steady linear regime after ``settings.extrapolate_after`` iterations:
+    their last two full steps shrank the residual by nearly the same ratio, in
+    [0.7, 0.99] (below 0.7 is fast enough)."""
+    if settings.max_extrapolation <= 1.0:
         return torch.zeros_like(r, dtype=torch.bool)
     steady = (r >= 0.7) & (r <= 0.99) & ((r - r_prev).abs() <= 0.05 * r)
-    return steady & (iterations >= _EXTRAPOLATE_FROM)
+    return steady & (iterations >= settings.extrapolate_after)
 
 
 def solve_game(
@@ -351,32 +346,11 @@ def _solve(
         # A forced step is the best of the short steps 2^-F .. 2^-K (a small move away
         # from the stall), whichever path below tries them.
         F = min(_FORCED_FROM, K)
-        if bool(damped[idx].any()) and idx.numel() * (K + 1) <= _FEW_CANDIDATES:
-            # Few games left, some of which needed a shorter step last time: every step
-            # 1, 2^-1, .., 2^-K in one call (two calls cost twice one call's fixed cost).
-            G = K + 1
-            rep = idx.repeat_interleave(G)
-            scale = 0.5 ** torch.arange(0, K + 1, dtype=x0.dtype, device=x0.device)
-            may_force = forced[idx] < settings.max_forced_steps
-            rejected, pick, attempted = _line_search_round(
-                game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
-                force=may_force if K > 0 else None, workspace=workspace, force_from=F,
-                bold=_watchdog(worse[idx], settings), plan=plan,
-            )
-            iterations[idx] += 1
-            # The rate a full step achieved, as the full-step path below records it (so a
-            # game's extrapolation does not depend on which path its batch took).
-            ratio_prev[idx] = ratio[idx]
-            ratio[idx] = torch.where(pick == 0, state.res[idx] / before_all[idx], 0.0)
-            forced[idx] += attempted.long()
-            damped[idx] = pick != 0
-            stalled[rejected] = True
-            worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
-            continue
-        # No game has more than k + 1 iterations: skip the test (and its sync) before.
-        late = k + 1 >= _EXTRAPOLATE_FROM
-        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx],
-                         settings.max_extrapolation) if late else None
+        # Extrapolation first, whichever path below the other games take (so a game's
+        # solve does not depend on its batch). No game has more than k + 1 iterations:
+        # skip the test (and its sync) before.
+        late = k + 1 >= settings.extrapolate_after
+        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx], settings) if late else None
         if steady is not None and bool(steady.any()):
             # Steady linear convergence at rate r: the step 1/(1-r) removes the slow
             # mode's error at once; without progress these games take a full step below.
@@ -402,6 +376,28 @@ def _solve(
             idx = idx[keep[idx]]
             if idx.numel() == 0:
                 continue
+        if bool(damped[idx].any()) and idx.numel() * (K + 1) <= _FEW_CANDIDATES:
+            # Few games left, some of which needed a shorter step last time: every step
+            # 1, 2^-1, .., 2^-K in one call (two calls cost twice one call's fixed cost).
+            G = K + 1
+            rep = idx.repeat_interleave(G)
+            scale = 0.5 ** torch.arange(0, K + 1, dtype=x0.dtype, device=x0.device)
+            may_force = forced[idx] < settings.max_forced_steps
+            rejected, pick, attempted = _line_search_round(
+                game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
+                force=may_force if K > 0 else None, workspace=workspace, force_from=F,
+                bold=_watchdog(worse[idx], settings), plan=plan,
+            )
+            iterations[idx] += 1
+            # The rate a full step achieved, as the full-step path below records it (so a
+            # game's extrapolation does not depend on which path its batch took).
+            ratio_prev[idx] = ratio[idx]
+            ratio[idx] = torch.where(pick == 0, state.res[idx] / before_all[idx], 0.0)
+            forced[idx] += attempted.long()
+            damped[idx] = pick != 0
+            stalled[rejected] = True
+            worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
+            continue
         # Full steps for every active game first.
         full = x0.new_ones(idx.numel())
         before = state.res[idx].clone()

@@ -38,6 +38,10 @@ class SolverSettings:
     [0.7, 0.99]): the step 1/(1-r), at most this, is tried first and a full step if it
     makes no progress. The convexified iteration converges linearly (the PSD projection
     of the collision Hessians drops curvature), so many agents need it; 1 turns it off."""
+    extrapolate_after: int = 15
+    """Iterations before a game may take extrapolated steps (``max_extrapolation``):
+    games that converge in fewer (nearly every two-agent game) keep the plain iteration
+    and its numbers."""
     watchdog_after: int = 0
     """Iterations in a row that worsened the residual (forced steps) after which a game's
     forced steps take the longest step within twice the residual instead of the least
@@ -73,7 +77,7 @@ class SolverSettings:
             if not math.isfinite(value):
                 raise NonFiniteError(f"SolverSettings.{name} must be finite, got {value}")
         for name in ("max_forced_steps", "max_step_halvings", "max_regularization_increases",
-                     "watchdog_after"):
+                     "watchdog_after", "extrapolate_after"):
             if getattr(self, name) < 0:
                 raise InvalidValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.divergence_threshold > 0:
