@@ -173,18 +173,38 @@ def add_features(
                 tgt[i, ra + 1, rb + 1, lane] += sg * h11
 
 
+@numba.njit(cache=True, nogil=True)
+def feature_work() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The work arrays d, zi, g, h of :func:`add_features`."""
+    return np.empty(4), np.empty(4, dtype=np.int64), np.empty(4), np.empty((4, 4))
+
+
+@numba.njit(cache=True, nogil=True)
+def add_game_features(
+    X: np.ndarray,
+    U: np.ndarray,
+    t: int,
+    last: bool,
+    costs: tuple[np.ndarray, ...],
+    b: int,
+    convexify: bool,
+    tgt: np.ndarray,
+    lane: int,
+    work: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+) -> None:
+    """:func:`add_features` of game b of the description ``costs`` (the 9 arrays
+    ``loc_int`` .. ``terminal`` of :func:`_expand_features_py`, parameters batch-first):
+    X (T+1, n), U (T, M) are that game's; ``work`` is :func:`feature_work`'s."""
+    loc_int, loc_eps, loc_off, loc_w, pair_int, pair_flt, pair_w, pair_rad, terminal = costs
+    d, zi, g, h = work
+    add_features(X, U, t, last, loc_int, loc_eps, loc_off[b], loc_w[b], pair_int, pair_flt,
+                 pair_w[b], pair_rad[b], terminal, convexify, tgt, lane, d, zi, g, h)
+
+
 def _expand_features_py(
     X: np.ndarray,
     U: np.ndarray,
-    loc_int: np.ndarray,
-    loc_eps: np.ndarray,
-    loc_off: np.ndarray,
-    loc_w: np.ndarray,
-    pair_int: np.ndarray,
-    pair_flt: np.ndarray,
-    pair_w: np.ndarray,
-    pair_rad: np.ndarray,
-    terminal: np.ndarray,
+    costs: tuple[np.ndarray, ...],
     convexify: bool,
     C: np.ndarray,
     Q_T: np.ndarray,
@@ -195,6 +215,7 @@ def _expand_features_py(
 
     Args:
         X: (B, T+1, n) states; U: (B, T, M) controls.
+        costs: the description (:func:`describe_costs`), the 9 arrays:
         loc_int: (F, 7) local features: agent, code (``SQUARED`` or ``SMOOTH_NORM``), k,
             then k <= 4 input coordinates of z = (x, u) (controls offset by n).
         loc_eps: (F,) smoothing of ``SMOOTH_NORM``; loc_off: (B, T+1, F, 4) what the
@@ -215,21 +236,14 @@ def _expand_features_py(
     # Steps in parallel, games innermost: consecutive games write consecutive entries of
     # C (its games-innermost layout), and no two steps write the same entry.
     for t in numba.prange(T1):
-        d = np.empty(4)
-        zi = np.empty(4, dtype=np.int64)
-        g = np.empty(4)
-        h = np.empty((4, 4))
+        work = feature_work()
         last = t == T
         end = np.zeros((N, n + 1, n + 1, 1))
         for b in range(Bsz):
             if not last:
-                add_features(X[b], U[b], t, False, loc_int, loc_eps, loc_off[b], loc_w[b],
-                             pair_int, pair_flt, pair_w[b], pair_rad[b], terminal, convexify,
-                             C[t], b, d, zi, g, h)
+                add_game_features(X[b], U[b], t, False, costs, b, convexify, C[t], b, work)
             else:
-                add_features(X[b], U[b], t, True, loc_int, loc_eps, loc_off[b], loc_w[b],
-                             pair_int, pair_flt, pair_w[b], pair_rad[b], terminal, convexify,
-                             end, 0, d, zi, g, h)
+                add_game_features(X[b], U[b], t, True, costs, b, convexify, end, 0, work)
                 for i in range(N):
                     for r in range(n):
                         l_T[b, i, r] += end[i, r, n, 0]
@@ -380,7 +394,7 @@ def expand_costs(
     expand_features(
         x.contiguous().numpy(),
         u.contiguous().numpy(),
-        *arrays,
+        arrays,
         convexify,
         C.permute(1, 2, 3, 4, 0).numpy(),
         Q_T.numpy(),

@@ -15,7 +15,7 @@ arithmetic is that of the separate kernels, operation for operation, so the numb
 the same (tested bitwise against the separate path).
 
 numba's cache keys a kernel on its own source file only: after editing
-:mod:`.lq_step` or :func:`.features.add_features`, clear the kernels' cache
+:mod:`.lq_step` or :mod:`.features`, clear the kernels' cache
 (``src/madg/solve/kernels/__pycache__/*.nbi``) so this kernel is compiled again.
 """
 
@@ -30,10 +30,27 @@ import torch
 from torch import Tensor
 
 from madg.solve.kernels.dynamics import DOUBLE_INTEGRATOR, builtin_dynamics, step_agents
-from madg.solve.kernels.features import add_features, describe_costs
+from madg.solve.kernels.features import add_game_features, describe_costs, feature_work
 from madg.solve.kernels.lq_pass import LANES, sparse_columns
-from madg.solve.kernels.lq_step import lq_step
+from madg.solve.kernels.lq_step import lq_step, step_workspace
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_features(Qf: np.ndarray, xs: np.ndarray, us: np.ndarray, index: np.ndarray,
+                    b0: int, t: int, last: bool, costs: tuple[np.ndarray, ...],
+                    convexify: bool, work: tuple[np.ndarray, ...]) -> None:
+    """Qf (N, D, D, L) <- the step-t expansion (the terminal one if ``last``) of the
+    candidates b0 .. b0 + L - 1, lane by lane (:func:`.features.add_game_features`)."""
+    N, D, L = Qf.shape[0], Qf.shape[1], Qf.shape[3]
+    for i in range(N):
+        for r in range(D):
+            for c in range(D):
+                for l in range(L):
+                    Qf[i, r, c, l] = 0.0
+    for l in range(L):
+        q = b0 + l
+        add_game_features(xs[q], us[q], t, last, costs, index[q], convexify, Qf, l, work)
 
 
 def _evaluate_py(
@@ -48,15 +65,7 @@ def _evaluate_py(
     dts: np.ndarray,
     x_start: np.ndarray,
     u_start: np.ndarray,
-    loc_int: np.ndarray,
-    loc_eps: np.ndarray,
-    loc_off: np.ndarray,
-    loc_w: np.ndarray,
-    pair_int: np.ndarray,
-    pair_flt: np.ndarray,
-    pair_w: np.ndarray,
-    pair_rad: np.ndarray,
-    terminal: np.ndarray,
+    costs: tuple[np.ndarray, ...],
     convexify: bool,
     c_ptr: np.ndarray,
     c_idx: np.ndarray,
@@ -89,8 +98,8 @@ def _evaluate_py(
             their [P | a] (G games in all).
         index, alpha, mu: (K,) each candidate's game, step size and shift.
         models .. u_start: :func:`madg.solve.kernels.dynamics.builtin_dynamics`.
-        loc_int .. terminal: :func:`madg.solve.kernels.features.describe_costs` for the
-            G games; convexify: project the pairs' Hessians.
+        costs: :func:`madg.solve.kernels.features.describe_costs`'s description of the
+            G games' costs; convexify: project the pairs' Hessians.
         c_ptr, c_idx: agent i's stage entries the expansion writes (flat r * D + c).
         a_ptr .. b_row: the entries of A and B that can be nonzero (sparse columns).
         owner, ctrl_start: the controls' agents (:func:`.lq_pass._lq_backward_py`).
@@ -115,27 +124,14 @@ def _evaluate_py(
     nblocks = (K + L - 1) // L
     for blk in numba.prange(nblocks):
         b0 = min(blk * L, K - L)  # the last block overlaps the one before (same results)
-        V = np.empty((N, n1, n1, L))
-        VW = np.empty((n1, D, L))
-        Qf = np.empty((N, D, D, L))
-        Sw = np.empty((M, D, L))
-        X = np.empty((M, n1, L))
-        QK = np.empty((D, n1, L))
-        Ab = np.zeros((n, n, L))
-        Bb = np.zeros((n, M, L))
-        piv_ok = np.empty(L, dtype=np.bool_)
-        Sl = np.empty((M, D))
-        Lc = np.empty((M, M))
+        V, VW, Qf, Sw, X, QK, Ab, Bb, piv_ok, Sl, Lc = step_workspace(N, n, M, L)
         Yo = np.empty((L, M))
         okb = np.empty(L, dtype=np.bool_)
         fin = np.zeros(L)
         rmax = np.zeros(L)
         rss = np.zeros(L)
         x = np.empty(n)
-        d = np.empty(4)
-        zi = np.empty(4, dtype=np.int64)
-        g4 = np.empty(4)
-        h4 = np.empty((4, 4))
+        work = feature_work()
         # Rollouts (as :func:`.rollout._rollout_feedback_py`).
         for l in range(L):
             q = b0 + l
@@ -171,17 +167,7 @@ def _evaluate_py(
                         broke = True
             bad[q] = broke
         # Terminal values V~ = [[Q_T + mu I, l_T], [l_T', 0]].
-        for i in range(N):
-            for r in range(D):
-                for c in range(D):
-                    for l in range(L):
-                        Qf[i, r, c, l] = 0.0
-        for l in range(L):
-            q = b0 + l
-            g = index[q]
-            add_features(xs[q], us[q], T, True, loc_int, loc_eps, loc_off[g], loc_w[g],
-                         pair_int, pair_flt, pair_w[g], pair_rad[g], terminal, convexify,
-                         Qf, l, d, zi, g4, h4)
+        _block_features(Qf, xs, us, index, b0, T, True, costs, convexify, work)
         for i in range(N):
             for r in range(n1):
                 for c in range(n1):
@@ -217,17 +203,7 @@ def _evaluate_py(
                     Bb[o + 3, c + 1, l] = dt
                 fin[l] += s
             # The step's stage costs, straight into the pass's work array.
-            for i in range(N):
-                for r in range(D):
-                    for c in range(D):
-                        for l in range(L):
-                            Qf[i, r, c, l] = 0.0
-            for l in range(L):
-                q = b0 + l
-                g = index[q]
-                add_features(xs[q], us[q], t, False, loc_int, loc_eps, loc_off[g], loc_w[g],
-                             pair_int, pair_flt, pair_w[g], pair_rad[g], terminal, convexify,
-                             Qf, l, d, zi, g4, h4)
+            _block_features(Qf, xs, us, index, b0, t, False, costs, convexify, work)
             for i in range(N):
                 for e in range(c_ptr[i], c_ptr[i + 1]):
                     r = c_idx[e] // D
@@ -371,7 +347,7 @@ class FusedPlan:
         evaluate_candidates(
             x0.numpy(), xbar.numpy(), ubar.numpy(), Pa.numpy(),
             index.numpy(), alpha.contiguous().numpy(), mu.contiguous().numpy(),
-            *self.models, *self.costs, self.convexify, self.c_ptr, self.c_idx, *self.dyn,
+            *self.models, self.costs, self.convexify, self.c_ptr, self.c_idx, *self.dyn,
             self.owner, self.ctrl_start, self.control_floor, self.divergence, replay, LANES,
             xs.numpy(), us.numpy(), sol.numpy(), own.numpy(), V0.numpy(), res.numpy(),
             ss.numpy(), ok.numpy(), bad.numpy(),

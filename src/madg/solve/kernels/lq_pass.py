@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from madg.solve.kernels.lq_step import lq_step
+from madg.solve.kernels.lq_step import lq_step, step_workspace
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 
 if TYPE_CHECKING:
@@ -94,17 +94,7 @@ def _lq_backward_py(
     nblocks = (Bsz + L - 1) // L
     for blk in numba.prange(nblocks):
         b0 = min(blk * L, Bsz - L)  # the last block overlaps the one before (same results)
-        V = np.empty((N, n1, n1, L))
-        VW = np.empty((n1, D, L))
-        Qf = np.empty((N, D, D, L))
-        Sw = np.empty((M, D, L))
-        X = np.empty((M, n1, L))
-        QK = np.empty((D, n1, L))
-        Ab = np.empty((n, n, L))
-        Bb = np.empty((n, M, L))
-        piv_ok = np.empty(L, dtype=np.bool_)
-        Sl = np.empty((M, D))
-        Lc = np.empty((M, M))
+        V, VW, Qf, Sw, X, QK, Ab, Bb, piv_ok, Sl, Lc = step_workspace(N, n, M, L)
         for l in range(L):
             ok[b0 + l] = True
         # Views of this block's games (indices into them are provably non-negative,

@@ -14,6 +14,19 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
+def step_workspace(N: int, n: int, M: int, L: int) -> tuple[np.ndarray, ...]:
+    """The work arrays of :func:`lq_step` for a block of L games (N agents, n states, M
+    controls): V, VW, Qf, Sw, X, QK, Ab, Bb, piv_ok, Sl, Lc, in its argument order (Ab
+    and Bb zero: the entries of A and B that are never set stay zero)."""
+    n1 = n + 1
+    D = n1 + M
+    return (np.empty((N, n1, n1, L)), np.empty((n1, D, L)), np.empty((N, D, D, L)),
+            np.empty((M, D, L)), np.empty((M, n1, L)), np.empty((D, n1, L)),
+            np.zeros((n, n, L)), np.zeros((n, M, L)), np.empty(L, dtype=np.bool_),
+            np.empty((M, D)), np.empty((M, M)))
+
+
+@numba.njit(cache=True, nogil=True)
 def lq_step(
     Qf: np.ndarray,
     V: np.ndarray,
