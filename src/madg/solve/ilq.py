@@ -202,12 +202,12 @@ def _line_search_round(
         attempted = force & ~any_ok
         cr = cres.view(-1, group)[:, force_from:]
         best = torch.argmin(cr, dim=1)
-        if bold is not None:
-            within = cr < 2.0 * it.res[games].unsqueeze(1)
+        best = best + force_from
+        if bold is not None:  # the longest of all the group's candidates within 2x
+            within = cres.view(-1, group) < 2.0 * it.res[games].unsqueeze(1)
             longest = torch.argmax(within.to(torch.int8), dim=1)
             best = torch.where(bold & within.any(1), longest, best)
-        best_res = cr.gather(1, best.unsqueeze(1)).squeeze(1)
-        best = best + force_from
+        best_res = cres.view(-1, group).gather(1, best.unsqueeze(1)).squeeze(1)
         # A forced step may worsen the residual, but not by more than 10x (no divergence).
         take = force & ~any_ok & (best_res < 10.0 * it.res[games])
         first = torch.where(take, best, first)
@@ -392,9 +392,10 @@ def _solve(
             # The rate a full step achieved, as the full-step path below records it (so a
             # game's extrapolation does not depend on which path its batch took).
             ratio_prev[idx] = ratio[idx]
-            ratio[idx] = torch.where(pick == 0, state.res[idx] / before_all[idx], 0.0)
+            full_step = (pick == 0) & ~attempted  # (a watchdog step may be the full one)
+            ratio[idx] = torch.where(full_step, state.res[idx] / before_all[idx], 0.0)
             forced[idx] += attempted.long()
-            damped[idx] = pick != 0
+            damped[idx] = ~full_step
             stalled[rejected] = True
             worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
             continue
@@ -420,14 +421,20 @@ def _solve(
         for lo, hi in ((1, K),) if few or F <= 1 else ((1, F - 1), (F, K)):
             if rejected.numel() == 0 or hi < lo:
                 continue
-            G = hi - lo + 1
-            rep = rejected.repeat_interleave(G)
             scale = 0.5 ** torch.arange(lo, hi + 1, dtype=x0.dtype, device=x0.device)
-            alpha = scale.repeat(rejected.numel())
             force = (forced[rejected] < settings.max_forced_steps) if hi == K else None
+            # A watchdog step may be the full step: the forcing round tries it again
+            # (the same numbers, rejected again unless forced) so that every path offers
+            # a watchdog step the same candidates.
+            again = int(force is not None and settings.watchdog_after > 0)
+            if again:
+                scale = torch.cat([scale.new_ones(1), scale])
+            G = scale.numel()
+            rep = rejected.repeat_interleave(G)
+            alpha = scale.repeat(rejected.numel())
             still, _, attempted = _line_search_round(
                 game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace,
-                force_from=max(F - lo, 0),
+                force_from=max(F - lo, 0) + again,
                 bold=None if force is None else _watchdog(worse[rejected], settings),
                 plan=plan,
             )
