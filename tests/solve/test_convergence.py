@@ -112,3 +112,21 @@ def test_l2_merit_converges_a_game_the_max_merit_stalls():
     # Converged means the max norm, whatever the merit.
     y = float(sol.residual[0])
     assert y < 1e-3
+
+
+def test_watchdog_full_step_converges_a_game_the_l2_merit_stalls():
+    # Game 77 of the benchmark's 78 8-agent circle games (seed 1): with the l2 merit no
+    # step size along the LQ step lowers the merit from iteration 10 on (the merit rises
+    # with the step), so it stalls at ~1.4 (the negative control). Watchdog steps that may
+    # be the full step (the longest within twice the merit) leave the stall and the game
+    # converges in the max norm.
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    game, x0 = crossing_benchmark_game(agents=8, batch=78, horizon=60, seed=1)
+    one = torch.tensor([77])
+    game, x0 = game.select(one), x0[one]
+    stalled = solve_game(game, x0, SolverSettings(merit="l2", max_iterations=20))
+    assert not bool(stalled.converged.all()) and float(stalled.residual[0]) > 0.1
+    sol = solve_game(game, x0, SolverSettings(merit="l2", watchdog_after=3))
+    assert bool(sol.converged.all()), (sol.iterations.tolist(), sol.residual.tolist())
+    assert float(sol.residual[0]) < 1e-3

@@ -193,10 +193,15 @@ def _line_search_round(
         cconv, cres = cres, cl2
     if bar is None:
         bar = it.res if whole else it.res[idx]
-    ok = (cres < bar).view(-1, group)
-    any_ok = ok.any(1)
-    first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
-    games = idx.view(-1, group)[:, 0]
+    if group == 1:  # one candidate per game (the full steps): it is the first
+        games = idx
+        any_ok = cres < bar
+        first = torch.zeros_like(idx)
+    else:
+        games = idx.view(-1, group)[:, 0]
+        ok = (cres < bar).view(-1, group)
+        any_ok = ok.any(1)
+        first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
     attempted = torch.zeros_like(any_ok)
     if force is not None:
         attempted = force & ~any_ok
@@ -212,7 +217,6 @@ def _line_search_round(
         take = force & ~any_ok & (best_res < 10.0 * it.res[games])
         first = torch.where(take, best, first)
         any_ok = any_ok | take
-    taken = torch.where(any_ok, first, torch.full_like(first, -1))
     if whole and bool(any_ok.all()):  # every game takes its one candidate
         it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
         it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
@@ -220,7 +224,8 @@ def _line_search_round(
             it.conv = cconv
         if isinstance(csol, kernels.Candidates):
             it.Pa = csol.Pa
-        return games[:0], taken, attempted
+        return games[:0], first, attempted
+    taken = torch.where(any_ok, first, torch.full_like(first, -1))
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
@@ -399,18 +404,21 @@ def _solve(
             stalled[rejected] = True
             worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
             continue
-        # Full steps for every active game first.
+        # Full steps for every active game first. (The bookkeeping of every game at
+        # once on views, not gathers: a single game's solve is mostly bookkeeping.)
+        sel = slice(None) if idx.numel() == b else idx
         full = x0.new_ones(idx.numel())
-        before = state.res[idx].clone()
+        before = state.res[sel].clone()
         rejected, _, _ = _line_search_round(
             game, x0, idx, full, state, settings, workspace=workspace, plan=plan
         )
-        iterations[idx] += 1
-        damped[idx] = False
-        damped[rejected] = True
-        ratio_prev[idx] = ratio[idx]
-        ratio[idx] = state.res[idx] / before
-        ratio[rejected] = 0.0
+        iterations[sel] += 1
+        damped[sel] = False
+        ratio_prev[sel] = ratio[sel]
+        ratio[sel] = state.res[sel] / before
+        if rejected.numel():
+            damped[rejected] = True
+            ratio[rejected] = 0.0
         # Rejected games try the shorter steps 2^-k, k = 1..K, keeping the longest that
         # makes progress: all in one batched call when they are few (a call's fixed cost
         # dominates), else k = 1..F-1 first (where nearly all accepted steps lie), then
@@ -440,8 +448,9 @@ def _solve(
             )
             forced[rejected] += attempted.long()
             rejected = still
-        stalled[rejected] = True
-        worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
+        if rejected.numel():
+            stalled[rejected] = True
+        worse[sel] = torch.where(state.res[sel] >= before_all[sel], worse[sel] + 1, 0)
 
     xbar, ubar, P = state.x, state.u, state.P
     res = state.res if state.conv is None else state.conv

@@ -366,13 +366,14 @@ class FusedPlan:
         index = index.to(torch.int64)
         xs, us, sol, own, V0, res, ss, ok, bad = self._call(xbar, ubar, Pa, index, alpha, mu,
                                                         replay)
-        mu = mu.clone()
         # The bookkeeping on numpy views (a torch call costs several times a numpy one).
         okn, badn = ok.numpy(), bad.numpy()
-        for _ in range(self.max_increases):
+        for r in range(self.max_increases):
             redo_n = np.flatnonzero(~okn & ~badn)
             if redo_n.size == 0:
                 break
+            if r == 0:
+                mu = mu.clone()
             redo = torch.from_numpy(redo_n)
             mu[redo] = torch.clamp(mu[redo] * 10.0, min=1e-3)
             sub = self._call(xbar, ubar, Pa, index[redo], alpha[redo], mu[redo], replay)
