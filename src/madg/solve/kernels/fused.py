@@ -39,7 +39,8 @@ from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 @numba.njit(cache=True, nogil=True)
 def _block_features(Qf: np.ndarray, xs: np.ndarray, us: np.ndarray, index: np.ndarray,
                     b0: int, t: int, last: bool, costs: tuple[np.ndarray, ...],
-                    convexify: bool, work: tuple[np.ndarray, ...]) -> None:
+                    convexify: bool,
+                    work: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> None:
     """Qf (N, D, D, L) <- the step-t expansion (the terminal one if ``last``) of the
     candidates b0 .. b0 + L - 1, lane by lane (:func:`.features.add_game_features`)."""
     N, D, L = Qf.shape[0], Qf.shape[1], Qf.shape[3]
