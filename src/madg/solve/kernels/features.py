@@ -179,7 +179,9 @@ def feature_work() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return np.empty(4), np.empty(4, dtype=np.int64), np.empty(4), np.empty((4, 4))
 
 
-@numba.njit(cache=True, nogil=True)
+# Inlined where it is called (numba's IR inlining): a call passing the description's
+# arrays costs each array's reference counting, ~8 % of the fused kernel at 2 agents.
+@numba.njit(cache=True, nogil=True, inline="always")
 def add_game_features(
     X: np.ndarray,
     U: np.ndarray,

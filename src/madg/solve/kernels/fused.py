@@ -36,7 +36,7 @@ from madg.solve.kernels.lq_step import lq_step, step_workspace
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _block_features(Qf: np.ndarray, xs: np.ndarray, us: np.ndarray, index: np.ndarray,
                     b0: int, t: int, last: bool, costs: tuple[np.ndarray, ...],
                     convexify: bool,
