@@ -7,7 +7,10 @@ game and 500 games; 3, 4 and 8 agents) and prints one JSON line per configuratio
 Usage:
 
     .venv/bin/python benchmarks/bench_solver.py [--quick] [--threads 1] [--runs 5]
-        [--agents 8] [--merit l2] [--watchdog-after 10]
+        [--agents 8] [--merit l2] [--watchdog-after 3]
+
+(``--merit l2 --watchdog-after 3`` are the settings docs/solver.md recommends for many
+agents: 99 % of the 8-agent circle games converge with them.)
 """
 
 from __future__ import annotations
