@@ -234,7 +234,8 @@ def test_settings_refuse_non_finite_values_naming_the_field(name, value):
 def test_settings_refuse_negative_counts():
     from madg.errors import InvalidValueError
 
-    for name in ("max_forced_steps", "max_step_halvings", "max_regularization_increases"):
+    for name in ("max_forced_steps", "max_step_halvings", "max_regularization_increases",
+                 "watchdog_after", "extrapolate_after"):
         with pytest.raises(InvalidValueError, match=name):
             SolverSettings(**{name: -1})
     with pytest.raises(InvalidValueError, match="divergence_threshold"):
