@@ -193,26 +193,30 @@ def _line_search_round(
         cconv, cres = cres, cl2
     if bar is None:
         bar = it.res if whole else it.res[idx]
-    ok = (cres < bar).view(-1, group)
-    any_ok = ok.any(1)
-    first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
-    games = idx.view(-1, group)[:, 0]
+    if group == 1:  # one candidate per game (the full steps): it is the first
+        games = idx
+        any_ok = cres < bar
+        first = torch.zeros_like(idx)
+    else:
+        games = idx.view(-1, group)[:, 0]
+        ok = (cres < bar).view(-1, group)
+        any_ok = ok.any(1)
+        first = torch.argmax(ok.to(torch.int8), dim=1)  # first accepted candidate per game
     attempted = torch.zeros_like(any_ok)
     if force is not None:
         attempted = force & ~any_ok
         cr = cres.view(-1, group)[:, force_from:]
         best = torch.argmin(cr, dim=1)
-        if bold is not None:
-            within = cr < 2.0 * it.res[games].unsqueeze(1)
+        best = best + force_from
+        if bold is not None:  # the longest of all the group's candidates within 2x
+            within = cres.view(-1, group) < 2.0 * it.res[games].unsqueeze(1)
             longest = torch.argmax(within.to(torch.int8), dim=1)
             best = torch.where(bold & within.any(1), longest, best)
-        best_res = cr.gather(1, best.unsqueeze(1)).squeeze(1)
-        best = best + force_from
+        best_res = cres.view(-1, group).gather(1, best.unsqueeze(1)).squeeze(1)
         # A forced step may worsen the residual, but not by more than 10x (no divergence).
         take = force & ~any_ok & (best_res < 10.0 * it.res[games])
         first = torch.where(take, best, first)
         any_ok = any_ok | take
-    taken = torch.where(any_ok, first, torch.full_like(first, -1))
     if whole and bool(any_ok.all()):  # every game takes its one candidate
         it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
         it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
@@ -220,7 +224,8 @@ def _line_search_round(
             it.conv = cconv
         if isinstance(csol, kernels.Candidates):
             it.Pa = csol.Pa
-        return games[:0], taken, attempted
+        return games[:0], first, attempted
+    taken = torch.where(any_ok, first, torch.full_like(first, -1))
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
@@ -242,19 +247,14 @@ def _watchdog(worse: Tensor, settings: SolverSettings) -> Tensor | None:
         return None
     return worse >= settings.watchdog_after
 
-_EXTRAPOLATE_FROM = 15
-"""Iterations before a game may extrapolate: games that converge in fewer (nearly every
-two-agent game) keep the plain iteration and its numbers."""
-
-
-def _steady(r: Tensor, r_prev: Tensor, iterations: Tensor, longest: float) -> Tensor:
-    """Games in a steady linear regime after :data:`_EXTRAPOLATE_FROM` iterations: their
-    last two full steps shrank the residual by nearly the same ratio, in [0.7, 0.99]
-    (below 0.7 is fast enough)."""
-    if longest <= 1.0:
+def _steady(r: Tensor, r_prev: Tensor, iterations: Tensor, settings: SolverSettings) -> Tensor:
+    """Games in a steady linear regime after ``settings.extrapolate_after`` iterations:
+    their last two full steps shrank the residual by nearly the same ratio, in
+    [0.7, 0.99] (below 0.7 is fast enough)."""
+    if settings.max_extrapolation <= 1.0:
         return torch.zeros_like(r, dtype=torch.bool)
     steady = (r >= 0.7) & (r <= 0.99) & ((r - r_prev).abs() <= 0.05 * r)
-    return steady & (iterations >= _EXTRAPOLATE_FROM)
+    return steady & (iterations >= settings.extrapolate_after)
 
 
 def solve_game(
@@ -351,32 +351,11 @@ def _solve(
         # A forced step is the best of the short steps 2^-F .. 2^-K (a small move away
         # from the stall), whichever path below tries them.
         F = min(_FORCED_FROM, K)
-        if bool(damped[idx].any()) and idx.numel() * (K + 1) <= _FEW_CANDIDATES:
-            # Few games left, some of which needed a shorter step last time: every step
-            # 1, 2^-1, .., 2^-K in one call (two calls cost twice one call's fixed cost).
-            G = K + 1
-            rep = idx.repeat_interleave(G)
-            scale = 0.5 ** torch.arange(0, K + 1, dtype=x0.dtype, device=x0.device)
-            may_force = forced[idx] < settings.max_forced_steps
-            rejected, pick, attempted = _line_search_round(
-                game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
-                force=may_force if K > 0 else None, workspace=workspace, force_from=F,
-                bold=_watchdog(worse[idx], settings), plan=plan,
-            )
-            iterations[idx] += 1
-            # The rate a full step achieved, as the full-step path below records it (so a
-            # game's extrapolation does not depend on which path its batch took).
-            ratio_prev[idx] = ratio[idx]
-            ratio[idx] = torch.where(pick == 0, state.res[idx] / before_all[idx], 0.0)
-            forced[idx] += attempted.long()
-            damped[idx] = pick != 0
-            stalled[rejected] = True
-            worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
-            continue
-        # No game has more than k + 1 iterations: skip the test (and its sync) before.
-        late = k + 1 >= _EXTRAPOLATE_FROM
-        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx],
-                         settings.max_extrapolation) if late else None
+        # Extrapolation first, whichever path below the other games take (so a game's
+        # solve does not depend on its batch). No game has more than k + 1 iterations:
+        # skip the test (and its sync) before.
+        late = k + 1 >= settings.extrapolate_after
+        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx], settings) if late else None
         if steady is not None and bool(steady.any()):
             # Steady linear convergence at rate r: the step 1/(1-r) removes the slow
             # mode's error at once; without progress these games take a full step below.
@@ -402,18 +381,44 @@ def _solve(
             idx = idx[keep[idx]]
             if idx.numel() == 0:
                 continue
-        # Full steps for every active game first.
+        if bool(damped[idx].any()) and idx.numel() * (K + 1) <= _FEW_CANDIDATES:
+            # Few games left, some of which needed a shorter step last time: every step
+            # 1, 2^-1, .., 2^-K in one call (two calls cost twice one call's fixed cost).
+            G = K + 1
+            rep = idx.repeat_interleave(G)
+            scale = 0.5 ** torch.arange(0, K + 1, dtype=x0.dtype, device=x0.device)
+            may_force = forced[idx] < settings.max_forced_steps
+            rejected, pick, attempted = _line_search_round(
+                game, x0, rep, scale.repeat(idx.numel()), state, settings, group=G,
+                force=may_force if K > 0 else None, workspace=workspace, force_from=F,
+                bold=_watchdog(worse[idx], settings), plan=plan,
+            )
+            iterations[idx] += 1
+            # The rate a full step achieved, as the full-step path below records it (so a
+            # game's extrapolation does not depend on which path its batch took).
+            ratio_prev[idx] = ratio[idx]
+            full_step = (pick == 0) & ~attempted  # (a watchdog step may be the full one)
+            ratio[idx] = torch.where(full_step, state.res[idx] / before_all[idx], 0.0)
+            forced[idx] += attempted.long()
+            damped[idx] = ~full_step
+            stalled[rejected] = True
+            worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
+            continue
+        # Full steps for every active game first. (The bookkeeping of every game at
+        # once on views, not gathers: a single game's solve is mostly bookkeeping.)
+        sel = slice(None) if idx.numel() == b else idx
         full = x0.new_ones(idx.numel())
-        before = state.res[idx].clone()
+        before = state.res[sel].clone()
         rejected, _, _ = _line_search_round(
             game, x0, idx, full, state, settings, workspace=workspace, plan=plan
         )
-        iterations[idx] += 1
-        damped[idx] = False
-        damped[rejected] = True
-        ratio_prev[idx] = ratio[idx]
-        ratio[idx] = state.res[idx] / before
-        ratio[rejected] = 0.0
+        iterations[sel] += 1
+        damped[sel] = False
+        ratio_prev[sel] = ratio[sel]
+        ratio[sel] = state.res[sel] / before
+        if rejected.numel():
+            damped[rejected] = True
+            ratio[rejected] = 0.0
         # Rejected games try the shorter steps 2^-k, k = 1..K, keeping the longest that
         # makes progress: all in one batched call when they are few (a call's fixed cost
         # dominates), else k = 1..F-1 first (where nearly all accepted steps lie), then
@@ -424,21 +429,28 @@ def _solve(
         for lo, hi in ((1, K),) if few or F <= 1 else ((1, F - 1), (F, K)):
             if rejected.numel() == 0 or hi < lo:
                 continue
-            G = hi - lo + 1
-            rep = rejected.repeat_interleave(G)
             scale = 0.5 ** torch.arange(lo, hi + 1, dtype=x0.dtype, device=x0.device)
-            alpha = scale.repeat(rejected.numel())
             force = (forced[rejected] < settings.max_forced_steps) if hi == K else None
+            # A watchdog step may be the full step: the forcing round tries it again
+            # (the same numbers, rejected again unless forced) so that every path offers
+            # a watchdog step the same candidates.
+            again = int(force is not None and settings.watchdog_after > 0)
+            if again:
+                scale = torch.cat([scale.new_ones(1), scale])
+            G = scale.numel()
+            rep = rejected.repeat_interleave(G)
+            alpha = scale.repeat(rejected.numel())
             still, _, attempted = _line_search_round(
                 game, x0, rep, alpha, state, settings, group=G, force=force, workspace=workspace,
-                force_from=max(F - lo, 0),
+                force_from=max(F - lo, 0) + again,
                 bold=None if force is None else _watchdog(worse[rejected], settings),
                 plan=plan,
             )
             forced[rejected] += attempted.long()
             rejected = still
-        stalled[rejected] = True
-        worse[idx] = torch.where(state.res[idx] >= before_all[idx], worse[idx] + 1, 0)
+        if rejected.numel():
+            stalled[rejected] = True
+        worse[sel] = torch.where(state.res[sel] >= before_all[sel], worse[sel] + 1, 0)
 
     xbar, ubar, P = state.x, state.u, state.P
     res = state.res if state.conv is None else state.conv
