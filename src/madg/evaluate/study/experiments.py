@@ -10,6 +10,7 @@ predictor interface as the baselines (:class:`madg.learn.predictor.MADGPredictor
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -79,6 +80,9 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
     cpu = time.process_time()
     data_part = f"-data{key.data}" if key.data else ""
     run_dir = out / "runs" / f"{method.replace(':', '-')}{data_part}-seed{seed}"
+    # A job runs only where no finished result of it is kept (madg.evaluate.study.cache):
+    # a directory here is what an interrupted run of it left behind.
+    shutil.rmtree(run_dir, ignore_errors=True)
     t = time.perf_counter()
     tr = train(data, replace(cfg, seed=seed), run_dir)
     res.add(method, "train_seconds", time.perf_counter() - t)

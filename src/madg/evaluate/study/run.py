@@ -13,6 +13,7 @@ import torch
 
 from madg.data.dataset import Dataset
 from madg.evaluate.study import experiments as X
+from madg.evaluate.study.cache import JOBS_DIR, load_job, save_job, study_fingerprint
 from madg.evaluate.study.jobs import Job, JobProgress, Runner, make_runner
 from madg.evaluate.study.report import figures, write_report
 from madg.evaluate.study.results import DataKey, Results, RunKey
@@ -117,9 +118,9 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
     job ran."""
     s = settings.resolved()
     out = Path(s.out)
-    check_output_dir(out, s.overwrite)
-    if out.exists() and any(out.iterdir()):
-        for sub in ("runs", "figures", "data"):
+    check_output_dir(out, s.overwrite or s.resume)
+    if out.exists() and any(out.iterdir()) and not s.resume:
+        for sub in ("runs", "figures", "data", JOBS_DIR):
             shutil.rmtree(out / sub, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "figures").mkdir(exist_ok=True)
@@ -127,7 +128,7 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
     torch.manual_seed(s.seed)
     runner = make_runner(s.worker_count(), s.scheduler)
     try:
-        data, t_data, results = _run_jobs(s, out, runner, t0)
+        data, t_data, results, reused = _run_jobs(s, out, runner, t0)
     except BaseException:
         runner.close(abort=True)
         raise
@@ -140,6 +141,13 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
     res = pool_data_seeds(parts)
     seconds = time.perf_counter() - t0
     res.stages["all jobs (wall)"] = seconds
+    if reused:
+        res.notes.append(
+            f"Resumed: {len(reused)} of {len(results)} jobs' results were read from "
+            f"{out / JOBS_DIR} (an earlier run of the same settings and source; they had "
+            f"taken {sum(reused.values()):.0f} s of job wall time there); the "
+            f"{seconds:.0f} s of this report are this run's only.")
+        log(f"madg run: {len(reused)} of {len(results)} jobs reused from {out / JOBS_DIR}")
     main_runs = sorted((out / "runs").glob("madg-seed*"))
     figures(data, out, res, main_runs[:1])
     write_report(s, out, res, seconds, data, parts if len(parts) > 1 else None)
@@ -148,14 +156,30 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
 
 
 def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
-              ) -> tuple[Dataset, float, dict[RunKey, Results]]:
+              ) -> tuple[Dataset, float, dict[RunKey, Results], dict[RunKey, float]]:
     """Submit every job of the study and run them to the end; returns the study's data
-    set, the seconds until it was ready and each job's results."""
+    set, the seconds until it was ready, each job's results and the jobs reused from
+    OUT/jobs (``resume``) with the seconds they had taken. Every finished job's results
+    are kept in OUT/jobs as it ends (:mod:`madg.evaluate.study.cache`)."""
     cfgs = train_configs(s)
     results: dict[RunKey, Results] = {}
+    reused: dict[RunKey, float] = {}
+    study = study_fingerprint(s)
+
+    def cached(key: RunKey) -> bool:
+        """Whether ``key``'s results were reused from an earlier run (``resume``)."""
+        if key in reused:
+            return True
+        got = load_job(out, key, study) if s.resume else None
+        if got is not None:
+            results[key], reused[key] = got
+        return got is not None
+
     with JobProgress() as progress:
 
         def submit(key: RunKey | DataKey, fn: Callable[..., Any], *args: Any) -> None:
+            if isinstance(key, RunKey) and cached(key):
+                return
             runner.submit(Job(key, fn, args))
             progress.added()
 
@@ -170,7 +194,8 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
             submit(RunKey("mairl"), X.mairl_job, s)
         for name in s.ablations:
             gs = _own_data(s, name)
-            if gs is not None:
+            if gs is not None and not all(cached(RunKey("madg", name, i))
+                                          for i in range(s.seeds)):
                 submit(DataKey(name), X.generate_job, gs)
         progress.stage("generating the study's data set")
         data = X.study_data(s, out)
@@ -197,6 +222,7 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
             progress.finished(job, seconds)
             if isinstance(job.key, RunKey):
                 results[job.key] = value
+                save_job(out, job.key, value, seconds, study)
                 continue
             # An extra data set is ready: train its ablation on it.
             name = job.key.variant
@@ -204,4 +230,4 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
             own = "agents" in ABLATIONS[name][1]
             d = value if own else data.concat(value.with_split("train"))
             trainings(d, cfg, "madg", name)
-    return data, t_data, results
+    return data, t_data, results, reused

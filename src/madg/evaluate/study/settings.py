@@ -144,6 +144,10 @@ class StudySettings:
     """A reduced study for smoke tests (tiny data, networks and budgets)."""
     overwrite: bool = False
     """Replace an existing report directory's contents."""
+    resume: bool = False
+    """Run only the jobs an earlier, interrupted run of the same settings into ``out`` did
+    not finish: each job's results are kept in OUT/jobs/ as it ends, and are reused
+    where the settings and madg's source are the same (others are run again)."""
     device: str = "cpu"
     """Torch device of training."""
     workers: int = 0
