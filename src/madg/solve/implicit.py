@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from madg.errors import MadgError
 from madg.game.game import Game
 from madg.solve.differentiable import (
     _dynamics_jacobians,
@@ -44,17 +45,28 @@ from madg.solve.ilq import GameSolution, SolverSettings, solve_game, total_costs
 from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes, rollout_adjoint
 from madg.solve.kernels.lq_pass import lq_pass
 from madg.solve.kernels.runtime import kernel_available
+from madg.solve.krylov import AdjointStats, solve_adjoint
 from madg.solve.lq import LQGame, ece_covariance
+
+ADJOINT_METHODS = ("gmres", "fixed_point")
 
 
 @dataclass(frozen=True)
 class AdjointSettings:
-    """How the backward pass of :func:`solve_game_differentiable` solves its adjoint."""
+    """How the backward pass of :func:`solve_game_differentiable` solves its adjoint
+    (I - dF/dz)' w = g."""
 
-    iterations: int = 30
-    """Most fixed-point iterations w <- g + (dF/dz)' w per backward pass."""
-    tolerance: float = 1e-12
-    """Stop when every game's update is below this, relative to its |g| (inf-norm)."""
+    method: str = "gmres"
+    """"gmres": a batched GMRES solve per game (:mod:`madg.solve.krylov`), stopping per
+    game at the tolerance; "fixed_point": the Neumann series w <- g + (dF/dz)' w."""
+    iterations: int = 100
+    """Most products of the solve after the first: GMRES products, or fixed-point
+    iterations (0: the one-step gradient w = g)."""
+    tolerance: float = 1e-10
+    """GMRES: stop a game when |g - (I - dF/dz)' w| <= tolerance |g| (2-norms);
+    fixed point: when every game's update is below this, relative to its |g| (inf-norm)."""
+    restart: int = 60
+    """GMRES restarts every this many products (its basis: restart x B x dim z values)."""
     policies: bool = True
     """Also differentiate the gains, offsets, covariances and values (one more torch
     expansion and LQ solve at the equilibrium); else those fields are detached."""
@@ -62,6 +74,15 @@ class AdjointSettings:
     """On the CPU (float64 or float32, kernels on), run the LQ recursion's adjoint and the
     rollout's in compiled form (:class:`_CompiledAdjoint`); else (or on CUDA) the torch
     reference: vector-Jacobian products through the torch step F."""
+
+    def __post_init__(self) -> None:
+        if self.method not in ADJOINT_METHODS:
+            raise MadgError(f"AdjointSettings.method must be one of {ADJOINT_METHODS}, "
+                            f"got {self.method!r}")
+        if self.iterations < 0 or self.restart < 1 or not self.tolerance >= 0:
+            raise MadgError("AdjointSettings needs iterations >= 0, restart >= 1 and "
+                            f"tolerance >= 0, got {self.iterations}, {self.restart}, "
+                            f"{self.tolerance}")
 
 
 def _tensors(obj: Any, depth: int = 0) -> list[Tensor]:
@@ -122,26 +143,25 @@ def ilq_map(
 
 
 class _AdjointHook:
-    """The backward hook on the equilibrium: g -> w = g + (dF/dz)' w, by iteration."""
+    """The backward hook on the equilibrium (torch reference): g -> w = (I - dF/dz)^-T g,
+    with the products J'v by autograd through the torch step F."""
 
-    def __init__(self, zF: Tensor, z0: Tensor, adjoint: AdjointSettings) -> None:
-        self.zF, self.z0, self.adjoint = zF, z0, adjoint
-        self.iterations = 0
-        self.residual = float("nan")
+    def __init__(self, zF: Tensor, z0: Tensor, adjoint: AdjointSettings,
+                 stats: list[AdjointStats] | None = None) -> None:
+        self.zF, self.z0, self.adjoint, self.stats = zF, z0, adjoint, stats
 
     def __call__(self, g: Tensor) -> Tensor:
-        w = g
-        scale = g.abs().amax(1).clamp(min=1e-300)
-        for k in range(self.adjoint.iterations):
-            (jw,) = torch.autograd.grad(self.zF, self.z0, w, retain_graph=True)
-            new = g + jw
-            step = ((new - w).abs().amax(1) / scale)
-            w = new
-            self.iterations, self.residual = k + 1, float(step.max())
-            if self.residual <= self.adjoint.tolerance:
-                break
-        # Games whose adjoint did not settle to a finite value get the one-step gradient.
-        return torch.where(torch.isfinite(w).all(1, keepdim=True), w, g)
+        if self.adjoint.iterations == 0:
+            return g
+
+        def jvp(v: Tensor) -> Tensor:
+            (jw,) = torch.autograd.grad(self.zF, self.z0, v, retain_graph=True)
+            return jw
+
+        delta, stats = solve_adjoint(jvp(g), g, jvp, self.adjoint)
+        if self.stats is not None:
+            self.stats.append(stats)
+        return g + delta
 
 
 _LQ_FIELDS = ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T")
@@ -156,8 +176,10 @@ class _CompiledAdjoint:
     autograd pass through the expansion only."""
 
     def __init__(self, game: Game, sol: GameSolution, x0: Tensor, thetas: list[Tensor],
-                 settings: SolverSettings, adjoint: AdjointSettings) -> None:
+                 settings: SolverSettings, adjoint: AdjointSettings,
+                 stats: list[AdjointStats] | None = None) -> None:
         self.game, self.settings, self.adjoint = game, settings, adjoint
+        self.stats = stats
         self.x0, self.thetas = x0, thetas
         states, controls = sol.states.detach(), sol.controls.detach()
         self.dtype = states.dtype
@@ -201,9 +223,10 @@ class _CompiledAdjoint:
         self.dead = ~ok | bad
 
     def vjp(
-        self, vx: Tensor, vu: Tensor, need_z: bool
+        self, vx: Tensor, vu: Tensor, need_z: bool, need_theta: bool = True
     ) -> tuple[Tensor | None, list[Tensor | None]]:
-        """(dF/dz)'v (B, dim z) (when ``need_z``) and v'dF/dtheta for v = (vx, vu)."""
+        """(dF/dz)'v (B, dim z) (when ``need_z``) and v'dF/dtheta for v = (vx, vu) (when
+        ``need_theta``, else a list of None)."""
         if self.lq is None:
             self._setup()
         assert self.lq is not None
@@ -228,7 +251,8 @@ class _CompiledAdjoint:
             if v is not None and v.requires_grad:
                 outs.append(v)
                 grads.append(seeds[k])
-        inputs = ([self.z0] if need_z else []) + self.thetas
+        thetas = self.thetas if need_theta else []
+        inputs = ([self.z0] if need_z else []) + thetas
         got: list[Tensor | None] = [None] * len(inputs)
         if outs:
             got = list(torch.autograd.grad(outs, inputs, grads, retain_graph=True,
@@ -241,6 +265,8 @@ class _CompiledAdjoint:
                                           (0, 0, 0, 1))
             roll = torch.cat([dxb.flatten(1), nu_all.flatten(1)], 1)
             dz = roll if dz is None else dz + roll
+        if not need_theta:
+            return dz, [None] * len(self.thetas)
         # theta's pull-back through the rollout: x0, and the dynamics' own tensors
         dth = got
         for j, th in enumerate(self.thetas):
@@ -265,26 +291,30 @@ class _CompiledAdjoint:
 
     def backward(self, gx: Tensor, gu: Tensor) -> list[Tensor | None]:
         b, T, n, M = self.shape
+        split = (T + 1) * n
+
+        def parts(v: Tensor) -> tuple[Tensor, Tensor]:
+            return v[:, :split].view(b, T + 1, n), v[:, split:].view(b, T, M)
+
+        def jvp(v: Tensor) -> Tensor:
+            dz, _ = self.vjp(*parts(v), need_z=True, need_theta=False)
+            assert dz is not None
+            return dz
+
         g = torch.cat([gx.flatten(1), gu.flatten(1)], 1)
-        scale = g.abs().amax(1).clamp(min=1e-300)
-        total: list[Tensor | None] = [None] * len(self.thetas)
-        v = g
-        for k in range(self.adjoint.iterations + 1):
-            last = k == self.adjoint.iterations
-            vx = v[:, : (T + 1) * n].view(b, T + 1, n)
-            vu = v[:, (T + 1) * n :].view(b, T, M)
-            dz, dth = self.vjp(vx, vu, need_z=not last)
-            for j, d in enumerate(dth):
-                if d is not None:
-                    t_j = total[j]
-                    total[j] = d if t_j is None else t_j + d
-            if last or dz is None:
-                break
-            # a game's series stops where it does not stay finite
-            dz = torch.where(torch.isfinite(dz).all(1, keepdim=True), dz, torch.zeros_like(dz))
-            if float((dz.abs().amax(1) / scale).max()) <= self.adjoint.tolerance:
-                break
-            v = dz
+        if self.adjoint.iterations == 0:  # the one-step gradient
+            return self.vjp(gx, gu, need_z=False)[1]
+        # the first product gives both J'g and g'dF/dtheta (w = g + delta)
+        first, total = self.vjp(gx, gu, need_z=True)
+        assert first is not None
+        delta, stats = solve_adjoint(first, g, jvp, self.adjoint)
+        if bool((delta != 0).any()):
+            _, rest = self.vjp(*parts(delta), need_z=False)
+            stats = dataclasses.replace(stats, products=stats.products + 1)
+            total = [r if t is None else t if r is None else t + r
+                     for t, r in zip(total, rest, strict=True)]
+        if self.stats is not None:
+            self.stats.append(stats)
         return total
 
 
@@ -397,6 +427,7 @@ def solve_game_differentiable(
     settings: SolverSettings | None = None,
     warm_start: GameSolution | Tensor | None = None,
     adjoint: AdjointSettings | None = None,
+    stats: list[AdjointStats] | None = None,
 ) -> GameSolution:
     """:func:`madg.solve.solve_game` whose result is differentiable in x0, the private
     parameters and every tensor or nn.Module parameter of the costs and dynamics.
@@ -405,7 +436,8 @@ def solve_game_differentiable(
     states and controls are then one differentiable iLQ step F from the equilibrium, with
     a hook that turns the incoming gradient g into the adjoint w = (I - dF/dz)^-T g. Exact
     at a converged equilibrium (up to the solver tolerance), exact for LQ games. Higher
-    derivatives (gradients of gradients) are not supported.
+    derivatives (gradients of gradients) are not supported. Each backward pass appends
+    its :class:`AdjointStats` to ``stats`` where given.
     """
     settings = settings or SolverSettings()
     adjoint = adjoint or AdjointSettings()
@@ -414,7 +446,7 @@ def solve_game_differentiable(
     x0g = game.check_state(x0)
     if adjoint.compiled and kernel_available() and x0g.device.type == "cpu":
         thetas = _thetas(game, x0g)
-        engine = _CompiledAdjoint(game, sol, x0g, thetas, settings, adjoint)
+        engine = _CompiledAdjoint(game, sol, x0g, thetas, settings, adjoint, stats)
         states, controls = _Equilibrium.apply(engine, *thetas)
         return _finish(game, sol, states, controls, settings, adjoint, None)
     b, T1, n = sol.states.shape
@@ -427,7 +459,7 @@ def solve_game_differentiable(
         xF, uF, shift = ilq_map(game, x0g, x, u, settings)
         zF = torch.cat([xF.flatten(1), uF.flatten(1)], 1)
         out = zF.clone()
-        out.register_hook(_AdjointHook(zF, z0, adjoint))
+        out.register_hook(_AdjointHook(zF, z0, adjoint, stats))
     states, controls = out[:, : T1 * n].view(b, T1, n), out[:, T1 * n :].view(b, T, M)
     return _finish(game, sol, states, controls, settings, adjoint, shift)
 

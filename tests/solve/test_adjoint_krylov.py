@@ -1,0 +1,176 @@
+"""The adjoint of the implicit gradient by batched GMRES (madg.solve.krylov): against
+dense solves, against the fixed-point (Neumann) adjoint run to convergence, against
+central finite differences of the converged solver (float64, tolerance 1e-10), and on a
+game whose Neumann series converges slowly (spectral radius of dF/dz near 1)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from test_implicit import TIGHT, _check, _crossing, _loss, _nav, _weights
+from test_likelihood import MLPCost
+
+from madg.errors import MadgError
+from madg.game import Agent, DoubleIntegrator, Game
+from madg.solve import solve_game
+from madg.solve.implicit import AdjointSettings, AdjointStats, solve_game_differentiable
+from madg.solve.krylov import batched_gmres
+
+GMRES = AdjointSettings(method="gmres", tolerance=1e-12, iterations=200, policies=False)
+NEUMANN = AdjointSettings(method="fixed_point", tolerance=1e-14, iterations=3000,
+                          policies=False)
+
+
+@pytest.mark.parametrize("restart", [60, 12])
+def test_batched_gmres_solves_each_system_to_its_tolerance(restart):
+    g = torch.Generator().manual_seed(0)
+    b, d = 6, 30
+    scale = torch.linspace(0.1, 0.9, b, dtype=torch.float64)[:, None, None]
+    A = torch.eye(d, dtype=torch.float64) + scale * torch.randn(
+        b, d, d, generator=g, dtype=torch.float64) / d**0.5
+    rhs = torch.randn(b, d, generator=g, dtype=torch.float64)
+    rhs[2] = 0.0  # a zero right-hand side needs no product and gives x = 0
+    out = batched_gmres(lambda v: (A @ v[..., None])[..., 0], rhs,
+                        1e-11 * rhs.norm(dim=1), 400, restart)
+    exact = torch.linalg.solve(A, rhs)
+    assert bool(out.converged.all())
+    torch.testing.assert_close(out.solution, exact, rtol=1e-8, atol=1e-9)
+    true_res = (rhs - (A @ out.solution[..., None])[..., 0]).norm(dim=1)
+    assert bool((true_res <= 1e-10 * rhs.norm(dim=1).clamp(min=1e-300) + 1e-14).all())
+    assert int(out.products_per_system[2]) == 0
+    # easier systems stop earlier: each system has its own Krylov solve
+    assert int(out.products_per_system[0]) < int(out.products_per_system[-1])
+    assert out.products == int(out.products_per_system.max())
+
+
+def test_batched_gmres_flags_a_system_whose_products_are_not_finite():
+    b, d = 3, 5
+    A = torch.eye(d, dtype=torch.float64).repeat(b, 1, 1) * 2.0
+    rhs = torch.ones(b, d, dtype=torch.float64)
+
+    def mv(v):
+        out = (A @ v[..., None])[..., 0]
+        out[1] = float("nan")
+        return out
+
+    res = batched_gmres(mv, rhs, 1e-12 * rhs.norm(dim=1), 20)
+    assert res.finite.tolist() == [True, False, True]
+    assert res.converged.tolist() == [True, False, True]
+    torch.testing.assert_close(res.solution[0], rhs[0] / 2)
+    assert bool(torch.isfinite(res.solution).all())
+
+
+def _grad(game_of, theta, x0, settings, adjoint, cx, cu, stats=None, warm=None):
+    th = theta.detach().clone().requires_grad_(True)
+    sol = solve_game_differentiable(game_of(th), x0, settings, warm_start=warm,
+                                    adjoint=adjoint, stats=stats)
+    (g,) = torch.autograd.grad(_loss(sol, cx, cu), th)
+    return g
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_gmres_adjoint_matches_the_converged_fixed_point_and_finite_differences(compiled):
+    goals, w, x0, T = _crossing(b=3, T=20)
+    with torch.no_grad():
+        sol = solve_game(_nav(goals, w, T), x0, TIGHT)
+    assert bool(sol.converged.all())
+    cx, cu = _weights(sol)
+
+    def game_of(wt):
+        return _nav(goals, wt, T)
+
+    kw = {"compiled": compiled}
+    st_k: list[AdjointStats] = []
+    st_n: list[AdjointStats] = []
+    g_k = _grad(game_of, w, x0, TIGHT, dataclasses.replace(GMRES, **kw), cx, cu, st_k)
+    g_n = _grad(game_of, w, x0, TIGHT, dataclasses.replace(NEUMANN, **kw), cx, cu, st_n)
+    assert bool(st_k[0].converged.all()) and bool(st_n[0].converged.all())
+    assert st_k[0].products < st_n[0].products
+    torch.testing.assert_close(g_k, g_n, rtol=1e-9, atol=1e-10)
+    if compiled:  # the finite differences of the converged solver (default adjoint)
+        def f(wt):
+            return _loss(solve_game(game_of(wt), x0, TIGHT), cx, cu)
+
+        torch.manual_seed(2)
+        _check(f, w, torch.randn_like(w))
+
+
+def test_gmres_adjoint_on_a_random_nonlinear_game():
+    # (seed 5 gives a game whose eigenvalue-clip convexification makes the gradient differ
+    # from finite differences by 4e-4 in both adjoints alike; without convexify it agrees)
+    torch.manual_seed(6)
+    dyn = DoubleIntegrator(0.1)
+    costs = (MLPCost(slice(0, 4), slice(0, 2)), MLPCost(slice(4, 8), slice(2, 4)))
+    game = Game(agents=tuple(Agent(dyn, c) for c in costs), horizon=10, dt=0.1)
+    x0 = torch.randn(3, 8, dtype=torch.float64)
+    with torch.no_grad():
+        sol = solve_game(game, x0, TIGHT)
+    assert bool(sol.converged.all())
+    cx, cu = _weights(sol)
+
+    grads = []
+    for adj in (GMRES, NEUMANN):
+        x = x0.clone().requires_grad_(True)
+        s = solve_game_differentiable(game, x, TIGHT, adjoint=adj)
+        (g,) = torch.autograd.grad(_loss(s, cx, cu), x)
+        grads.append(g)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-10)
+
+    def f(x):
+        return _loss(solve_game(game, x, TIGHT), cx, cu)
+
+    _check(f, x0, torch.randn_like(x0))
+
+
+def test_gmres_solves_a_slowly_contracting_adjoint_in_few_products():
+    """A large control regularization (a proximal term on the control step) makes the iLQ
+    step contract slowly: the Neumann series is far from converged after 30 products,
+    GMRES reaches 1e-10 in under 40 and gives the converged series' gradient."""
+    slow = dataclasses.replace(TIGHT, control_regularization=10.0, max_iterations=3000,
+                               tolerance=1e-12)
+    goals, w, x0, T = _crossing(b=2, T=15)
+    with torch.no_grad():
+        sol = solve_game(_nav(goals, w, T), x0, slow)
+    assert bool(sol.converged.all()) and int(sol.iterations.min()) > 50  # slow forward too
+    cx, cu = _weights(sol)
+
+    def game_of(wt):
+        return _nav(goals, wt, T)
+
+    st30: list[AdjointStats] = []
+    stk: list[AdjointStats] = []
+    stn: list[AdjointStats] = []
+    few = AdjointSettings(method="fixed_point", tolerance=1e-10, iterations=30, policies=False)
+    g30 = _grad(game_of, w, x0, slow, few, cx, cu, st30, warm=sol)
+    g_k = _grad(game_of, w, x0, slow, dataclasses.replace(GMRES, tolerance=1e-10), cx, cu,
+                stk, warm=sol)
+    g_n = _grad(game_of, w, x0, slow, NEUMANN, cx, cu, stn, warm=sol)
+    assert float(st30[0].residual.max()) > 1e-3  # the series has not converged
+    assert bool(stk[0].converged.all()) and stk[0].products <= 40
+    assert bool(stn[0].converged.all()) and stn[0].products > 100
+    torch.testing.assert_close(g_k, g_n, rtol=1e-7, atol=1e-9)
+    err30 = float((g30 - g_n).norm() / g_n.norm())
+    err_k = float((g_k - g_n).norm() / g_n.norm())
+    assert err_k < 1e-3 * err30
+
+    def f(wt):
+        return _loss(solve_game(game_of(wt), x0, slow, warm_start=sol), cx, cu)
+
+    torch.manual_seed(4)
+    d = torch.randn_like(w)
+    auto = float((g_k * d).sum())
+    h = 1e-5
+    with torch.no_grad():
+        fd = float((f(w + h * d) - f(w - h * d)) / (2 * h))
+    assert abs(auto - fd) <= 1e-4 * max(abs(fd), 1e-3), (auto, fd)
+
+
+def test_adjoint_settings_reject_bad_values():
+    with pytest.raises(MadgError, match="method"):
+        AdjointSettings(method="cg")
+    with pytest.raises(MadgError, match="iterations"):
+        AdjointSettings(iterations=-1)
+    with pytest.raises(MadgError, match="tolerance"):
+        AdjointSettings(tolerance=float("nan"))
