@@ -18,7 +18,8 @@ and a loss g = dL/dz* pulls back to theta as w' dF/dtheta with the adjoint w sol
 batched GMRES solve per game (:mod:`madg.solve.krylov`, one batched vector-Jacobian
 product through F per iteration, each game stopping at its tolerance), or the fixed-point
 (Neumann) iteration w <- g + (dF/dz)' w (``AdjointSettings.method``). For LQ games without
-control regularization dF/dz = 0 and the first product settles it. The forward solve keeps its compiled path. On the CPU the backward
+control regularization dF/dz = 0 and the first product settles it. The forward solve
+keeps its compiled path. On the CPU the backward
 (:class:`_CompiledAdjoint`) differentiates only the expansion with autograd and reverses
 the LQ recursion and the rollout in compiled kernels (:mod:`madg.solve.kernels.lq_adjoint`);
 elsewhere (CUDA, kernels off, ``AdjointSettings.compiled=False``) F is evaluated in torch
