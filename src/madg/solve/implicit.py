@@ -62,7 +62,7 @@ class AdjointSettings:
     method: str = "gmres"
     """"gmres": a batched GMRES solve per game (:mod:`madg.solve.krylov`), stopping per
     game at the tolerance; "fixed_point": the Neumann series w <- g + (dF/dz)' w."""
-    iterations: int = 100
+    iterations: int = 30
     """Most products of the solve after the first: GMRES products, or fixed-point
     iterations (0: the one-step gradient w = g)."""
     tolerance: float = 1e-10
