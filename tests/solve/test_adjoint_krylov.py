@@ -9,11 +9,17 @@ import dataclasses
 
 import pytest
 import torch
-from test_implicit import TIGHT, _check, _crossing, _loss, _nav, _weights
-from test_likelihood import MLPCost
+from gradient_cases import (
+    TIGHT,
+    check_directional,
+    crossing,
+    loss,
+    mlp_cost_game,
+    nav,
+    random_weights,
+)
 
 from madg.errors import MadgError
-from madg.game import Agent, DoubleIntegrator, Game
 from madg.solve import solve_game
 from madg.solve.implicit import AdjointSettings, AdjointStats, solve_game_differentiable
 from madg.solve.krylov import batched_gmres
@@ -66,20 +72,20 @@ def _grad(game_of, theta, x0, settings, adjoint, cx, cu, stats=None, warm=None):
     th = theta.detach().clone().requires_grad_(True)
     sol = solve_game_differentiable(game_of(th), x0, settings, warm_start=warm,
                                     adjoint=adjoint, stats=stats)
-    (g,) = torch.autograd.grad(_loss(sol, cx, cu), th)
+    (g,) = torch.autograd.grad(loss(sol, cx, cu), th)
     return g
 
 
 @pytest.mark.parametrize("compiled", [True, False])
 def test_gmres_adjoint_matches_the_converged_fixed_point_and_finite_differences(compiled):
-    goals, w, x0, T = _crossing(b=3, T=20)
+    goals, w, x0, T = crossing(b=3, T=20)
     with torch.no_grad():
-        sol = solve_game(_nav(goals, w, T), x0, TIGHT)
+        sol = solve_game(nav(goals, w, T), x0, TIGHT)
     assert bool(sol.converged.all())
-    cx, cu = _weights(sol)
+    cx, cu = random_weights(sol)
 
     def game_of(wt):
-        return _nav(goals, wt, T)
+        return nav(goals, wt, T)
 
     kw = {"compiled": compiled}
     st_k: list[AdjointStats] = []
@@ -91,37 +97,33 @@ def test_gmres_adjoint_matches_the_converged_fixed_point_and_finite_differences(
     torch.testing.assert_close(g_k, g_n, rtol=1e-9, atol=1e-10)
     if compiled:  # the finite differences of the converged solver (default adjoint)
         def f(wt):
-            return _loss(solve_game(game_of(wt), x0, TIGHT), cx, cu)
+            return loss(solve_game(game_of(wt), x0, TIGHT), cx, cu)
 
         torch.manual_seed(2)
-        _check(f, w, torch.randn_like(w))
+        check_directional(f, w, torch.randn_like(w))
 
 
 def test_gmres_adjoint_on_a_random_nonlinear_game():
     # (seed 5 gives a game whose eigenvalue-clip convexification makes the gradient differ
     # from finite differences by 4e-4 in both adjoints alike; without convexify it agrees)
-    torch.manual_seed(6)
-    dyn = DoubleIntegrator(0.1)
-    costs = (MLPCost(slice(0, 4), slice(0, 2)), MLPCost(slice(4, 8), slice(2, 4)))
-    game = Game(agents=tuple(Agent(dyn, c) for c in costs), horizon=10, dt=0.1)
-    x0 = torch.randn(3, 8, dtype=torch.float64)
+    game, _, x0 = mlp_cost_game(6, 3)
     with torch.no_grad():
         sol = solve_game(game, x0, TIGHT)
     assert bool(sol.converged.all())
-    cx, cu = _weights(sol)
+    cx, cu = random_weights(sol)
 
     grads = []
     for adj in (GMRES, NEUMANN):
         x = x0.clone().requires_grad_(True)
         s = solve_game_differentiable(game, x, TIGHT, adjoint=adj)
-        (g,) = torch.autograd.grad(_loss(s, cx, cu), x)
+        (g,) = torch.autograd.grad(loss(s, cx, cu), x)
         grads.append(g)
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-10)
 
     def f(x):
-        return _loss(solve_game(game, x, TIGHT), cx, cu)
+        return loss(solve_game(game, x, TIGHT), cx, cu)
 
-    _check(f, x0, torch.randn_like(x0))
+    check_directional(f, x0, torch.randn_like(x0))
 
 
 def test_gmres_solves_a_slowly_contracting_adjoint_in_few_products():
@@ -130,14 +132,14 @@ def test_gmres_solves_a_slowly_contracting_adjoint_in_few_products():
     GMRES reaches 1e-10 in under 40 and gives the converged series' gradient."""
     slow = dataclasses.replace(TIGHT, control_regularization=10.0, max_iterations=3000,
                                tolerance=1e-12)
-    goals, w, x0, T = _crossing(b=2, T=15)
+    goals, w, x0, T = crossing(b=2, T=15)
     with torch.no_grad():
-        sol = solve_game(_nav(goals, w, T), x0, slow)
+        sol = solve_game(nav(goals, w, T), x0, slow)
     assert bool(sol.converged.all()) and int(sol.iterations.min()) > 50  # slow forward too
-    cx, cu = _weights(sol)
+    cx, cu = random_weights(sol)
 
     def game_of(wt):
-        return _nav(goals, wt, T)
+        return nav(goals, wt, T)
 
     st30: list[AdjointStats] = []
     stk: list[AdjointStats] = []
@@ -156,7 +158,7 @@ def test_gmres_solves_a_slowly_contracting_adjoint_in_few_products():
     assert err_k < 1e-3 * err30
 
     def f(wt):
-        return _loss(solve_game(game_of(wt), x0, slow, warm_start=sol), cx, cu)
+        return loss(solve_game(game_of(wt), x0, slow, warm_start=sol), cx, cu)
 
     torch.manual_seed(4)
     d = torch.randn_like(w)

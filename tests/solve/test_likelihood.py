@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import scipy.linalg
 import torch
+from gradient_cases import mlp_cost_game
 
 from madg.errors import MadgError
-from madg.game import Agent, DoubleIntegrator, FeatureCost, Game, LinearDynamics, QuadraticCost
+from madg.game import Agent, FeatureCost, Game, LinearDynamics, QuadraticCost
 from madg.game.library import navigation_game
 from madg.solve import SolverSettings, simulate, solve_game, solve_lq_game
 from madg.solve.likelihood import demonstration_controls, equilibrium_log_likelihood
@@ -167,34 +168,13 @@ def test_finite_differences_in_feature_cost_parameters(name):
         assert abs(float(grad[:, k].sum()) - float(fd)) <= 1e-4 * (1 + abs(float(fd)))
 
 
-class MLPCost(torch.nn.Module):
-    """A smooth learned cost of agent i's state and control."""
-
-    def __init__(self, xs: slice, us: slice) -> None:
-        super().__init__()
-        self.xs, self.us = xs, us
-        self.net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(),
-                                       torch.nn.Linear(8, 1)).double()
-
-    def forward(self, x, u, t, params):
-        c = self.net(x[:, self.xs]).squeeze(-1) + 0.1 * (x[:, self.xs] ** 2).sum(-1)
-        if u is not None:
-            c = c + 0.5 * (u[:, self.us] ** 2).sum(-1)
-        return c
-
-
 def test_nn_module_cost_gradient_matches_finite_differences():
-    torch.manual_seed(3)
-    dyn = DoubleIntegrator(0.1)
-    agents = (Agent(dyn, MLPCost(slice(0, 4), slice(0, 2))),
-              Agent(dyn, MLPCost(slice(4, 8), slice(2, 4))))
-    game = Game(agents=agents, horizon=8, dt=0.1)
-    x0 = torch.randn(2, 8, dtype=torch.float64)
+    game, costs, x0 = mlp_cost_game(3, 2, horizon=8)
     u = 0.3 * torch.randn(2, 8, 4, dtype=torch.float64)
     x = game.rollout(x0, u)
     # States only: controls come from inverting the double integrator.
     torch.testing.assert_close(demonstration_controls(game, x), u)
-    p = agents[0].cost.net[0].weight
+    p = costs[0].net[0].weight
 
     def f():
         return equilibrium_log_likelihood(game, x, None).per_game.sum()
