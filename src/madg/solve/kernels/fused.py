@@ -32,7 +32,7 @@ from torch import Tensor
 from madg.solve.kernels.dynamics import DOUBLE_INTEGRATOR, builtin_dynamics, step_agents
 from madg.solve.kernels.features import add_game_features, describe_costs, feature_work
 from madg.solve.kernels.lq_pass import LANES, sparse_columns
-from madg.solve.kernels.lq_step import lq_step, step_workspace
+from madg.solve.kernels.lq_step import lq_step, step_workspace, store_values
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 
 
@@ -228,12 +228,7 @@ def _evaluate_py(
                     r0 = rmax[l]
                     if r0 == r0 and not y <= r0:  # a NaN y sets NaN, which sticks
                         rmax[l] = y
-        Vo = V0[0, b0 : b0 + L]
-        for r in range(n1):
-            for i in range(N):
-                for c in range(n1):
-                    for l in range(L):
-                        Vo[l, r, i, c] = V[i, r, c, l]
+        store_values(V0[0, b0 : b0 + L], V)
         for l in range(L):
             q = b0 + l
             res[q] = rmax[l]

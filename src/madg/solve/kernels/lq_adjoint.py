@@ -23,6 +23,7 @@ import numba
 import numpy as np
 
 from madg.solve.kernels.lq_pass import LANES, nonzero_pattern, sparse_columns
+from madg.solve.kernels.lq_step import gather_dynamics, load_values, value_times_dynamics
 from madg.solve.kernels.runtime import parallel_kernel, thread_count
 
 
@@ -78,43 +79,16 @@ def _lq_adjoint_lanes_py(
         rl = np.empty((M, n1))
         acc = np.empty(L)
         for t in range(T):
-            for c in range(n):
-                for e in range(a_ptr[c], a_ptr[c + 1]):
-                    k = a_row[e]
-                    for l in range(L):
-                        Ab[k, c, l] = Av[l, t, k, c]
-            for j in range(M):
-                for e in range(b_ptr[j], b_ptr[j + 1]):
-                    k = b_row[e]
-                    for l in range(L):
-                        Bb[k, j, l] = Bv[l, t, k, j]
+            gather_dynamics(Ab, Bb, Av[:, t], Bv[:, t], a_ptr, a_row, b_ptr, b_row)
             for m in range(M):
                 for q in range(n1):
                     for l in range(L):
                         X[m, q, l] = solv[l, t, m, q]
                         dX[m, q, l] = dsolv[l, t, m, q]
+            load_values(Vb, Vv[t + 1])
             for i in range(N):
-                for p in range(n1):
-                    for q in range(n1):
-                        for l in range(L):
-                            Vb[i, p, q, l] = Vv[t + 1, l, p, i, q]
-                # G = V W (sparse columns of A and B)
-                for p in range(n1):
-                    for q in range(D):
-                        for l in range(L):
-                            G[i, p, q, l] = 0.0
-                    for l in range(L):
-                        G[i, p, n, l] = Vb[i, p, n, l]
-                    for q in range(n):
-                        for e in range(a_ptr[q], a_ptr[q + 1]):
-                            k = a_row[e]
-                            for l in range(L):
-                                G[i, p, q, l] += Vb[i, p, k, l] * Ab[k, q, l]
-                    for j in range(M):
-                        for e in range(b_ptr[j], b_ptr[j + 1]):
-                            k = b_row[e]
-                            for l in range(L):
-                                G[i, p, n1 + j, l] += Vb[i, p, k, l] * Bb[k, j, l]
+                # G = V W (sparse columns of A and B), as the forward step's
+                value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row)
                 # Qf = W' G + C: only its control rows are read below
                 for j in range(M):
                     for q in range(D):

@@ -30,7 +30,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from madg.solve.kernels.lq_step import lq_step, step_workspace
+from madg.solve.kernels.lq_step import (
+    gather_dynamics,
+    load_values,
+    lq_step,
+    step_workspace,
+    store_values,
+)
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 
 if TYPE_CHECKING:
@@ -89,7 +95,6 @@ def _lq_backward_py(
     Bsz = C.shape[4]
     n = A.shape[2]
     M = Bm.shape[3]
-    n1 = n + 1
     L = min(lanes, Bsz)
     nblocks = (Bsz + L - 1) // L
     for blk in numba.prange(nblocks):
@@ -100,33 +105,15 @@ def _lq_backward_py(
         # Views of this block's games (indices into them are provably non-negative,
         # which lets the compiler drop negative-index handling and vectorize).
         VTb = VT[b0 : b0 + L]
-        for i in range(N):
-            for r in range(n1):
-                for c in range(n1):
-                    for l in range(L):
-                        V[i, r, c, l] = VTb[l, r, i, c]
+        load_values(V, VTb)
         for t in range(T - 1, -1, -1):
             Cb = C[t, :, :, :, b0 : b0 + L]
             At_ = A[t, b0 : b0 + L]
             Bt_ = Bm[t, b0 : b0 + L]
             if keep_values and t == T - 1:
-                Vo = V_all[T, b0 : b0 + L]
-                for r in range(n1):
-                    for i in range(N):
-                        for c in range(n1):
-                            for l in range(L):
-                                Vo[l, r, i, c] = V[i, r, c, l]
+                store_values(V_all[T, b0 : b0 + L], V)
             # The block's dynamics with games innermost (only the entries used).
-            for c in range(n):
-                for e in range(a_ptr[c], a_ptr[c + 1]):
-                    k = a_row[e]
-                    for l in range(L):
-                        Ab[k, c, l] = At_[l, k, c]
-            for j in range(M):
-                for e in range(b_ptr[j], b_ptr[j + 1]):
-                    k = b_row[e]
-                    for l in range(L):
-                        Bb[k, j, l] = Bt_[l, k, j]
+            gather_dynamics(Ab, Bb, At_, Bt_, a_ptr, a_row, b_ptr, b_row)
             for i in range(N):
                 for r in range(D):
                     for c in range(D):
@@ -141,12 +128,7 @@ def _lq_backward_py(
                     owner, ctrl_start, ok[b0 : b0 + L], y_all[b0 : b0 + L, t],
                     own_all[b0 : b0 + L, t], sol_all[b0 : b0 + L, t])
             if keep_values or t == 0:
-                Vo = V_all[t if keep_values else 0, b0 : b0 + L]
-                for r in range(n1):
-                    for i in range(N):
-                        for c in range(n1):
-                            for l in range(L):
-                                Vo[l, r, i, c] = V[i, r, c, l]
+                store_values(V_all[t if keep_values else 0, b0 : b0 + L], V)
 
 
 

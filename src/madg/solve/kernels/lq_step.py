@@ -26,6 +26,79 @@ def step_workspace(N: int, n: int, M: int, L: int) -> tuple[np.ndarray, ...]:
             np.empty((M, D)), np.empty((M, M)))
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def gather_dynamics(
+    Ab: np.ndarray, Bb: np.ndarray, At: np.ndarray, Bt: np.ndarray, a_ptr: np.ndarray,
+    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray,
+) -> None:
+    """One step's dynamics of a block of L games with games innermost: Ab (n, n, L) and
+    Bb (n, M, L) from At (L, n, n) and Bt (L, n, M), only at the entries of the sparse
+    columns a_ptr/a_row and b_ptr/b_row (the others are left as they are: zero)."""
+    n, M, L = Ab.shape[0], Bb.shape[1], Ab.shape[2]
+    for c in range(n):
+        for e in range(a_ptr[c], a_ptr[c + 1]):
+            k = a_row[e]
+            for l in range(L):
+                Ab[k, c, l] = At[l, k, c]
+    for j in range(M):
+        for e in range(b_ptr[j], b_ptr[j + 1]):
+            k = b_row[e]
+            for l in range(L):
+                Bb[k, j, l] = Bt[l, k, j]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def load_values(V: np.ndarray, src: np.ndarray) -> None:
+    """V (N, n+1, n+1, L), games innermost, from src (L, n+1, N, n+1), the layout the
+    passes keep values in (V_all, V0, the terminal values)."""
+    N, n1, L = V.shape[0], V.shape[1], V.shape[3]
+    for i in range(N):
+        for r in range(n1):
+            for c in range(n1):
+                for l in range(L):
+                    V[i, r, c, l] = src[l, r, i, c]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def store_values(dst: np.ndarray, V: np.ndarray) -> None:
+    """The inverse of :func:`load_values`: dst (L, n+1, N, n+1) from V."""
+    N, n1, L = V.shape[0], V.shape[1], V.shape[3]
+    for r in range(n1):
+        for i in range(N):
+            for c in range(n1):
+                for l in range(L):
+                    dst[l, r, i, c] = V[i, r, c, l]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def value_times_dynamics(
+    VW: np.ndarray, V: np.ndarray, Ab: np.ndarray, Bb: np.ndarray, a_ptr: np.ndarray,
+    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray,
+) -> None:
+    """VW (n+1, D, L) = V~ W~ for one agent's values V (n+1, n+1, L) and the block's
+    dynamics (games innermost): x columns V A, the 1 column V's own, u columns V B, the
+    products skipping the entries of A and B outside their sparse columns."""
+    n1, D, L = V.shape[0], VW.shape[1], V.shape[2]
+    n = n1 - 1
+    M = D - n1
+    for r in range(n1):
+        for c in range(D):
+            for l in range(L):
+                VW[r, c, l] = 0.0
+        for l in range(L):
+            VW[r, n, l] = V[r, n, l]
+        for c in range(n):
+            for e in range(a_ptr[c], a_ptr[c + 1]):
+                k = a_row[e]
+                for l in range(L):
+                    VW[r, c, l] += V[r, k, l] * Ab[k, c, l]
+        for j in range(M):
+            for e in range(b_ptr[j], b_ptr[j + 1]):
+                k = b_row[e]
+                for l in range(L):
+                    VW[r, n1 + j, l] += V[r, k, l] * Bb[k, j, l]
+
+
 @numba.njit(cache=True, nogil=True)
 def lq_step(
     Qf: np.ndarray,
@@ -71,22 +144,7 @@ def lq_step(
     n1 = n + 1
     for i in range(N):
         # VW = V~ W~: x columns V A, the 1 column V's own, u columns V B.
-        for r in range(n1):
-            for c in range(D):
-                for l in range(L):
-                    VW[r, c, l] = 0.0
-            for l in range(L):
-                VW[r, n, l] = V[i, r, n, l]
-            for c in range(n):
-                for e in range(a_ptr[c], a_ptr[c + 1]):
-                    k = a_row[e]
-                    for l in range(L):
-                        VW[r, c, l] += V[i, r, k, l] * Ab[k, c, l]
-            for j in range(M):
-                for e in range(b_ptr[j], b_ptr[j + 1]):
-                    k = b_row[e]
-                    for l in range(L):
-                        VW[r, n1 + j, l] += V[i, r, k, l] * Bb[k, j, l]
+        value_times_dynamics(VW, V[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row)
         # Qf += W~' VW: x rows A' VW, the 1 row VW's, u rows B' VW.
         for c in range(D):
             for l in range(L):
