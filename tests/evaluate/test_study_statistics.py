@@ -63,8 +63,13 @@ def test_the_ceiling_target_can_be_met_missed_or_undecided(learned: float,
                    forecaster=[_noisy(2.0, seed=3)])
     rows = {t.target: t for t in targets(res)}
     assert rows["learned_game ade <= 1.25 x inverse_game's"].verdict == verdict
-    # The strongest non-oracle baseline is the forecaster (the inverse game is excluded).
+    # The strongest non-oracle baseline is the forecaster (the inverse game is excluded),
+    # also beside the goal-conditioned track, which is told the goals (a regression: the
+    # 5-seed study's targets table compared the learned game with it).
     assert strongest_baseline(res, exclude=("learned_game", "inverse_game")) == "forecaster"
+    res.merge(_results(learned_game_goals=[_noisy(0.1, seed=4)]))
+    assert strongest_baseline(res, exclude=("learned_game", "inverse_game")) == "forecaster"
+    assert "learned_game ade <= 0.8 x forecaster's" in {t.target for t in targets(res)}
 
 
 def test_comparisons_give_a_paired_verdict() -> None:

@@ -147,11 +147,18 @@ def band_verdict(iv: S.Interval, half: float) -> str:
     return "missed" if lo > half or hi < -half else "undecided"
 
 
+#: Methods told every agent's goal (the goal-conditioned track): like the oracle, they are
+#: not a baseline of the track where the goals are private.
+GIVEN_GOALS = ("learned_game_goals",)
+
+
 def strongest_baseline(res: Results, exclude: tuple[str, ...]) -> str | None:
-    """The non-oracle method (no madg variant) of lowest seed-averaged test ADE."""
+    """The method of lowest seed-averaged test ADE that is not an oracle, not told the
+    goals (:data:`GIVEN_GOALS`) and not a madg variant."""
     best, best_ade = None, float("inf")
     for method in res.episodes:
-        if method in exclude or method.startswith(("madg", "ablation:")) or "oracle" in method:
+        if method in exclude or method in GIVEN_GOALS or method.startswith(
+                ("madg", "ablation:")) or "oracle" in method:
             continue
         x = episode_values(res, method, "ade")
         if x is not None and float(x.mean()) < best_ade:
