@@ -162,7 +162,10 @@ def structured_expansion(
         )
         xx, uu = z[:, :n], (None if u is None else z[:, n:])
         if all(hasattr(f, "derivatives") for _, f in local):
-            closed = [(k, f.inputs(n), *f.derivatives(xx, uu, t, params)) for k, f in local]  # type: ignore[attr-defined]
+            closed: list[tuple[int, Sequence[int], Tensor, Tensor]] = []
+            for k, f in local:
+                g_k, h_k = f.derivatives(xx, uu, t, params)  # type: ignore[attr-defined]
+                closed.append((k, f.inputs(n), g_k, h_k))
             for k, ins, g, _ in closed:  # exact gradients straight into place
                 target.add_grad(shaped(w[:, k].unsqueeze(-1) * g), ins)
             if not convexify or convex:
