@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Outside-looking data, as a new user would make it: madg's own simulator at settings
+# the defaults were never tuned on, the controls dropped (and for some sets the
+# velocities too), then `madg train-game` and `madg evaluate` with every default.
+# Usage: bash benchmarks/outside_data.sh OUT_DIR [SEED [NAME ...]]   (one table per data set;
+# NAME: only those of the sets below)
+set -euo pipefail
+out=${1:?usage: outside_data.sh OUT_DIR [SEED]}
+seed=${2:-11}
+shift $(( $# < 2 ? $# : 2 ))
+only=" $* "
+madg=${MADG:-.venv/bin/madg}
+py=${PYTHON:-.venv/bin/python}
+mkdir -p "$out"
+
+# name | generate flags | kept: states (controls dropped) or positions (velocities derived)
+sets=(
+  "circle3_dt005|--scenario circle --agents 3 --dt 0.05 --horizon 80 --episodes 200|positions"
+  "unicycle3|--scenario maxent-madg --agents 3 --random-initial --episodes 200|states"
+  "crossing_dt02|--scenario crossing --dt 0.2 --horizon 30 --episodes 300|positions"
+  "circle5|--scenario circle --agents 5 --episodes 150|states"
+)
+for entry in "${sets[@]}"; do
+  IFS='|' read -r name flags keep <<<"$entry"
+  if [ "$only" != "  " ] && [[ "$only" != *" $name "* ]]; then continue; fi
+  d="$out/$name"
+  mkdir -p "$d"
+  echo "== $name: madg generate $flags --seed $seed; kept: $keep"
+  # shellcheck disable=SC2086
+  $madg generate $flags --seed "$seed" --out "$d/full.h5" --overwrite > "$d/generate.log"
+  $madg export "$d/full.h5" --out "$d/full.npz" --overwrite > /dev/null
+  $py - "$d/full.npz" "$d/user.npz" "$keep" <<'PY'
+import sys
+import numpy as np
+src, dst, keep = sys.argv[1:]
+z = np.load(src)
+x = z["states"]
+arrays = {"positions": x[..., :2]} if keep == "positions" else {"states": x}
+arrays.update({k: z[k] for k in ("dt", "split") if k in z.files})
+np.savez(dst, **arrays)
+PY
+  $madg import "$d/user.npz" --out "$d/user.h5" --overwrite > /dev/null
+  /usr/bin/time -f "%e s wall" $madg train-game "$d/user.h5" --out "$d/run" --seed 0 \
+    > "$d/train.log" 2> "$d/train.time" || { echo "train-game failed: $d/train.log"; continue; }
+  $madg evaluate "$d/run" "$d/user.h5" --methods learned_game constant_velocity \
+    cv_least_squares recurrent_bc forecaster --out "$d/evaluate.json" --overwrite > "$d/evaluate.txt" 2>&1 \
+    || { echo "evaluate failed: $d/evaluate.txt"; continue; }
+  echo "train-game: $(tail -1 "$d/train.time")"
+  cat "$d/evaluate.txt"
+done
