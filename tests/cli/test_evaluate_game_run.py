@@ -20,10 +20,14 @@ def test_evaluate_scores_a_train_game_run(tmp_path: Path, capsys) -> None:
     capsys.readouterr()
     out = tmp_path / "metrics.json"
     assert main(["evaluate", str(run), str(path), "--observed", "4", "--split", "all",
-                 "--methods", "madg", "constant_velocity", "--out", str(out)]) == 0
+                 "--methods", "madg", "learned_game", "constant_velocity", "--out",
+                 str(out)]) == 0
+    assert "not trained again" in capsys.readouterr().err
     rows = {r["method"]: r for r in json.loads(out.read_text())["results"]}
-    # "madg" names a `madg train` run's model: for a game run the learned game stands in
+    # "madg" names a `madg train` run's model: for a game run the learned game stands
+    # in, and "learned_game" is that same game (one row, not a second training)
     assert set(rows) == {"learned game", "constant_velocity"}
+    assert len(json.loads(out.read_text())["results"]) == 2
     assert all(r["ade"] == r["ade"] and r["ade"] >= 0 for r in rows.values())
     # a directory that is neither kind of run still fails in one line
     assert main(["evaluate", str(tmp_path), str(path), "--observed", "4"]) == 1

@@ -58,14 +58,25 @@ def test_train_game_on_unknown_dynamics_learns_latent_controls(tmp_path: Path, c
     path = save(ds, tmp_path / "unknown.h5")
     run = tmp_path / "run"
     assert main(["train-game", str(path), "--out", str(run), "--control-dim", "3", *TINY]) == 0
-    settings = json.loads((run / "settings.json").read_text())["settings"]["train"]
+    written = json.loads((run / "settings.json").read_text())
+    settings = written["settings"]["train"]
     assert settings["dynamics"] == "learned" and settings["control_dim"] == 3
     model = load_game_model(run / "game_model.pt")
     assert model.learned_dynamics and model.control_dim == 3
+    # latent controls: both gauges trained, the one of lower val ADE kept and said
+    sel = written["latent_gauge_selection"]
+    ades = sel["val_ade"]
+    assert set(ades) == {"physics", "innovation"} and all(v == v for v in ades.values())
+    assert sel["chosen"] == min(ades, key=ades.get) == model.settings.latent_gauge
+    basis = {"physics": "orthonormal", "innovation": "innovation"}[sel["chosen"]]
+    assert model.dynamics.control_basis == basis  # type: ignore[attr-defined]
+    assert "latent gauge:" in capsys.readouterr().out
     assert main(["train-game", str(path), "--out", str(tmp_path / "plain"), "--no-encoder",
-                 "--control-dim", "3", *TINY]) == 0
+                 "--control-dim", "3", "--latent-gauge", "innovation", *TINY]) == 0
     plain = tmp_path / "plain"
-    assert load_game_model(plain / "game_model.pt").encoder is None
+    fixed = load_game_model(plain / "game_model.pt")
+    assert fixed.encoder is None and fixed.settings.latent_gauge == "innovation"
+    assert "latent_gauge_selection" not in json.loads((plain / "settings.json").read_text())
     assert not (plain / "encoder.json").exists()
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 2 and all(float(r["dynamics"]) == float(r["dynamics"]) for r in rows)

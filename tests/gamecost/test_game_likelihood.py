@@ -42,7 +42,9 @@ def test_every_parameter_gets_a_gradient_and_a_detached_cost_none(affine: bool) 
     (DynamicsNet) gets a non-zero finite gradient from the equilibrium likelihood,
     except the networks' output biases: constant offsets of a cost, and of the dynamics'
     step, which the expansion only sees through its derivatives (they get none, and
-    must get none)."""
+    must get none). With the orthonormal control basis the drift is projected off the
+    state-dependent span of G, so its output bias is no constant offset of the step and
+    gets a gradient like the rest."""
     net = GameCostNet(GameCostSpec(terminal=True))
     dyn = LearnedDynamics(4, 2, 0.1, control_affine=affine)  # unit control response too
     B, T, N = 3, 6, 2
@@ -51,8 +53,9 @@ def test_every_parameter_gets_a_gradient_and_a_detached_cost_none(affine: bool) 
     lik = game_log_likelihood(net, dyn.jacobians, x, u, e)
     assert bool(lik.ok.all())
     lik.log_prob.sum().backward()
-    offsets = {"self_net.out.bias", "pair_net.out.bias", "terminal_net.out.bias",
-               "dynamics.net.net.out.bias"}
+    offsets = {"self_net.out.bias", "pair_net.out.bias", "terminal_net.out.bias"}
+    if not affine:
+        offsets.add("dynamics.net.net.out.bias")
     named = [*net.named_parameters(), *[(f"dynamics.{k}", p) for k, p in dyn.named_parameters()]]
     assert len(named) > 20
     for name, p in named:

@@ -148,6 +148,10 @@ def evaluate(s: EvaluateSettings) -> int:
     game = _game_predictor(s.run_dir, data)
     if game is not None:  # a `madg train-game` run: its learned game is the model's row
         methods = [m for m in dict.fromkeys(s.methods) if m not in MODEL_METHODS]
+        if "learned_game" in methods:  # the run is the learned game: not trained again
+            methods.remove("learned_game")
+            Console(stderr=True).print("learned_game: the run's own learned game (row "
+                                       "\"learned game\"), not trained again")
         evs.append(evaluate_predictor(game, data, ev_s, "learned game"))
     else:
         methods = list(dict.fromkeys(s.methods))

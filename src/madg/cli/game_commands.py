@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -100,6 +101,19 @@ def resolve_game_settings(data: Any, s: GameTrainSettings) -> GameTrainSettings:
     return replace(s, dynamics=mode, control_dim=m)
 
 
+def _write_metrics(path: Path, history: list[Any], columns: list[str]) -> None:
+    """Rewrite metrics.csv with ``history`` (temporary file, then rename)."""
+    import os
+
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        for m in history:
+            writer.writerow(dataclasses.asdict(m))
+    os.replace(tmp, path)
+
+
 def _jsonable(v: Any) -> Any:
     if isinstance(v, Path):
         return str(v)
@@ -135,7 +149,9 @@ def run_train_game(s: TrainGameSettings) -> int:
     import madg
     from madg.data.io import write_json
     from madg.learn.game_checkpoint import save_game_model
-    from madg.learn.game_train import EpochMetrics, train_game_cost
+    from madg.learn.game_encoder import EncoderSettings
+    from madg.learn.game_select import needs_gauge, train_game_model
+    from madg.learn.game_train import EpochMetrics
     from madg.progress import Progress
 
     device = _device(s.device)
@@ -165,30 +181,43 @@ def run_train_game(s: TrainGameSettings) -> int:
     # metrics.csv grows by a row per finished epoch (flushed: it can be watched, and a
     # run that stops keeps the epochs it finished)
     metrics = out / METRICS_FILE
-    with metrics.open("w", newline="") as fh, Progress("train-game", total=resolved.epochs,
-                                                   enabled=s.progress, every_step=True) as bar:
+    candidates = 2 if (resolved.latent_gauge == "auto" and needs_gauge(data, resolved)) else 1
+    with metrics.open("w", newline="") as fh, Progress(
+            "train-game", total=resolved.epochs * candidates, enabled=s.progress,
+            every_step=True) as bar:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
+
+        done = [0]
 
         def on_epoch(m: EpochMetrics) -> None:
             writer.writerow(dataclasses.asdict(m))
             fh.flush()
-            bar.update(m.epoch + 1, info=f"nll {m.nll:.4f} dyn {m.dynamics:.4f} "
+            done[0] += 1
+            bar.update(done[0], info=f"nll {m.nll:.4f} dyn {m.dynamics:.4f} "
                        f"skipped {m.skipped_games}")
 
         def log(line: str) -> None:
-            if "recovered" in line:  # a recovery is always said, progress or not
+            always = ("recovered" in line or line.startswith(("dynamics warm-up",
+                                                               "latent gauge")))
+            if always:
                 bar.log(line)
             elif not s.progress:
                 print(line)
 
-        model = train_game_cost(data, resolved, log=log, on_epoch=on_epoch, device=device)
-    if s.encoder:
-        from madg.learn.game_encoder import EncoderSettings, train_embedding_encoder
-
-        enc = train_embedding_encoder(model, data, EncoderSettings(seed=resolved.seed),
-                                      log=None if s.progress else print, device=device)
-        model.encoder = enc.encoder
+        model, enc, selection = train_game_model(
+            data, resolved, EncoderSettings(seed=resolved.seed) if s.encoder else None,
+            log=log, on_epoch=on_epoch, device=device)
+    if selection is not None:
+        _write_metrics(metrics, model.history, columns)  # the kept candidate's epochs
+        write_json(out / SETTINGS_FILE, {**json.loads((out / SETTINGS_FILE).read_text()),
+                                         "latent_gauge_selection": _jsonable(
+                                             dataclasses.asdict(selection))})
+        ades = ", ".join(f"{g} {v:.4f}" if v is not None else f"{g} -"
+                         for g, v in selection.val_ade.items())
+        print(f"latent gauge: {selection.chosen} ({selection.reason}; val ADE at k = "
+              f"{selection.observed}: {ades})")
+    if enc is not None:
         write_json(out / ENCODER_FILE, _jsonable(dataclasses.asdict(enc.metrics)))
         print(f"encoder: held-out embedding mse {enc.metrics.holdout_mse:.4f} (the mean "
               f"embedding's {enc.metrics.mean_embedding_mse:.4f})")

@@ -22,8 +22,9 @@ import torch
 from madg.errors import DataError
 from madg.game.dynamics import Dynamics, dynamics_by_name
 from madg.learn.game_cost import GameCostNet, GameCostSpec
+from madg.learn.game_dynamics import LearnedDynamics
 from madg.learn.game_encoder import encoder_from_state, encoder_state
-from madg.learn.game_train import EpochMetrics, GameModel, GameTrainSettings, LearnedDynamics
+from madg.learn.game_train import EpochMetrics, GameModel, GameTrainSettings
 
 FORMAT = "madg-game-model"
 VERSION = 2
@@ -48,6 +49,7 @@ def game_model_state(model: GameModel) -> dict[str, Any]:
             "control_dim": int(dyn.control_dim),
             "hidden": int(model.settings.dynamics_hidden),
             "control_affine": bool(getattr(dyn, "control_affine", False)),
+            "control_basis": str(getattr(dyn, "control_basis", "orthonormal")),
             "state": dyn_state,
         },
         "dt": float(model.dt),
@@ -104,7 +106,8 @@ def load_game_model(path: Path, device: str | torch.device = "cpu") -> GameModel
     dyn: Dynamics
     if d["learned"]:
         ld = LearnedDynamics(int(d["state_dim"]), int(d["control_dim"]), dt, int(d["hidden"]),
-                             bool(d.get("control_affine", False)))  # absent: the earlier net
+                             bool(d.get("control_affine", False)),  # absent: the earlier net
+                             str(d.get("control_basis", "unit")))  # absent: unit columns
         ld.load_state_dict(d["state"])
         dyn = ld.to(device).to(d["state"]["x_mean"].dtype)
     else:

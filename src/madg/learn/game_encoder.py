@@ -253,15 +253,14 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
     demonstration with e = enc(prefix of k+1 steps), random k, plus ``likelihood_weight``
     times the regression term; the game's networks frozen. Keeps the epoch of the best
     held-out NLL (the regression's state included). Returns (NLL before, after, epochs
-    run), or None where the data has no controls to score (latent controls)."""
+    run), or None where the data has no controls to score."""
     from madg.learn.game_likelihood import game_log_likelihood
-    from madg.learn.game_train import demonstrated_controls
 
-    controls = train.controls if model.learned_dynamics else demonstrated_controls(train)
+    controls = model.observed_controls(train.states.to(states.device), train.controls,
+                                       train.dynamics)
     if controls is None:
         if log:
-            log("encoder: no demonstrated controls (latent controls): likelihood "
-                "fine-tuning skipped")
+            log("encoder: no controls to score: likelihood fine-tuning skipped")
         return None
     u = controls.float().to(states.device)
     goals = (train.params["goal"].float().to(states.device)

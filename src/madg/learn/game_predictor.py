@@ -17,8 +17,8 @@ coordinate, so this equals fitting them one by one).
 The fitting game: the observed prefix is continued by a zero-control rollout of
 ``pad`` steps (default: to the end of the episode) so that the game expanded around it
 has the agents' horizon; only the observed steps' controls are scored. With learned
-dynamics and no recorded controls the prefix's latent controls are fitted alongside
-(with the dynamics loss).
+dynamics and no recorded controls the prefix's controls are the latent controls of the
+frozen dynamics (:meth:`GameModel.observed_controls`, closed form).
 
 :class:`GamePredictor` satisfies the evaluation protocol's ``Predictor``:
 ``predict(observed (E, k+1, N, n), info) -> (E, T-k, N, n)``.
@@ -36,9 +36,8 @@ from torch import Tensor
 from madg.data.dataset import Dataset
 from madg.errors import DataError, InvalidValueError
 from madg.evaluate.protocol import PredictionInfo
-from madg.game.dynamics import invert_controls
 from madg.learn.game_likelihood import game_log_likelihood
-from madg.learn.game_train import GameModel, LearnedDynamics
+from madg.learn.game_train import GameModel
 from madg.learn.losses import embedding_loss
 from madg.solve.ilq import GameSolution, SolverSettings, solve_game
 
@@ -153,18 +152,10 @@ class GamePredictor:
         k = k1 - 1
         x = observed.float()
         dyn = model.dynamics
-        controls = info.controls
-        latent = None
+        controls = model.observed_controls(observed, info.controls, info.dynamics)
         if controls is None:
-            controls = invert_controls(observed, info.dynamics, info.dt)
-        if controls is not None and model.learned_dynamics:
-            controls = controls if controls.shape[-1] == model.control_dim else None
-        if controls is None:
-            if not model.learned_dynamics:
-                raise DataError(f"no controls for the observed steps and dynamics "
-                                f"{info.dynamics!r} that cannot be inverted")
-            latent = torch.zeros(E, k, N, model.control_dim, dtype=x.dtype, device=x.device,
-                                 requires_grad=True)
+            raise DataError(f"no controls for the observed steps and dynamics "
+                            f"{info.dynamics!r} that cannot be inverted")
         use_encoder = self.uses_encoder()
         steps = s.fit_steps if s.fit_steps is not None else (0 if use_encoder else 30)
         prior_std = None
@@ -187,11 +178,8 @@ class GamePredictor:
             tail = torch.stack(xs[1:], dim=1) if pad else x[:, :0]
         tail_u = zero_u
         xfit = torch.cat([x, tail], dim=1)
-        u_fixed = None
-        if latent is None:
-            assert controls is not None
-            u_fixed = torch.cat([controls.float(), tail_u], dim=1)
-        if not use_encoder and s.candidates > 0 and u_fixed is not None:
+        u_fixed = torch.cat([controls.float(), tail_u], dim=1)
+        if not use_encoder and s.candidates > 0:
             e0 = self._best_candidates(xfit, u_fixed, k, goals, e0)
         if s.continuation == "equilibrium" and pad > 0:
             sol = self.solve(x[:, -1], e0, pad, goals)
@@ -199,14 +187,12 @@ class GamePredictor:
             tail_u = sol.controls.reshape(E, pad, N, -1).float()
             xfit = torch.cat([x, tail], dim=1)
         e = e0.clone().requires_grad_(True)
-        params = [e] + ([latent] if latent is not None else [])
-        opt = torch.optim.Adam(params, lr=s.fit_lr)
+        opt = torch.optim.Adam([e], lr=s.fit_lr)
         cost = model.cost
         self.report.fit_losses = []
         with _frozen(cost, dyn):
             for _ in range(steps):
-                u_obs = latent if latent is not None else controls.float()  # type: ignore[union-attr]
-                u = torch.cat([u_obs, tail_u], dim=1)
+                u = torch.cat([controls.float(), tail_u], dim=1)
                 lik = game_log_likelihood(cost, dyn.jacobians,  # type: ignore[attr-defined]
                                           xfit, u, e, goals, model.settings.temperature)
                 lp = lik.log_prob[:, :k]
@@ -217,9 +203,6 @@ class GamePredictor:
                     loss = loss + s.encoder_prior * 0.5 * (z ** 2).sum(-1).mean() / max(k, 1)
                 elif s.prior_weight > 0:
                     loss = loss + s.prior_weight * ((e - e0) ** 2).sum(-1).mean()
-                if latent is not None and isinstance(dyn, LearnedDynamics):
-                    pred = dyn(x[:, :-1], latent)
-                    loss = loss + (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()
                 if not torch.isfinite(loss):
                     break
                 opt.zero_grad(set_to_none=True)

@@ -11,10 +11,11 @@ episode windows, plus the paper's embedding loss (||e|| - 1)^2 (weight 0.1):
 Dynamics: the data's built-in model (``dynamics_by_name``) when it names one, with the
 demonstrated controls, or for state-only data the controls that reproduce the states
 (``invert_controls``); otherwise (``"unknown"`` dynamics) a :class:`LearnedDynamics`
-network is the game's dynamics, trained by the one-step dynamics loss, and the controls
-are latent (one learnable control per episode, step and agent, of ``control_dim``
-entries) shared by the dynamics loss and the likelihood. So state-only data trains with
-no hand-written configuration.
+network is the game's dynamics, trained by the one-step dynamics loss. Without recorded
+controls the controls are latent: the closed-form controls of each observed step under
+the current network (:meth:`LearnedDynamics.latent_controls`, detached: data to the
+cost), after a warm-up fitting the dynamics alone (:func:`fit_dynamics`). So state-only
+data trains with no hand-written configuration.
 
 Windows: by default each window is a whole episode (the data's games are full-horizon
 games, so the expansion's horizon is the agents'); ``window`` L < T cuts episodes into
@@ -30,11 +31,12 @@ and said so, before training stops with a NonFiniteError.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from torch import Tensor, nn
@@ -44,9 +46,9 @@ from madg.errors import DataError, NonFiniteError
 from madg.game.dynamics import DYNAMICS, Dynamics, dynamics_by_name, invert_controls
 from madg.game.game import Agent, Game
 from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
+from madg.learn.game_dynamics import LearnedDynamics, dynamics_loss, fit_dynamics
 from madg.learn.game_likelihood import Jacobians, game_log_likelihood
 from madg.learn.losses import embedding_loss
-from madg.learn.networks import DynamicsNet
 
 if TYPE_CHECKING:
     from madg.learn.game_encoder import EmbeddingEncoder
@@ -94,12 +96,28 @@ class GameTrainSettings:
     dynamics_hidden: int = 64
     """Hidden width of the learned dynamics network (two layers)."""
     dynamics_affine: bool = True
-    """Learned dynamics with latent controls: x' = x + sigma_dx (f(x) + G(x) u) with unit
-    columns of G (:class:`madg.learn.networks.DynamicsNet`'s ``control_affine``), so a
-    unit latent control moves the state by one step-std whatever the weights, and the
-    latent controls enter the cost unnormalised. False: the earlier unconstrained
-    network, whose control response shrank to singular values ~0.01 (the agents then
-    ignored each other and their embeddings)."""
+    """Learned dynamics with latent controls: x' = x + sigma_dx (f(x) + G(x) u) with
+    orthonormal columns of G and the drift f off their span
+    (:class:`madg.learn.networks.DynamicsNet`'s ``control_affine``), so a unit latent
+    control moves the state by one step-std whatever the weights, and the latent control
+    of each observed step is the closed-form u = G' (x' - x) / sigma_dx
+    (:meth:`LearnedDynamics.latent_controls`). False: the unconstrained network, whose
+    latent controls are found by Gauss-Newton (slower; its control response shrank to
+    singular values ~0.01 in the earlier design)."""
+    latent_gauge: Literal["auto", "physics", "innovation"] = "auto"
+    """Latent controls' gauge: "physics" (the motion along the control directions is the
+    control's, the drift acts off them), "innovation" (the drift is the mean motion, the
+    latent controls penalised in the dynamics loss: their innovations) or "auto" (both
+    trained, the better on val kept: :func:`madg.learn.game_select.train_game_model`;
+    one call of :func:`train_game_cost` takes it as "physics")."""
+    likelihood_trains_dynamics: bool = False
+    """Whether the likelihood's gradient reaches the learned dynamics (through the
+    expansion's Jacobians). False: the dynamics are trained by the dynamics loss alone."""
+    dynamics_warmup: int = 400
+    """Latent controls: full-batch steps fitting the dynamics to the transitions alone
+    before the cost joins (stops early below a loss of 1e-3). The per-row latent
+    controls of the earlier design got one Adam step per epoch and never became
+    consistent (3-unicycle state-only data: dynamics loss 0.37, test ADE 3.4)."""
     clip: float = 1.0
     """Global gradient-norm clipping."""
     seed: int = 0
@@ -118,67 +136,9 @@ class GameTrainSettings:
             raise ValueError("window must be >= 1")
         if not self.temperature > 0:
             raise ValueError("temperature must be > 0")
-
-
-class LearnedDynamics(nn.Module):
-    """Per-agent learned dynamics x' = x + sigma_dx * DynamicsNet((x - mu)/sigma, u/sigma_u)
-    (madg's :class:`madg.learn.networks.DynamicsNet`, two SiLU layers, residual), a madg
-    ``Dynamics`` (shared by all agents; Jacobians by autograd, differentiable). With
-    ``control_affine`` the step is f(z) + G(z) u / sigma_u with unit columns of G."""
-
-    x_mean: Tensor
-    x_std: Tensor
-    dx_std: Tensor
-    u_std: Tensor
-
-    def __init__(self, n: int, m: int, dt: float, hidden: int = 64,
-                 control_affine: bool = False) -> None:
-        super().__init__()
-        self._n, self._m, self.dt = n, m, dt
-        self.control_affine = control_affine
-        self.position_indices = (0, 1)
-        self.net = DynamicsNet(n, m, hidden, 2, "silu", layer_norm=False, residual=True,
-                               control_affine=control_affine)
-        for k, v in (("x_mean", torch.zeros(n)), ("x_std", torch.ones(n)),
-                     ("dx_std", torch.ones(n)), ("u_std", torch.ones(m))):
-            self.register_buffer(k, v)
-
-    @property
-    def state_dim(self) -> int:
-        return self._n
-
-    @property
-    def control_dim(self) -> int:
-        return self._m
-
-    @torch.no_grad()
-    def fit_normalisation(self, states: Tensor) -> None:
-        n = self._n
-        s = states.reshape(-1, n).to(self.x_mean)
-        self.x_mean.copy_(s.mean(0))
-        self.x_std.copy_(s.std(0).clamp(min=1e-3))
-        dx = (states[:, 1:] - states[:, :-1]).reshape(-1, n).to(self.x_mean)
-        self.dx_std.copy_(dx.std(0).clamp(min=1e-4))
-
-    def forward(self, x: Tensor, u: Tensor) -> Tensor:
-        dtype = self.x_mean.dtype
-        xx, uu = x.to(dtype), u.to(dtype)
-        step = self.net((xx - self.x_mean) / self.x_std, uu / self.u_std)
-        return (xx + self.dx_std * step).to(x.dtype)
-
-    def jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-        """df/dx (S, n, n) and df/du (S, n, m), differentiable (create_graph) when the
-        parameters require gradients."""
-        with torch.enable_grad():
-            xx = x.detach().requires_grad_(True) if not x.requires_grad else x
-            uu = u.detach().requires_grad_(True) if not u.requires_grad else u
-            y = self(xx, uu)
-            build = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
-            rows = [torch.autograd.grad(y[:, k].sum(), (xx, uu), create_graph=build,
-                                        retain_graph=True) for k in range(self._n)]
-        A = torch.stack([r[0] for r in rows], dim=1)
-        B = torch.stack([r[1] for r in rows], dim=1)
-        return A, B
+        if self.latent_gauge not in ("auto", "physics", "innovation"):
+            raise ValueError(f"latent_gauge must be auto, physics or innovation, got "
+                             f"{self.latent_gauge!r}")
 
 
 @dataclass(frozen=True)
@@ -239,6 +199,23 @@ class GameModel:
 
     def jacobians(self) -> Jacobians:
         return self.dynamics.jacobians  # type: ignore[attr-defined]
+
+    def observed_controls(self, states: Tensor, controls: Tensor | None = None,
+                          dynamics: str | None = None) -> Tensor | None:
+        """The controls (..., T, N, m) of observed states (..., T+1, N, n) in this model:
+        the recorded ``controls`` where given (of the model's size), else those inverted
+        from the built-in model ``dynamics`` names, else (learned dynamics) the latent
+        controls of the model's dynamics (detached); None where none of these exists."""
+        m = self.control_dim
+        if controls is None and dynamics is not None:
+            controls = invert_controls(states, dynamics, self.dt)
+        if controls is not None and (not self.learned_dynamics or controls.shape[-1] == m):
+            return controls
+        if not isinstance(self.dynamics, LearnedDynamics):
+            return None
+        with torch.no_grad():
+            return self.dynamics.latent_controls(states[..., :-1, :, :].float(),
+                                                 states[..., 1:, :, :].float())
 
     def mean_embedding(self) -> Tensor:
         """(d,) the mean training embedding (the start of a new agent's fit)."""
@@ -326,22 +303,21 @@ def train_game_cost(
             assert controls is not None
             dyn: Dynamics = dynamics_by_name(train.dynamics, train.dt)
             m = int(controls.shape[-1])
-            latent = None
+            latent = False
         else:
             m = int(controls.shape[-1]) if controls is not None else (
                 s.control_dim or 2)
-            # Unit control response by construction for latent controls (their scale is
-            # otherwise free and the likelihood shrinks them); recorded controls keep the
+            # Latent controls: control-affine by construction (their scale is otherwise
+            # free and the likelihood shrinks them); recorded controls keep the
             # unconstrained network (their scale is the data's).
-            affine = s.dynamics_affine and controls is None
-            ld = LearnedDynamics(n, m, train.dt, s.dynamics_hidden, affine).float()
+            latent = controls is None
+            ld = LearnedDynamics(n, m, train.dt, s.dynamics_hidden,
+                                 latent and s.dynamics_affine,
+                                 "innovation" if s.latent_gauge == "innovation"
+                                 else "orthonormal").float()
             ld = ld.to(dev)
             ld.fit_normalisation(states)
             dyn = ld
-            latent = None
-            if controls is None:  # latent controls, learned with the dynamics
-                latent = nn.Parameter((0.1 * torch.randn(E, T, N, m, generator=gen,
-                                                         dtype=torch.float32)).to(dev))
         spec = GameCostSpec(state_dim=n, control_dim=m, embedding_dim=s.embedding_dim,
                             hidden=s.hidden, layers=s.layers, activation=s.activation,
                             goal_conditioned=s.goal_conditioned, terminal=s.terminal)
@@ -353,13 +329,14 @@ def train_game_cost(
             net.control_std.fill_(1.0)
     emb = torch.randn(E, N, s.embedding_dim, generator=gen, dtype=torch.float32)
     emb = nn.Parameter((emb / emb.norm(dim=-1, keepdim=True)).to(dev))
+    if latent:
+        assert isinstance(dyn, LearnedDynamics)
+        fit_dynamics(dyn, states, s.dynamics_warmup, s.lr, seed=s.seed, log=log)
 
     groups: list[dict[str, Any]] = [{"params": list(net.parameters()), "lr": s.lr},
               {"params": [emb], "lr": s.embedding_lr}]
     if isinstance(dyn, LearnedDynamics):
         groups.append({"params": list(dyn.parameters()), "lr": s.lr})
-    if latent is not None:
-        groups.append({"params": [latent], "lr": s.embedding_lr})
     opt = torch.optim.Adam(groups)
     base_lrs = [g["lr"] for g in groups]
     params = [p for g in groups for p in g["params"]]
@@ -369,19 +346,27 @@ def train_game_cost(
     model = GameModel(cost=net, dynamics=dyn, dynamics_name=train.dynamics if mode == "known"
                       else "unknown", dt=float(train.dt), embeddings=emb.data, settings=s)
 
+    jac: Jacobians = dyn.jacobians  # type: ignore[attr-defined]
+    if isinstance(dyn, LearnedDynamics) and not s.likelihood_trains_dynamics:
+        jac = functools.partial(dyn.jacobians, create_graph=False)
+
     def batch_loss(idx: Tensor) -> tuple[Tensor, dict[str, float], int]:
         ep, st, L = windows[idx, 0], windows[idx, 1], int(windows[idx[0], 2])
         steps = st.unsqueeze(1) + torch.arange(L + 1, device=dev)
         x = states[ep.unsqueeze(1), steps]  # (b, L+1, N, n)
-        if latent is not None:
-            u = latent[ep.unsqueeze(1), steps[:, :-1]]
+        energy = None
+        if latent:  # the latent controls of the current dynamics (data to the cost)
+            assert isinstance(dyn, LearnedDynamics)
+            u_live = dyn.latent_controls(x[:, :-1], x[:, 1:])
+            u = u_live.detach()
+            if dyn.control_basis == "innovation":
+                energy = (u_live ** 2).mean()
         else:
             assert controls is not None
             u = controls[ep.unsqueeze(1), steps[:, :-1]]
         e = emb[ep]
         g = None if goals is None else goals[ep]
-        lik = game_log_likelihood(net, dyn.jacobians, x, u, e, g,  # type: ignore[attr-defined]
-                                  s.temperature)
+        lik = game_log_likelihood(net, jac, x, u, e, g, s.temperature)
         ok = lik.ok
         count = int(ok.sum()) * L * N * m
         nll = -lik.log_prob.sum() / max(count, 1)
@@ -389,13 +374,14 @@ def train_game_cost(
         loss = nll + s.embedding_weight * emb_l
         dyn_l = torch.zeros((), dtype=torch.float32, device=dev)
         if isinstance(dyn, LearnedDynamics):
-            pred = dyn(x[:, :-1], u)
-            dyn_l = (((pred - x[:, 1:]) / dyn.dx_std) ** 2).mean()
+            dyn_l = dynamics_loss(dyn, x, u)
+            if energy is not None:
+                dyn_l = dyn_l + energy
             loss = loss + s.dynamics_weight * dyn_l
         return loss, {"nll": float(nll.detach()), "embedding": float(emb_l.detach()),
                       "dynamics": float(dyn_l.detach())}, int((~ok).sum())
 
-    good_state = _snapshot(net, dyn, emb, latent, opt)
+    good_state = _snapshot(net, dyn, emb, opt)
     recoveries = 0
     lr_scale = 1.0
     epoch = 0
@@ -431,12 +417,12 @@ def train_game_cost(
                     f"({nonfinite} steps) after {recoveries} recovery from the last good state")
             recoveries += 1
             lr_scale *= s.recovery_lr_factor
-            _restore(good_state, net, dyn, emb, latent, opt)
+            _restore(good_state, net, dyn, emb, opt)
             if log:
                 log(f"epoch {epoch}: non-finite state ({nonfinite} steps); recovered from the "
                     f"last good state, step x{lr_scale:g}")
             continue
-        good_state = _snapshot(net, dyn, emb, latent, opt)
+        good_state = _snapshot(net, dyn, emb, opt)
         done = max(steps_done, 1)
         m_ = EpochMetrics(epoch=epoch, nll=sums["nll"] / done,
                           embedding=sums["embedding"] / done, dynamics=sums["dynamics"] / done,
@@ -455,26 +441,23 @@ def train_game_cost(
     return model
 
 
-def _snapshot(net: nn.Module, dyn: object, emb: Tensor, latent: Tensor | None,
+def _snapshot(net: nn.Module, dyn: object, emb: Tensor,
               opt: torch.optim.Optimizer) -> dict[str, object]:
     return {
         "net": copy.deepcopy(net.state_dict()),
         "dyn": copy.deepcopy(dyn.state_dict()) if isinstance(dyn, nn.Module) else None,
         "emb": emb.detach().clone(),
-        "latent": None if latent is None else latent.detach().clone(),
         "opt": copy.deepcopy(opt.state_dict()),
     }
 
 
 def _restore(state: dict[str, object], net: nn.Module, dyn: object, emb: Tensor,
-             latent: Tensor | None, opt: torch.optim.Optimizer) -> None:
+             opt: torch.optim.Optimizer) -> None:
     net.load_state_dict(state["net"])  # type: ignore[arg-type]
     if isinstance(dyn, nn.Module):
         dyn.load_state_dict(state["dyn"])  # type: ignore[arg-type]
     with torch.no_grad():
         emb.copy_(state["emb"])  # type: ignore[arg-type]
-        if latent is not None:
-            latent.copy_(state["latent"])  # type: ignore[arg-type]
     opt.load_state_dict(state["opt"])  # type: ignore[arg-type]
 
 

@@ -382,17 +382,32 @@ class DynamicsNet(nn.Module):
     """DynamicsNet: normalised (x_i (..., n), u_i (..., m)) -> (..., n), shared by all
     agents; the model turns the output into the next state (residual or absolute).
 
-    ``control_affine``: the output is f(x) + G(x) u with every column of G(x) of unit
-    norm (G = G_raw / ||G_raw||, G_raw = G_0 + MLP(x)), so a unit control moves the
-    output by exactly one unit whatever the weights: the control response has unit scale
-    by construction (latent controls cannot shrink into a tiny Jacobian while f(x)
-    absorbs the motion). Twice differentiable where no column of G_raw vanishes."""
+    ``control_affine``: the output is f(x) + G(x) u (G_raw = G_0 + MLP(x)), so the
+    control response has unit scale by construction (latent controls cannot shrink into
+    a tiny Jacobian while f(x) absorbs the motion). ``control_basis``:
+
+    * ``"orthonormal"`` (default): G is G_raw orthonormalised (Gram-Schmidt), the drift
+      projected off its span, f = (I - G G') f_raw; so ||G u|| = ||u|| and the control of
+      an output y is u = G' y (:meth:`controls_of`), the motion along the control
+      directions (the latent controls' gauge fixed: with unit columns alone it is free,
+      and fitted latent controls grew to ~10 units cancelling near-parallel columns).
+    * ``"innovation"``: G orthonormal, the drift free; u = G' (y - f) (the latent
+      controls' gauge is then set by the caller's penalty on u: the motion's mean in
+      the drift, the controls its innovations).
+    * ``"unit"``: unit-length columns, the drift free (checkpoints without the field).
+
+    Twice differentiable where the columns of G_raw are linearly independent."""
 
     def __init__(self, n: int, m: int, hidden: int, layers: int, activation: Activation,
-                 layer_norm: bool, residual: bool, control_affine: bool = False) -> None:
+                 layer_norm: bool, residual: bool, control_affine: bool = False,
+                 control_basis: str = "orthonormal") -> None:
         super().__init__()
+        if control_basis not in ("orthonormal", "innovation", "unit"):
+            raise InvalidValueError(f"control_basis: orthonormal, innovation or unit, not "
+                                    f"{control_basis!r}")
         self.residual = residual
         self.control_affine = control_affine
+        self.control_basis = control_basis
         self.n, self.m = n, m
         if control_affine:
             self.net = MLP(n, hidden, layers, n, activation, layer_norm,
@@ -405,13 +420,43 @@ class DynamicsNet(nn.Module):
                            out_scale=0.1 if residual else 1.0)
 
     def control_matrix(self, x: Tensor) -> Tensor:
-        """(..., n, m) G(x), columns of unit norm (``control_affine`` only)."""
+        """(..., n, m) G(x): orthonormal columns, or columns of unit norm (``"unit"``
+        basis); ``control_affine`` only."""
         G = self.gain0 + self.gain(x).reshape(*x.shape[:-1], self.n, self.m)
-        return G / G.norm(dim=-2, keepdim=True).clamp(min=1e-6)
+        if self.control_basis == "unit":
+            return G / G.norm(dim=-2, keepdim=True).clamp(min=1e-6)
+        cols: list[Tensor] = []
+        for j in range(self.m):  # modified Gram-Schmidt (smooth, m is small)
+            c = G[..., j]
+            for q in cols:
+                c = c - (q * c).sum(-1, keepdim=True) * q
+            cols.append(c / c.norm(dim=-1, keepdim=True).clamp(min=1e-6))
+        return torch.stack(cols, dim=-1)
+
+    def drift_and_gain(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(f(x) (..., n), G(x) (..., n, m)) of the control-affine output f + G u."""
+        G = self.control_matrix(x)
+        f = self.net(x)
+        if self.control_basis == "orthonormal":
+            f = f - (G @ (G.transpose(-1, -2) @ f.unsqueeze(-1))).squeeze(-1)
+        return f, G
+
+    def controls_of(self, x: Tensor, y: Tensor) -> Tensor:
+        """(..., m) the u whose output f(x) + G(x) u is closest to y (..., n) (least
+        squares): the latent control of an observed step (``control_affine`` only)."""
+        if not self.control_affine:
+            raise InvalidValueError("controls_of needs the control-affine network")
+        f, G = self.drift_and_gain(x)
+        r, Gt = (y - f).unsqueeze(-1), G.transpose(-1, -2)
+        if self.control_basis != "unit":
+            return (Gt @ r).squeeze(-1)
+        eye = torch.eye(self.m, dtype=G.dtype, device=G.device)
+        return torch.linalg.solve(Gt @ G + 1e-9 * eye, Gt @ r).squeeze(-1)
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
         if self.control_affine:
-            return self.net(x) + (self.control_matrix(x) @ u.unsqueeze(-1)).squeeze(-1)
+            f, G = self.drift_and_gain(x)
+            return f + (G @ u.unsqueeze(-1)).squeeze(-1)
         return self.net(torch.cat([x, u], dim=-1))
 
 

@@ -111,17 +111,17 @@ def fit_method(name: str, data: Dataset, observed: int, seed: int = 0,
         inv = inverse_settings(data, ms.inverse_starts, ms.inverse_steps)
         return FittedMethod(name, InversePredictor(data, inv), _jsonable(inv))
     # learned_game, learned_game_goals
-    from madg.learn.game_encoder import EncoderSettings, train_embedding_encoder
+    from madg.learn.game_encoder import EncoderSettings
     from madg.learn.game_predictor import GamePredictor, GamePredictorSettings
-    from madg.learn.game_train import GameTrainSettings, train_game_cost
+    from madg.learn.game_select import train_game_model
+    from madg.learn.game_train import GameTrainSettings
 
     goals = name == "learned_game_goals"
     gt = GameTrainSettings(epochs=ms.game_epochs, seed=seed, goal_conditioned=goals)
     # The embeddings from the amortised encoder alone (docs/game_cost.md, chosen on val).
     gp = GamePredictorSettings()
     es = EncoderSettings(seed=seed, epochs=20 if ms.quick else 400)
-    model = train_game_cost(data, gt)
-    model.encoder = train_embedding_encoder(model, data, es).encoder
+    model, _, _ = train_game_model(data, gt, es, observed=observed)
     return FittedMethod(name, GamePredictor(model, gp, data=data),
                         {"train": _jsonable(gt), "predictor": _jsonable(gp),
                          "encoder": _jsonable(es)})

@@ -1,0 +1,116 @@
+"""Training a learned game end to end, with the latent controls' gauge chosen on the
+validation split (issue 12, state-only data).
+
+Latent controls (no recorded controls, unknown dynamics) have a gauge: which part of
+the observed motion is the dynamics' drift and which the agents' controls.
+
+* "physics": the drift acts off the control directions, every motion along them is
+  control.
+* "innovation": the drift is the mean motion at the state and the controls are what
+  departs from it.
+
+Neither is right for all data (measured, test ADE, k = 10, docs/game_cost.md):
+
+| data | physics | innovation |
+|---|---|---|
+| noise-driven unicycles | 0.775 | 0.956 |
+| goal-seeking circle, positions only | 0.699 | 0.166 |
+
+So with ``latent_gauge="auto"`` (the default) :func:`train_game_model` trains both,
+scores each by the evaluation protocol on the val split (the learned game's ADE after
+k observed steps) and keeps the better. Data with controls, or with known dynamics,
+train once. Data without val episodes keep "physics", and say so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import torch
+
+from madg.data.dataset import Dataset
+from madg.learn.game_encoder import EncoderResult, EncoderSettings, train_embedding_encoder
+from madg.learn.game_train import EpochMetrics, GameModel, GameTrainSettings, train_game_cost
+
+Gauge = Literal["physics", "innovation"]
+GAUGES: tuple[Gauge, Gauge] = ("physics", "innovation")
+
+
+@dataclass(frozen=True)
+class GaugeSelection:
+    """The gauge chosen and each candidate's val ADE (None: not scored)."""
+
+    chosen: str
+    val_ade: dict[str, float | None]
+    observed: int
+    reason: str
+
+
+def needs_gauge(data: Dataset, settings: GameTrainSettings) -> bool:
+    """Whether training has latent controls (so a gauge to choose)."""
+    from madg.learn.game_train import resolve_dynamics
+
+    return data.controls is None and resolve_dynamics(data, settings) == "learned"
+
+
+def _val_ade(model: GameModel, data: Dataset, k: int) -> float:
+    from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
+    from madg.learn.game_predictor import GamePredictor
+
+    ev = evaluate_predictor(GamePredictor(model, data=data), data,
+                            EvaluationSettings(observed=k, split="val"), "learned game")
+    return float(ev.metrics()["ade"])
+
+
+def train_game_model(
+    data: Dataset,
+    settings: GameTrainSettings,
+    encoder: EncoderSettings | None = None,
+    observed: int = 10,
+    log: Callable[[str], None] | None = None,
+    on_epoch: Callable[[EpochMetrics], None] | None = None,
+    device: str | torch.device = "cpu",
+) -> tuple[GameModel, EncoderResult | None, GaugeSelection | None]:
+    """Train the learned game on ``data``'s train split and (``encoder`` not None) its
+    embedding encoder; with latent controls and ``latent_gauge="auto"`` once per gauge,
+    keeping the one of lower val ADE after ``observed`` steps. Returns the model, the
+    encoder's result and the selection (None where there was nothing to choose)."""
+
+    def one(s: GameTrainSettings) -> tuple[GameModel, EncoderResult | None]:
+        model = train_game_cost(data, s, log=log, on_epoch=on_epoch, device=device)
+        enc = None
+        if encoder is not None:
+            enc = train_embedding_encoder(model, data, encoder, log=log, device=device)
+            model.encoder = enc.encoder
+        return model, enc
+
+    if settings.latent_gauge != "auto" or not needs_gauge(data, settings):
+        fixed = settings if settings.latent_gauge != "auto" else replace(
+            settings, latent_gauge="physics")
+        model, enc = one(fixed)
+        return model, enc, None
+    k = min(observed, data.horizon - 1)
+    if data.split_subset("val").num_episodes == 0 or data.horizon < 3:
+        model, enc = one(replace(settings, latent_gauge="physics"))
+        return model, enc, GaugeSelection("physics", dict.fromkeys(GAUGES), k,
+                                          "no val episodes to choose on: physics")
+    results = {}
+    for gauge in GAUGES:
+        if log:
+            log(f"latent gauge {gauge!r}: training (auto: both gauges, the better on val)")
+        model, enc = one(replace(settings, latent_gauge=gauge))
+        results[gauge] = (model, enc, _val_ade(model, data, k))
+        if log:
+            log(f"latent gauge {gauge!r}: val ADE {results[gauge][2]:.4f} (k = {k})")
+    chosen = min(GAUGES, key=lambda g: results[g][2])
+    model, enc, _ = results[chosen]
+    model.settings = replace(model.settings, latent_gauge=chosen)
+    return model, enc, GaugeSelection(chosen, {g: results[g][2] for g in GAUGES}, k,
+                                      "lower val ADE")
+
+
+def selection_dict(sel: GaugeSelection | None) -> dict[str, object] | None:
+    return None if sel is None else dataclasses.asdict(sel)
