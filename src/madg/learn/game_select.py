@@ -88,9 +88,7 @@ def train_game_model(
         return model, enc
 
     if settings.latent_gauge != "auto" or not needs_gauge(data, settings):
-        fixed = settings if settings.latent_gauge != "auto" else replace(
-            settings, latent_gauge="physics")
-        model, enc = one(fixed)
+        model, enc = one(settings)  # nothing to choose ("auto" means nothing here)
         return model, enc, None
     k = min(observed, data.horizon - 1)
     if data.split_subset("val").num_episodes == 0 or data.horizon < 3:

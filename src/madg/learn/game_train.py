@@ -100,7 +100,7 @@ class GameTrainSettings:
     orthonormal columns of G and the drift f off their span
     (:class:`madg.learn.networks.DynamicsNet`'s ``control_affine``), so a unit latent
     control moves the state by one step-std whatever the weights, and the latent control
-    of each observed step is the closed-form u = G' (x' - x) / sigma_dx
+    of each observed step is the closed-form u = G' ((x' - x) / sigma_dx - f)
     (:meth:`LearnedDynamics.latent_controls`). False: the unconstrained network, whose
     latent controls are found by Gauss-Newton (slower; its control response shrank to
     singular values ~0.01 in the earlier design)."""
