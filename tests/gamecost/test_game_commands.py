@@ -64,19 +64,19 @@ def test_train_game_on_unknown_dynamics_learns_latent_controls(tmp_path: Path, c
     model = load_game_model(run / "game_model.pt")
     assert model.learned_dynamics and model.control_dim == 3
     # latent controls: both gauges trained, the one of lower val ADE kept and said
-    sel = written["latent_gauge_selection"]
+    sel = written["candidate_selection"]
     ades = sel["val_ade"]
     assert set(ades) == {"physics", "innovation"} and all(v == v for v in ades.values())
     assert sel["chosen"] == min(ades, key=ades.get) == model.settings.latent_gauge
     basis = {"physics": "orthonormal", "innovation": "innovation"}[sel["chosen"]]
     assert model.dynamics.control_basis == basis  # type: ignore[attr-defined]
-    assert "latent gauge:" in capsys.readouterr().out
+    assert "kept: " in capsys.readouterr().out
     assert main(["train-game", str(path), "--out", str(tmp_path / "plain"), "--no-encoder",
                  "--control-dim", "3", "--latent-gauge", "innovation", *TINY]) == 0
     plain = tmp_path / "plain"
     fixed = load_game_model(plain / "game_model.pt")
     assert fixed.encoder is None and fixed.settings.latent_gauge == "innovation"
-    assert "latent_gauge_selection" not in json.loads((plain / "settings.json").read_text())
+    assert "candidate_selection" not in json.loads((plain / "settings.json").read_text())
     assert not (plain / "encoder.json").exists()
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 2 and all(float(r["dynamics"]) == float(r["dynamics"]) for r in rows)
@@ -155,3 +155,22 @@ def test_plot_game_draws_the_true_crossing_cost_beside_the_learned(tmp_path: Pat
     png = tmp_path / "cost.png"
     assert main(["plot", "game", str(run), str(path), "--out", str(png)]) == 0
     assert png.stat().st_size > 1000
+
+
+def test_restarts_train_independent_initialisations_and_keep_the_lowest_val_ade() -> None:
+    """Known dynamics (no gauge to choose) with restarts 2: two seeds trained, each
+    scored on val, the lower kept; restart 0 is the plain training of the same seed."""
+    from madg.learn.game_select import restart_seed, train_game_model
+
+    data = goal_seeking(E=12, T=10, N=2, seed=4)
+    s = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, restarts=2)
+    model, enc, sel = train_game_model(data, s, observed=4)
+    assert enc is None and sel is not None
+    assert set(sel.val_ade) == {"restart 0", "restart 1"}
+    assert sel.chosen == min(sel.val_ade, key=sel.val_ade.get)  # type: ignore[arg-type]
+    assert model.settings.seed == restart_seed(0, sel.restart)
+    plain = train_game_cost(data, dataclasses.replace(s, restarts=1,
+                                                      seed=restart_seed(0, sel.restart)))
+    torch.testing.assert_close(model.embeddings, plain.embeddings)
+    one, _, none = train_game_model(data, dataclasses.replace(s, restarts=1), observed=4)
+    assert none is None and one.settings.seed == 0

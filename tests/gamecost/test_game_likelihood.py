@@ -36,6 +36,35 @@ def test_one_step_likelihood_is_the_closed_form_gaussian() -> None:
     assert math.isfinite(float(lik.log_prob.detach().sum()))
 
 
+def test_control_noise_adds_its_covariance_to_the_equilibriums() -> None:
+    """With observation noise sigma the one-step likelihood is N(0, tau R^-1 + sigma^2 I)
+    (closed form); sigma -> 0 recovers the noiseless likelihood, and the noise bounds the
+    penalty of a control the equilibrium calls nearly impossible."""
+    net = GameCostNet(GameCostSpec()).double()
+    with torch.no_grad():
+        net.control_head.weight.normal_()
+        net.control_std.copy_(torch.tensor([0.7, 1.3]))
+    B, tau, sigma = 5, 0.5, 0.3
+    x, u, e = torch.randn(B, 2, 1, 4), torch.randn(B, 1, 1, 2), torch.randn(B, 1, 8)
+    jac = DoubleIntegrator(0.1).jacobians
+    lik = game_log_likelihood(net, jac, x, u, e, temperature=tau, control_noise=sigma)
+    R = net.control_matrix(e[:, 0]) / torch.outer(net.control_std, net.control_std)
+    cov = tau * torch.linalg.inv(R) + sigma ** 2 * torch.eye(2, dtype=torch.float64)
+    dist = torch.distributions.MultivariateNormal(torch.zeros(2, dtype=torch.float64),
+                                                  covariance_matrix=cov)
+    torch.testing.assert_close(lik.log_prob[:, 0, 0], dist.log_prob(u[:, 0, 0]))
+    plain = game_log_likelihood(net, jac, x, u, e, temperature=tau)
+    tiny = game_log_likelihood(net, jac, x, u, e, temperature=tau, control_noise=1e-7)
+    torch.testing.assert_close(tiny.log_prob, plain.log_prob)
+    # a confident equilibrium (small tau) and a far control: the noise caps the penalty
+    far = 30 * u
+    sharp = game_log_likelihood(net, jac, x, far, e, temperature=1e-4)
+    capped = game_log_likelihood(net, jac, x, far, e, temperature=1e-4, control_noise=sigma)
+    bound = -(far[:, 0, 0] ** 2).sum(-1) / (2 * sigma ** 2) - math.log(2 * math.pi * sigma ** 2)
+    assert bool((capped.log_prob[:, 0, 0] >= bound - 1e-9).all())
+    assert bool((sharp.log_prob[:, 0, 0] < bound).all())
+
+
 @pytest.mark.parametrize("affine", [False, True])
 def test_every_parameter_gets_a_gradient_and_a_detached_cost_none(affine: bool) -> None:
     """Every parameter of the cost, the embeddings and the learned dynamics

@@ -181,7 +181,8 @@ def run_train_game(s: TrainGameSettings) -> int:
     # metrics.csv grows by a row per finished epoch (flushed: it can be watched, and a
     # run that stops keeps the epochs it finished)
     metrics = out / METRICS_FILE
-    candidates = 2 if (resolved.latent_gauge == "auto" and needs_gauge(data, resolved)) else 1
+    candidates = resolved.restarts * (
+        2 if (resolved.latent_gauge == "auto" and needs_gauge(data, resolved)) else 1)
     with metrics.open("w", newline="") as fh, Progress(
             "train-game", total=resolved.epochs * candidates, enabled=s.progress,
             every_step=True) as bar:
@@ -199,7 +200,7 @@ def run_train_game(s: TrainGameSettings) -> int:
 
         def log(line: str) -> None:
             always = ("recovered" in line or line.startswith(("dynamics warm-up",
-                                                               "latent gauge")))
+                                                               "candidate")))
             if always:
                 bar.log(line)
             elif not s.progress:
@@ -211,11 +212,11 @@ def run_train_game(s: TrainGameSettings) -> int:
     if selection is not None:
         _write_metrics(metrics, model.history, columns)  # the kept candidate's epochs
         write_json(out / SETTINGS_FILE, {**json.loads((out / SETTINGS_FILE).read_text()),
-                                         "latent_gauge_selection": _jsonable(
+                                         "candidate_selection": _jsonable(
                                              dataclasses.asdict(selection))})
         ades = ", ".join(f"{g} {v:.4f}" if v is not None else f"{g} -"
                          for g, v in selection.val_ade.items())
-        print(f"latent gauge: {selection.chosen} ({selection.reason}; val ADE at k = "
+        print(f"kept: {selection.chosen} ({selection.reason}; val ADE at k = "
               f"{selection.observed}: {ades})")
     if enc is not None:
         write_json(out / ENCODER_FILE, _jsonable(dataclasses.asdict(enc.metrics)))

@@ -57,6 +57,7 @@ def game_model_state(model: GameModel) -> dict[str, Any]:
         "settings": asdict(model.settings),
         "history": [asdict(h) for h in model.history],
         "encoder": None if model.encoder is None else encoder_state(model.encoder),
+        "control_noise_std": float(model.control_noise_std),
     }
 
 
@@ -119,4 +120,5 @@ def load_game_model(path: Path, device: str | torch.device = "cpu") -> GameModel
     encoder = None if enc_state is None else encoder_from_state(enc_state).to(device)
     return GameModel(cost=net, dynamics=dyn, dynamics_name=str(d["name"]), dt=dt,
                      embeddings=state["embeddings"], settings=settings, history=history,
-                     encoder=encoder)
+                     encoder=encoder,
+                     control_noise_std=float(state.get("control_noise_std", 0.0)))

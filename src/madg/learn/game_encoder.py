@@ -272,7 +272,8 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
     def nll(idx: Tensor, k: int) -> tuple[Tensor, Tensor]:
         e = enc(states[idx, : k + 1])
         lik = game_log_likelihood(model.cost, jac, states[idx], u[idx], e,
-                                  None if goals is None else goals[idx], tau)
+                                  None if goals is None else goals[idx], tau,
+                                  model.control_noise_std)
         count = int(lik.ok.sum()) * T * N * m
         return -lik.log_prob.sum() / max(count, 1), e
 

@@ -129,9 +129,13 @@ def _solve(lq: LQGame, temperature: float) -> LQSolution:
 
 
 def lq_log_likelihood(
-    lq: LQGame, temperature: float = 1.0, shifts: Sequence[float] = (1e-2, 1e-1, 1.0, 10.0)
+    lq: LQGame, temperature: float = 1.0, shifts: Sequence[float] = (1e-2, 1e-1, 1.0, 10.0),
+    control_noise: float = 0.0,
 ) -> GameLikelihood:
-    """log p of du = 0 under the ECE policies of the LQ game (module docstring)."""
+    """log p of du = 0 under the ECE policies of the LQ game (module docstring); with
+    ``control_noise`` sigma > 0, under N(-a, tau (S^ii)^-1 + sigma^2 I): the demonstrated
+    controls observed with noise of std sigma, which bounds each entry's curvature by
+    1 / sigma^2 where the equilibrium's own covariance collapses."""
     N = lq.num_agents
     m = lq.control_dims[0]
     sol = _solve(lq, temperature)
@@ -156,10 +160,19 @@ def lq_log_likelihood(
     blocks = torch.where(okb, blocks, eye)
     ai = torch.where(ok[:, None, None, None], ai, torch.zeros_like(ai))
     L, info = torch.linalg.cholesky_ex(blocks)
-    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-    quad = (ai.unsqueeze(-2) @ blocks @ ai.unsqueeze(-1)).squeeze(-1).squeeze(-1)
     tau = temperature
-    lp = -0.5 * quad / tau + 0.5 * logdet - 0.5 * m * math.log(2 * math.pi * tau)
+    if control_noise > 0:  # C = tau S^-1 + sigma^2 I
+        C = tau * torch.cholesky_inverse(L) + control_noise ** 2 * eye
+        Lc, info_c = torch.linalg.cholesky_ex(C)
+        info = info | info_c
+        logdet_c = 2.0 * torch.log(torch.diagonal(Lc, dim1=-2, dim2=-1)).sum(-1)
+        sol_a = torch.cholesky_solve(ai.unsqueeze(-1), Lc)
+        quad = (ai.unsqueeze(-2) @ sol_a).squeeze(-1).squeeze(-1)
+        lp = -0.5 * quad - 0.5 * logdet_c - 0.5 * m * math.log(2 * math.pi)
+    else:
+        logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+        quad = (ai.unsqueeze(-2) @ blocks @ ai.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+        lp = -0.5 * quad / tau + 0.5 * logdet - 0.5 * m * math.log(2 * math.pi * tau)
     good = ok & (info == 0).flatten(1).all(1) & torch.isfinite(lp).flatten(1).all(1)
     lp = torch.where(good[:, None, None], lp, torch.zeros_like(lp))
     return GameLikelihood(log_prob=lp, ok=good, shift=shift)
@@ -173,8 +186,10 @@ def game_log_likelihood(
     embeddings: Tensor,
     goals: Tensor | None = None,
     temperature: float = 1.0,
+    control_noise: float = 0.0,
 ) -> GameLikelihood:
     """The equilibrium log-likelihood (B, T, N) of demonstrations states (B, T+1, N, n),
-    controls (B, T, N, m) under the learned game with embeddings (B, N, d)."""
+    controls (B, T, N, m) under the learned game with embeddings (B, N, d) (``control_noise``:
+    :func:`lq_log_likelihood`)."""
     lq = lq_expansion(net, jacobians, states, controls, embeddings, goals)
-    return lq_log_likelihood(lq, temperature)
+    return lq_log_likelihood(lq, temperature, control_noise=control_noise)

@@ -194,7 +194,8 @@ class GamePredictor:
             for _ in range(steps):
                 u = torch.cat([controls.float(), tail_u], dim=1)
                 lik = game_log_likelihood(cost, dyn.jacobians,  # type: ignore[attr-defined]
-                                          xfit, u, e, goals, model.settings.temperature)
+                                          xfit, u, e, goals, model.settings.temperature,
+                                          model.control_noise_std)
                 lp = lik.log_prob[:, :k]
                 count = max(int(lik.ok.sum()) * k * N, 1)
                 loss = -lp.sum() / count + s.embedding_weight * embedding_loss(e)[0]
@@ -232,7 +233,8 @@ class GamePredictor:
         E, N = e0.shape[:2]
         best = e0.clone()
         lp0 = game_log_likelihood(model.cost, model.jacobians(), xfit, u, e0, goals,
-                                  model.settings.temperature).log_prob[:, :k].sum(1)
+                                  model.settings.temperature,
+                                  model.control_noise_std).log_prob[:, :k].sum(1)
         best_lp = lp0
         chunk = max(1, 400 // max(E, 1))
         for c0 in range(0, C, chunk):
@@ -241,7 +243,8 @@ class GamePredictor:
             ec = cs.repeat_interleave(E, 0).unsqueeze(1).expand(c * E, N, -1)
             lp = game_log_likelihood(model.cost, model.jacobians(), _tile(xfit, c), _tile(u, c),
                                      ec, None if goals is None else _tile(goals, c),
-                                     model.settings.temperature).log_prob[:, :k].sum(1)
+                                     model.settings.temperature,
+                                     model.control_noise_std).log_prob[:, :k].sum(1)
             lp = lp.reshape(c, E, N)
             for j in range(c):
                 better = lp[j] > best_lp

@@ -20,6 +20,10 @@ So with ``latent_gauge="auto"`` (the default) :func:`train_game_model` trains bo
 scores each by the evaluation protocol on the val split (the learned game's ADE after
 k observed steps) and keeps the better. Data with controls, or with known dynamics,
 train once. Data without val episodes keep "physics", and say so.
+
+``restarts`` R > 1 trains R initialisations of each candidate the same way and keeps
+the lowest val ADE (one training run in five of the crossing ended in a worse optimum,
+test ADE 0.45 against 0.31-0.36, and its val ADE ranked it last: BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -41,12 +45,22 @@ GAUGES: tuple[Gauge, Gauge] = ("physics", "innovation")
 
 @dataclass(frozen=True)
 class GaugeSelection:
-    """The gauge chosen and each candidate's val ADE (None: not scored)."""
+    """The candidate kept and each candidate's val ADE (None: not scored). Candidates
+    are the latent gauges (latent controls, ``latent_gauge="auto"``) times the
+    ``restarts`` initialisations, labelled "physics", "innovation", "restart 1", or
+    "innovation, restart 1"."""
 
     chosen: str
     val_ade: dict[str, float | None]
     observed: int
     reason: str
+    latent_gauge: str = "physics"
+    restart: int = 0
+
+
+def restart_seed(seed: int, restart: int) -> int:
+    """The seed of restart r of a training seeded ``seed`` (restart 0: ``seed``)."""
+    return seed + 100_003 * restart
 
 
 def needs_gauge(data: Dataset, settings: GameTrainSettings) -> bool:
@@ -87,27 +101,37 @@ def train_game_model(
             model.encoder = enc.encoder
         return model, enc
 
-    if settings.latent_gauge != "auto" or not needs_gauge(data, settings):
-        model, enc = one(settings)  # nothing to choose ("auto" means nothing here)
+    gauges: tuple[str, ...] = ((settings.latent_gauge,) if settings.latent_gauge != "auto"
+                               or not needs_gauge(data, settings) else GAUGES)
+    restarts = max(1, settings.restarts)
+    if len(gauges) * restarts == 1:  # nothing to choose ("auto" means nothing here)
+        model, enc = one(settings)
         return model, enc, None
     k = min(observed, data.horizon - 1)
     if data.split_subset("val").num_episodes == 0 or data.horizon < 3:
-        model, enc = one(replace(settings, latent_gauge="physics"))
-        return model, enc, GaugeSelection("physics", dict.fromkeys(GAUGES), k,
-                                          "no val episodes to choose on: physics")
+        gauge = "physics" if "physics" in gauges else gauges[0]
+        model, enc = one(replace(settings, latent_gauge=gauge))  # type: ignore[arg-type]
+        return model, enc, GaugeSelection(gauge, {}, k, f"no val episodes to choose on: "
+                                          f"{gauge}, restart 0", gauge, 0)
     results = {}
-    for gauge in GAUGES:
-        if log:
-            log(f"latent gauge {gauge!r}: training (auto: both gauges, the better on val)")
-        model, enc = one(replace(settings, latent_gauge=gauge))
-        results[gauge] = (model, enc, _val_ade(model, data, k))
-        if log:
-            log(f"latent gauge {gauge!r}: val ADE {results[gauge][2]:.4f} (k = {k})")
-    chosen = min(GAUGES, key=lambda g: results[g][2])
-    model, enc, _ = results[chosen]
-    model.settings = replace(model.settings, latent_gauge=chosen)
-    return model, enc, GaugeSelection(chosen, {g: results[g][2] for g in GAUGES}, k,
-                                      "lower val ADE")
+    for gauge in gauges:
+        for r in range(restarts):
+            label = ", ".join(p for p in (gauge if len(gauges) > 1 else "",
+                                          f"restart {r}" if restarts > 1 else "") if p)
+            if log:
+                log(f"candidate {label}: training (the lowest val ADE of "
+                    f"{len(gauges) * restarts} is kept)")
+            cand = replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
+                           seed=restart_seed(settings.seed, r))
+            model, enc = one(cand)
+            ade = _val_ade(model, data, k)
+            results[label] = (model, enc, ade, gauge, r)
+            if log:
+                log(f"candidate {label}: val ADE {ade:.4f} (k = {k})")
+    chosen = min(results, key=lambda c: results[c][2])
+    model, enc, _, gauge, r = results[chosen]
+    return model, enc, GaugeSelection(chosen, {c: v[2] for c, v in results.items()}, k,
+                                      "lower val ADE", gauge, r)
 
 
 def selection_dict(sel: GaugeSelection | None) -> dict[str, object] | None:

@@ -110,6 +110,14 @@ class GameTrainSettings:
     latent controls penalised in the dynamics loss: their innovations) or "auto" (both
     trained, the better on val kept: :func:`madg.learn.game_select.train_game_model`;
     one call of :func:`train_game_cost` takes it as "physics")."""
+    restarts: int = 1
+    """Independent initialisations (seeds seed + 100003 r) trained by
+    :func:`madg.learn.game_select.train_game_model`, the lowest val ADE kept (one call
+    of :func:`train_game_cost` trains one)."""
+    control_noise: float = 0.0
+    """The demonstrated controls are scored as observed with Gaussian noise of this std,
+    a fraction of the training controls' std (0: the plain equilibrium likelihood). It
+    bounds the penalty of a control the learned equilibrium calls nearly impossible."""
     likelihood_trains_dynamics: bool = False
     """Whether the likelihood's gradient reaches the learned dynamics (through the
     expansion's Jacobians). False: the dynamics are trained by the dynamics loss alone."""
@@ -136,6 +144,8 @@ class GameTrainSettings:
             raise ValueError("window must be >= 1")
         if not self.temperature > 0:
             raise ValueError("temperature must be > 0")
+        if self.restarts < 1:
+            raise ValueError(f"restarts must be >= 1, got {self.restarts}")
         if self.latent_gauge not in ("auto", "physics", "innovation"):
             raise ValueError(f"latent_gauge must be auto, physics or innovation, got "
                              f"{self.latent_gauge!r}")
@@ -183,6 +193,10 @@ class GameModel:
     settings: GameTrainSettings
     history: list[EpochMetrics] = field(default_factory=list)
     encoder: EmbeddingEncoder | None = None
+    control_noise_std: float = 0.0
+    """sigma of the likelihood's control observation noise, in the controls' units (the
+    settings' ``control_noise`` times the training controls' std); every likelihood of
+    this model (training, the encoder, new agents' fits) uses it."""
 
     @property
     def device(self) -> torch.device:
@@ -346,6 +360,12 @@ def train_game_cost(
     model = GameModel(cost=net, dynamics=dyn, dynamics_name=train.dynamics if mode == "known"
                       else "unknown", dt=float(train.dt), embeddings=emb.data, settings=s)
 
+    sigma = 0.0
+    if s.control_noise > 0:
+        scale = (controls if controls is not None else dyn.latent_controls(  # type: ignore
+            states[:, :-1], states[:, 1:]).detach())
+        sigma = s.control_noise * float(scale.std())
+    model.control_noise_std = sigma
     jac: Jacobians = dyn.jacobians  # type: ignore[attr-defined]
     if isinstance(dyn, LearnedDynamics) and not s.likelihood_trains_dynamics:
         jac = functools.partial(dyn.jacobians, create_graph=False)
@@ -366,7 +386,7 @@ def train_game_cost(
             u = controls[ep.unsqueeze(1), steps[:, :-1]]
         e = emb[ep]
         g = None if goals is None else goals[ep]
-        lik = game_log_likelihood(net, jac, x, u, e, g, s.temperature)
+        lik = game_log_likelihood(net, jac, x, u, e, g, s.temperature, sigma)
         ok = lik.ok
         count = int(ok.sum()) * L * N * m
         nll = -lik.log_prob.sum() / max(count, 1)
