@@ -33,12 +33,15 @@ class MethodSettings:
     """BFGS iterations per start of the inverse game's fit."""
     game_epochs: int = 30
     """Training epochs of the learned game cost."""
+    game_restarts: int = 2
+    """Initialisations of the learned game's training, the lowest val ADE kept."""
 
 
 def method_settings(s: Any) -> MethodSettings:
     """The budgets of :func:`fit_method` of a study's settings (a ``StudySettings``)."""
     return MethodSettings(quick=s.quick, inverse_starts=s.inverse_starts,
-                          inverse_steps=s.inverse_steps, game_epochs=s.game_epochs)
+                          inverse_steps=s.inverse_steps, game_epochs=s.game_epochs,
+                          game_restarts=s.game_restarts)
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,8 @@ def fit_method(name: str, data: Dataset, observed: int, seed: int = 0,
     from madg.learn.game_train import GameTrainSettings
 
     goals = name == "learned_game_goals"
-    gt = GameTrainSettings(epochs=ms.game_epochs, seed=seed, goal_conditioned=goals)
+    gt = GameTrainSettings(epochs=ms.game_epochs, seed=seed, goal_conditioned=goals,
+                           restarts=ms.game_restarts)
     # The embeddings from the amortised encoder alone (docs/game_cost.md, chosen on val).
     gp = GamePredictorSettings()
     es = EncoderSettings(seed=seed, epochs=20 if ms.quick else 400)

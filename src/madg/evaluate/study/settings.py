@@ -131,6 +131,10 @@ class StudySettings:
     ``full``: 40; crossing val split, k = 10: 1 x 32 ADE 0.291, 4 x 20 0.310)."""
     game_epochs: int = 30
     """Training epochs of the learned game cost (GameTrainSettings.epochs)."""
+    game_restarts: int = 2
+    """Initialisations of each learned-game training, the lowest val ADE kept
+    (GameTrainSettings.restarts; 2: 5-seed test ADE 0.331 +- 0.026 against one's
+    0.352 +- 0.057 on the crossing, BENCHMARKS.md)."""
     full: bool = False
     """The whole study: at least 5 seeds, every ablation and method, the inverse game at
     full settings, the curve against k (5, 10, 20, 30) for every method."""
@@ -168,9 +172,9 @@ class StudySettings:
         if self.observed < 1 or self.epochs < 0 or self.ablation_epochs < 0:
             raise InvalidValueError("observed must be >= 1, epochs and ablation_epochs >= 0")
         if self.adapt_steps < 0 or self.inverse_starts < 1 or self.inverse_steps < 0 \
-                or self.game_epochs < 0:
+                or self.game_epochs < 0 or self.game_restarts < 1:
             raise InvalidValueError("adapt_steps, inverse_steps and game_epochs must be >= 0, "
-                                    "inverse_starts >= 1")
+                                    "inverse_starts and game_restarts >= 1")
         if self.device != "cpu" and not self.device.startswith(("cuda", "mps")):
             raise InvalidValueError(f"unknown device {self.device!r}; choose cpu, cuda[:i] or mps")
         if self.workers < 0:
@@ -224,6 +228,7 @@ class StudySettings:
             inverse_starts=1,
             inverse_steps=min(s.inverse_steps, 2),
             game_epochs=min(s.game_epochs, 1),
+            game_restarts=1,
             preset="quick" if s.preset == "default" else s.preset,
             workers=s.workers or 1,
         )
