@@ -90,6 +90,31 @@ def test_in_process_jobs_run_in_order_and_a_failure_names_its_job():
         next(done)
 
 
+def _finish_time(seconds: float) -> float:
+    time.sleep(seconds)
+    return time.time()
+
+
+@pytest.mark.slow
+def test_the_cluster_runs_the_longest_kind_of_job_first():
+    """Longest-processing-time order: with the one worker busy, a learned-game job
+    submitted after a forecaster job still runs before it (Job.priority)."""
+    def p(*key: str) -> int:
+        return Job(RunKey(*key), _finish_time).priority
+
+    assert p("learned_game") > p("madg") > p("madg", "no_ece") > p("forecaster") > p("mairl")
+    runner = DaskRunner(workers=1)
+    try:
+        runner.submit(Job(RunKey("mairl"), _finish_time, (1.0,)))  # occupies the worker
+        time.sleep(0.3)
+        runner.submit(Job(RunKey("forecaster"), _finish_time, (0.0,)))
+        runner.submit(Job(RunKey("learned_game"), _finish_time, (0.0,)))
+        done = {job.key.method: value for job, value, _ in runner.completed()}
+    finally:
+        runner.close()
+    assert done["mairl"] < done["learned_game"] < done["forecaster"]
+
+
 @pytest.mark.slow
 def test_dask_workers_run_jobs_elsewhere_with_one_thread_and_abort_stops_them():
     runner = DaskRunner(workers=2)

@@ -39,11 +39,31 @@ class Job:
     args: tuple[Any, ...] = ()
 
     @property
+    def priority(self) -> int:
+        """The cluster runs the longest jobs first (longest-processing-time order), so
+        the last job to finish is a short one: see :data:`JOB_SECONDS`."""
+        k = self.key
+        if isinstance(k, DataKey):
+            return JOB_SECONDS["data"]
+        if k.method == "madg" and k.variant:
+            return JOB_SECONDS["ablation"]
+        return JOB_SECONDS.get(k.method, 1)
+
+    @property
     def label(self) -> str:
         k = self.key
         if isinstance(k, DataKey):
             return f"data set of {k.variant}"
         return k.job_name
+
+
+#: Rough seconds of each kind of job (the default study on a 2-core CPU, this
+#: session's run): the jobs' priorities on a cluster, longest first. The order changes
+#: when jobs run, never their results (merged in the study's fixed order).
+JOB_SECONDS = {"learned_game": 200, "learned_game_goals": 200, "madg": 55, "prototype": 40,
+               "ablation": 30, "data": 30, "recurrent_bc": 25, "recurrent_bc_tf": 25,
+               "forecaster": 13, "forecaster_k5": 13, "inverse_game": 6,
+               "behaviour_cloning": 3, "mairl": 2}
 
 
 def timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
@@ -111,6 +131,7 @@ class DaskRunner:
     one thread each (no dashboard, quiet logs), or the cluster at ``address``."""
 
     def __init__(self, workers: int = 1, address: str | None = None) -> None:
+        import dask
         from distributed import Client, LocalCluster, as_completed
 
         quiet = logging.ERROR
@@ -121,11 +142,15 @@ class DaskRunner:
             if address is None:
                 # No dashboard; the scheduler's small HTTP server (health checks) on a
                 # free local port rather than 8787, which another cluster may hold.
-                self.cluster = LocalCluster(n_workers=workers, processes=True,
-                                            threads_per_worker=1, dashboard_address=None,
-                                            silence_logs=quiet, memory_limit=0,
-                                            scheduler_kwargs={"dashboard_address":
-                                                              "127.0.0.1:0"})
+                # Jobs go to the workers as they come (no scheduler-side queue, whose
+                # order was not the priorities' when measured), and each worker runs its
+                # queued jobs in priority order, longest first; idle workers steal.
+                with dask.config.set({"distributed.scheduler.worker-saturation": "inf"}):
+                    self.cluster = LocalCluster(n_workers=workers, processes=True,
+                                                threads_per_worker=1, dashboard_address=None,
+                                                silence_logs=quiet, memory_limit=0,
+                                                scheduler_kwargs={"dashboard_address":
+                                                                  "127.0.0.1:0"})
                 self.client = Client(self.cluster)
                 # Fail, rather than wait forever for results, if the workers never start.
                 self.client.wait_for_workers(workers, timeout=180)
@@ -153,7 +178,7 @@ class DaskRunner:
 
     def submit(self, job: Job) -> None:
         args = tuple(self._remote(a) for a in job.args)
-        fut = self.client.submit(run_job, job.fn, *args, pure=False)
+        fut = self.client.submit(run_job, job.fn, *args, pure=False, priority=job.priority)
         self._futures[fut] = job
         self._queue.add(fut)
 
