@@ -131,10 +131,12 @@ class StudySettings:
     ``full``: 40; crossing val split, k = 10: 1 x 32 ADE 0.291, 4 x 20 0.310)."""
     game_epochs: int = 30
     """Training epochs of the learned game cost (GameTrainSettings.epochs)."""
-    game_restarts: int = 2
+    game_restarts: int = 1
     """Initialisations of each learned-game training, the lowest val ADE kept
-    (GameTrainSettings.restarts; 2: 5-seed test ADE 0.331 +- 0.026 against one's
-    0.352 +- 0.057 on the crossing, BENCHMARKS.md)."""
+    (GameTrainSettings.restarts; ``full``: at least 2, whose 5-seed test ADE on the
+    crossing is 0.331 +- 0.026 against one's 0.352 +- 0.057, BENCHMARKS.md). The
+    default study keeps 1: its seeds 0 and 1 give the same learned-game ADE (0.321)
+    either way, and 2 take its fresh-clone time from 5 min 54 s to 8 min 48 s."""
     full: bool = False
     """The whole study: at least 5 seeds, every ablation and method, the inverse game at
     full settings, the curve against k (5, 10, 20, 30) for every method."""
@@ -206,7 +208,8 @@ class StudySettings:
             s = replace(s, seeds=max(s.seeds, 5), ablations=ALL_ABLATIONS,
                         baselines=BASELINES, inverse_starts=max(s.inverse_starts, 4),
                         inverse_steps=max(s.inverse_steps, 40),
-                        data_seeds=max(s.data_seeds, 2), curve_ks=s.curve_ks or FULL_CURVE_KS)
+                        data_seeds=max(s.data_seeds, 2), curve_ks=s.curve_ks or FULL_CURVE_KS,
+                        game_restarts=max(s.game_restarts, 2))
         if s.methods:
             s = replace(s, baselines=tuple(m for m in dict.fromkeys(s.methods)
                                            if m in BASELINES))
