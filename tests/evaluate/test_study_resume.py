@@ -75,3 +75,20 @@ def test_job_files_are_named_by_their_key(tmp_path: Path, key, name) -> None:
     from madg.evaluate.study.results import RunKey
 
     assert cache.job_file(tmp_path, RunKey(*key)).name == name
+
+
+def test_report_only_writes_the_report_of_the_finished_jobs_and_runs_none(
+        tmp_path: Path, capsys) -> None:
+    out = tmp_path / "report"
+    assert main([*ARGS, "--out", str(out)]) == 0
+    full = _rows(out)
+    (out / cache.JOBS_DIR / "oracle-seed0.pkl").unlink()  # interrupted before the oracle
+    capsys.readouterr()
+    assert main([*ARGS, "--out", str(out), "--report-only"]) == 0
+    said = capsys.readouterr().out
+    assert "report only: 1 jobs missing (oracle (seed 0))" in said
+    assert not (out / cache.JOBS_DIR / "oracle-seed0.pkl").exists()  # it did not run
+    rows = _rows(out)
+    assert {m for m, _, _ in rows} == {m for m, _, _ in full} - {"oracle"}
+    assert set(rows) <= set(full)  # the finished jobs' numbers, unchanged
+    assert "Report only: 1 of 3 jobs had not finished" in (out / "report.md").read_text()

@@ -25,7 +25,7 @@ from madg.evaluate.study.results import Results, RunKey
 JOBS_DIR = "jobs"
 
 #: Settings that decide where and how the jobs run, not their numbers.
-NOT_FINGERPRINTED = ("out", "overwrite", "resume", "workers", "scheduler")
+NOT_FINGERPRINTED = ("out", "overwrite", "resume", "report_only", "workers", "scheduler")
 
 
 def study_fingerprint(settings: Any) -> str:

@@ -128,7 +128,7 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
     torch.manual_seed(s.seed)
     runner = make_runner(s.worker_count(), s.scheduler)
     try:
-        data, t_data, results, reused = _run_jobs(s, out, runner, t0)
+        data, t_data, results, reused, missing = _run_jobs(s, out, runner, t0)
     except BaseException:
         runner.close(abort=True)
         raise
@@ -148,6 +148,12 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
             f"taken {sum(reused.values()):.0f} s of job wall time there); the "
             f"{seconds:.0f} s of this report are this run's only.")
         log(f"madg run: {len(reused)} of {len(results)} jobs reused from {out / JOBS_DIR}")
+    if missing:
+        names = ", ".join(k.job_name for k in missing)
+        res.notes.append(f"Report only: {len(missing)} of {len(missing) + len(results)} "
+                         f"jobs had not finished in {out / JOBS_DIR} and are missing from "
+                         f"this report: {names}.")
+        log(f"madg run: report only: {len(missing)} jobs missing ({names})")
     main_runs = sorted((out / "runs").glob("madg-seed*"))
     figures(data, out, res, main_runs[:1])
     write_report(s, out, res, seconds, data, parts if len(parts) > 1 else None)
@@ -156,14 +162,17 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
 
 
 def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
-              ) -> tuple[Dataset, float, dict[RunKey, Results], dict[RunKey, float]]:
+              ) -> tuple[Dataset, float, dict[RunKey, Results], dict[RunKey, float],
+                         list[RunKey]]:
     """Submit every job of the study and run them to the end; returns the study's data
-    set, the seconds until it was ready, each job's results and the jobs reused from
-    OUT/jobs (``resume``) with the seconds they had taken. Every finished job's results
-    are kept in OUT/jobs as it ends (:mod:`madg.evaluate.study.cache`)."""
+    set, the seconds until it was ready, each job's results, the jobs reused from
+    OUT/jobs (``resume``) with the seconds they had taken, and (``report_only``) the jobs
+    neither reused nor run. Every finished job's results are kept in OUT/jobs as it
+    ends (:mod:`madg.evaluate.study.cache`)."""
     cfgs = train_configs(s)
     results: dict[RunKey, Results] = {}
     reused: dict[RunKey, float] = {}
+    missing: list[RunKey] = []
     study = study_fingerprint(s)
 
     def cached(key: RunKey) -> bool:
@@ -179,6 +188,13 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
 
         def submit(key: RunKey | DataKey, fn: Callable[..., Any], *args: Any) -> None:
             if isinstance(key, RunKey) and cached(key):
+                return
+            if s.report_only:  # nothing runs; an ablation's own data set is not made,
+                if isinstance(key, DataKey):  # so its trainings are missing too
+                    missing.extend(k for i in range(s.seeds)
+                                   if not cached(k := RunKey("madg", key.variant, i)))
+                else:
+                    missing.append(key)
                 return
             runner.submit(Job(key, fn, args))
             progress.added()
@@ -230,4 +246,4 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
             own = "agents" in ABLATIONS[name][1]
             d = value if own else data.concat(value.with_split("train"))
             trainings(d, cfg, "madg", name)
-    return data, t_data, results, reused
+    return data, t_data, results, reused, missing

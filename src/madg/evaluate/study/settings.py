@@ -154,6 +154,10 @@ class StudySettings:
     """Run only the jobs an earlier, interrupted run of the same settings into ``out`` did
     not finish: each job's results are kept in OUT/jobs/ as it ends, and are reused
     where the settings and madg's source are the same (others are run again)."""
+    report_only: bool = False
+    """Write the report from the jobs an earlier run of the same settings and source
+    finished in ``out`` (as ``resume`` reuses them), running none of the others: a
+    report of an interrupted study, its missing jobs listed in its notes."""
     device: str = "cpu"
     """Torch device of training."""
     workers: int = 0
@@ -210,6 +214,8 @@ class StudySettings:
                         inverse_steps=max(s.inverse_steps, 40),
                         data_seeds=max(s.data_seeds, 2), curve_ks=s.curve_ks or FULL_CURVE_KS,
                         game_restarts=max(s.game_restarts, 2))
+        if s.report_only:
+            s = replace(s, resume=True)
         if s.methods:
             s = replace(s, baselines=tuple(m for m in dict.fromkeys(s.methods)
                                            if m in BASELINES))
