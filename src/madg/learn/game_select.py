@@ -28,7 +28,6 @@ test ADE 0.45 against 0.31-0.36, and its val ADE ranked it last: BENCHMARKS.md).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
@@ -44,7 +43,7 @@ GAUGES: tuple[Gauge, Gauge] = ("physics", "innovation")
 
 
 @dataclass(frozen=True)
-class GaugeSelection:
+class CandidateSelection:
     """The candidate kept and each candidate's val ADE (None: not scored). Candidates
     are the latent gauges (latent controls, ``latent_gauge="auto"``) times the
     ``restarts`` initialisations, labelled "physics", "innovation", "restart 1", or
@@ -87,11 +86,12 @@ def train_game_model(
     log: Callable[[str], None] | None = None,
     on_epoch: Callable[[EpochMetrics], None] | None = None,
     device: str | torch.device = "cpu",
-) -> tuple[GameModel, EncoderResult | None, GaugeSelection | None]:
+) -> tuple[GameModel, EncoderResult | None, CandidateSelection | None]:
     """Train the learned game on ``data``'s train split and (``encoder`` not None) its
-    embedding encoder; with latent controls and ``latent_gauge="auto"`` once per gauge,
-    keeping the one of lower val ADE after ``observed`` steps. Returns the model, the
-    encoder's result and the selection (None where there was nothing to choose)."""
+    embedding encoder; once per candidate (the latent gauges where latent controls and
+    ``latent_gauge="auto"``, times ``settings.restarts`` initialisations), keeping the
+    lowest val ADE after ``observed`` steps. Returns the model, the encoder's result and
+    the selection (None where there was nothing to choose)."""
 
     def one(s: GameTrainSettings) -> tuple[GameModel, EncoderResult | None]:
         model = train_game_cost(data, s, log=log, on_epoch=on_epoch, device=device)
@@ -111,7 +111,7 @@ def train_game_model(
     if data.split_subset("val").num_episodes == 0 or data.horizon < 3:
         gauge = "physics" if "physics" in gauges else gauges[0]
         model, enc = one(replace(settings, latent_gauge=gauge))  # type: ignore[arg-type]
-        return model, enc, GaugeSelection(gauge, {}, k, f"no val episodes to choose on: "
+        return model, enc, CandidateSelection(gauge, {}, k, f"no val episodes to choose on: "
                                           f"{gauge}, restart 0", gauge, 0)
     results = {}
     for gauge in gauges:
@@ -130,9 +130,5 @@ def train_game_model(
                 log(f"candidate {label}: val ADE {ade:.4f} (k = {k})")
     chosen = min(results, key=lambda c: results[c][2])
     model, enc, _, gauge, r = results[chosen]
-    return model, enc, GaugeSelection(chosen, {c: v[2] for c, v in results.items()}, k,
+    return model, enc, CandidateSelection(chosen, {c: v[2] for c, v in results.items()}, k,
                                       "lower val ADE", gauge, r)
-
-
-def selection_dict(sel: GaugeSelection | None) -> dict[str, object] | None:
-    return None if sel is None else dataclasses.asdict(sel)
