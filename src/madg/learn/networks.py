@@ -391,11 +391,9 @@ class DynamicsNet(nn.Module):
       an output y is u = G' y (:meth:`controls_of`), the motion along the control
       directions (the latent controls' gauge fixed: with unit columns alone it is free,
       and fitted latent controls grew to ~10 units cancelling near-parallel columns).
-    * ``"innovation"``: G orthonormal, the drift free; u = G' (y - f) (the latent
-      controls' gauge is then set by the caller's penalty on u: the motion's mean in
-      the drift, the controls its innovations).
+    * ``"innovation"``: G orthonormal, the drift free, u = G' (y - f); the caller's
+      penalty on u sets the gauge (the mean motion in the drift).
     * ``"unit"``: unit-length columns, the drift free (checkpoints without the field).
-
     Twice differentiable where the columns of G_raw are linearly independent."""
 
     def __init__(self, n: int, m: int, hidden: int, layers: int, activation: Activation,
@@ -403,8 +401,7 @@ class DynamicsNet(nn.Module):
                  control_basis: str = "orthonormal") -> None:
         super().__init__()
         if control_basis not in ("orthonormal", "innovation", "unit"):
-            raise InvalidValueError(f"control_basis: orthonormal, innovation or unit, not "
-                                    f"{control_basis!r}")
+            raise InvalidValueError(f"unknown control_basis {control_basis!r}")
         self.residual = residual
         self.control_affine = control_affine
         self.control_basis = control_basis
@@ -437,8 +434,8 @@ class DynamicsNet(nn.Module):
         """(f(x) (..., n), G(x) (..., n, m)) of the control-affine output f + G u."""
         G = self.control_matrix(x)
         f = self.net(x)
-        if self.control_basis == "orthonormal":
-            f = f - (G @ (G.transpose(-1, -2) @ f.unsqueeze(-1))).squeeze(-1)
+        if self.control_basis == "orthonormal":  # the drift off the control directions
+            return f - (G @ (G.transpose(-1, -2) @ f.unsqueeze(-1))).squeeze(-1), G
         return f, G
 
     def controls_of(self, x: Tensor, y: Tensor) -> Tensor:
