@@ -122,6 +122,18 @@ def dynamics_loss(dyn: LearnedDynamics, x: Tensor, u: Tensor) -> Tensor:
     return (((pred - x[..., 1:, :, :]) / dyn.dx_std) ** 2).mean()
 
 
+def latent_dynamics_loss(dyn: LearnedDynamics, x: Tensor, x_next: Tensor
+                         ) -> tuple[Tensor, Tensor]:
+    """(the dynamics loss at the latent controls of the steps x -> x_next (..., n), with
+    the innovation gauge's penalty mean ||u||^2 where the basis has it; the latent
+    controls, detached: data to the cost). The one place the gauge enters a loss."""
+    u = dyn.latent_controls(x, x_next)
+    loss = (((dyn(x, u.detach()) - x_next) / dyn.dx_std) ** 2).mean()
+    if dyn.control_basis == "innovation":  # the gauge: the drift takes the mean motion
+        loss = loss + (u ** 2).mean()
+    return loss, u.detach()
+
+
 def fit_dynamics(dyn: LearnedDynamics, states: Tensor, steps: int, lr: float,
                  tol: float = 1e-3, chunk: int = 50_000, seed: int = 0,
                  log: Callable[[str], None] | None = None) -> float:
@@ -142,11 +154,7 @@ def fit_dynamics(dyn: LearnedDynamics, states: Tensor, steps: int, lr: float,
         done += 1
         idx = (torch.randint(S, (chunk,), generator=gen).to(x0.device) if chunk < S
                else slice(None))
-        a, b = x0[idx], x1[idx]
-        u = dyn.latent_controls(a, b)
-        total = (((dyn(a, u.detach()) - b) / dyn.dx_std) ** 2).mean()
-        if dyn.control_basis == "innovation":  # the gauge: the drift takes the mean motion
-            total = total + (u ** 2).mean()
+        total, _ = latent_dynamics_loss(dyn, x0[idx], x1[idx])
         opt.zero_grad(set_to_none=True)
         total.backward()
         opt.step()

@@ -69,6 +69,17 @@ def needs_gauge(data: Dataset, settings: GameTrainSettings) -> bool:
     return data.controls is None and resolve_dynamics(data, settings) == "learned"
 
 
+def candidates(data: Dataset, settings: GameTrainSettings) -> list[tuple[str, str, int]]:
+    """(label, latent gauge, restart) of every training :func:`train_game_model` runs:
+    the gauges where latent controls and ``latent_gauge="auto"``, times the restarts."""
+    gauges: tuple[str, ...] = ((settings.latent_gauge,) if settings.latent_gauge != "auto"
+                               or not needs_gauge(data, settings) else GAUGES)
+    restarts = max(1, settings.restarts)
+    return [(", ".join(p for p in (g if len(gauges) > 1 else "",
+                                   f"restart {r}" if restarts > 1 else "") if p), g, r)
+            for g in gauges for r in range(restarts)]
+
+
 def _val_ade(model: GameModel, data: Dataset, k: int) -> float:
     from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
     from madg.learn.game_predictor import GamePredictor
@@ -101,33 +112,27 @@ def train_game_model(
             model.encoder = enc.encoder
         return model, enc
 
-    gauges: tuple[str, ...] = ((settings.latent_gauge,) if settings.latent_gauge != "auto"
-                               or not needs_gauge(data, settings) else GAUGES)
-    restarts = max(1, settings.restarts)
-    if len(gauges) * restarts == 1:  # nothing to choose ("auto" means nothing here)
+    todo = candidates(data, settings)
+    if len(todo) == 1:  # nothing to choose ("auto" means nothing here)
         model, enc = one(settings)
         return model, enc, None
     k = min(observed, data.horizon - 1)
     if data.split_subset("val").num_episodes == 0 or data.horizon < 3:
-        gauge = "physics" if "physics" in gauges else gauges[0]
+        gauge = "physics" if any(g == "physics" for _, g, _ in todo) else todo[0][1]
         model, enc = one(replace(settings, latent_gauge=gauge))  # type: ignore[arg-type]
         return model, enc, CandidateSelection(gauge, {}, k, f"no val episodes to choose on: "
-                                          f"{gauge}, restart 0", gauge, 0)
+                                              f"{gauge}, restart 0", gauge, 0)
     results = {}
-    for gauge in gauges:
-        for r in range(restarts):
-            label = ", ".join(p for p in (gauge if len(gauges) > 1 else "",
-                                          f"restart {r}" if restarts > 1 else "") if p)
-            if log:
-                log(f"candidate {label}: training (the lowest val ADE of "
-                    f"{len(gauges) * restarts} is kept)")
-            cand = replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
-                           seed=restart_seed(settings.seed, r))
-            model, enc = one(cand)
-            ade = _val_ade(model, data, k)
-            results[label] = (model, enc, ade, gauge, r)
-            if log:
-                log(f"candidate {label}: val ADE {ade:.4f} (k = {k})")
+    for label, gauge, r in todo:
+        if log:
+            log(f"candidate {label}: training (the lowest val ADE of {len(todo)} is kept)")
+        cand = replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
+                       seed=restart_seed(settings.seed, r))
+        model, enc = one(cand)
+        ade = _val_ade(model, data, k)
+        results[label] = (model, enc, ade, gauge, r)
+        if log:
+            log(f"candidate {label}: val ADE {ade:.4f} (k = {k})")
     chosen = min(results, key=lambda c: results[c][2])
     model, enc, _, gauge, r = results[chosen]
     return model, enc, CandidateSelection(chosen, {c: v[2] for c, v in results.items()}, k,

@@ -46,7 +46,12 @@ from madg.errors import DataError, NonFiniteError
 from madg.game.dynamics import DYNAMICS, Dynamics, dynamics_by_name, invert_controls
 from madg.game.game import Agent, Game
 from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
-from madg.learn.game_dynamics import LearnedDynamics, dynamics_loss, fit_dynamics
+from madg.learn.game_dynamics import (
+    LearnedDynamics,
+    dynamics_loss,
+    fit_dynamics,
+    latent_dynamics_loss,
+)
 from madg.learn.game_likelihood import Jacobians, game_log_likelihood
 from madg.learn.losses import embedding_loss
 
@@ -374,13 +379,10 @@ def train_game_cost(
         ep, st, L = windows[idx, 0], windows[idx, 1], int(windows[idx[0], 2])
         steps = st.unsqueeze(1) + torch.arange(L + 1, device=dev)
         x = states[ep.unsqueeze(1), steps]  # (b, L+1, N, n)
-        energy = None
+        dyn_l = torch.zeros((), dtype=torch.float32, device=dev)
         if latent:  # the latent controls of the current dynamics (data to the cost)
             assert isinstance(dyn, LearnedDynamics)
-            u_live = dyn.latent_controls(x[:, :-1], x[:, 1:])
-            u = u_live.detach()
-            if dyn.control_basis == "innovation":
-                energy = (u_live ** 2).mean()
+            dyn_l, u = latent_dynamics_loss(dyn, x[:, :-1], x[:, 1:])
         else:
             assert controls is not None
             u = controls[ep.unsqueeze(1), steps[:, :-1]]
@@ -392,11 +394,9 @@ def train_game_cost(
         nll = -lik.log_prob.sum() / max(count, 1)
         emb_l, _ = embedding_loss(e)
         loss = nll + s.embedding_weight * emb_l
-        dyn_l = torch.zeros((), dtype=torch.float32, device=dev)
         if isinstance(dyn, LearnedDynamics):
-            dyn_l = dynamics_loss(dyn, x, u)
-            if energy is not None:
-                dyn_l = dyn_l + energy
+            if not latent:
+                dyn_l = dynamics_loss(dyn, x, u)
             loss = loss + s.dynamics_weight * dyn_l
         return loss, {"nll": float(nll.detach()), "embedding": float(emb_l.detach()),
                       "dynamics": float(dyn_l.detach())}, int((~ok).sum())
