@@ -5,12 +5,15 @@ the iteration budget is respected."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from madg.game.library import navigation_game
 from madg.solve import SolverSettings, solve_game
 
 F64 = torch.float64
+MAX_MERIT = SolverSettings(merit="max", watchdog_after=0)
+"""The solver as it was before "auto": the negative controls of the many-agent games."""
 
 
 def _convex_navigation(T=10, dt=0.1):
@@ -85,8 +88,8 @@ def test_watchdog_steps_unstall_a_creeping_eight_agent_game():
     game, x0 = crossing_benchmark_game(agents=8, batch=26, horizon=60, seed=0)
     one = torch.tensor([25])
     game, x0 = game.select(one), x0[one]
-    assert not bool(solve_game(game, x0, SolverSettings()).converged.all())
-    sol = solve_game(game, x0, SolverSettings(watchdog_after=10))
+    assert not bool(solve_game(game, x0, MAX_MERIT).converged.all())
+    sol = solve_game(game, x0, SolverSettings(merit="max", watchdog_after=10))
     assert bool(sol.converged.all())
     assert float(sol.residual[0]) < 1e-3
 
@@ -95,7 +98,6 @@ def test_l2_merit_converges_a_game_the_max_merit_stalls():
     # Game 47 of the benchmark's 100 8-agent circle games: with steps that must lower the
     # max-norm residual it stalls near 1 (the negative control); with the l2 merit the
     # LQ steps keep making progress and it reaches the tolerance in the max norm.
-    import pytest
 
     from madg.errors import InvalidValueError
     from madg.solve.benchmark import crossing_benchmark_game
@@ -105,9 +107,9 @@ def test_l2_merit_converges_a_game_the_max_merit_stalls():
     game, x0 = crossing_benchmark_game(agents=8, batch=100, horizon=60, seed=0)
     one = torch.tensor([47])
     game, x0 = game.select(one), x0[one]
-    stalled = solve_game(game, x0, SolverSettings())
+    stalled = solve_game(game, x0, MAX_MERIT)
     assert not bool(stalled.converged.all()) and float(stalled.residual[0]) > 0.1
-    sol = solve_game(game, x0, SolverSettings(merit="l2"))
+    sol = solve_game(game, x0, SolverSettings(merit="l2", watchdog_after=0))
     assert bool(sol.converged.all())
     # Converged means the max norm, whatever the merit.
     y = float(sol.residual[0])
@@ -125,8 +127,36 @@ def test_watchdog_full_step_converges_a_game_the_l2_merit_stalls():
     game, x0 = crossing_benchmark_game(agents=8, batch=78, horizon=60, seed=1)
     one = torch.tensor([77])
     game, x0 = game.select(one), x0[one]
-    stalled = solve_game(game, x0, SolverSettings(merit="l2", max_iterations=20))
+    stalled = solve_game(game, x0, SolverSettings(merit="l2", watchdog_after=0,
+                                                  max_iterations=20))
     assert not bool(stalled.converged.all()) and float(stalled.residual[0]) > 0.1
     sol = solve_game(game, x0, SolverSettings(merit="l2", watchdog_after=3))
     assert bool(sol.converged.all()), (sol.iterations.tolist(), sol.residual.tolist())
     assert float(sol.residual[0]) < 1e-3
+    # The default for 8 agents ("auto") is that setting: the same solution.
+    auto = solve_game(game, x0)
+    assert torch.equal(auto.states, sol.states) and bool(auto.converged.all())
+
+
+def test_auto_merit_resolves_by_agent_count():
+    from madg.errors import InvalidValueError
+
+    two, three = SolverSettings().for_agents(2), SolverSettings().for_agents(3)
+    assert (two.merit, two.watchdog_after) == ("max", 0)
+    assert (three.merit, three.watchdog_after) == ("l2", 3)
+    # Explicit values are kept.
+    assert SolverSettings(merit="l2").for_agents(2).watchdog_after == 0
+    assert SolverSettings(watchdog_after=5).for_agents(8).watchdog_after == 5
+    assert SolverSettings(merit="max").for_agents(8).merit == "max"
+    with pytest.raises(InvalidValueError, match="merit"):
+        SolverSettings(merit="l3")
+
+
+def test_auto_merit_leaves_two_agent_games_unchanged():
+    # Two agents keep the max merit without watchdog steps: bit for bit.
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    game, x0 = crossing_benchmark_game(agents=2, batch=16, horizon=40, seed=3)
+    a = solve_game(game, x0)
+    b = solve_game(game, x0, SolverSettings(merit="max", watchdog_after=0))
+    assert torch.equal(a.states, b.states) and torch.equal(a.controls, b.controls)

@@ -224,6 +224,31 @@ def test_compiled_expansion_matches_torch(
     assert (float(QT0.abs().max()) > 0) == terminal
 
 
+@pytest.mark.parametrize("terminal", [True, False])
+def test_compiled_total_costs_match_torch(terminal: bool) -> None:
+    """Every built-in feature at once, three agents, two of them close (the collision
+    cost live, one pair nearly coincident): the compiled total costs of a trajectory equal
+    :func:`madg.solve.total_costs` (torch) to rounding, terminal costs or none."""
+    from tests.solve.test_approximate import FEATURES, _weights, make_game, random_point
+
+    from madg.solve import total_costs
+    from madg.solve.kernels.features import compiled_total_costs, describe_costs
+
+    gen = torch.Generator().manual_seed(9)
+    feats = [FEATURES[k] for k in sorted(FEATURES)]
+    game = make_game(feats, _weights(len(feats), gen), terminal=terminal)
+    x, u = random_point(gen)
+    x[..., 4:6] = x[..., 0:2] + 0.3
+    x[0, 1, 4:6] = x[0, 1, 0:2] + 1e-3  # nearly coincident agents
+    described = describe_costs(game, x)
+    assert described is not None
+    out = x.new_empty(x.shape[0], game.num_agents)
+    compiled_total_costs(x.numpy(), u.numpy(), described[0], out.numpy(), threads=1)
+    ref = total_costs(game, x, u)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    assert float(ref.abs().min()) > 0
+
+
 def test_compiled_linearization_matches_torch() -> None:
     """A and B of mixed built-in models from the compiled kernel equal the torch
     linearization, the structural pattern covers every nonzero entry, and a non-finite

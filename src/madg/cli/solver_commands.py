@@ -32,9 +32,12 @@ class BenchSolverSettings:
     """Most LQ solves per game."""
     tolerance: float = 1e-3
     """Convergence tolerance on the equilibrium residual (the solver's default)."""
-    watchdog_after: int = 0
-    """Watchdog steps after this many worsening iterations in a row (0: off; see
-    SolverSettings.watchdog_after)."""
+    merit: Literal["auto", "max", "l2"] = "auto"
+    """What a line-search step must lower (SolverSettings.merit; auto: the max residual
+    for two agents, its l2 norm for three or more)."""
+    watchdog_after: int | None = None
+    """Watchdog steps after this many worsening iterations in a row (0: off; default:
+    SolverSettings.watchdog_after's, 3 where the merit is l2 by auto)."""
     threads: int = 0
     """Torch CPU threads (0: torch's default)."""
     json: bool = False
@@ -51,8 +54,8 @@ def bench_solver(s: BenchSolverSettings) -> int:
     from madg.solve.ilq import SolverSettings
 
     for name, low in (("agents", 2), ("batch", 1), ("horizon", 1), ("runs", 1),
-                      ("max_iterations", 1), ("threads", 0)):
-        if getattr(s, name) < low:
+                      ("max_iterations", 1), ("threads", 0), ("watchdog_after", 0)):
+        if getattr(s, name) is not None and getattr(s, name) < low:
             raise InvalidValueError(f"{name} must be >= {low}, got {getattr(s, name)}")
     if not 0 < s.tolerance < math.inf:
         raise InvalidValueError(f"tolerance must be a finite number > 0, got {s.tolerance}")
@@ -68,7 +71,7 @@ def bench_solver(s: BenchSolverSettings) -> int:
         device=s.device,
         dtype=getattr(torch, s.dtype),
         settings=SolverSettings(max_iterations=s.max_iterations, tolerance=s.tolerance,
-                                watchdog_after=s.watchdog_after),
+                                merit=s.merit, watchdog_after=s.watchdog_after),
     )
     if s.json:
         print(json.dumps(res.as_dict()))

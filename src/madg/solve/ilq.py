@@ -217,15 +217,26 @@ def _line_search_round(
         take = force & ~any_ok & (best_res < 10.0 * it.res[games])
         first = torch.where(take, best, first)
         any_ok = any_ok | take
-    if whole and bool(any_ok.all()):  # every game takes its one candidate
+    taken = torch.where(any_ok, first, torch.full_like(first, -1))
+    if whole and (isinstance(csol, kernels.Candidates) or bool(any_ok.all())):
+        # Adopt the candidates' arrays (each fused call allocates its own), putting the
+        # old iterate back into the rows of the few games that keep it, instead of
+        # copying every accepted row ([P | a] alone are 8.6 MB at 500 games).
+        keep = torch.nonzero(~any_ok).flatten()
+        if keep.numel():
+            assert isinstance(csol, kernels.Candidates) and it.Pa is not None
+            xc[keep], uc[keep], csol.Pa[keep] = it.x[keep], it.u[keep], it.Pa[keep]
+            csol.Z[keep], csol.zeta[keep] = it.Z[keep], it.zeta[keep]
+            csol.own_hessian[keep], cres[keep], cmu[keep] = it.own[keep], it.res[keep], it.mu[keep]
+            if cconv is not None and it.conv is not None:
+                cconv[keep] = it.conv[keep]
         it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
         it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
         if cconv is not None:
             it.conv = cconv
         if isinstance(csol, kernels.Candidates):
             it.Pa = csol.Pa
-        return games[:0], first, attempted
-    taken = torch.where(any_ok, first, torch.full_like(first, -1))
+        return games[keep], taken, attempted
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
     it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
@@ -243,7 +254,7 @@ def _line_search_round(
 
 def _watchdog(worse: Tensor, settings: SolverSettings) -> Tensor | None:
     """Games whose forced steps are watchdog steps (``settings.watchdog_after``)."""
-    if settings.watchdog_after <= 0:
+    if not settings.watchdog_after:
         return None
     return worse >= settings.watchdog_after
 
@@ -275,7 +286,7 @@ def solve_game(
     Returns:
         The per-game :class:`GameSolution` with convergence flags and iteration counts.
     """
-    settings = settings or SolverSettings()
+    settings = (settings or SolverSettings()).for_agents(game.num_agents)
     # Inputs that need gradients: implicit differentiation of the equilibrium.
     from madg.solve.implicit import needs_gradient, solve_game_differentiable
 
@@ -434,7 +445,7 @@ def _solve(
             # A watchdog step may be the full step: the forcing round tries it again
             # (the same numbers, rejected again unless forced) so that every path offers
             # a watchdog step the same candidates.
-            again = int(force is not None and settings.watchdog_after > 0)
+            again = int(force is not None and bool(settings.watchdog_after))
             if again:
                 scale = torch.cat([scale.new_ones(1), scale])
             G = scale.numel()
@@ -472,7 +483,8 @@ def _solve(
         value_vectors=zeta[:, 0],
         costs=torch.where(
             failed[:, None],
-            torch.full_like(costs_ := total_costs(game, xbar, ubar), float("inf")),
+            torch.full_like(costs_ := total_costs(game, xbar, ubar) if plan is None
+                            else plan.total_costs(xbar, ubar), float("inf")),
             costs_,
         ),
         converged=converged,

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import torch
@@ -42,12 +42,12 @@ class SolverSettings:
     """Iterations before a game may take extrapolated steps (``max_extrapolation``):
     games that converge in fewer (nearly every two-agent game) keep the plain iteration
     and its numbers."""
-    watchdog_after: int = 0
+    watchdog_after: int | None = None
     """Iterations in a row that worsened the residual (forced steps) after which a game's
     forced steps take the longest step within twice the residual instead of the least
-    worsening one (the shortest, 2^-K, which creeps); 0: off. 10 converges most of the
-    8-agent circle's stalled games, but it also changes some two-agent crossing games'
-    path (within the tolerance), hence off by default."""
+    worsening one (the shortest, 2^-K, which creeps); 0: off; None: 3 where ``merit``
+    "auto" chose "l2", else 0. It converges most of the 8-agent circle's stalled games,
+    but it also changes some two-agent crossing games' path (within the tolerance)."""
     control_regularization: float = 1e-6
     """Added to the diagonal of each agent's own-control cost Hessian."""
     state_regularization: float = 0.0
@@ -62,11 +62,26 @@ class SolverSettings:
     """Tenfold increases of the shift before a game counts as failed."""
     divergence_threshold: float = 1e6
     """A rollout with any |state| above this counts as diverged."""
-    merit: str = "max"
+    merit: str = "auto"
     """What a step must lower to be accepted: ``"max"``, the equilibrium residual
     max_t ||y_t||_inf itself, or ``"l2"``, sqrt(sum_t ||y_t||^2) of the same gradients
     (smoother: the LQ step of a nearly symmetric many-agent game lowers it where the max
-    stalls). Convergence is max_t ||y_t||_inf < tolerance either way."""
+    stalls); ``"auto"``: "max" for games of one or two agents (their solutions as they
+    always were), "l2" with watchdog steps for three or more (the 8-agent circle: 99 %
+    converged against 86 %, in half the time; BENCHMARKS.md). Convergence is
+    max_t ||y_t||_inf < tolerance either way."""
+
+    def for_agents(self, agents: int) -> SolverSettings:
+        """These settings with ``merit="auto"`` and ``watchdog_after=None`` resolved for
+        games of ``agents`` agents."""
+        if self.merit != "auto" and self.watchdog_after is not None:
+            return self
+        auto_l2 = self.merit == "auto" and agents >= 3
+        merit = "l2" if auto_l2 else ("max" if self.merit == "auto" else self.merit)
+        watchdog = self.watchdog_after
+        if watchdog is None:
+            watchdog = 3 if auto_l2 else 0
+        return replace(self, merit=merit, watchdog_after=watchdog)
 
     def __post_init__(self) -> None:
         if not self.max_extrapolation >= 1.0:
@@ -78,7 +93,7 @@ class SolverSettings:
                 raise NonFiniteError(f"SolverSettings.{name} must be finite, got {value}")
         for name in ("max_forced_steps", "max_step_halvings", "max_regularization_increases",
                      "watchdog_after", "extrapolate_after"):
-            if getattr(self, name) < 0:
+            if (getattr(self, name) or 0) < 0:
                 raise InvalidValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.divergence_threshold > 0:
             raise InvalidValueError(
@@ -94,8 +109,8 @@ class SolverSettings:
             raise InvalidValueError("control_regularization must be > 0")
         if self.state_regularization < 0:
             raise InvalidValueError("state_regularization must be >= 0")
-        if self.merit not in ("max", "l2"):
-            raise InvalidValueError(f"merit must be 'max' or 'l2', got {self.merit!r}")
+        if self.merit not in ("auto", "max", "l2"):
+            raise InvalidValueError(f"merit must be 'auto', 'max' or 'l2', got {self.merit!r}")
 
 
 @dataclass(frozen=True)

@@ -259,6 +259,64 @@ def _expand_features_py(
 expand_features = parallel_kernel(_expand_features_py)
 
 
+@numba.njit(cache=True, nogil=True)
+def _feature_costs(X: np.ndarray, U: np.ndarray, t: int, last: bool, loc_int: np.ndarray,
+                   loc_eps: np.ndarray, loc_off: np.ndarray, loc_w: np.ndarray,
+                   pair_int: np.ndarray, pair_flt: np.ndarray, pair_w: np.ndarray,
+                   pair_rad: np.ndarray, terminal: np.ndarray, out: np.ndarray) -> None:
+    """out (N,) += each agent's cost at step t of one game (the values whose derivatives
+    :func:`add_features` adds; at the final step only the state features of agents with
+    terminal costs)."""
+    n = X.shape[1]
+    for f in range(loc_int.shape[0]):
+        i, code, k = loc_int[f, 0], loc_int[f, 1], loc_int[f, 2]
+        has_u = False
+        for j in range(k):
+            if loc_int[f, 3 + j] >= n:
+                has_u = True
+        if last and (has_u or not terminal[i]):
+            continue
+        s2 = 0.0
+        for j in range(k):
+            c = loc_int[f, 3 + j]
+            d = (U[t, c - n] if c >= n else X[t, c]) - loc_off[t, f, j]
+            s2 += d * d
+        out[i] += loc_w[f] * (s2 if code == SQUARED else np.sqrt(s2 + loc_eps[f]))
+    for p in range(pair_int.shape[0]):
+        i, code, p0, J = pair_int[p, 0], pair_int[p, 1], pair_int[p, 2], pair_int[p, 3]
+        if last and not terminal[i]:
+            continue
+        v = 0.0
+        for q in range(J):
+            o = pair_int[p, 4 + q]
+            dx = X[t, p0] - X[t, o]
+            dy = X[t, p0 + 1] - X[t, o + 1]
+            r = np.sqrt(dx * dx + dy * dy + 1e-12)
+            if code == INVERSE_DISTANCE:
+                v += 1.0 / (r + pair_flt[p, 0])
+            else:
+                base = max(pair_flt[p, 1] * (r - 2.0 * pair_rad[p]) + 1.0, 1e-3)
+                v += base ** (-pair_flt[p, 2])
+        out[i] += pair_w[p] * v
+
+
+def _total_costs_py(X: np.ndarray, U: np.ndarray, costs: tuple[np.ndarray, ...],
+                    out: np.ndarray) -> None:
+    """out (B, N) <- each agent's total cost along X (B, T+1, n), U (B, T, M) of the
+    games of the description ``costs`` (:func:`describe_costs`)."""
+    loc_int, loc_eps, loc_off, loc_w, pair_int, pair_flt, pair_w, pair_rad, terminal = costs
+    T = U.shape[1]
+    for b in numba.prange(X.shape[0]):
+        for i in range(out.shape[1]):
+            out[b, i] = 0.0
+        for t in range(T + 1):
+            _feature_costs(X[b], U[b], t, t == T, loc_int, loc_eps, loc_off[b], loc_w[b],
+                           pair_int, pair_flt, pair_w[b], pair_rad[b], terminal, out[b])
+
+
+compiled_total_costs = parallel_kernel(_total_costs_py)
+
+
 def finite_stage(flat: Tensor, rows: np.ndarray) -> Tensor | None:
     """(b,) whether the rows ``rows`` of the stage storage flat (T, K, b) are finite in
     each game; None where the kernels do not serve the tensor."""

@@ -30,7 +30,12 @@ import torch
 from torch import Tensor
 
 from madg.solve.kernels.dynamics import DOUBLE_INTEGRATOR, builtin_dynamics, step_agents
-from madg.solve.kernels.features import add_game_features, describe_costs, feature_work
+from madg.solve.kernels.features import (
+    add_game_features,
+    compiled_total_costs,
+    describe_costs,
+    feature_work,
+)
 from madg.solve.kernels.lq_pass import LANES, sparse_columns
 from madg.solve.kernels.lq_step import lq_step, step_workspace, store_values
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
@@ -328,6 +333,14 @@ class FusedPlan:
             return None
         return FusedPlan(game, x0, models, described, convexify, control_floor, divergence,
                          max_increases)
+
+    def total_costs(self, x: Tensor, u: Tensor) -> Tensor:
+        """Each agent's total cost (B, N) along x (B, T+1, n), u (B, T, M) of the plan's
+        games: :func:`madg.solve.solution.total_costs`, compiled."""
+        out = x.new_empty(x.shape[0], self.shape[2])
+        compiled_total_costs(x.contiguous().numpy(), u.contiguous().numpy(), self.costs,
+                             out.numpy(), threads=thread_count())
+        return out
 
     def _call(self, xbar: Tensor, ubar: Tensor, Pa: Tensor, index: Tensor, alpha: Tensor,
               mu: Tensor, replay: bool) -> tuple[Tensor, ...]:
