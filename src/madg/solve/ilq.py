@@ -219,9 +219,8 @@ def _line_search_round(
         any_ok = any_ok | take
     taken = torch.where(any_ok, first, torch.full_like(first, -1))
     if whole and (isinstance(csol, kernels.Candidates) or bool(any_ok.all())):
-        # Adopt the candidates' arrays (each fused call allocates its own), putting the
-        # old iterate back into the rows of the few games that keep it, instead of
-        # copying every accepted row ([P | a] alone are 8.6 MB at 500 games).
+        # Adopt the candidates' fresh arrays, the old iterate put back into the rows of the
+        # few games that keep it (not a copy of every accepted row: [P | a] is 8.6 MB).
         keep = torch.nonzero(~any_ok).flatten()
         if keep.numel():
             assert isinstance(csol, kernels.Candidates) and it.Pa is not None
@@ -239,16 +238,22 @@ def _line_search_round(
         return games[keep], taken, attempted
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
-    it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
+    # One candidate per game, all taken: the candidates' rows are the accepted ones.
+    every = group == 1 and acc.numel() == games.numel()
+
+    def rows(t: Tensor) -> Tensor:
+        return t if every else t[acc]
+
+    it.x[tgt], it.u[tgt] = rows(xc), rows(uc)
     if isinstance(csol, kernels.Candidates) and it.Pa is not None:
-        it.Pa[tgt] = csol.Pa[acc]  # P and a are its views
+        it.Pa[tgt] = rows(csol.Pa)  # P and a are its views
     else:
-        it.P[tgt], it.a[tgt] = csol.P[acc], csol.a[acc]
-    it.Z[tgt] = csol.Z[acc]
-    it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
-    it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
+        it.P[tgt], it.a[tgt] = rows(csol.P), rows(csol.a)
+    it.Z[tgt] = rows(csol.Z)
+    it.zeta[tgt], it.own[tgt] = rows(csol.zeta), rows(csol.own_hessian)
+    it.res[tgt], it.mu[tgt] = rows(cres), rows(cmu)
     if it.conv is not None and cconv is not None:
-        it.conv[tgt] = cconv[acc]
+        it.conv[tgt] = rows(cconv)
     return games[~any_ok], taken, attempted
 
 
