@@ -7,7 +7,7 @@ import torch
 
 from madg.game.costs import Cost
 from madg.game.dynamics import Dynamics
-from madg.learn.learned_cost import LearnedCost, LearnedDynamics, learned_game
+from madg.learn.learned_cost import LearnedCost, ModelDynamics, learned_game
 from madg.solve import SolverSettings, solve_game
 
 
@@ -24,7 +24,7 @@ def _setup(trained_run, B: int = 3):  # type: ignore[no-untyped-def]
 def test_learned_components_satisfy_the_protocols(trained_run) -> None:  # type: ignore[no-untyped-def]
     model, emb, x0 = _setup(trained_run)
     cost = LearnedCost(model, 0)
-    dyn = LearnedDynamics(model)
+    dyn = ModelDynamics(model)
     assert isinstance(cost, Cost) and isinstance(dyn, Dynamics)
     t = torch.zeros(3, dtype=torch.float64)
     u = torch.randn(3, 4, dtype=torch.float64)

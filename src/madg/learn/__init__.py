@@ -13,7 +13,8 @@ Entry points: ``from madg.learn.train import train`` and
 from madg.learn.adapt import Adaptation, fit_embeddings, predict, prediction_errors
 from madg.learn.checkpoint import Run, load_checkpoint, load_run, model_from_checkpoint
 from madg.learn.config import TERMS, LossConfig, ModelConfig, TrainConfig, merge
-from madg.learn.learned_cost import LearnedCost, LearnedDynamics, learned_game
+from madg.learn.game_dynamics import LearnedDynamics
+from madg.learn.learned_cost import LearnedCost, ModelDynamics, learned_game
 from madg.learn.losses import (
     LossOutput,
     acceleration_loss,
@@ -39,6 +40,7 @@ __all__ = [
     "JointPolicy",
     "LearnedCost",
     "LearnedDynamics",
+    "ModelDynamics",
     "LossConfig",
     "LossOutput",
     "MADGModel",

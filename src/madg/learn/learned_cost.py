@@ -3,7 +3,7 @@
 :class:`LearnedCost` makes the trained CostNet, with an agent's embedding as its
 private parameter ``params["embedding"]`` (S, d), a madg ``Cost``:
 ``(x (S, n) joint, u (S, M) joint or None, t (S,), params) -> (S,)``.
-:class:`LearnedDynamics` makes the model's dynamics (DynamicsNet, or the known model
+:class:`ModelDynamics` makes the model's dynamics (DynamicsNet, or the known model
 it was trained with) a madg ``Dynamics``: ``state_dim``, ``control_dim``,
 ``__call__(x (S, n_i), u (S, m_i))``. Both convert to the network's dtype and back, so
 they run inside the float64 solver; :func:`learned_game` assembles a whole game.
@@ -65,7 +65,7 @@ class LearnedCost:
         return model.cost(ctx, model.norm_control(ui)).to(x.dtype)
 
 
-class LearnedDynamics:
+class ModelDynamics:
     """The model's per-agent dynamics as a madg Dynamics (shared by all agents)."""
 
     def __init__(self, model: MADGModel) -> None:
@@ -109,7 +109,7 @@ def learned_game(
 
     B, N, _ = embeddings.shape
     if dynamics == "model":
-        dyn = LearnedDynamics(model)
+        dyn = ModelDynamics(model)
     elif dynamics == "known":
         known = known_dynamics(model.spec.dynamics, model.spec.dt)
         if known is None:
