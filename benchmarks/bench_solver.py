@@ -9,8 +9,9 @@ Usage:
     .venv/bin/python benchmarks/bench_solver.py [--quick] [--threads 1] [--runs 5]
         [--agents 8] [--merit l2] [--watchdog-after 3]
 
-(``--merit l2 --watchdog-after 3`` are the settings docs/solver.md recommends for many
-agents: 99 % of the 8-agent circle games converge with them.)
+(The defaults are the solver's: ``merit="auto"``, the max merit for two agents and the
+l2 merit with watchdog steps after 3 for three or more; ``--merit max --watchdog-after
+0`` gives the solver as it was before the ninth session.)
 """
 
 from __future__ import annotations
@@ -39,9 +40,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: default)")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--agents", type=int, nargs="*", default=None, help="only these counts")
-    ap.add_argument("--merit", choices=("max", "l2"), default="max",
+    ap.add_argument("--merit", choices=("auto", "max", "l2"), default="auto",
                     help="SolverSettings.merit (the line search's merit)")
-    ap.add_argument("--watchdog-after", type=int, default=0, help="SolverSettings.watchdog_after")
+    ap.add_argument("--watchdog-after", type=int, default=None,
+                    help="SolverSettings.watchdog_after (default: the solver's)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the random games")
     args = ap.parse_args()
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -51,7 +54,8 @@ def main() -> None:
         batch = min(cfg["batch"], 20) if args.quick else cfg["batch"]
         settings = SolverSettings(merit=args.merit, watchdog_after=args.watchdog_after)
         res = run_solver_benchmark(agents=cfg["agents"], batch=batch, horizon=60,
-                                   runs=2 if args.quick else args.runs, settings=settings)
+                                   runs=2 if args.quick else args.runs, seed=args.seed,
+                                   settings=settings)
         row = res.as_dict()
         row["merit"], row["watchdog_after"] = args.merit, args.watchdog_after
         row["load_average_1min"] = round(os.getloadavg()[0], 2)

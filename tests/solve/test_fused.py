@@ -84,12 +84,16 @@ def test_solve_game_is_the_same_without_the_fused_path(monkeypatch: pytest.Monke
         assert torch.equal(getattr(fast, name), getattr(ref, name)), name
 
 
-def test_fused_parallel_build_equals_the_serial_one() -> None:
+@pytest.mark.parametrize("agents", [2, 3])
+def test_fused_parallel_build_equals_the_serial_one(agents: int) -> None:
+    # 70 games: two blocks of 64 (the second overlapping the first); from three agents
+    # the parallel build splits the rounds of few candidates into one narrower block per
+    # thread, which must not change a lane's numbers either.
     import numba
 
     if numba.config.NUMBA_NUM_THREADS < 2:  # type: ignore[attr-defined]
         pytest.skip("numba has one thread")
-    game, x0 = crossing_benchmark_game(2, 70, horizon=20, seed=4)  # two blocks of 64
+    game, x0 = crossing_benchmark_game(agents, 70, horizon=20, seed=4)
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)

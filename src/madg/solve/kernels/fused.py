@@ -353,14 +353,19 @@ class FusedPlan:
         res, ss = x0.new_empty(K), x0.new_empty(K)
         ok = torch.empty(K, dtype=torch.bool)
         bad = torch.empty(K, dtype=torch.bool)
+        threads = thread_count()
+        # Fewer candidates than full blocks for every thread, three or more agents: one
+        # narrower block a thread (a lane's numbers do not depend on its block's width).
+        # 4 agents, 500 games, 2 threads: 11 % faster; 2 agents: 5 % slower, so not there.
+        lanes = LANES if threads <= 1 or N < 3 else min(LANES, max(1, -(-K // threads)))
         evaluate_candidates(
             x0.numpy(), xbar.numpy(), ubar.numpy(), Pa.numpy(),
             index.numpy(), alpha.contiguous().numpy(), mu.contiguous().numpy(),
             *self.models, self.costs, self.convexify, self.c_ptr, self.c_idx, *self.dyn,
-            self.owner, self.ctrl_start, self.control_floor, self.divergence, replay, LANES,
+            self.owner, self.ctrl_start, self.control_floor, self.divergence, replay, lanes,
             xs.numpy(), us.numpy(), sol.numpy(), own.numpy(), V0.numpy(), res.numpy(),
             ss.numpy(), ok.numpy(), bad.numpy(),
-            threads=thread_count(),
+            threads=threads,
         )
         return xs, us, sol, own, V0, res, ss, ok, bad
 
