@@ -40,6 +40,15 @@ def finite_rows(flat: np.ndarray, rows: np.ndarray) -> np.ndarray:
 
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _offset(X: np.ndarray, t: int, p0: int, o: int) -> tuple[float, float, float]:
+    """The offset (dx, dy) of the positions at coordinates p0 and o of X[t] and its
+    length r (floored at 1e-6, so a pair's derivatives stay finite at coincidence)."""
+    dx = X[t, p0] - X[t, o]
+    dy = X[t, p0 + 1] - X[t, o + 1]
+    return dx, dy, np.sqrt(dx * dx + dy * dy + 1e-12)
+
+
 @numba.njit(cache=True, nogil=True)
 def add_features(
     X: np.ndarray,
@@ -123,9 +132,7 @@ def add_features(
         w = pair_w[p]
         for q in range(J):
             o = pair_int[p, 4 + q]
-            dx = X[t, p0] - X[t, o]
-            dy = X[t, p0 + 1] - X[t, o + 1]
-            r = np.sqrt(dx * dx + dy * dy + 1e-12)
+            dx, dy, r = _offset(X, t, p0, o)
             if code == INVERSE_DISTANCE:
                 iv = 1.0 / (r + pair_flt[p, 0])
                 f1 = -iv * iv
@@ -288,10 +295,7 @@ def _feature_costs(X: np.ndarray, U: np.ndarray, t: int, last: bool, loc_int: np
             continue
         v = 0.0
         for q in range(J):
-            o = pair_int[p, 4 + q]
-            dx = X[t, p0] - X[t, o]
-            dy = X[t, p0 + 1] - X[t, o + 1]
-            r = np.sqrt(dx * dx + dy * dy + 1e-12)
+            r = _offset(X, t, p0, pair_int[p, 4 + q])[2]
             if code == INVERSE_DISTANCE:
                 v += 1.0 / (r + pair_flt[p, 0])
             else:
