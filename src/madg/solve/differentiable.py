@@ -37,7 +37,7 @@ from torch import Tensor
 from madg.game.game import Game
 from madg.solve.ilq import SolverSettings
 from madg.solve.lq import LQGame, LQSolution, homogeneous_stage, solve_lq_game
-from madg.solve.regularize import project_psd2
+from madg.solve.regularize import PSDClip, project_psd2
 
 
 def _closed_form_cost(cost: object) -> bool:
@@ -104,7 +104,7 @@ def _jacobian(f: Callable[[Tensor], Tensor], z: Tensor) -> Tensor:
 def project_psd(h: Tensor) -> Tensor:
     """Eigenvalue clip of symmetric matrices (..., d, d) at 0 where they are indefinite
     (the forward solver's test: a Cholesky shifted by 1e-9 (1 + max |diag|) fails), left
-    untouched elsewhere; differentiable (eigh) where it clips."""
+    untouched elsewhere; differentiable where it clips (:class:`PSDClip`)."""
     d = h.shape[-1]
     flat = h.reshape(-1, d, d)
     eye = torch.eye(d, dtype=h.dtype, device=h.device)
@@ -114,8 +114,7 @@ def project_psd(h: Tensor) -> Tensor:
         bad = torch.nonzero(info != 0).flatten()
     if bad.numel() == 0:
         return h
-    w, V = torch.linalg.eigh(flat.index_select(0, bad))
-    fixed = (V * w.clamp(min=0.0).unsqueeze(-2)) @ V.transpose(-1, -2)
+    fixed = PSDClip.apply(flat.index_select(0, bad))  # a gradient finite where eigh's is not
     return flat.index_copy(0, bad, fixed).reshape(h.shape)
 
 

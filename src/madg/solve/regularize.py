@@ -23,6 +23,36 @@ def project_psd2(h: Tensor) -> Tensor:
     return torch.where((lo >= 0)[..., None, None], h, out)
 
 
+class PSDClip(torch.autograd.Function):
+    """A_+ = V max(L, 0) V' of symmetric matrices A = V L V' (..., d, d), with the
+    derivative of a matrix function (Daleckii-Krein): dA_+ = V (F o (V' dA V)) V', F_ij
+    the divided difference (f(l_i) - f(l_j)) / (l_i - l_j) of f = max(., 0), and f' (1
+    above 0, else 0) where l_i = l_j. Autograd through ``eigh`` instead differentiates
+    the eigenvectors, 1 / (l_i - l_j): NaN for the repeated eigenvalues of any cost that
+    ignores some coordinates (a pairwise cost's Hessian over the other agents'
+    velocities is zero), where A_+ itself is smooth."""
+
+    @staticmethod
+    def forward(ctx: torch.autograd.function.FunctionCtx, a: Tensor) -> Tensor:
+        w, V = torch.linalg.eigh(a)
+        ctx.save_for_backward(w, V)
+        return (V * w.clamp(min=0.0).unsqueeze(-2)) @ V.transpose(-1, -2)
+
+    @staticmethod
+    def backward(ctx: torch.autograd.function.FunctionCtx, g: Tensor) -> Tensor:
+        w, V = ctx.saved_tensors  # type: ignore[attr-defined]
+        f = w.clamp(min=0.0)
+        dw = w.unsqueeze(-1) - w.unsqueeze(-2)
+        scale = 1.0 + w.abs().amax(-1, keepdim=True).unsqueeze(-1)
+        close = dw.abs() <= 1e-12 * scale
+        slope = (w > 0).to(w.dtype)
+        F = torch.where(close, 0.5 * (slope.unsqueeze(-1) + slope.unsqueeze(-2)),
+                        (f.unsqueeze(-1) - f.unsqueeze(-2)) / torch.where(close, 1.0, dw))
+        Vt = V.transpose(-1, -2)
+        gs = 0.5 * (g + g.transpose(-1, -2))
+        return V @ (F * (Vt @ gs @ V)) @ Vt
+
+
 def project_psd(M_: Tensor, floor: float) -> Tensor:
     """Eigenvalue-clip symmetric matrices (..., d, d) to >= floor, only where needed."""
     d = M_.shape[-1]
