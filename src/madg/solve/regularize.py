@@ -27,10 +27,11 @@ class PSDClip(torch.autograd.Function):
     """A_+ = V max(L, 0) V' of symmetric matrices A = V L V' (..., d, d), with the
     derivative of a matrix function (Daleckii-Krein): dA_+ = V (F o (V' dA V)) V', F_ij
     the divided difference (f(l_i) - f(l_j)) / (l_i - l_j) of f = max(., 0), and f' (1
-    above 0, else 0) where l_i = l_j. Autograd through ``eigh`` instead differentiates
-    the eigenvectors, 1 / (l_i - l_j): NaN for the repeated eigenvalues of any cost that
-    ignores some coordinates (a pairwise cost's Hessian over the other agents'
-    velocities is zero), where A_+ itself is smooth."""
+    above 0, else 0: at an eigenvalue of exactly 0, a kink, the side below) where
+    l_i = l_j. Exact wherever no eigenvalue is 0, repeated or not. Autograd through
+    ``eigh`` instead differentiates the eigenvectors, 1 / (l_i - l_j): NaN for the
+    repeated eigenvalues of any cost that ignores some coordinates (a pairwise cost's
+    Hessian over the other agents' velocities is zero)."""
 
     @staticmethod
     def forward(ctx: torch.autograd.function.FunctionCtx, a: Tensor) -> Tensor:
