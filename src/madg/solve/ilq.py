@@ -281,17 +281,13 @@ def solve_game(
 ) -> GameSolution:
     """Solve a batch of games for their entropic cost equilibria.
 
-    Args:
-        game: the game; its params are batch-first with batch B (or 1, shared).
-        x0: (B, n) initial joint states (or (n,) for one game).
-        settings: solver settings (defaults: :class:`SolverSettings`).
-        warm_start: a previous solution (its feedback policy is rolled out from x0) or
-            nominal controls (B, T, M); default zero controls.
-
-    Returns:
-        The per-game :class:`GameSolution` with convergence flags and iteration counts.
-    """
-    settings = (settings or SolverSettings()).for_agents(game.num_agents)
+    ``game``'s params are batch-first with batch B (or 1, shared); x0 (B, n) (or (n,)
+    for one game); ``settings`` default to :class:`SolverSettings` (under its default
+    merit, stalled games of one or two agents are retried: :mod:`madg.solve.retry`);
+    ``warm_start``: a previous solution (its feedback policy is rolled out from x0) or
+    nominal controls (B, T, M), default zero controls. Returns the per-game
+    :class:`GameSolution` with convergence flags and iteration counts."""
+    settings = (given := settings or SolverSettings()).for_agents(game.num_agents)
     # Inputs that need gradients: implicit differentiation of the equilibrium.
     from madg.solve.implicit import needs_gradient, solve_game_differentiable
 
@@ -299,7 +295,11 @@ def solve_game(
         return solve_game_differentiable(game, x0, settings, warm_start)
     # One thread count for every kernel call of this solve (torch's at its start).
     with kernels.threads(torch.get_num_threads()):
-        return _solve(game, x0, settings, warm_start)
+        sol = _solve(game, x0, settings, warm_start)
+        if given.merit == "auto" and given.watchdog_after is None and not settings.watchdog_after:
+            from madg.solve.retry import retry_stalled
+            sol = retry_stalled(game, x0, settings, warm_start, sol)
+    return sol
 
 
 def _solve(

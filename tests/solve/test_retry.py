@@ -1,0 +1,49 @@
+"""The default solver's second chance for stalled games of two agents
+(:mod:`madg.solve.retry`): a crossing game solved from its state at step 20 stalls with
+the max merit alone (the negative control) and converges to the data's path with the
+retry's watchdog steps; games that converge are left bit for bit as they were."""
+
+from __future__ import annotations
+
+import torch
+
+from madg.data.generate import GenerateSettings, generate
+from madg.data.scenarios import data_game
+from madg.evaluate.baselines.oracle import joint_states, window_game
+from madg.solve import SolverSettings, solve_game
+
+NO_RETRY = SolverSettings(merit="max", watchdog_after=0)
+"""The default's merit, explicit: no retry."""
+
+
+def _from_step_20(episodes: list[int]):
+    # Episode 87 of the crossing (seed 0) is the same in a 90-episode set as in the
+    # study's 500: a stall of the oracle at k = 20 in `madg run --full`.
+    data = generate(GenerateSettings(scenario="crossing", episodes=90, seed=0))
+    e = torch.tensor(episodes)
+    game = window_game(data_game(data, e), 20, data.horizon - 20)
+    return game, joint_states(data.states[e, 20]), data.states[e, 21:]
+
+
+def test_a_stalled_two_agent_game_is_retried_with_watchdog_steps() -> None:
+    game, x, truth = _from_step_20([87])
+    stalled = solve_game(game, x, NO_RETRY)
+    assert not bool(stalled.converged.all()) and float(stalled.residual[0]) > 1.0
+    sol = solve_game(game, x)
+    assert bool(sol.converged.all()) and float(sol.residual[0]) < 1e-3
+    assert int(sol.iterations[0]) > int(stalled.iterations[0])  # both solves counted
+    path = sol.states[:, 1:].reshape(1, -1, 2, 4)[..., :2]
+    ade = float((path - truth[..., :2]).norm(dim=-1).mean())
+    off = float((stalled.states[:, 1:].reshape(1, -1, 2, 4)[..., :2] - truth[..., :2])
+                .norm(dim=-1).mean())
+    assert ade < 0.1 < 1.0 < off
+
+
+def test_the_retry_leaves_converged_games_as_they_were() -> None:
+    game, x, _ = _from_step_20([3, 87, 5])
+    both = solve_game(game, x)
+    alone = solve_game(game, x, NO_RETRY)
+    assert bool(both.converged.all()) and not bool(alone.converged[1])
+    for g in (0, 2):
+        assert torch.equal(both.states[g], alone.states[g])
+        assert torch.equal(both.gains[g], alone.gains[g])
