@@ -217,43 +217,27 @@ def _line_search_round(
         take = force & ~any_ok & (best_res < 10.0 * it.res[games])
         first = torch.where(take, best, first)
         any_ok = any_ok | take
-    taken = torch.where(any_ok, first, torch.full_like(first, -1))
-    if whole and (isinstance(csol, kernels.Candidates) or bool(any_ok.all())):
-        # Adopt the candidates' fresh arrays, the old iterate put back into the rows of the
-        # few games that keep it (not a copy of every accepted row: [P | a] is 8.6 MB).
-        keep = torch.nonzero(~any_ok).flatten()
-        if keep.numel():
-            assert isinstance(csol, kernels.Candidates) and it.Pa is not None
-            xc[keep], uc[keep], csol.Pa[keep] = it.x[keep], it.u[keep], it.Pa[keep]
-            csol.Z[keep], csol.zeta[keep] = it.Z[keep], it.zeta[keep]
-            csol.own_hessian[keep], cres[keep], cmu[keep] = it.own[keep], it.res[keep], it.mu[keep]
-            if cconv is not None and it.conv is not None:
-                cconv[keep] = it.conv[keep]
+    if whole and bool(any_ok.all()):  # every game takes its one candidate
         it.x, it.u, it.P, it.a, it.Z = xc, uc, csol.P, csol.a, csol.Z
         it.zeta, it.own, it.res, it.mu = csol.zeta, csol.own_hessian, cres, cmu
         if cconv is not None:
             it.conv = cconv
         if isinstance(csol, kernels.Candidates):
             it.Pa = csol.Pa
-        return games[keep], taken, attempted
+        return games[:0], first, attempted
+    taken = torch.where(any_ok, first, torch.full_like(first, -1))
     pick = torch.arange(games.numel(), device=idx.device) * group + first
     acc, tgt = pick[any_ok], games[any_ok]
-    # One candidate per game, all taken: the candidates' rows are the accepted ones.
-    every = group == 1 and acc.numel() == games.numel()
-
-    def rows(t: Tensor) -> Tensor:
-        return t if every else t[acc]
-
-    it.x[tgt], it.u[tgt] = rows(xc), rows(uc)
+    it.x[tgt], it.u[tgt] = xc[acc], uc[acc]
     if isinstance(csol, kernels.Candidates) and it.Pa is not None:
-        it.Pa[tgt] = rows(csol.Pa)  # P and a are its views
+        it.Pa[tgt] = csol.Pa[acc]  # P and a are its views
     else:
-        it.P[tgt], it.a[tgt] = rows(csol.P), rows(csol.a)
-    it.Z[tgt] = rows(csol.Z)
-    it.zeta[tgt], it.own[tgt] = rows(csol.zeta), rows(csol.own_hessian)
-    it.res[tgt], it.mu[tgt] = rows(cres), rows(cmu)
+        it.P[tgt], it.a[tgt] = csol.P[acc], csol.a[acc]
+    it.Z[tgt] = csol.Z[acc]
+    it.zeta[tgt], it.own[tgt] = csol.zeta[acc], csol.own_hessian[acc]
+    it.res[tgt], it.mu[tgt] = cres[acc], cmu[acc]
     if it.conv is not None and cconv is not None:
-        it.conv[tgt] = rows(cconv)
+        it.conv[tgt] = cconv[acc]
     return games[~any_ok], taken, attempted
 
 
@@ -281,13 +265,19 @@ def solve_game(
 ) -> GameSolution:
     """Solve a batch of games for their entropic cost equilibria.
 
-    ``game``'s params are batch-first with batch B (or 1, shared); x0 (B, n) (or (n,)
-    for one game); ``settings`` default to :class:`SolverSettings` (under its default
-    merit, stalled games of one or two agents are retried: :mod:`madg.solve.retry`);
-    ``warm_start``: a previous solution (its feedback policy is rolled out from x0) or
-    nominal controls (B, T, M), default zero controls. Returns the per-game
-    :class:`GameSolution` with convergence flags and iteration counts."""
-    settings = (given := settings or SolverSettings()).for_agents(game.num_agents)
+    Args:
+        game: the game; its params are batch-first with batch B (or 1, shared).
+        x0: (B, n) initial joint states (or (n,) for one game).
+        settings: solver settings (defaults: :class:`SolverSettings`; under its default
+            merit, stalled games of one or two agents are retried: :mod:`madg.solve.retry`).
+        warm_start: a previous solution (its feedback policy is rolled out from x0) or
+            nominal controls (B, T, M); default zero controls.
+
+    Returns:
+        The per-game :class:`GameSolution` with convergence flags and iteration counts.
+    """
+    given = settings or SolverSettings()
+    settings = given.for_agents(game.num_agents)
     # Inputs that need gradients: implicit differentiation of the equilibrium.
     from madg.solve.implicit import needs_gradient, solve_game_differentiable
 
@@ -298,6 +288,7 @@ def solve_game(
         sol = _solve(game, x0, settings, warm_start)
         if given.merit == "auto" and given.watchdog_after is None and not settings.watchdog_after:
             from madg.solve.retry import retry_stalled
+
             sol = retry_stalled(game, x0, settings, warm_start, sol)
     return sol
 
