@@ -67,7 +67,8 @@ def test_extrapolation_converges_the_eight_agent_circle_to_the_same_equilibrium(
     from madg.solve.benchmark import crossing_benchmark_game
 
     game, x0 = crossing_benchmark_game(agents=8, batch=1, horizon=60, seed=0)
-    plain = solve_game(game, x0, SolverSettings(max_extrapolation=1.0))
+    # (watchdog_after explicit, as auto resolves it: no continuation of unconverged games)
+    plain = solve_game(game, x0, SolverSettings(max_extrapolation=1.0, watchdog_after=3))
     assert not bool(plain.converged.all())
     fast = solve_game(game, x0, SolverSettings())
     assert bool(fast.converged.all())

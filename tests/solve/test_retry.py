@@ -1,7 +1,8 @@
-"""The default solver's second chance for stalled games of two agents
+"""The default solver's second chance for unconverged games
 (:mod:`madg.solve.retry`): a crossing game solved from its state at step 20 stalls with
 the max merit alone (the negative control) and converges to the data's path with the
-retry's watchdog steps; games that converge are left bit for bit as they were."""
+retry's watchdog steps; an 8-agent game at the iteration cap converges when it goes on
+from its last iterate; games that converge are left bit for bit as they were."""
 
 from __future__ import annotations
 
@@ -47,3 +48,22 @@ def test_the_retry_leaves_converged_games_as_they_were() -> None:
     for g in (0, 2):
         assert torch.equal(both.states[g], alone.states[g])
         assert torch.equal(both.gains[g], alone.gains[g])
+
+
+def test_unconverged_many_agent_games_continue_from_their_last_iterate() -> None:
+    # Game 33 of the 8-agent benchmark circle (seed 1) is at residual 0.04 after the 50
+    # iterations; game 0 converges in them. (A game's solve does not depend on its batch.)
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    game, x0 = crossing_benchmark_game(8, 100, 60, 1, "cpu", torch.float64)
+    e = torch.tensor([0, 33])
+    game, x0 = game.select(e), x0[e]
+    capped = solve_game(game, x0, SolverSettings(watchdog_after=3))  # explicit: no retry
+    assert bool(capped.converged[0]) and not bool(capped.converged[1])
+    assert int(capped.iterations[1]) == 50
+    sol = solve_game(game, x0)
+    assert bool(sol.converged.all())
+    assert int(sol.iterations[1]) > 50  # both solves counted
+    assert torch.equal(sol.states[0], capped.states[0])
+    assert torch.equal(sol.gains[0], capped.gains[0])
+    assert float(sol.residual[1]) < 1e-3 < float(capped.residual[1])

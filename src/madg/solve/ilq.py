@@ -269,7 +269,7 @@ def solve_game(
         game: the game; its params are batch-first with batch B (or 1, shared).
         x0: (B, n) initial joint states (or (n,) for one game).
         settings: solver settings (defaults: :class:`SolverSettings`; under its default
-            merit, stalled games of one or two agents are retried: :mod:`madg.solve.retry`).
+            merit, games that end unconverged are retried: :mod:`madg.solve.retry`).
         warm_start: a previous solution (its feedback policy is rolled out from x0) or
             nominal controls (B, T, M); default zero controls.
 
@@ -286,7 +286,7 @@ def solve_game(
     # One thread count for every kernel call of this solve (torch's at its start).
     with kernels.threads(torch.get_num_threads()):
         sol = _solve(game, x0, settings, warm_start)
-        if given.merit == "auto" and given.watchdog_after is None and not settings.watchdog_after:
+        if given.merit == "auto" and given.watchdog_after is None:
             from madg.solve.retry import retry_stalled
 
             sol = retry_stalled(game, x0, settings, warm_start, sol)
