@@ -124,6 +124,28 @@ def _float_ids(w: Path, a: dict[str, Path]) -> None:
     _npz(w, a["npz"], "in.npz", agent_ids=np.tile(np.array([0.2, 0.7])[:N], (E, 1)))
 
 
+def _huge_states(w: Path, a: dict[str, Path]) -> None:
+    # Finite, but squared distances overflow: the statistics printed inf and NaN.
+    with np.load(a["npz"]) as z:
+        states = z["states"] * 1e200
+    _npz(w, a["npz"], "in.npz", states=states)
+
+
+def _positions_tiny_dt(w: Path, a: dict[str, Path]) -> None:
+    # Finite positions whose derived velocities overflow: was "states contain NaN or inf".
+    with np.load(a["npz"]) as z:
+        pos = z["states"][..., :2]
+    _npz(w, a["npz"], "in.npz", states=None, controls=None, positions=pos, dt=1e-320)
+
+
+def _huge_demo_data(w: Path, a: dict[str, Path]) -> None:
+    import h5py
+
+    rows = np.random.default_rng(0).normal(size=(20, 6, 3)) * 1e200
+    with h5py.File(w / "demo.h5", "w") as f:
+        f.create_dataset("demo_data", data=rows)
+
+
 def _nan_params(w: Path, a: dict[str, Path]) -> None:
     import h5py
 
@@ -223,6 +245,12 @@ CASES = [
     Case("import-npz-float-ids", ("import", "{w}/in.npz", "--out", "{w}/i.h5"), "integers",
          _float_ids),
     Case("info-nan-params", ("info", "{w}/nan.h5"), "NaN", _nan_params),
+    Case("import-npz-huge-states", ("import", "{w}/in.npz", "--out", "{w}/i.h5"),
+         "'states' reach 4.42e+200", _huge_states),
+    Case("import-npz-velocity-overflow", ("import", "{w}/in.npz", "--out", "{w}/i.h5"),
+         "velocities derived from 'positions'", _positions_tiny_dt),
+    Case("import-demo-data-huge", ("import", "{w}/demo.h5", "--out", "{w}/i.h5"),
+         "demo.h5: states reach", _huge_demo_data),
     # --options
     Case("options-null", (*GEN, "--options", '{"path_length": null}', "--out", "{w}/x.h5"),
          "path_length"),

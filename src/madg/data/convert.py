@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from madg.data.dataset import Dataset
+from madg.data.dataset import MAX_MAGNITUDE, Dataset, check_magnitude
 from madg.data.generate import split_assignment, with_stats
 from madg.data.io import HDF5_SIGNATURE, atomic_path, open_hdf5
 from madg.data.stats import zero_control_rollout
@@ -121,19 +121,22 @@ def import_demo_data(
         w = torch.tensor(MAXENT_MADG_WEIGHTS[N], dtype=torch.float64)
         params["weights"] = w.expand(E, N, 3).clone()
         names = MAXENT_MADG_FEATURES
-    ds = Dataset(
-        states=states.contiguous(),
-        controls=controls.contiguous(),
-        params=params,
-        split=_split(seed, E, split),
-        dt=float(dt),
-        dynamics=dynamics,
-        scenario="imported",
-        settings={"source": str(path), "format": "demo_data", "radius": radius, "seed": seed,
-                  "split": list(split), "prior_weights": prior_weights},
-        weight_names=names,
-        seed=seed,
-    )
+    try:
+        ds = Dataset(
+            states=states.contiguous(),
+            controls=controls.contiguous(),
+            params=params,
+            split=_split(seed, E, split),
+            dt=float(dt),
+            dynamics=dynamics,
+            scenario="imported",
+            settings={"source": str(path), "format": "demo_data", "radius": radius,
+                      "seed": seed, "split": list(split), "prior_weights": prior_weights},
+            weight_names=names,
+            seed=seed,
+        )
+    except DataError as e:
+        raise DataError(f"{path}: {e}") from None
     return with_stats(ds)
 
 
@@ -256,8 +259,16 @@ def import_arrays(
             dt = float(dt_arr.reshape(-1)[0])
         if not 0 < dt < math.inf:
             raise DataError(f"{path}: dt must be a finite number > 0, got {dt}")
+        try:
+            check_magnitude(x, repr(name))
+        except DataError as e:
+            raise DataError(f"{path}: {e}") from None
         if name == "positions" and derive_velocity:
             v = (x[:, 1:] - x[:, :-1]) / dt
+            if not bool(torch.isfinite(v).all()) or float(v.abs().max()) > MAX_MAGNITUDE:
+                raise DataError(f"{path}: the velocities derived from 'positions' with dt "
+                                f"{dt:g} s overflow or exceed {MAX_MAGNITUDE:g} in "
+                                "magnitude; check dt (seconds) and the positions' units")
             x = torch.cat([x, torch.cat([v, v[:, -1:]], dim=1)], dim=-1)
         controls = None
         if "controls" in keys:

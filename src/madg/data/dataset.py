@@ -19,6 +19,12 @@ from torch import Tensor
 
 from madg.errors import DataError
 
+MAX_MAGNITUDE = 1e15
+"""The largest magnitude a state, control or parameter entry may have. Far beyond any
+trajectory in metres or seconds, it keeps derived quantities finite: squared distances
+overflow float32 (the training precision) near 1e19 and float64 (the statistics) near
+1e154, which turned the minimum-distance quantiles of an import into inf and NaN."""
+
 if TYPE_CHECKING:
     from madg.data.spec import GenerationSpec
 
@@ -73,6 +79,7 @@ class Dataset:
             raise DataError(f"states need at least 2 time steps, got T+1={T1}")
         if not torch.isfinite(s).all():
             raise DataError("states contain NaN or inf")
+        check_magnitude(s, "states")
         if self.controls is not None:
             c = self.controls
             if c.ndim != 4 or tuple(c.shape[:3]) != (E, T1 - 1, N):
@@ -81,11 +88,13 @@ class Dataset:
                 )
             if not torch.isfinite(c).all():
                 raise DataError("controls contain NaN or inf")
+            check_magnitude(c, "controls")
         for k, v in self.params.items():
             if v.ndim != 3 or tuple(v.shape[:2]) != (E, N):
                 raise DataError(f"params[{k!r}] must be (E={E}, N={N}, k), got {tuple(v.shape)}")
             if v.is_floating_point() and not torch.isfinite(v).all():
                 raise DataError(f"params[{k!r}] contain NaN or inf")
+            check_magnitude(v, f"params[{k!r}]")
         if tuple(self.split.shape) != (E,):
             raise DataError(f"split must be (E={E},), got {tuple(self.split.shape)}")
         if self.split.numel() and (self.split.min() < 0 or self.split.max() > 2):
@@ -200,3 +209,14 @@ def split_value(name: str) -> int:
 
 def _shape(x: object) -> str:
     return str(tuple(x.shape)) if isinstance(x, Tensor) else type(x).__name__
+
+
+def check_magnitude(x: Tensor, what: str) -> None:
+    """DataError when an entry of ``x`` exceeds :data:`MAX_MAGNITUDE` in magnitude."""
+    if x.numel() == 0:
+        return
+    big = float(x.abs().max())
+    if big > MAX_MAGNITUDE:
+        raise DataError(f"{what} reach {big:.3g} in magnitude, above the {MAX_MAGNITUDE:g} "
+                        "madg accepts (distances and costs derived from them would "
+                        "overflow); check the units or rescale the data")
