@@ -138,6 +138,22 @@ def _positions_tiny_dt(w: Path, a: dict[str, Path]) -> None:
     _npz(w, a["npz"], "in.npz", states=None, controls=None, positions=pos, dt=1e-320)
 
 
+def _states_edit(cut: int, **changes: object) -> Callable[[Path, dict[str, Path]], None]:
+    # The npz's states cut to their first `cut` entries, other arrays changed.
+    def make(w: Path, a: dict[str, Path]) -> None:
+        with np.load(a["npz"]) as z:
+            states = z["states"][..., :cut]
+        _npz(w, a["npz"], "in.npz", states=states, **changes)
+
+    return make
+
+
+def _empty_controls(w: Path, a: dict[str, Path]) -> None:
+    with np.load(a["npz"]) as z:
+        c = z["controls"][..., :0]
+    _npz(w, a["npz"], "in.npz", controls=c, dynamics="unknown")
+
+
 def _huge_demo_data(w: Path, a: dict[str, Path]) -> None:
     import h5py
 
@@ -249,6 +265,16 @@ CASES = [
          "'states' reach 4.42e+200", _huge_states),
     Case("import-npz-velocity-overflow", ("import", "{w}/in.npz", "--out", "{w}/i.h5"),
          "velocities derived from 'positions'", _positions_tiny_dt),
+    # a built-in dynamics name on states of another size: nonsense statistics, then
+    # tracebacks in madg train and train-game
+    Case("import-npz-dynamics-state-size", ("import", "{w}/in.npz", "--out", "{w}/i.h5"),
+         "dynamics 'double_integrator' have 4 states per agent, the states have 2",
+         _states_edit(cut=2, controls=None)),
+    Case("import-npz-state-size-1", ("import", "{w}/in.npz", "--out", "{w}/i.h5"),
+         "'states' need at least 2 entries per agent",
+         _states_edit(cut=1, controls=None, dynamics="unknown")),
+    Case("import-npz-controls-empty", ("import", "{w}/in.npz", "--out", "{w}/i.h5"),
+         "'controls' have no entries", _empty_controls),
     Case("import-demo-data-huge", ("import", "{w}/demo.h5", "--out", "{w}/i.h5"),
          "demo.h5: states reach", _huge_demo_data),
     # --options

@@ -249,6 +249,9 @@ def import_arrays(
             raise DataError(f"{path}: {name!r} has no agents (N = 0)")
         if T1 < 2:
             raise DataError(f"{path}: {name!r} needs at least 2 time steps, got {T1}")
+        if x.shape[-1] < 2:
+            raise DataError(f"{path}: {name!r} need at least 2 entries per agent (the x, y "
+                            f"position first), got {x.shape[-1]}")
         if dt is None:
             if "dt" not in keys:
                 raise DataError(f"{path}: no 'dt' in the file; pass the time step (--dt)")
@@ -274,6 +277,9 @@ def import_arrays(
         if "controls" in keys:
             controls = get("controls", 4, {0: E, 1: T1 - 1, 2: N},
                            f"(E={E}, T={T1 - 1}, N={N}, m)").to(torch.float64)
+            if controls.shape[-1] == 0:
+                raise DataError(f"{path}: 'controls' have no entries per agent (m = 0); "
+                                "leave 'controls' out for state-only data")
         params: dict[str, Tensor] = {}
         for k in sorted(keys):
             pname = k[len("param_"):] if k.startswith("param_") else None
@@ -325,7 +331,23 @@ def import_arrays(
         )
     except DataError as e:
         raise DataError(f"{path}: {e}") from None
+    _check_dynamics(ds, path)
     return with_stats(ds)
+
+
+def _check_dynamics(ds: Dataset, path: Path) -> None:
+    """A built-in dynamics name must fit the state and control sizes (its model would
+    otherwise index past the states: nonsense statistics, then tracebacks in training)."""
+    cls = DYNAMICS.get(ds.dynamics)
+    if cls is None:
+        return
+    if ds.state_dim != cls.state_dim:
+        raise DataError(f"{path}: dynamics {ds.dynamics!r} have {cls.state_dim} states per "
+                        f"agent, the states have {ds.state_dim}; name other dynamics or "
+                        "'unknown'")
+    if ds.control_dim is not None and ds.control_dim != cls.control_dim:
+        raise DataError(f"{path}: dynamics {ds.dynamics!r} have {cls.control_dim} controls "
+                        f"per agent, the controls have {ds.control_dim}")
 
 
 def _integers(t: Tensor, name: str, path: Path) -> Tensor:
