@@ -191,6 +191,15 @@ def _no_agents(w: Path, a: dict[str, Path]) -> None:
         dynamics="unknown"))
 
 
+def _two_train_episodes(w: Path, a: dict[str, Path]) -> None:
+    def edit(d: io.Dataset) -> io.Dataset:
+        split = torch.full_like(d.split, 2)
+        split[:2], split[2] = 0, 1
+        return replace(d, split=split)
+
+    _dataset_file(w, a["data"], "few.h5", edit)
+
+
 def _run_copy(w: Path, a: dict[str, Path]) -> None:
     import shutil
 
@@ -306,6 +315,11 @@ CASES = [
          "finite"),
     Case("adapt-no-best", ("adapt", "{w}/run", D, "--out", "{w}/a", "--checkpoint", "best"),
          "best.pt", _run_without_best),
+    # train-game: the encoder's minimum checked before training (it trained, failed, and
+    # left a run directory of settings.json and metrics.csv without a model)
+    Case("train-game-encoder-few-episodes", ("train-game", "{w}/few.h5", "--out", "{w}/g",
+                                             "--epochs", "1", "--no-progress"),
+         "--no-encoder", _two_train_episodes),
     # bench
     Case("bench-device", ("bench", "solver", "--device", "bogus"), "device"),
     # already handled: they stay handled

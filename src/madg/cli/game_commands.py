@@ -166,6 +166,15 @@ def run_train_game(s: TrainGameSettings) -> int:
         raise FileExistsError(f"{out / MODEL_FILE} exists (pass --overwrite to replace it)")
     data = _load(s.data)
     resolved = resolve_game_settings(data, s.train)
+    if s.encoder:  # checked before any training (and before the run directory is made)
+        from madg.data.dataset import TRAIN
+        from madg.learn.game_encoder import MIN_ENCODER_EPISODES
+
+        n_train = int((data.split == TRAIN).sum())
+        if n_train < MIN_ENCODER_EPISODES:
+            raise DataError(f"{s.data}: the embedding encoder needs at least "
+                            f"{MIN_ENCODER_EPISODES} training episodes, the data have "
+                            f"{n_train}; pass --no-encoder")
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / SETTINGS_FILE, {
         "command": "train-game",

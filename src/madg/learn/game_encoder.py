@@ -51,6 +51,8 @@ if TYPE_CHECKING:
 
 PAIR_FEATURES = 5
 EGO_FEATURES = 5
+MIN_ENCODER_EPISODES = 4
+"""Training episodes the embedding encoder needs (it holds some out to measure itself)."""
 
 
 @dataclass(frozen=True)
@@ -336,8 +338,9 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
                         f"{train.num_episodes} x {train.num_agents}: not the data it was "
                         f"trained on")
     E = train.num_episodes
-    if E < 4:
-        raise DataError("the encoder needs at least 4 training episodes")
+    if E < MIN_ENCODER_EPISODES:
+        raise DataError(f"the encoder needs at least {MIN_ENCODER_EPISODES} training "
+                        f"episodes, got {E}")
     kmax = min(s.max_observed, train.horizon - 1)
     kmin = min(s.min_observed, kmax)
     states = train.states.float().to(dev)
