@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -88,9 +89,11 @@ class EvaluateSettings:
             raise InvalidValueError("--methods names no method")
 
 
-def _check_out(out: Path, overwrite: bool) -> None:
+def _check_out(out: Path, overwrite: bool, inputs: Sequence[Path] = ()) -> None:
     """One-line errors before any work: an existing --out without --overwrite, a
-    directory, or a path below a file."""
+    directory, a path below a file or in a missing folder, or one of ``inputs`` (the
+    data set, the run's checkpoints: --overwrite would have replaced them)."""
+    from madg.data.io import check_output
     from madg.errors import InvalidValueError
 
     if out.is_dir():
@@ -100,6 +103,7 @@ def _check_out(out: Path, overwrite: bool) -> None:
     parent = next((p for p in out.parents if p.exists()), None)
     if parent is not None and not parent.is_dir():
         raise InvalidValueError(f"--out {out}: {parent} is a file, not a directory")
+    check_output(out, overwrite, inputs=inputs)
 
 
 #: The rows of a `madg train` run's model (a `madg train-game` run has its learned game).
@@ -138,7 +142,7 @@ def evaluate(s: EvaluateSettings) -> int:
 
     s.check()
     out = s.out or s.run_dir / f"evaluation-{s.data.stem}.json"
-    _check_out(out, s.overwrite)
+    _check_out(out, s.overwrite, inputs=[s.data, *sorted(Path(s.run_dir).glob("*.pt"))])
     data = io.load(s.data)
     check_observed(s.observed, data.horizon)
     ev_s = EvaluationSettings(observed=s.observed, split=s.split)
