@@ -320,6 +320,14 @@ CASES = [
     Case("train-game-encoder-few-episodes", ("train-game", "{w}/few.h5", "--out", "{w}/g",
                                              "--epochs", "1", "--no-progress"),
          "--no-encoder", _two_train_episodes),
+    # infer: a negative noise or a missing fraction above 1 ran; --out replaced the data
+    # set with the estimates' JSON, and a missing folder was found after the fit
+    Case("infer-noise-negative", ("infer", D, "--noise", "-1"), "--noise"),
+    Case("infer-missing-above-1", ("infer", D, "--missing", "1.5"), "--missing"),
+    Case("infer-out-is-data", ("infer", "{w}/d.h5", "--steps", "1", "--out", "{w}/d.h5"),
+         "also an input", _copy_data),
+    Case("infer-out-missing-folder", ("infer", D, "--steps", "1", "--out",
+                                      "{w}/nodir/x.json"), "does not exist"),
     # bench
     Case("bench-device", ("bench", "solver", "--device", "bogus"), "device"),
     # already handled: they stay handled

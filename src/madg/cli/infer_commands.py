@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -60,7 +61,7 @@ def infer(s: InferSettings) -> int:
     """Fit private goals and weights per episode and agent, then predict the rest."""
     import torch
 
-    from madg.data.io import load, write_json
+    from madg.data.io import check_output, load, write_json
     from madg.data.scenarios import data_game
     from madg.errors import DataError, InvalidValueError, MadgError
     from madg.evaluate import metrics as M
@@ -78,6 +79,12 @@ def infer(s: InferSettings) -> int:
 
     if s.threads < 1:
         raise InvalidValueError(f"threads must be >= 1, got {s.threads}")
+    if not 0 <= s.noise < math.inf:
+        raise InvalidValueError(f"--noise must be a standard deviation >= 0, got {s.noise}")
+    if not 0 <= s.missing <= 1:
+        raise InvalidValueError(f"--missing must be a fraction in [0, 1], got {s.missing}")
+    if s.out is not None:  # before any work; the data file itself is refused
+        check_output(s.out, overwrite=True, inputs=[s.data])
     torch.set_num_threads(s.threads)
     data = load(s.data)
     check_known(data)
