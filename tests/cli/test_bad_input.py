@@ -328,6 +328,11 @@ CASES = [
          "also an input", _copy_data),
     Case("infer-out-missing-folder", ("infer", D, "--steps", "1", "--out",
                                       "{w}/nodir/x.json"), "does not exist"),
+    # plot run: a missing run directory was created, a file gave "[Errno 17] File exists"
+    Case("plot-run-missing", ("plot", "run", "{w}/nowhere"), "no run directory"),
+    Case("plot-run-file", ("plot", "run", "{w}/file"), "is a file", _file("file")),
+    Case("plot-run-out-file", ("plot", "run", R, "--out", "{w}/file"), "not a folder",
+         _file("file")),
     # bench
     Case("bench-device", ("bench", "solver", "--device", "bogus"), "device"),
     # already handled: they stay handled

@@ -86,6 +86,28 @@ def test_train_game_on_unknown_dynamics_learns_latent_controls(tmp_path: Path, c
     assert png.stat().st_size > 1000
 
 
+def test_plot_game_checks_its_output_first(tmp_path: Path, capsys) -> None:
+    """An --out without an image suffix (or with .h5) was a ValueError traceback from
+    savefig; a missing folder an [Errno 2] on the temporary name; --margin < 0 ran."""
+    path = _data(tmp_path, "d.h5")
+    run = tmp_path / "run"
+    assert main(["train-game", str(path), "--out", str(run), "--no-encoder", "--no-progress",
+                 *TINY[2:], "--epochs", "1"]) == 0
+    capsys.readouterr()
+    before = sorted(p.name for p in tmp_path.iterdir())
+    for out, extra, needle in [("cost", [], "name an image file"),
+                               ("d.h5", [], "name an image file"),
+                               ("nodir/c.png", [], "does not exist"),
+                               ("c.png", ["--margin", "-1"], "--margin")]:
+        rc = main(["plot", "game", str(run), str(path), "--out", str(tmp_path / out),
+                   "--resolution", "5", *extra])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 1 and len(err) == 1 and needle in err[0], (out, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert main(["plot", "game", str(run), str(path), "--out", str(tmp_path / "c.PDF"),
+                 "--resolution", "5"]) == 0
+
+
 def test_checkpoint_round_trip_is_weights_only_and_atomic(tmp_path: Path) -> None:
     data = goal_seeking(E=8, T=8, N=2, seed=2)
     model = train_game_cost(data, GameTrainSettings(epochs=1, batch_size=4, hidden=8,

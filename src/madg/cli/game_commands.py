@@ -263,11 +263,28 @@ class PlotGameSettings:
     """Metres added around the episode's positions."""
 
 
+def _check_figure_out(out: Path, inputs: list[Path]) -> None:
+    """Before any work: ``out`` names an image format matplotlib writes (a missing or
+    unknown suffix was a ValueError traceback from savefig) and can be written."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from madg.data.io import check_output
+
+    formats = FigureCanvasAgg.get_supported_filetypes()
+    if out.suffix.lstrip(".").lower() not in formats:
+        raise InvalidValueError(f"--out {out}: name an image file ending in one of "
+                                f"{', '.join('.' + f for f in sorted(formats))}")
+    check_output(out, overwrite=True, inputs=inputs)
+
+
 def run_plot_game(s: PlotGameSettings) -> int:
     """Draw one agent's learned stage cost over positions beside the true one."""
     from madg.learn.game_checkpoint import load_game_model
     from madg.plotting.game import plot_game_cost
 
+    _check_figure_out(Path(s.out), inputs=[Path(s.data), Path(s.run) / MODEL_FILE])
+    if not 0 <= s.margin < float("inf"):
+        raise InvalidValueError(f"--margin must be >= 0 metres, got {s.margin}")
     model = load_game_model(Path(s.run) / MODEL_FILE)
     data = _load(s.data)
     path = plot_game_cost(model, data, s.out, episode=s.episode, step=s.step, agent=s.agent,

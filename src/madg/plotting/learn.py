@@ -117,10 +117,18 @@ def plot_run(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
 
     run_dir = Path(run_dir)
     out = Path(out_dir) if out_dir is not None else run_dir
-    out.mkdir(parents=True, exist_ok=True)
+    # Checked before the output folder is made (a missing run directory was created,
+    # a file gave "[Errno 17] File exists").
+    if not run_dir.exists():
+        raise FileNotFoundError(f"no run directory {run_dir}")
+    if not run_dir.is_dir():
+        raise DataError(f"{run_dir} is a file, not a training run directory")
     metrics = run_dir / METRICS_FILE
     if not metrics.exists():
         raise FileNotFoundError(f"{run_dir} has no {METRICS_FILE} (is it a training run?)")
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {out} is a file, not a folder")
+    out.mkdir(parents=True, exist_ok=True)
     try:
         history = read_metrics_csv(metrics)
     except (OSError, ValueError, KeyError) as e:
