@@ -96,3 +96,31 @@ def test_run_methods_rejects_an_unknown_name_in_one_line(tmp_path: Path, capsys)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bogus" in err[0] and "forecaster" in err[0]
     assert not out.exists()
+
+
+def test_run_on_a_scenario_variant_generates_its_data_with_the_options(tmp_path: Path) -> None:
+    # The track where private weights matter: wider weight ranges and a population of
+    # recurring agents, every data set of the study generated with them.
+    from madg.data import io
+
+    out = tmp_path / "r"
+    options = '{"goal_weight": [0.25, 4.0], "inverse_distance_weight": [0.5, 12.0]}'
+    assert main(["run", "--quick", "--no-mairl", "--ablations", "--methods",
+                 "constant_velocity", "--options", options, "--population", "6",
+                 "--out", str(out)]) == 0
+    data = io.load(out / "data" / "crossing.h5")
+    w = data.params["weights"]
+    assert float(w[..., 0].max()) > 1.5 or float(w[..., 1].max()) > 3.0  # beyond the default
+    assert float(w[..., 0].min()) >= 0.25 and float(w[..., 1].max()) <= 12.0
+    assert data.agent_ids is not None and int(data.agent_ids.max()) < 6
+    assert data.settings["generate"]["population"] == 6
+    assert json.loads((out / "settings.json").read_text())["study"]["options"] == options
+    assert "Scenario options" in (out / "report.md").read_text()
+
+
+def test_run_refuses_options_that_are_not_a_json_object(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r"
+    assert main(["run", "--quick", "--options", "[1, 2]", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "options must be a JSON object" in err[0]
+    assert not out.exists()

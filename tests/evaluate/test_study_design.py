@@ -103,3 +103,23 @@ def test_the_collision_target_is_decided_by_a_paired_score_interval(pred: list[i
                                                                     verdict: str) -> None:
     rows = [t for t in targets(_collisions(pred, data, n)) if "collision" in t.target]
     assert [t.verdict for t in rows] == [verdict]
+
+
+def test_the_study_options_reach_every_data_set_of_its_scenario_and_shifts_add_theirs() -> None:
+    import json
+
+    from madg.evaluate.study.settings import StudySettings, generate_settings
+
+    s = StudySettings(options='{"goal_weight": [0.25, 4.0], "crossing_angle": [60, 100]}',
+                      population=20)
+    gs = generate_settings(s, seed=3)
+    assert gs.population == 20 and gs.seed == 3
+    assert json.loads(gs.options) == {"goal_weight": [0.25, 4.0], "crossing_angle": [60, 100]}
+    # A shift's own options win; another scenario keeps only the options it has.
+    shift = json.loads(generate_settings(s, options='{"crossing_angle": [120, 170]}').options)
+    assert shift == {"goal_weight": [0.25, 4.0], "crossing_angle": [120, 170]}
+    circle = generate_settings(s, scenario="circle", agents=4)
+    assert json.loads(circle.options) == {"goal_weight": [0.25, 4.0]}
+    # The default study's generation settings are as they always were.
+    assert generate_settings(StudySettings()).options == ""
+    assert generate_settings(StudySettings()).population is None

@@ -35,11 +35,10 @@ def study_data(s: StudySettings, out: Path, index: int = 0) -> Dataset:
     """Generate the study's data set of generator seed ``s.seed + index`` and save it
     under ``out/data`` (``<scenario>.h5``, the others ``<scenario>-data<index>.h5``)."""
     from madg.data import io
-    from madg.data.generate import GenerateSettings, generate
+    from madg.data.generate import generate
+    from madg.evaluate.study.settings import generate_settings
 
-    gs = GenerateSettings(scenario=s.scenario, episodes=s.episodes, seed=s.seed + index,
-                          agents=s.agents)
-    data = generate(gs)
+    data = generate(generate_settings(s, seed=s.seed + index))
     if int((data.split == TEST).sum()) == 0:
         raise DataError("the study's data set has an empty test split; use more episodes")
     (out / "data").mkdir(exist_ok=True)

@@ -99,7 +99,10 @@ def write_report(s: StudySettings, out: Path, res: Results, seconds: float,
         f"{data.horizon} steps of {data.dt} s), k = {s.observed} observed steps, "
         f"{s.seeds} seed(s) per trained method, {s.data_seeds} data set(s) (generator "
         f"seed(s) {', '.join(str(s.seed + j) for j in range(s.data_seeds))}); madg "
-        f"{__version__}; {seconds:.0f} s.",
+        f"{__version__}; {seconds:.0f} s."
+        + (f" Scenario options `{s.options}`." if s.options.strip() else "")
+        + (f" A population of {s.population} agent identities (fixed weights, recurring "
+           "across episodes)." if s.population is not None else ""),
         "" if not s.quick else "**Quick mode: budgets are tiny; the numbers mean nothing.**",
         "", f"Tuning: {HYGIENE}", "",
         "## Held-out agents (test split)", "",
