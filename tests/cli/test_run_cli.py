@@ -124,3 +124,17 @@ def test_run_refuses_options_that_are_not_a_json_object(tmp_path: Path, capsys) 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "options must be a JSON object" in err[0]
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_a_population_study_labels_madgs_initial_row_as_the_identities_embeddings(
+        tmp_path: Path) -> None:
+    # With agent identities the test agents' embeddings are their identities' learned
+    # ones (nothing to adapt): the row is not the mean embedding, and no adaptation gain.
+    out = tmp_path / "r"
+    assert main(["run", "--quick", "--no-mairl", "--ablations", "--methods", "madg",
+                 "--population", "6", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    rows = {r["method"] for r in metrics["rows"]}
+    assert "madg (identities' embeddings)" in rows and "madg (mean embedding)" not in rows
+    assert "adaptation cuts ADE" not in (out / "report.md").read_text()

@@ -91,10 +91,15 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
     initial = replace(predictor, embeddings="initial")
     ev = evaluate_predictor(predictor, data, ev_settings, method)
     res.record(method, ev, data)
-    ev0 = evaluate_predictor(initial, data, ev_settings, f"{method} (mean embedding)")
-    res.add(method, "ade_mean_embedding", ev0.ade)
-    if ev0.ade > 0:
-        res.add(method, "adaptation_gain", 1.0 - ev.ade / ev0.ade)
+    # A population (agent identities): the test agents' identities are trained on, and
+    # the fit starts from (and keeps) each identity's learned embedding, not the mean one.
+    known = data.agent_ids is not None
+    initial_row = f"{method} (identities' embeddings)" if known else f"{method} (mean embedding)"
+    ev0 = evaluate_predictor(initial, data, ev_settings, initial_row)
+    if not known:
+        res.add(method, "ade_mean_embedding", ev0.ade)
+        if ev0.ade > 0:
+            res.add(method, "adaptation_gain", 1.0 - ev.ade / ev0.ade)
     if key.seed == 0 and key.data == 0 and key.variant is None:
         # The curve against k with bands: the embeddings are fitted on each k's prefix.
         for kk in curve_ks(s, data):
@@ -103,7 +108,7 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
     if not full:
         res.cpu[key.job_name] = time.process_time() - cpu
         return res
-    res.record(f"{method} (mean embedding)", ev0, data)
+    res.record(initial_row, ev0, data)
     k = s.observed
     test = data.subset(select_split(data, "test"))
     embeddings = predictor.fit(*observe(test, k)).embeddings.detach()
