@@ -182,6 +182,18 @@ def shard_range(episodes: int, shard: str | None) -> range:
     return range(i * episodes // n, (i + 1) * episodes // n)
 
 
+def parse_options(text: str) -> dict[str, Any]:
+    """Scenario options ``text`` (a JSON object, or empty) as a dict; MadgError where it
+    is not a JSON object (the scenario checks the names and values)."""
+    try:
+        options = json.loads(text) if text.strip() else {}
+    except json.JSONDecodeError as e:
+        raise MadgError(f"options must be a JSON object: {e}") from None
+    if not isinstance(options, dict):
+        raise MadgError(f"options must be a JSON object, got {text!r}")
+    return options
+
+
 def resolve(settings: GenerateSettings) -> Plan:
     """Check the settings and resolve the scenario's defaults; raises MadgError naming
     the first impossible parameter (before any work is done)."""
@@ -189,12 +201,7 @@ def resolve(settings: GenerateSettings) -> Plan:
     scenario = get_scenario(s.scenario)
     if s.episodes < 1:
         raise MadgError(f"episodes must be >= 1, got {s.episodes}")
-    try:
-        options = json.loads(s.options) if s.options.strip() else {}
-    except json.JSONDecodeError as e:
-        raise MadgError(f"options must be a JSON object: {e}") from None
-    if not isinstance(options, dict):
-        raise MadgError(f"options must be a JSON object, got {s.options!r}")
+    options = parse_options(s.options)
     cfg = scenario.configure(
         options,
         num_agents=s.agents,

@@ -287,9 +287,9 @@ def solve_game(
     with kernels.threads(torch.get_num_threads()):
         sol = _solve(game, x0, settings, warm_start)
         if given.merit == "auto" and given.watchdog_after is None:
-            from madg.solve.retry import retry_stalled
+            from madg.solve.retry import retry_unconverged
 
-            sol = retry_stalled(game, x0, settings, warm_start, sol)
+            sol = retry_unconverged(game, x0, settings, warm_start, sol)
     return sol
 
 

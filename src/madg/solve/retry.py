@@ -32,7 +32,7 @@ RETRY_WATCHDOG = 3
 """Worsening iterations before a watchdog step in the retry."""
 
 
-def retry_stalled(game: Game, x0: Tensor, settings: SolverSettings,
+def retry_unconverged(game: Game, x0: Tensor, settings: SolverSettings,
                   warm_start: GameSolution | Tensor | None, sol: GameSolution) -> GameSolution:
     """``sol`` with its unconverged games (not converged, not failed) replaced by a
     second solve where that one converged; iterations count both solves. Games of one or

@@ -206,7 +206,9 @@ class StudySettings:
             raise InvalidValueError(f"data_seeds must be >= 1, got {self.data_seeds}")
         if any(k < 1 for k in self.curve_ks):
             raise InvalidValueError(f"curve_ks must be >= 1, got {list(self.curve_ks)}")
-        scenario_options(self.options)
+        from madg.data.generate import parse_options
+
+        parse_options(self.options)  # a one-line error now, not at the data set's job
         if self.population is not None and self.population < 1:
             raise InvalidValueError(f"population must be >= 1, got {self.population}")
 
@@ -322,34 +324,19 @@ def generate_settings(s: StudySettings, **overrides: Any) -> Any:
                           "agents": s.agents, "population": s.population}
     # A data set's own options (a shift's) on top of the study's; a data set of another
     # scenario (the circle's shift and ablations) takes those of the study's it has.
-    study = scenario_options(s.options)
+    from madg.data.generate import parse_options
+    from madg.data.scenarios import SCENARIOS
+
+    study = parse_options(s.options)
     scenario = overrides.get("scenario", s.scenario)
     if scenario != s.scenario and study:
-        from dataclasses import fields as config_fields
-
-        from madg.data.scenarios import SCENARIOS
-
-        has = {f.name for f in config_fields(SCENARIOS[scenario].config_type)}
+        has = {f.name for f in fields(SCENARIOS[scenario].config_type)}
         study = {k: v for k, v in study.items() if k in has}
-    options = {**study, **scenario_options(overrides.pop("options", ""))}
+    options = {**study, **parse_options(overrides.pop("options", ""))}
     kw.update(overrides)
     if options:
         kw["options"] = json.dumps(options, sort_keys=True)
     return GenerateSettings(**kw)
-
-
-def scenario_options(text: str) -> dict[str, Any]:
-    """The scenario options ``text`` (a JSON object, or empty) as a dict; a one-line
-    error where it is not a JSON object (the scenario checks the names and values)."""
-    if not text.strip():
-        return {}
-    try:
-        out = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InvalidValueError(f"options must be a JSON object: {e}") from None
-    if not isinstance(out, dict):
-        raise InvalidValueError(f"options must be a JSON object, got {text!r}")
-    return out
 
 
 def train_count(s: StudySettings) -> int:
