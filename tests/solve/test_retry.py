@@ -67,3 +67,54 @@ def test_unconverged_many_agent_games_continue_from_their_last_iterate() -> None
     assert torch.equal(sol.states[0], capped.states[0])
     assert torch.equal(sol.gains[0], capped.gains[0])
     assert float(sol.residual[1]) < 1e-3 < float(capped.residual[1])
+
+
+def test_many_agent_games_that_never_converge_keep_the_attempt_closest_to_an_equilibrium(
+) -> None:
+    # Capped at 6 iterations, neither game of the 8-agent circle converges in any of the
+    # three attempts: the l2 merit's solve, its continuation, the max merit's solve. Each
+    # game keeps the attempt with the lowest residual, whichever that is.
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    game, x0 = crossing_benchmark_game(8, 100, 60, 1, "cpu", torch.float64)
+    e = torch.tensor([0, 33, 7])
+    game, x0 = game.select(e), x0[e]
+    l2 = SolverSettings(max_iterations=6, merit="l2", watchdog_after=3)
+    first = solve_game(game, x0, l2)
+    tries = [first, solve_game(game, x0, l2, warm_start=first),
+             solve_game(game, x0, SolverSettings(max_iterations=6, merit="max",
+                                                 watchdog_after=0))]
+    assert not any(bool(t.converged.any()) for t in tries)
+    sol = solve_game(game, x0, SolverSettings(max_iterations=6))
+    residuals = torch.stack([t.residual for t in tries])  # (3, games)
+    best = residuals.argmin(0)
+    assert float(sol.residual.max()) > 1e-3  # none converged
+    for g in range(3):
+        assert torch.equal(sol.residual[g], residuals[best[g], g])
+        assert torch.equal(sol.states[g], tries[int(best[g])].states[g])
+    assert set(best.tolist()) != {0}  # a negative control: not just the first solve's
+
+
+def test_a_later_attempt_replaces_only_the_games_it_brings_closer_to_an_equilibrium() -> None:
+    from dataclasses import replace
+
+    from madg.solve.benchmark import crossing_benchmark_game
+    from madg.solve.retry import _closer
+
+    game, x0 = crossing_benchmark_game(3, 4, 40, 0, "cpu", torch.float64)
+    sol = solve_game(game, x0, SolverSettings(max_iterations=2, merit="max",
+                                              watchdog_after=0))
+    assert not bool(sol.converged.any())
+    lower = torch.tensor([True, False, True, False])
+
+    def attempt(sub, x, index):  # the same games moved, their residual halved or doubled
+        assert torch.equal(index, torch.arange(4))
+        s = sol.select(index)
+        return replace(s, states=s.states + 1.0,
+                       residual=torch.where(lower, 0.5, 2.0) * s.residual)
+
+    out = _closer(game, x0, sol, attempt)
+    for g in range(4):
+        kept = torch.equal(out.states[g], sol.states[g])
+        assert kept != bool(lower[g])
+        assert int(out.iterations[g]) == (4 if lower[g] else 2)

@@ -157,6 +157,13 @@ def evaluate(s: EvaluateSettings) -> int:
             Console(stderr=True).print("learned_game: the run's own learned game (row "
                                        "\"learned game\"), not trained again")
         evs.append(evaluate_predictor(game, data, ev_s, "learned game"))
+        rep = game.report
+        settings["learned game"] = {"prediction_games": rep.games,
+                                    "prediction_games_not_converged": rep.not_converged}
+        if rep.not_converged:
+            Console(stderr=True).print(
+                f"learned game: {rep.not_converged} of {rep.games} prediction solves did not "
+                f"converge (each predicts the iterate closest to an equilibrium)")
     else:
         methods = list(dict.fromkeys(s.methods))
         run_ = load_run(s.run_dir)

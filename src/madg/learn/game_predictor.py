@@ -96,7 +96,11 @@ class PredictionReport:
     """Diagnostics of the last call: solves that did not converge, fit losses."""
 
     not_converged: int = 0
+    """Games whose solve did not converge (the closest iterate is their prediction)."""
     solves: int = 0
+    """Batched solves (one per call; one per re-solve when receding)."""
+    games: int = 0
+    """Games solved, over every solve."""
     fit_losses: list[float] = field(default_factory=list)
 
 
@@ -260,6 +264,7 @@ class GamePredictor:
         with _frozen(self.model.cost, self.model.dynamics):
             sol = solve_game(game, x0.reshape(E, N * n).to(torch.float64), self.settings.solver)
         self.report.solves += 1
+        self.report.games += E
         self.report.not_converged += int((~sol.converged).sum())
         return sol
 
