@@ -123,3 +123,22 @@ def test_the_study_options_reach_every_data_set_of_its_scenario_and_shifts_add_t
     # The default study's generation settings are as they always were.
     assert generate_settings(StudySettings()).options == ""
     assert generate_settings(StudySettings()).population is None
+
+
+def test_the_study_notes_learned_game_prediction_solves_that_did_not_converge() -> None:
+    from madg.evaluate.study.experiments import _note_unconverged
+    from madg.evaluate.study.results import Results, RunKey
+    from madg.learn.game_predictor import GamePredictor, PredictionReport
+
+    p = object.__new__(GamePredictor)  # the report is all the note reads
+    key = RunKey("learned_game", seed=1)
+    res = Results()
+    p.report = PredictionReport(not_converged=0, solves=1, games=50)
+    _note_unconverged(p, key, res)
+    assert res.notes == []
+    p.report = PredictionReport(not_converged=3, solves=1, games=50)
+    _note_unconverged(p, key, res)
+    assert res.notes == [f"{key.job_name}: 3 of 50 prediction solves did not converge "
+                         "(each predicts the iterate closest to an equilibrium)"]
+    _note_unconverged(object(), key, res)  # another method: nothing
+    assert len(res.notes) == 1

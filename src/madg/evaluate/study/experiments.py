@@ -250,6 +250,7 @@ def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
     res.add(name, "fit_seconds", time.perf_counter() - t)
     ev = evaluate_predictor(predictor, data, EvaluationSettings(observed=s.observed), name)
     res.record(name, ev, data)
+    _note_unconverged(predictor, key, res)
     if name in ("constant_velocity", "behaviour_cloning"):
         res.add(name, "one_step_velocity_error", float(one_step_errors(
             predictor, data, "test", start=s.observed, quantity="velocity").mean()))
@@ -269,6 +270,17 @@ def baseline_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
             shift_tests(predictor, name, s, res)
     res.cpu[key.job_name] = time.process_time() - cpu
     return res
+
+
+def _note_unconverged(predictor: object, key: RunKey, res: Results) -> None:
+    """A note where a learned game's prediction solves did not all converge."""
+    from madg.learn.game_predictor import GamePredictor
+
+    if isinstance(predictor, GamePredictor) and predictor.report.not_converged:
+        rep = predictor.report
+        res.notes.append(f"{key.job_name}: {rep.not_converged} of {rep.games} prediction "
+                         f"solves did not converge (each predicts the iterate closest to "
+                         f"an equilibrium)")
 
 
 def curve_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
