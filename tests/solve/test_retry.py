@@ -7,6 +7,7 @@ from its last iterate; games that converge are left bit for bit as they were."""
 from __future__ import annotations
 
 import torch
+from torch import Tensor
 
 from madg.data.generate import GenerateSettings, generate
 from madg.data.scenarios import data_game
@@ -118,3 +119,25 @@ def test_a_later_attempt_replaces_only_the_games_it_brings_closer_to_an_equilibr
         kept = torch.equal(out.states[g], sol.states[g])
         assert kept != bool(lower[g])
         assert int(out.iterations[g]) == (4 if lower[g] else 2)
+
+
+def test_games_near_an_equilibrium_are_not_given_the_max_merits_solve() -> None:
+    # The max merit's solve is for games far from an equilibrium (residual above FAR
+    # tolerances); a game converging slowly is left with its continuation's iterate.
+    from madg.solve.benchmark import crossing_benchmark_game
+    from madg.solve.retry import _closer
+
+    game, x0 = crossing_benchmark_game(3, 4, 40, 0, "cpu", torch.float64)
+    sol = solve_game(game, x0, SolverSettings(max_iterations=2, merit="max",
+                                              watchdog_after=0))
+    r = sol.residual
+    cut = float(r.median())
+    seen: list[Tensor] = []
+
+    def attempt(sub, x, index):
+        seen.append(index)
+        return sol.select(index)
+
+    assert _closer(game, x0, sol, attempt, above=float(r.max())) is sol and not seen
+    _closer(game, x0, sol, attempt, above=cut)
+    assert torch.equal(seen[0], torch.nonzero(r > cut).flatten())
