@@ -149,6 +149,7 @@ def evaluate(s: EvaluateSettings) -> int:
     k = s.observed
     evs = []
     settings: dict[str, object] = {}
+    solves: dict[str, int] | None = None  # the learned game's prediction solves
     game = _game_predictor(s.run_dir, data)
     if game is not None:  # a `madg train-game` run: its learned game is the model's row
         methods = [m for m in dict.fromkeys(s.methods) if m not in MODEL_METHODS]
@@ -158,8 +159,7 @@ def evaluate(s: EvaluateSettings) -> int:
                                        "\"learned game\"), not trained again")
         evs.append(evaluate_predictor(game, data, ev_s, "learned game"))
         rep = game.report
-        settings["learned game"] = {"prediction_games": rep.games,
-                                    "prediction_games_not_converged": rep.not_converged}
+        solves = {"games": rep.games, "not_converged": rep.not_converged}
         if rep.not_converged:
             Console(stderr=True).print(
                 f"learned game: {rep.not_converged} of {rep.games} prediction solves did not "
@@ -206,7 +206,8 @@ def evaluate(s: EvaluateSettings) -> int:
         Console().print(cmp)
     write_json(out, {"settings": {k2: str(v) for k2, v in vars(s).items()},
                      "method_settings": settings,
-                     "results": [ev.metrics() for ev in evs], **stats})
+                     "results": [ev.metrics() for ev in evs],
+                     **({} if solves is None else {"learned_game_solves": solves}), **stats})
     print(f"wrote {out}")
     return 0
 

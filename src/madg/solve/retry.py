@@ -60,8 +60,9 @@ def retry_unconverged(game: Game, x0: Tensor, settings: SolverSettings,
     from madg.solve.ilq import _solve
 
     if game.num_agents >= 3:  # watchdog steps already: go on from where they stopped
-        sol = _closer(game, x0, sol, lambda sub, x, idx: _solve(sub, x, settings,
-                                                                 sol.select(idx)))
+        first = sol
+        sol = _closer(game, x0, first, lambda sub, x, idx: _solve(sub, x, settings,
+                                                                   first.select(idx)))
         return _closer(game, x0, sol, lambda sub, x, idx: _solve(
             sub, x, replace(settings, merit="max", watchdog_after=0),
             _select_warm(warm_start, idx)), above=FAR * settings.tolerance)
