@@ -18,7 +18,9 @@ from madg.learn.game_checkpoint import load_game_model, save_game_model
 from madg.learn.game_train import GameTrainSettings, train_game_cost
 from madg.testing import goal_seeking
 
-TINY = ["--epochs", "2", "--batch-size", "4", "--hidden", "8", "--embedding-dim", "2"]
+# One initialisation (the default keeps the better of 2 on val: tested below).
+TINY = ["--epochs", "2", "--batch-size", "4", "--hidden", "8", "--embedding-dim", "2",
+        "--restarts", "1"]
 
 
 def _data(tmp: Path, name: str, **kw: object) -> Path:
@@ -196,3 +198,15 @@ def test_restarts_train_independent_initialisations_and_keep_the_lowest_val_ade(
     torch.testing.assert_close(model.embeddings, plain.embeddings)
     one, _, none = train_game_model(data, dataclasses.replace(s, restarts=1), observed=4)
     assert none is None and one.settings.seed == 0
+
+
+def test_train_game_keeps_the_better_of_two_initialisations_by_default(tmp_path: Path,
+                                                                       capsys) -> None:
+    path = _data(tmp_path, "data.h5")
+    run = tmp_path / "run"
+    tiny = [a for a in TINY if a not in ("--restarts", "1")]
+    assert main(["train-game", str(path), "--out", str(run), "--no-progress", *tiny]) == 0
+    out = capsys.readouterr().out
+    assert "candidate restart 1: val ADE" in out and "kept: restart " in out
+    settings = json.loads((run / "settings.json").read_text())["settings"]["train"]
+    assert settings["restarts"] == 2

@@ -115,10 +115,13 @@ class GameTrainSettings:
     latent controls penalised in the dynamics loss: their innovations) or "auto" (both
     trained, the better on val kept: :func:`madg.learn.game_select.train_game_model`;
     one call of :func:`train_game_cost` takes it as "physics")."""
-    restarts: int = 1
+    restarts: int = 2
     """Independent initialisations (seeds seed + 100003 r) trained by
     :func:`madg.learn.game_select.train_game_model`, the lowest val ADE kept (one call
-    of :func:`train_game_cost` trains one)."""
+    of :func:`train_game_cost` trains one). 2 by default: the crossing's 5 seeds, test
+    ADE 0.331 +- 0.026 against 0.352 +- 0.057 with 1; the dt 0.2 crossing (positions
+    only) 0.284 against 0.357 (BENCHMARKS.md). The study sets its own (1 in the default
+    `madg run`, for its time budget)."""
     control_noise: float = 0.0
     """The demonstrated controls are scored as observed with Gaussian noise of this std,
     a fraction of the training controls' std (0: the plain equilibrium likelihood). It
