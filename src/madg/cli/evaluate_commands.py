@@ -160,10 +160,8 @@ def evaluate(s: EvaluateSettings) -> int:
         evs.append(evaluate_predictor(game, data, ev_s, "learned game"))
         rep = game.report
         solves = {"games": rep.games, "not_converged": rep.not_converged}
-        if rep.not_converged:
-            Console(stderr=True).print(
-                f"learned game: {rep.not_converged} of {rep.games} prediction solves did not "
-                f"converge (each predicts the iterate closest to an equilibrium)")
+        if (line := rep.unconverged_line()) is not None:
+            Console(stderr=True).print(f"learned game: {line}")
     else:
         methods = list(dict.fromkeys(s.methods))
         run_ = load_run(s.run_dir)

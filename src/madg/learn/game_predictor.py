@@ -103,6 +103,13 @@ class PredictionReport:
     """Games solved, over every solve."""
     fit_losses: list[float] = field(default_factory=list)
 
+    def unconverged_line(self) -> str | None:
+        """One line on the solves that did not converge, None where all did."""
+        if not self.not_converged:
+            return None
+        return (f"{self.not_converged} of {self.games} prediction solves did not converge "
+                f"(each predicts the iterate closest to an equilibrium)")
+
 
 def _tile(t: Tensor, c: int) -> Tensor:
     """c copies of a batch (B, ...) one after the other: (c B, ...)."""

@@ -276,11 +276,9 @@ def _note_unconverged(predictor: object, key: RunKey, res: Results) -> None:
     """A note where a learned game's prediction solves did not all converge."""
     from madg.learn.game_predictor import GamePredictor
 
-    if isinstance(predictor, GamePredictor) and predictor.report.not_converged:
-        rep = predictor.report
-        res.notes.append(f"{key.job_name}: {rep.not_converged} of {rep.games} prediction "
-                         f"solves did not converge (each predicts the iterate closest to "
-                         f"an equilibrium)")
+    if isinstance(predictor, GamePredictor) and (
+            line := predictor.report.unconverged_line()) is not None:
+        res.notes.append(f"{key.job_name}: {line}")
 
 
 def curve_job(data: Dataset, s: StudySettings, key: RunKey) -> Results:
