@@ -96,7 +96,8 @@ def main() -> None:
         tk = times[k]
         out = {
             "batch": a.batch, "threads": a.threads, "policies": a.policies,
-            "method": adj.method, "tolerance": adj.tolerance, "iterations": adj.iterations,
+            "method": adj.method, "tolerance": adj.resolved(SolverSettings()).tolerance,
+            "iterations": adj.iterations,
             "spec": spec, **last[k],
             "forward_s": med(fwd),
             "differentiable_forward_s": med(tk["dfwd"]), "backward_s": med(tk["bwd"]),

@@ -176,3 +176,47 @@ def test_adjoint_settings_reject_bad_values():
         AdjointSettings(iterations=-1)
     with pytest.raises(MadgError, match="tolerance"):
         AdjointSettings(tolerance=float("nan"))
+
+
+def test_default_adjoint_tolerance_follows_the_solver_tolerance():
+    from madg.solve import SolverSettings
+
+    assert AdjointSettings().resolved(SolverSettings(tolerance=1e-3)).tolerance == \
+        pytest.approx(1e-4)
+    assert AdjointSettings().resolved(SolverSettings(tolerance=1e-14)).tolerance == 1e-12
+    fixed = AdjointSettings(tolerance=1e-9)
+    assert fixed.resolved(SolverSettings(tolerance=1e-3)) is fixed
+
+
+def test_default_adjoint_is_as_accurate_as_a_tight_one_at_the_solver_tolerance():
+    """At the default solver tolerance the equilibrium is only 1e-3 from its fixed point,
+    so its gradient is that far from the exact one whatever the adjoint: the default
+    adjoint (a tenth of the solver's tolerance) matches a 1e-10 adjoint's error against the
+    exact gradient in fewer products; the one-step gradient (no adjoint) is measurably
+    worse, the negative control."""
+    from madg.solve import SolverSettings
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    game, x0 = crossing_benchmark_game(batch=12, seed=3)
+
+    def grad(settings, adjoint, stats=None):
+        w = game.params[0]["weights"].clone().requires_grad_(True)
+        g = game.with_params([{**game.params[0], "weights": w}, *game.params[1:]])
+        solve_game_differentiable(g, x0, settings, adjoint=adjoint,
+                                  stats=stats).states.sum().backward()
+        return w.grad
+
+    exact = grad(TIGHT, GMRES)
+    loose = SolverSettings()
+    s_def: list[AdjointStats] = []
+    s_tight: list[AdjointStats] = []
+    g_def = grad(loose, AdjointSettings(policies=False), s_def)
+    g_tight = grad(loose, dataclasses.replace(GMRES, tolerance=1e-10, iterations=30), s_tight)
+    g_one = grad(loose, AdjointSettings(iterations=0, policies=False))
+
+    def err(v):
+        return float((v - exact).norm() / exact.norm())
+
+    assert err(g_def) <= 1.1 * err(g_tight) + 1e-6, (err(g_def), err(g_tight))
+    assert s_def[0].products < s_tight[0].products
+    assert err(g_one) > 3.0 * err(g_tight), (err(g_one), err(g_tight))

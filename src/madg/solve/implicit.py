@@ -65,9 +65,12 @@ class AdjointSettings:
     iterations: int = 30
     """Most products of the solve after the first: GMRES products, or fixed-point
     iterations (0: the one-step gradient w = g)."""
-    tolerance: float = 1e-10
+    tolerance: float | None = None
     """GMRES: stop a game when |g - (I - dF/dz)' w| <= tolerance |g| (2-norms);
-    fixed point: when every game's update is below this, relative to its |g| (inf-norm)."""
+    fixed point: when every game's update is below this, relative to its |g| (inf-norm).
+    None (default): a tenth of the solver's tolerance, at least 1e-12 (:meth:`resolved`):
+    the equilibrium itself is only that close to its fixed point, and a tighter adjoint
+    buys products, not accuracy."""
     restart: int = 60
     """GMRES restarts every this many products (its basis: restart x B x dim z values)."""
     policies: bool = True
@@ -82,10 +85,18 @@ class AdjointSettings:
         if self.method not in ADJOINT_METHODS:
             raise MadgError(f"AdjointSettings.method must be one of {ADJOINT_METHODS}, "
                             f"got {self.method!r}")
-        if self.iterations < 0 or self.restart < 1 or not self.tolerance >= 0:
+        if self.iterations < 0 or self.restart < 1 or not (
+                self.tolerance is None or self.tolerance >= 0):
             raise MadgError("AdjointSettings needs iterations >= 0, restart >= 1 and "
                             f"tolerance >= 0, got {self.iterations}, {self.restart}, "
                             f"{self.tolerance}")
+
+    def resolved(self, settings: SolverSettings) -> AdjointSettings:
+        """These settings with the tolerance set: the given one, or (None) a tenth of the
+        solver's tolerance, at least 1e-12."""
+        if self.tolerance is not None:
+            return self
+        return dataclasses.replace(self, tolerance=max(0.1 * settings.tolerance, 1e-12))
 
 
 def _tensors(obj: Any, depth: int = 0) -> list[Tensor]:
@@ -443,7 +454,7 @@ def solve_game_differentiable(
     its :class:`AdjointStats` to ``stats`` where given.
     """
     settings = settings or SolverSettings()
-    adjoint = adjoint or AdjointSettings()
+    adjoint = (adjoint or AdjointSettings()).resolved(settings)
     with torch.no_grad():
         sol = solve_game(_detached_game(game), x0.detach(), settings, warm_start)
     x0g = game.check_state(x0)

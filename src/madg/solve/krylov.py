@@ -165,13 +165,16 @@ def solve_adjoint(
     product jvp(v) = J'v: GMRES on (I - J') delta = J'g, or the rest of the Neumann series
     delta = sum_{k>=1} J'^k g. Games whose products do not stay finite get delta = 0 (the
     one-step gradient)."""
+    if adjoint.tolerance is None:
+        raise ValueError("solve_adjoint needs a resolved tolerance (AdjointSettings.resolved)")
+    tol = adjoint.tolerance
     gnorm = g.norm(dim=1)
     b = g.shape[0]
     finite = torch.isfinite(first).all(1)
     first = torch.where(finite[:, None], first, torch.zeros_like(first))
     if adjoint.method == "gmres":
         out = batched_gmres(lambda v: v - jvp(v), first,
-                            adjoint.tolerance * gnorm, adjoint.iterations, adjoint.restart)
+                            tol * gnorm, adjoint.iterations, adjoint.restart)
         delta = torch.where((finite & out.finite)[:, None], out.solution,
                             torch.zeros_like(out.solution))
         stats = AdjointStats("gmres", out.products + 1, out.products_per_system + 1,
@@ -183,11 +186,11 @@ def solve_adjoint(
     used = torch.ones(b, dtype=torch.long)
     products = 1
     for _ in range(adjoint.iterations - 1 if adjoint.iterations else 0):
-        if float(step.max()) <= adjoint.tolerance:
+        if float(step.max()) <= tol:
             break
         v = jvp(v)
         products += 1
-        used += (step > adjoint.tolerance).long()
+        used += (step > tol).long()
         ok = torch.isfinite(v).all(1)
         finite = finite & ok
         v = torch.where(ok[:, None], v, torch.zeros_like(v))
@@ -195,5 +198,5 @@ def solve_adjoint(
         step = v.abs().amax(1) / scale
     delta = torch.where(finite[:, None], delta, torch.zeros_like(delta))
     stats = AdjointStats("fixed_point", products, used, step,
-                         finite & (step <= adjoint.tolerance))
+                         finite & (step <= tol))
     return delta, stats
