@@ -19,6 +19,8 @@ sets=(
   "unicycle3|--scenario maxent-madg --agents 3 --random-initial --episodes 200|states"
   "crossing_dt02|--scenario crossing --dt 0.2 --horizon 30 --episodes 300|positions"
   "circle5|--scenario circle --agents 5 --episodes 150|states"
+  "noisy_crossing|--scenario crossing --process-noise 0.02 --temperature 0.5 --episodes 300|positions"
+  "unicycle2_pos|--scenario maxent-madg --agents 2 --random-initial --episodes 200|positions"
 )
 for entry in "${sets[@]}"; do
   IFS='|' read -r name flags keep <<<"$entry"

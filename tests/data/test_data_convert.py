@@ -110,6 +110,39 @@ def test_arrays_round_trip(small_crossing, tmp_path):
     assert torch.equal(back.episode_index, small_crossing.episode_index)
     assert back.dynamics == "double_integrator" and back.dt == small_crossing.dt
     assert back.stats["goal_reach_rate"] == small_crossing.stats["goal_reach_rate"]
+    # the exported scenario comes back with its game (madg infer, the oracle need it)
+    assert back.scenario == "crossing"
+    from madg.data.scenarios import data_game
+
+    index = torch.arange(3)
+    a, b = data_game(small_crossing, index), data_game(back, index)
+    x, u = small_crossing.states[:3], small_crossing.controls[:3]
+    xs, us = x.reshape(3, x.shape[1], -1), u.reshape(3, u.shape[1], -1)
+    from madg.solve.ilq import total_costs
+
+    torch.testing.assert_close(total_costs(a, xs, us), total_costs(b, xs, us), rtol=0, atol=0)
+
+
+def test_arrays_whose_settings_no_longer_fit_import_as_imported(small_crossing, tmp_path):
+    """An exported file whose arrays were edited (steps cut, an agent dropped, weights of
+    another size, positions only) is no longer its scenario's data: 'imported'."""
+    p = export_arrays(small_crossing, tmp_path / "a.npz")
+    base = dict(np.load(p))
+    edits = {
+        "cut": {"states": base["states"][:, :10], "controls": base["controls"][:, :9]},
+        "one agent": {"states": base["states"][:, :, :1], "controls": base["controls"][:, :, :1],
+                      "param_goal": base["param_goal"][:, :1],
+                      "param_weights": base["param_weights"][:, :1]},
+        "weights": {"param_weights": base["param_weights"][..., :2],
+                    "weight_names": base["weight_names"][:2]},
+        "no weights": {"param_weights": None},
+        "positions": {"states": None, "controls": None, "positions": base["states"][..., :2]},
+    }
+    for what, change in edits.items():
+        arrays = {**base, **change}
+        arrays = {k: v for k, v in arrays.items() if v is not None}
+        np.savez(tmp_path / "e.npz", **arrays)
+        assert import_arrays(tmp_path / "e.npz").scenario == "imported", what
 
 
 @pytest.mark.parametrize(

@@ -145,3 +145,21 @@ def test_bad_input(crossing, tmp_path, capsys):
                       dt=data.dt, dynamics=data.dynamics, scenario="imported")
     with pytest.raises(MadgError, match="learned model"):
         fit_dataset(unknown, ep, obs, FULL)
+
+
+def test_degenerate_observations_fail_per_episode_not_the_fit(crossing):
+    """Found by fuzzing `madg import` + `madg infer` (an exported crossing file with its
+    states zeroed): agents on top of each other make the likelihood's gradient NaN, and
+    BFGS stepped to NaN goals, which the game refused ("params[0]['goal'] contains NaN").
+    A non-finite evaluation is now a failed one: those episodes do not move, the others
+    fit as before."""
+    data, _ = crossing
+    ep = torch.arange(4)
+    obs = observations(data, ep, 10)
+    settings = replace(FULL, steps=6)
+    clean = fit_dataset(data, ep, obs, settings)
+    bad = obs.clone()
+    bad[:2] = 0.0  # episodes 0 and 1: every agent at the origin, at rest
+    res = fit_dataset(data, ep, bad, settings)
+    assert bool(torch.isfinite(res.goals).all()) and bool(torch.isfinite(res.weights).all())
+    torch.testing.assert_close(res.goals[2:], clean.goals[2:])

@@ -156,6 +156,8 @@ def run_import(s: ImportSettings) -> int:
     _print([f"imported {s.source} ({fmt}): {ds.num_episodes} episodes x {ds.horizon} steps, "
             f"{ds.num_agents} agents, state {ds.state_dim}, controls "
             f"{'none' if ds.control_dim is None else ds.control_dim} -> {s.out}",
+            *([f"scenario {ds.scenario}: the file's generation settings fit its arrays "
+               "(its known game is kept)"] if ds.scenario != "imported" else []),
             *format_stats(dict(ds.stats))])
     return 0
 

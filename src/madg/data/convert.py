@@ -11,6 +11,9 @@ Generic arrays (``.npz``): ``states`` (E, T+1, N, n) or ``positions`` (E, T+1, N
 ``dt``, ``agent_ids`` (E, N), ``split`` (E,), ``episode_index`` (E,), private
 parameters ``param_<name>`` (E, N, k) (``goal`` and ``weights`` also without the
 prefix) and ``weight_names``. State-only demonstrations of any number of agents import.
+Imported data are scenario ``imported``, except a file that ``madg export`` wrote whose
+``scenario`` and generation ``settings`` still fit its ``states``: that comes back as its
+scenario, with its known game.
 """
 
 from __future__ import annotations
@@ -332,7 +335,50 @@ def import_arrays(
     except DataError as e:
         raise DataError(f"{path}: {e}") from None
     _check_dynamics(ds, path)
-    return with_stats(ds)
+    if name == "positions":  # derived velocities are not the scenario's states
+        return with_stats(ds)
+    return with_stats(_restored_scenario(ds, meta.get("scenario"),
+                                         settings.get("original_settings"), settings))
+
+
+def _restored_scenario(ds: Dataset, name: str | None, original: Any,
+                       record: dict[str, Any]) -> Dataset:
+    """The data set as the scenario ``name`` that an exported file names, where the
+    file's generation settings still describe its states (agents, steps, dt, dynamics,
+    state size, and the costs of a game built from them for one episode), so that an
+    export read back keeps its known game (``madg infer``, the oracle); else ``ds``
+    ('imported')."""
+    from dataclasses import replace
+
+    from madg.data.scenarios import SCENARIOS, data_game
+    from madg.data.spec import generation_spec
+
+    if name not in SCENARIOS or not isinstance(original, dict) or "weights" not in ds.params:
+        return ds
+    back = {**original, "imported_from": {k: record[k] for k in ("source", "format", "split")}}
+    cand = replace(ds, scenario=name, settings=back)
+    try:
+        spec = generation_spec(cand)
+        cfg = spec.config if spec is not None else None
+        if spec is None or spec.scenario != name or any(
+                getattr(cfg, k, v) != v for k, v in (
+                    ("num_agents", ds.num_agents), ("horizon", ds.horizon))) or not math.isclose(
+                float(getattr(cfg, "dt", ds.dt)), ds.dt, rel_tol=1e-9):
+            return ds
+        game = data_game(cand, torch.zeros(1, dtype=torch.long))
+        if game.state_dim != ds.num_agents * ds.state_dim or (
+                ds.controls is not None and game.control_dim != ds.num_agents * ds.control_dim):
+            return ds
+        from madg.solve.ilq import total_costs  # the costs take these parameters
+
+        x = ds.states[:1].reshape(1, ds.horizon + 1, -1)
+        costs = total_costs(game, x, x.new_zeros(1, ds.horizon, game.control_dim))
+        if costs.shape != (1, ds.num_agents) or not bool(torch.isfinite(costs).all()):
+            return ds
+    except (DataError, InvalidValueError, KeyError, TypeError, ValueError, IndexError,
+            RuntimeError):
+        return ds  # the settings no longer fit these arrays: an imported data set
+    return cand
 
 
 def _check_dynamics(ds: Dataset, path: Path) -> None:

@@ -394,6 +394,9 @@ def fit_private_parameters(
         x = x.detach().requires_grad_(True)
         loss, ok = loss_of(*split(x))
         (grad,) = torch.autograd.grad(loss.sum(), x)
+        # a non-finite loss or gradient (degenerate observations: agents on top of each
+        # other) is a failed evaluation: no step is taken from it or toward it
+        ok = ok & torch.isfinite(loss) & torch.isfinite(grad).all(1)
         return loss.detach(), grad, ok
 
     refresh(goal, logw)
