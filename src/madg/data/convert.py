@@ -366,8 +366,9 @@ def _restored_scenario(ds: Dataset, name: str | None, original: Any,
                 float(getattr(cfg, "dt", ds.dt)), ds.dt, rel_tol=1e-9):
             return ds
         game = data_game(cand, torch.zeros(1, dtype=torch.long))
+        m = ds.control_dim
         if game.state_dim != ds.num_agents * ds.state_dim or (
-                ds.controls is not None and game.control_dim != ds.num_agents * ds.control_dim):
+                m is not None and game.control_dim != ds.num_agents * m):
             return ds
         from madg.solve.ilq import total_costs  # the costs take these parameters
 
