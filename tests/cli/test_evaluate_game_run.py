@@ -48,7 +48,8 @@ def test_evaluate_says_how_many_prediction_solves_did_not_converge(tmp_path: Pat
     assert main(["evaluate", str(run), str(path), "--observed", "4", "--split", "all",
                  "--methods", "constant_velocity", "--out", str(out)]) == 0
     counts = json.loads(out.read_text())["learned_game_solves"]
-    assert counts == {"games": 10, "not_converged": 0}  # the default solver converges
+    # the default solver converges
+    assert counts == {"games": 10, "not_converged": 0, "nonfinite_embeddings": 0}
     assert "did not converge" not in capsys.readouterr().err
     # one iteration of the solver: no game converges, and the command says so
     capped = GamePredictorSettings(solver=SolverSettings(max_iterations=1, merit="max",
@@ -58,5 +59,5 @@ def test_evaluate_says_how_many_prediction_solves_did_not_converge(tmp_path: Pat
     assert main(["evaluate", str(run), str(path), "--observed", "4", "--split", "all",
                  "--methods", "constant_velocity", "--out", str(out), "--overwrite"]) == 0
     assert "10 of 10 prediction solves did not converge" in capsys.readouterr().err
-    assert json.loads(out.read_text())["learned_game_solves"] == {"games": 10,
-                                                                 "not_converged": 10}
+    assert json.loads(out.read_text())["learned_game_solves"] == {
+        "games": 10, "not_converged": 10, "nonfinite_embeddings": 0}

@@ -68,6 +68,23 @@ def test_unknown_dynamics_learn_increments():
     assert ev.predicted.shape == (5, 12, 2, 4)
 
 
+def test_unknown_dynamics_with_recorded_controls_learn_increments():
+    """Found by fuzzing (`madg import` of states, 2-d controls and no dynamics name, then
+    `madg evaluate --methods recurrent_bc`): the policy learned the recorded controls and
+    the increment rollout added a 2-d control to a 4-d state (a torch size mismatch).
+    Without a model the controls cannot be rolled out: the targets are increments."""
+    data = feedback_data(episodes=20, horizon=16, with_controls=True)
+    assert data.controls is not None and data.controls.shape[-1] != data.states.shape[-1]
+    unknown = Dataset(states=data.states, controls=data.controls, params={},
+                      split=data.split, dt=data.dt, dynamics="unknown", scenario="feedback")
+    torch.testing.assert_close(policy_targets(unknown),
+                               data.states[:, 1:] - data.states[:, :-1])
+    bc = train_recurrent_bc(unknown, RecurrentBCSettings(observed=4, epochs=2, patience=2,
+                                                         batch_size=8, **SMALL))
+    ev = evaluate_predictor(bc, unknown, EvaluationSettings(observed=4))
+    assert ev.predicted.shape == (5, 12, 2, 4)
+
+
 def test_needs_a_validation_split():
     data = feedback_data(episodes=20, horizon=16)
     no_val = Dataset(states=data.states, controls=data.controls, params={},

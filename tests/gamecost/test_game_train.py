@@ -117,6 +117,53 @@ def test_a_non_finite_epoch_is_replayed_once_with_a_smaller_step(monkeypatch) ->
     assert sum("recovered" in s for s in lines) == 1  # one replay, said, then the stop
 
 
+def test_an_epoch_of_one_non_finite_step_is_not_a_trained_epoch(monkeypatch) -> None:
+    """Found by fuzzing (`madg train-game --epochs 1` on 5 episodes of positions in the
+    10^5 range): an epoch whose only step was non-finite counted as trained, with nll
+    0.0 (0 / 1). It is now replayed, then stops with a one-line error on the data."""
+    real = game_train.game_log_likelihood
+
+    def broken(*args, **kw):  # type: ignore[no-untyped-def]
+        out = real(*args, **kw)
+        return type(out)(out.log_prob * float("nan"), out.ok, out.shift)
+
+    monkeypatch.setattr(game_train, "game_log_likelihood", broken)
+    one_step = GameTrainSettings(epochs=1, batch_size=8, hidden=16, embedding_dim=4)
+    with pytest.raises(NonFiniteError, match="1 of 1 steps.*check their units"):
+        train_game_cost(_data(), one_step)
+
+
+def test_non_finite_fitted_embeddings_are_predicted_with_the_mean(monkeypatch) -> None:
+    data = _data()
+    model = train_game_cost(data, FAST)
+    predictor = GamePredictor(model, PRED)
+    real = predictor.fit_embeddings
+
+    def nan_first(*args, **kw):  # type: ignore[no-untyped-def]
+        e = real(*args, **kw).clone()
+        e[0, 1] = float("nan")
+        return e
+
+    seen: list[torch.Tensor] = []
+    solve = predictor.predict_from
+
+    def record(observed, embeddings, *args, **kw):  # type: ignore[no-untyped-def]
+        seen.append(embeddings)
+        return solve(observed, embeddings, *args, **kw)
+
+    monkeypatch.setattr(predictor, "fit_embeddings", nan_first)
+    monkeypatch.setattr(predictor, "predict_from", record)
+    ev = evaluate_predictor(predictor, data, EvaluationSettings(observed=4))
+    assert torch.isfinite(ev.predicted).all()
+    assert predictor.report.nonfinite_embeddings == 1
+    line = predictor.report.unconverged_line()
+    assert line is not None and "1 agents' fitted embeddings were not finite" in line
+    # the agent's row is the mean embedding; the other rows are the fit's
+    used = seen[-1]
+    torch.testing.assert_close(used[0, 1], model.mean_embedding().to(used))
+    assert bool(torch.isfinite(used).all())
+
+
 @pytest.mark.parametrize("N", [2, 3, 4])
 def test_crossing_scenario_with_n_agents(N: int) -> None:
     sc = get_scenario("crossing")

@@ -159,7 +159,8 @@ def evaluate(s: EvaluateSettings) -> int:
                                        "\"learned game\"), not trained again")
         evs.append(evaluate_predictor(game, data, ev_s, "learned game"))
         rep = game.report
-        solves = {"games": rep.games, "not_converged": rep.not_converged}
+        solves = {"games": rep.games, "not_converged": rep.not_converged,
+                  "nonfinite_embeddings": rep.nonfinite_embeddings}
         if (line := rep.unconverged_line()) is not None:
             Console(stderr=True).print(f"learned game: {line}")
     else:

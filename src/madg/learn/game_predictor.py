@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError, InvalidValueError
+from madg.errors import DataError, InvalidValueError, NonFiniteError
 from madg.evaluate.protocol import PredictionInfo
 from madg.learn.game_likelihood import game_log_likelihood
 from madg.learn.game_train import GameModel
@@ -102,13 +102,21 @@ class PredictionReport:
     games: int = 0
     """Games solved, over every solve."""
     fit_losses: list[float] = field(default_factory=list)
+    nonfinite_embeddings: int = 0
+    """Agents whose fitted embedding was not finite (each predicted with the mean
+    embedding instead)."""
 
     def unconverged_line(self) -> str | None:
-        """One line on the solves that did not converge, None where all did."""
-        if not self.not_converged:
-            return None
-        return (f"{self.not_converged} of {self.games} prediction solves did not converge "
-                f"(each predicts the iterate closest to an equilibrium)")
+        """One line on the solves that did not converge and the embeddings that were not
+        finite, None where all solves converged and every embedding was finite."""
+        parts = []
+        if self.not_converged:
+            parts.append(f"{self.not_converged} of {self.games} prediction solves did not "
+                         "converge (each predicts the iterate closest to an equilibrium)")
+        if self.nonfinite_embeddings:
+            parts.append(f"{self.nonfinite_embeddings} agents' fitted embeddings were not "
+                         "finite (each predicted with the mean embedding)")
+        return "; ".join(parts) or None
 
 
 def _tile(t: Tensor, c: int) -> Tensor:
@@ -223,6 +231,19 @@ class GamePredictor:
                 self.report.fit_losses.append(float(loss.detach()))
         return e.detach()
 
+    def _finite(self, e: Tensor) -> Tensor:
+        """Embeddings (E, N, d) with each non-finite row replaced by the mean embedding
+        (counted in the report); NonFiniteError where the model's own is not finite."""
+        bad = ~torch.isfinite(e).all(-1)
+        if not bool(bad.any()):
+            return e
+        mean = self.model.mean_embedding().to(e)
+        if not bool(torch.isfinite(mean).all()):
+            raise NonFiniteError("the learned game's embeddings are not finite: the model "
+                                 "is broken (retrain it)")
+        self.report.nonfinite_embeddings += int(bad.sum())
+        return torch.where(bad.unsqueeze(-1), mean.expand_as(e), e)
+
     def uses_encoder(self) -> bool:
         """Whether the embeddings start from the model's encoder (``start`` and whether
         the model has one: a checkpoint without it falls back to the candidates)."""
@@ -305,6 +326,6 @@ class GamePredictor:
         if info.controls is not None:
             info = replace(info, controls=info.controls.to(dev))
         obs = observed.to(dev)
-        e = self.fit_embeddings(obs, info, goals)
+        e = self._finite(self.fit_embeddings(obs, info, goals))
         pred = self.predict_from(obs, e, info.steps, goals)
         return pred.to(device=observed.device, dtype=observed.dtype)

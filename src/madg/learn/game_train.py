@@ -433,11 +433,15 @@ def train_game_cost(
             for k in sums:
                 sums[k] += parts[k]
         finite = all(bool(torch.isfinite(p).all()) for p in params)
-        if not finite or nonfinite > max(steps_done, 1):
+        # more non-finite steps than finite ones (an epoch with no finite step among them)
+        if not finite or nonfinite > steps_done:
             if recoveries >= s.max_recoveries:
                 raise NonFiniteError(
                     f"game-cost training: non-finite loss or parameters in epoch {epoch} "
-                    f"({nonfinite} steps) after {recoveries} recovery from the last good state")
+                    f"({nonfinite} of {nonfinite + steps_done} steps) after {recoveries} "
+                    f"recovery from the last good state; the data's states reach "
+                    f"{float(data.states.abs().max()):.3g} in magnitude at dt {data.dt:g} s: "
+                    "check their units")
             recoveries += 1
             lr_scale *= s.recovery_lr_factor
             _restore(good_state, net, dyn, emb, opt)

@@ -80,8 +80,11 @@ class RecurrentPolicy(nn.Module):
 
 
 def policy_targets(data: Dataset) -> Tensor:
-    """Targets (E, T, N, m) of every step: the data's controls, else the exact inverse
-    controls of known dynamics, else the state increments x_{t+1} - x_t."""
+    """Targets (E, T, N, m) of every step: with known dynamics the data's controls, else
+    their exact inverse controls; with unknown dynamics the state increments x_{t+1} -
+    x_t, recorded controls or not (without a model the rollout steps by increments)."""
+    if data.dynamics not in DYNAMICS:
+        return data.states[:, 1:] - data.states[:, :-1]
     if data.controls is not None:
         return data.controls
     u = invert_controls(data.states, data.dynamics, data.dt)
