@@ -184,7 +184,8 @@ def train_forecaster(data: Dataset, settings: ForecasterSettings | None = None,
     train, val = data.split_subset("train"), data.split_subset("val")
     if train.num_episodes == 0 or val.num_episodes == 0:
         raise DataError(f"the forecaster needs train and val episodes; got "
-                        f"{train.num_episodes} and {val.num_episodes}")
+                        f"{train.num_episodes} and {val.num_episodes} (`madg import --split` "
+                        "sets the fractions)")
     states = train.states.float()
     val_states = val.states.float()
     k = settings.observed

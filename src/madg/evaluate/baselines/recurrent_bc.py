@@ -166,8 +166,9 @@ def train_recurrent_bc(data: Dataset, settings: RecurrentBCSettings | None = Non
     check_observed(settings.observed, data.horizon)
     train, val = data.split_subset("train"), data.split_subset("val")
     if train.num_episodes == 0 or val.num_episodes == 0:
-        raise DataError(f"behaviour cloning needs train and val episodes; got "
-                        f"{train.num_episodes} and {val.num_episodes}")
+        raise DataError(f"recurrent behaviour cloning needs train and val episodes; got "
+                        f"{train.num_episodes} and {val.num_episodes} (`madg import --split` "
+                        "sets the fractions)")
     states = train.states.float()
     targets = policy_targets(train).float()
     scale = targets.pow(2).flatten(0, 2).mean(0).sqrt().clamp(min=1e-6)  # (m,) RMS
