@@ -129,8 +129,14 @@ def test_an_epoch_of_one_non_finite_step_is_not_a_trained_epoch(monkeypatch) -> 
 
     monkeypatch.setattr(game_train, "game_log_likelihood", broken)
     one_step = GameTrainSettings(epochs=1, batch_size=8, hidden=16, embedding_dim=4)
-    with pytest.raises(NonFiniteError, match="1 of 1 steps.*check their units"):
+    with pytest.raises(NonFiniteError, match="1 of 1 steps") as err:
         train_game_cost(_data(), one_step)
+    assert "units" not in str(err.value)  # states of a few metres: no hint on units
+    big = _data()
+    big = Dataset(states=big.states * 1e4, controls=big.controls * 1e4, params=big.params,
+                  split=big.split, dt=big.dt, dynamics=big.dynamics, scenario=big.scenario)
+    with pytest.raises(NonFiniteError, match="check their units"):
+        train_game_cost(big, one_step)
 
 
 def test_non_finite_fitted_embeddings_are_predicted_with_the_mean(monkeypatch) -> None:

@@ -436,12 +436,13 @@ def train_game_cost(
         # more non-finite steps than finite ones (an epoch with no finite step among them)
         if not finite or nonfinite > steps_done:
             if recoveries >= s.max_recoveries:
+                big = float(data.states.abs().max())
                 raise NonFiniteError(
                     f"game-cost training: non-finite loss or parameters in epoch {epoch} "
                     f"({nonfinite} of {nonfinite + steps_done} steps) after {recoveries} "
-                    f"recovery from the last good state; the data's states reach "
-                    f"{float(data.states.abs().max()):.3g} in magnitude at dt {data.dt:g} s: "
-                    "check their units")
+                    "recovery from the last good state" + (
+                        f"; the data's states reach {big:.3g} in magnitude at dt "
+                        f"{data.dt:g} s: check their units" if big > 1e3 else ""))
             recoveries += 1
             lr_scale *= s.recovery_lr_factor
             _restore(good_state, net, dyn, emb, opt)
