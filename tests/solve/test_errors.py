@@ -248,6 +248,10 @@ def test_bad_types_raise_madg_errors():
         game.check_state([0.0] * 8)
     with pytest.raises(TypeError):  # still a TypeError for callers that catch those
         game.check_state([0.0] * 8)
+    # an integer x0 (torch.tensor of whole numbers) used to fail deep in the solver
+    # ("expected scalar type Float but found Long")
+    with pytest.raises(MadgError, match="floating-point tensor.*torch.int64"):
+        solve_game(game, torch.zeros(1, 8, dtype=torch.long))
 
 
 @pytest.mark.parametrize("name", ["tolerance", "temperature", "control_regularization",

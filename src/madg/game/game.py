@@ -176,6 +176,9 @@ class Game:
         """Validate an initial joint state (B, n) or (n,); returns (B, n)."""
         if not isinstance(x0, Tensor):
             raise InvalidTypeError(f"x0 must be a torch.Tensor, got {type(x0).__name__}")
+        if not x0.is_floating_point():
+            raise InvalidTypeError(f"x0 must be a floating-point tensor (float64 or float32), "
+                                   f"got {x0.dtype}")
         if x0.ndim == 1:
             x0 = x0.unsqueeze(0)
         if x0.ndim != 2 or x0.shape[-1] != self.state_dim:
