@@ -86,6 +86,25 @@ def test_simulate_rejects_mismatched_batch():
         simulate(game, sol, x0=torch.cat([x0, x0]))
 
 
+def test_simulate_rejects_bad_noise_and_a_game_of_another_batch():
+    """Found by fuzzing the Python API: temperature=nan and control_noise=-1 sampled
+    silently, process_noise=nan was ignored, and a game of 2 games simulated a
+    solution of 1 without a word."""
+    game, x0 = _crossing()
+    sol = solve_game(game, x0)
+    for kw, name in ((dict(temperature=math.nan), "temperature"),
+                     (dict(temperature=math.inf), "temperature"),
+                     (dict(control_noise=-1.0), "control_noise"),
+                     (dict(process_noise=math.nan), "process_noise"),
+                     (dict(process_noise=-0.1), "process_noise")):
+        with pytest.raises(MadgError, match=name):
+            simulate(game, sol, **kw)
+    two = game.with_params([{k: torch.cat([v, v]) for k, v in p.items()}
+                            for p in game.params])
+    with pytest.raises(ShapeError, match="the game's params have batch 2, the solution 1"):
+        simulate(two, sol)
+
+
 def test_lq_game_validation():
     b, T, n, M = 1, 3, 2, 2
     kw = dict(

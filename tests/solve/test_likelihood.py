@@ -233,6 +233,18 @@ def test_bad_input_is_one_line_errors():
     xn[0, 3, 0] = float("nan")
     with pytest.raises(MadgError):
         equilibrium_log_likelihood(game, xn, None)
+    # integer demonstrations: a one-line error (was index_add_'s dtype mismatch)
+    with pytest.raises(MadgError, match="floating-point"):
+        equilibrium_log_likelihood(game, x.long(), None)
+
+
+def test_float32_demonstrations_of_a_float64_game_are_scored_in_float64():
+    game, x0 = _navigation(b=2)
+    x = game.rollout(x0, 0.1 * torch.ones(2, game.horizon, 4, dtype=torch.float64))
+    ref = equilibrium_log_likelihood(game, x, None)
+    low = equilibrium_log_likelihood(game, x.float(), None)
+    assert low.log_prob.dtype == torch.float64
+    torch.testing.assert_close(low.log_prob, ref.log_prob, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("convexify", [True, False])

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from madg.errors import InvalidValueError, NonFiniteError, ShapeError
+from madg.errors import InvalidTypeError, InvalidValueError, NonFiniteError, ShapeError
 from madg.game.dynamics import invert_controls
 from madg.game.game import Game
 from madg.solve.differentiable import differentiable_expansion, solve_regularized
@@ -128,6 +128,19 @@ def equilibrium_log_likelihood(
     if not tau > 0:
         raise InvalidValueError(f"the likelihood needs a temperature > 0, got {tau}")
     T, n, M = game.horizon, game.state_dim, game.control_dim
+    for name, v in (("states", states), ("controls", controls)):
+        if v is not None and not (isinstance(v, Tensor) and v.is_floating_point()):
+            raise InvalidTypeError(f"demonstration {name} must be a floating-point tensor, "
+                                   f"got {getattr(v, 'dtype', type(v).__name__)}")
+    # one dtype for the demonstrations and the game's parameters (float32 data of a
+    # float64 game are scored in float64)
+    dtype = states.dtype
+    for p in game.params:
+        for v in p.values():
+            if isinstance(v, Tensor) and v.is_floating_point():
+                dtype = torch.promote_types(dtype, v.dtype)
+    states = states.to(dtype)
+    controls = None if controls is None else controls.to(dtype)
     if states.ndim != 3 or tuple(states.shape[1:]) != (T + 1, n):
         raise ShapeError(
             f"states must be (B, T+1={T + 1}, n={n}), got {tuple(states.shape)}"
