@@ -3,12 +3,14 @@ across N, state-only data and the N-agent crossing scenario."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from madg.data.dataset import Dataset
 from madg.data.scenarios import get_scenario
-from madg.errors import NonFiniteError
+from madg.errors import MadgError, NonFiniteError
 from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
 from madg.game.dynamics import DoubleIntegrator
 from madg.learn import game_train
@@ -185,3 +187,16 @@ def test_crossing_scenario_with_n_agents(N: int) -> None:
     assert ep.game.num_agents == N
     if N == 2:
         assert sc.draws(cfg) == 17  # the two-agent crossing is unchanged
+
+
+@pytest.mark.parametrize("field,value", [
+    ("lr", -1.0), ("embedding_lr", math.nan), ("clip", 0.0), ("control_noise", -1.0),
+    ("recovery_lr_factor", 0.0), ("max_recoveries", -1), ("dynamics_hidden", 0),
+    ("restarts", 0), ("temperature", math.nan), ("batch_size", 0), ("window", 0),
+    ("dynamics", "magic"), ("lr", math.inf)])
+def test_settings_refuse_bad_values_with_a_madg_error(field, value) -> None:
+    """Found by fuzzing `madg train-game`'s flags: --restarts 0, --temperature nan and
+    --batch-size 0 were ValueError tracebacks, and --lr -1, --clip 0, --control-noise -1
+    trained without a word."""
+    with pytest.raises(MadgError, match=field):
+        GameTrainSettings(**{field: value})

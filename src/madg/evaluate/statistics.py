@@ -25,7 +25,7 @@ from enum import StrEnum
 import torch
 from torch import Tensor
 
-from madg.errors import ShapeError
+from madg.errors import InvalidValueError, ShapeError
 from madg.evaluate import metrics as M
 
 #: Bootstrap resamples of the defaults (percentile error of a 95 % bound ~ 0.3 % of it).
@@ -121,7 +121,7 @@ def bootstrap_indices(episodes: int, resamples: int = DEFAULT_RESAMPLES, seed: i
     """Resampled episode indices (R, E), drawn with replacement by a generator seeded
     with ``seed`` (the same seed gives the same indices)."""
     if episodes < 1 or resamples < 1:
-        raise ValueError(f"episodes and resamples must be >= 1, got {episodes}, {resamples}")
+        raise InvalidValueError(f"episodes and resamples must be >= 1, got {episodes}, {resamples}")
     g = torch.Generator().manual_seed(seed)
     return torch.randint(0, episodes, (resamples, episodes), generator=g).to(device)
 
@@ -136,7 +136,7 @@ def percentile_interval(values: Tensor | Sequence[float], level: float = 0.95,
     """The percentile-bootstrap interval of the mean of per-episode values (..., E)
     (one interval per leading row, all rows resampled with the same indices)."""
     if not 0 < level < 1:
-        raise ValueError(f"level must be in (0, 1), got {level}")
+        raise InvalidValueError(f"level must be in (0, 1), got {level}")
     x = _as_values(values)
     index = bootstrap_indices(x.shape[-1], resamples, seed, x.device)
     means = bootstrap_means(x, index)
@@ -162,7 +162,7 @@ def wilson_interval(successes: float, n: float, level: float = 0.95) -> tuple[fl
     """The Wilson score interval of a proportion (Wilson 1927) from ``successes`` of ``n``
     (fractional counts allowed: seed-averaged indicators)."""
     if n <= 0:
-        raise ValueError(f"n must be > 0, got {n}")
+        raise InvalidValueError(f"n must be > 0, got {n}")
     z = _normal_quantile(0.5 + level / 2)
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
@@ -190,7 +190,7 @@ def paired_proportion_difference(a: Tensor | Sequence[float], b: Tensor | Sequen
         raise ShapeError(f"paired values must have one shape (the same episodes), got "
                          f"{tuple(xa.shape)} and {tuple(xb.shape)}")
     if bool(((xa < 0) | (xa > 1) | (xb < 0) | (xb > 1)).any()):
-        raise ValueError("paired proportions take per-episode values in [0, 1]")
+        raise InvalidValueError("paired proportions take per-episode values in [0, 1]")
     n = float(xa.numel())
     both, only_a = float((xa * xb).sum()), float((xa * (1 - xb)).sum())
     only_b, neither = float(((1 - xa) * xb).sum()), float(((1 - xa) * (1 - xb)).sum())

@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from madg.errors import ShapeError
+from madg.errors import InvalidValueError, ShapeError
 from madg.game.costs import Params
 from madg.learn.networks import activation_with_derivatives
 
@@ -72,11 +72,11 @@ class GameCostSpec:
 
     def __post_init__(self) -> None:
         if self.activation not in ("silu", "softplus", "tanh"):
-            raise ValueError(f"activation must be smooth (silu, softplus, tanh), got "
+            raise InvalidValueError(f"activation must be smooth (silu, softplus, tanh), got "
                              f"{self.activation!r}")
         if min(self.state_dim, self.control_dim, self.embedding_dim, self.hidden,
                self.layers) < 1:
-            raise ValueError("sizes must be >= 1")
+            raise InvalidValueError("sizes must be >= 1")
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -374,7 +374,7 @@ class GameCost:
 
     def __init__(self, net: GameCostNet, agent: int, num_agents: int) -> None:
         if not 0 <= agent < num_agents:
-            raise ValueError(f"agent {agent} out of range for {num_agents} agents")
+            raise InvalidValueError(f"agent {agent} out of range for {num_agents} agents")
         self.net, self.agent, self.num_agents = net, agent, num_agents
 
     def __call__(self, x: Tensor, u: Tensor | None, t: Tensor, params: Params) -> Tensor:

@@ -44,7 +44,7 @@ import torch
 from torch import Tensor, nn
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError
+from madg.errors import DataError, InvalidValueError
 
 if TYPE_CHECKING:
     from madg.learn.game_train import GameModel
@@ -95,15 +95,15 @@ class EncoderSettings:
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_observed <= self.max_observed:
-            raise ValueError("need 1 <= min_observed <= max_observed")
+            raise InvalidValueError("need 1 <= min_observed <= max_observed")
         if not 0.0 < self.holdout < 1.0:
-            raise ValueError("holdout must be in (0, 1)")
+            raise InvalidValueError("holdout must be in (0, 1)")
         if self.epochs < 1 or self.batch_size < 1 or self.patience < 1:
-            raise ValueError("epochs, batch_size and patience must be >= 1")
+            raise InvalidValueError("epochs, batch_size and patience must be >= 1")
         if self.likelihood_epochs < 0 or self.likelihood_batch < 1:
-            raise ValueError("likelihood_epochs must be >= 0 and likelihood_batch >= 1")
+            raise InvalidValueError("likelihood_epochs must be >= 0 and likelihood_batch >= 1")
         if self.likelihood_weight < 0 or not self.likelihood_lr > 0:
-            raise ValueError("likelihood_weight must be >= 0 and likelihood_lr > 0")
+            raise InvalidValueError("likelihood_weight must be >= 0 and likelihood_lr > 0")
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:

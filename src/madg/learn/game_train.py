@@ -42,7 +42,7 @@ import torch
 from torch import Tensor, nn
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError, NonFiniteError
+from madg.errors import DataError, InvalidValueError, NonFiniteError
 from madg.game.dynamics import DYNAMICS, Dynamics, dynamics_by_name, invert_controls
 from madg.game.game import Agent, Game
 from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
@@ -116,12 +116,9 @@ class GameTrainSettings:
     trained, the better on val kept: :func:`madg.learn.game_select.train_game_model`;
     one call of :func:`train_game_cost` takes it as "physics")."""
     restarts: int = 2
-    """Independent initialisations (seeds seed + 100003 r) trained by
-    :func:`madg.learn.game_select.train_game_model`, the lowest val ADE kept (one call
-    of :func:`train_game_cost` trains one). 2 by default: the crossing's 5 seeds, test
-    ADE 0.331 +- 0.026 against 0.352 +- 0.057 with 1; the dt 0.2 crossing (positions
-    only) 0.284 against 0.357 (BENCHMARKS.md). The study sets its own (1 in the default
-    `madg run`, for its time budget)."""
+    """Initialisations (seeds seed + 100003 r) trained by :func:`madg.learn.game_select.
+    train_game_model`, the lowest val ADE kept. 2: crossing test ADE 0.331 +- 0.026 over 5
+    seeds against 0.352 +- 0.057 with 1 (BENCHMARKS.md). The study sets its own."""
     control_noise: float = 0.0
     """The demonstrated controls are scored as observed with Gaussian noise of this std,
     a fraction of the training controls' std (0: the plain equilibrium likelihood). It
@@ -144,19 +141,27 @@ class GameTrainSettings:
     """Replays before training stops with a NonFiniteError."""
 
     def __post_init__(self) -> None:
-        if self.epochs < 0 or self.batch_size < 1:
-            raise ValueError("epochs must be >= 0 and batch_size >= 1")
-        if self.dynamics not in ("auto", "known", "learned"):
-            raise ValueError(f"dynamics must be auto, known or learned, got {self.dynamics!r}")
-        if self.window is not None and self.window < 1:
-            raise ValueError("window must be >= 1")
-        if not self.temperature > 0:
-            raise ValueError("temperature must be > 0")
-        if self.restarts < 1:
-            raise ValueError(f"restarts must be >= 1, got {self.restarts}")
-        if self.latent_gauge not in ("auto", "physics", "innovation"):
-            raise ValueError(f"latent_gauge must be auto, physics or innovation, got "
-                             f"{self.latent_gauge!r}")
+        choices = {"dynamics": ("auto", "known", "learned"),
+                   "latent_gauge": ("auto", "physics", "innovation")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise InvalidValueError(f"{name} must be one of {', '.join(allowed)}, got "
+                                        f"{getattr(self, name)!r}")
+        # (name, lowest value, whether the lowest is allowed); every number finite
+        bounds = (("epochs", 0, True), ("batch_size", 1, True), ("restarts", 1, True),
+                  ("temperature", 0, False), ("lr", 0, False), ("embedding_lr", 0, False),
+                  ("clip", 0, False), ("embedding_weight", 0, True),
+                  ("dynamics_weight", 0, True), ("control_noise", 0, True),
+                  ("max_recoveries", 0, True), ("dynamics_warmup", 0, True),
+                  ("dynamics_hidden", 1, True), ("window", 1, True))
+        for name, low, closed in bounds:
+            v = getattr(self, name)
+            if v is not None and not ((v >= low if closed else v > low) and v < math.inf):
+                raise InvalidValueError(f"{name} must be a finite number "
+                                        f"{'>=' if closed else '>'} {low}, got {v}")
+        if not 0 < self.recovery_lr_factor <= 1:
+            raise InvalidValueError(f"recovery_lr_factor must be in (0, 1], got "
+                                    f"{self.recovery_lr_factor}")
 
 
 @dataclass(frozen=True)

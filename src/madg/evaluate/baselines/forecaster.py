@@ -144,7 +144,7 @@ class Forecaster:
     def sample(self, observed: Tensor, info: PredictionInfo, samples: int) -> Tensor:
         """The ``samples`` best-ranked modes as states (E, S, T-k, N, n) (S <= K)."""
         if not 1 <= samples <= self.settings.modes:
-            raise ValueError(f"the forecaster has {self.settings.modes} modes; asked for "
+            raise InvalidValueError(f"the forecaster has {self.settings.modes} modes; asked for "
                              f"{samples} samples")
         pos, _ = self.modes(observed, info.steps)
         last = observed[:, -1]

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from madg.data.dataset import Dataset
-from madg.errors import ShapeError
+from madg.errors import InvalidValueError, ShapeError
 from madg.evaluate.baselines.scene_encoder import complete_states
 from madg.evaluate.protocol import EvaluationSettings, PredictionInfo, evaluate_predictor
 
@@ -58,7 +58,7 @@ def polynomial_extrapolation(
             f"{tuple(observed.shape)}"
         )
     if degree < 0 or window < 2 or steps < 1:
-        raise ValueError(f"need degree >= 0, window >= 2, steps >= 1; got {degree}, "
+        raise InvalidValueError(f"need degree >= 0, window >= 2, steps >= 1; got {degree}, "
                          f"{window}, {steps}")
     m = min(window, observed.shape[1])
     d = min(degree, m - 1)
@@ -94,7 +94,7 @@ class LeastSquaresExtrapolation:
 
     def __post_init__(self) -> None:
         if self.degree < 0 or self.window < self.degree + 1 or self.window < 2:
-            raise ValueError(f"need window >= max(degree + 1, 2), got window {self.window} "
+            raise InvalidValueError(f"need window >= max(degree + 1, 2), got window {self.window} "
                              f"for degree {self.degree}")
 
     @property
@@ -147,7 +147,8 @@ def select_window(
     grid = tuple(windows) if windows is not None else default_windows(degree, observed)
     grid = tuple(w for w in grid if w >= max(degree + 1, 2))
     if not grid:
-        raise ValueError(f"no window of the grid fits degree {degree} (need >= {degree + 1})")
+        raise InvalidValueError(f"no window of the grid fits degree {degree} "
+                                f"(need >= {degree + 1})")
     candidates = tuple(LeastSquaresExtrapolation(degree, w, a) for w in grid for a in anchored)
     ev = EvaluationSettings(observed=observed, split=split)
     scores = tuple(evaluate_predictor(c, data, ev, c.name).ade for c in candidates)
