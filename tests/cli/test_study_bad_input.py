@@ -44,6 +44,14 @@ CASES: list[tuple[str, Callable[[Path], list[str]], str]] = [
         "run", "--config", str(_file(t, "c.json", json.dumps({"episodes": "many"})))],
      "episodes"),
     ("run unknown device", lambda t: ["run", "--device", "bogus"], "device"),
+    # found by fuzzing the flags: these ran (or failed in a job, after the data set)
+    ("run k past the episodes", lambda t: ["run", "--observed", "100"], "1..59"),
+    ("run k past a shorter horizon", lambda t: [
+        "run", "--options", json.dumps({"horizon": 20}), "--observed", "20"], "1..19"),
+    ("run zero adaptation k", lambda t: ["run", "--adaptation-ks", "0"], "adaptation_ks"),
+    ("run no MA-IRL demonstrations", lambda t: ["run", "--mairl-demos", "0"], "mairl_demos"),
+    ("run negative MA-IRL iterations", lambda t: ["run", "--mairl-iterations", "-1"],
+     "mairl_iterations"),
 ]
 
 

@@ -12,6 +12,7 @@ from typing import Any
 import torch
 
 from madg.data.dataset import Dataset
+from madg.errors import InvalidValueError
 from madg.evaluate.study import experiments as X
 from madg.evaluate.study.cache import JOBS_DIR, load_job, save_job, study_fingerprint
 from madg.evaluate.study.jobs import Job, JobProgress, Runner, make_runner
@@ -117,6 +118,9 @@ def run_study(settings: StudySettings, log: Callable[[str], None] = print) -> Pa
     are merged in :func:`report_order`, so the report does not depend on where or when a
     job ran."""
     s = settings.resolved()
+    from madg.data.generate import resolve
+
+    _check_ks(s, resolve(generate_settings(s)).config.horizon)  # before any work
     out = Path(s.out)
     check_output_dir(out, s.overwrite or s.resume)
     if out.exists() and any(out.iterdir()) and not s.resume:
@@ -247,3 +251,12 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
             d = value if own else data.concat(value.with_split("train"))
             trainings(d, cfg, "madg", name)
     return data, t_data, results, reused, missing
+
+
+def _check_ks(s: StudySettings, horizon: int) -> None:
+    """The study's k leaves steps to predict in episodes of ``horizon`` steps (a one-line
+    error before any work; the curves' and the adaptation's ks are filtered to 1..T-1,
+    as ``--full``'s defaults may exceed a short horizon)."""
+    if not 1 <= s.observed < horizon:
+        raise InvalidValueError(f"--observed {s.observed} must be in 1..{horizon - 1}: the "
+                                f"study's episodes have T={horizon} steps")

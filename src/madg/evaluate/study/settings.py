@@ -204,8 +204,12 @@ class StudySettings:
                                     f"{', '.join(RUN_METHODS)}")
         if self.data_seeds < 1:
             raise InvalidValueError(f"data_seeds must be >= 1, got {self.data_seeds}")
-        if any(k < 1 for k in self.curve_ks):
-            raise InvalidValueError(f"curve_ks must be >= 1, got {list(self.curve_ks)}")
+        for name in ("curve_ks", "adaptation_ks"):
+            if any(k < 1 for k in getattr(self, name)):
+                raise InvalidValueError(f"{name} must be >= 1, got {list(getattr(self, name))}")
+        if self.mairl_demos < 1 or self.mairl_iterations < 0:
+            raise InvalidValueError(f"mairl_demos must be >= 1 and mairl_iterations >= 0, got "
+                                    f"{self.mairl_demos}, {self.mairl_iterations}")
         from madg.data.generate import parse_options
 
         parse_options(self.options)  # a one-line error now, not at the data set's job
