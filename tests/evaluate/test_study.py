@@ -121,9 +121,13 @@ def test_dask_workers_run_jobs_elsewhere_with_one_thread_and_abort_stops_them():
     try:
         runner.submit(Job(RunKey("pid"), _sleep_pid, (0.0,)))
         runner.submit(Job(RunKey("threads"), _threads))
+        runner.submit(Job(RunKey("environ"), _malloc_environ))
         got = {job.key.method: value for job, value, _ in runner.completed()}
         assert got["pid"] != os.getpid()
         assert got["threads"] == 1  # as the former pool's workers
+        # Dask's MALLOC_TRIM_THRESHOLD_=65536 is not passed on: with it a learned-game
+        # training page-faulted 20x as often and took 1.6x as long
+        assert got["environ"] == {}
         runner.submit(Job(RunKey("fail"), _fail, ("in a worker",)))
         with pytest.raises(MadgError, match="job fail \\(seed 0\\) failed: in a worker$"):
             list(runner.completed())
@@ -141,6 +145,10 @@ def test_dask_workers_run_jobs_elsewhere_with_one_thread_and_abort_stops_them():
     for pid in pids:  # the workers are gone, not left behind
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+
+
+def _malloc_environ() -> dict[str, str]:
+    return {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")}
 
 
 def _tiny(out: Path, **kw: object) -> StudySettings:

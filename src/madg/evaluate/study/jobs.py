@@ -145,7 +145,16 @@ class DaskRunner:
                 # Jobs go to the workers as they come (no scheduler-side queue, whose
                 # order was not the priorities' when measured), and each worker runs its
                 # queued jobs in priority order, longest first; idle workers steal.
-                with dask.config.set({"distributed.scheduler.worker-saturation": "inf"}):
+                # Dask's workers set MALLOC_TRIM_THRESHOLD_=65536 before they start, so
+                # glibc hands freed memory back to the OS at once; every job then
+                # page-faults its large tensors in again (a learned-game training: 3.1M
+                # minor faults against 0.15M, 17.5 s against 10.7 s). The workers keep
+                # glibc's own (dynamic) thresholds, as a plain process does.
+                environ = {k: v for k, v in
+                           dask.config.get("distributed.nanny.pre-spawn-environ").items()
+                           if not k.startswith("MALLOC_")}
+                with dask.config.set({"distributed.scheduler.worker-saturation": "inf",
+                                      "distributed.nanny.pre-spawn-environ": environ}):
                     self.cluster = LocalCluster(n_workers=workers, processes=True,
                                                 threads_per_worker=1, dashboard_address=None,
                                                 silence_logs=quiet, memory_limit=0,
