@@ -13,7 +13,7 @@ import pytest
 from madg.errors import MadgError
 from madg.evaluate.study import ABLATIONS, JobError, Results, RunKey, StudySettings, report_order
 from madg.evaluate.study import experiments as X
-from madg.evaluate.study.jobs import DaskRunner, InProcess, Job
+from madg.evaluate.study.jobs import WORKER_MALLOC, DaskRunner, InProcess, Job
 from madg.evaluate.study.results import DataKey
 from madg.evaluate.study.settings import ablation_config
 from madg.learn.presets import preset
@@ -117,7 +117,9 @@ def test_the_cluster_runs_the_longest_kind_of_job_first():
 
 @pytest.mark.slow
 def test_dask_workers_run_jobs_elsewhere_with_one_thread_and_abort_stops_them():
+    before = _malloc_environ()
     runner = DaskRunner(workers=2)
+    assert _malloc_environ() == before  # this process's environment is as it was
     try:
         runner.submit(Job(RunKey("pid"), _sleep_pid, (0.0,)))
         runner.submit(Job(RunKey("threads"), _threads))
@@ -125,9 +127,10 @@ def test_dask_workers_run_jobs_elsewhere_with_one_thread_and_abort_stops_them():
         got = {job.key.method: value for job, value, _ in runner.completed()}
         assert got["pid"] != os.getpid()
         assert got["threads"] == 1  # as the former pool's workers
-        # Dask's MALLOC_TRIM_THRESHOLD_=65536 is not passed on: with it a learned-game
-        # training page-faulted 20x as often and took 1.6x as long
-        assert got["environ"] == {}
+        # Dask's MALLOC_TRIM_THRESHOLD_=65536 is not passed on (with it a learned-game
+        # training page-faulted 20x as often and took 1.6x as long), also where an
+        # earlier cluster's nanny left it in this process's environment
+        assert got["environ"] == WORKER_MALLOC
         runner.submit(Job(RunKey("fail"), _fail, ("in a worker",)))
         with pytest.raises(MadgError, match="job fail \\(seed 0\\) failed: in a worker$"):
             list(runner.completed())

@@ -12,7 +12,9 @@ are cancelled and its error is raised as a one-line :class:`JobError`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import sys
 import time
 from collections import deque
@@ -64,6 +66,27 @@ JOB_SECONDS = {"learned_game": 200, "learned_game_goals": 200, "madg": 55, "prot
                "ablation": 30, "data": 30, "recurrent_bc": 25, "recurrent_bc_tf": 25,
                "forecaster": 13, "forecaster_k5": 13, "inverse_game": 6,
                "behaviour_cloning": 3, "mairl": 2}
+
+
+#: glibc's malloc thresholds of the embedded cluster's workers: freed memory up to 1 GiB
+#: at the top of the heap is kept, blocks under 256 MiB come from the heap (and are
+#: reused) rather than from fresh mappings (BENCHMARKS.md, twelfth session).
+WORKER_MALLOC = {"MALLOC_TRIM_THRESHOLD_": str(1 << 30), "MALLOC_MMAP_THRESHOLD_": str(1 << 28)}
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """os.environ with ``values`` set for the duration, restored after."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
@@ -148,13 +171,15 @@ class DaskRunner:
                 # Dask's workers set MALLOC_TRIM_THRESHOLD_=65536 before they start, so
                 # glibc hands freed memory back to the OS at once; every job then
                 # page-faults its large tensors in again (a learned-game training: 3.1M
-                # minor faults against 0.15M, 17.5 s against 10.7 s). The workers keep
-                # glibc's own (dynamic) thresholds, as a plain process does.
-                environ = {k: v for k, v in
-                           dask.config.get("distributed.nanny.pre-spawn-environ").items()
-                           if not k.startswith("MALLOC_")}
+                # minor faults against 0.15M, 17.5 s against 10.7 s). Ours keep freed
+                # blocks for reuse. Dask lets this process's environment override its
+                # config (and its nannies write their values into it), so both are set
+                # while the workers start, and the environment is restored after.
+                environ = {**dask.config.get("distributed.nanny.pre-spawn-environ"),
+                           **WORKER_MALLOC}
                 with dask.config.set({"distributed.scheduler.worker-saturation": "inf",
-                                      "distributed.nanny.pre-spawn-environ": environ}):
+                                      "distributed.nanny.pre-spawn-environ": environ}), \
+                        _environment(WORKER_MALLOC):
                     self.cluster = LocalCluster(n_workers=workers, processes=True,
                                                 threads_per_worker=1, dashboard_address=None,
                                                 silence_logs=quiet, memory_limit=0,
