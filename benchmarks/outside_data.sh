@@ -21,6 +21,7 @@ sets=(
   "circle5|--scenario circle --agents 5 --episodes 150|states"
   "noisy_crossing|--scenario crossing --process-noise 0.02 --temperature 0.5 --episodes 300|positions"
   "unicycle2_pos|--scenario maxent-madg --agents 2 --random-initial --episodes 200|positions"
+  "crossing4_dt015|--scenario crossing --agents 4 --dt 0.15 --horizon 40 --episodes 200|positions"
 )
 for entry in "${sets[@]}"; do
   IFS='|' read -r name flags keep <<<"$entry"
