@@ -352,6 +352,7 @@ def _restored_scenario(ds: Dataset, name: str | None, original: Any,
 
     from madg.data.scenarios import SCENARIOS, data_game
     from madg.data.spec import generation_spec
+    from madg.solve.ilq import total_costs  # the costs take these parameters
 
     if name not in SCENARIOS or not isinstance(original, dict) or "weights" not in ds.params:
         return ds
@@ -359,19 +360,18 @@ def _restored_scenario(ds: Dataset, name: str | None, original: Any,
     cand = replace(ds, scenario=name, settings=back)
     try:
         spec = generation_spec(cand)
-        cfg = spec.config if spec is not None else None
-        if spec is None or spec.scenario != name or any(
-                getattr(cfg, k, v) != v for k, v in (
-                    ("num_agents", ds.num_agents), ("horizon", ds.horizon))) or not math.isclose(
-                float(getattr(cfg, "dt", ds.dt)), ds.dt, rel_tol=1e-9):
+        if spec is None or spec.scenario != name:
+            return ds
+        cfg = spec.config
+        if (getattr(cfg, "num_agents", ds.num_agents), getattr(cfg, "horizon", ds.horizon)) \
+                != (ds.num_agents, ds.horizon) or not math.isclose(
+                    float(getattr(cfg, "dt", ds.dt)), ds.dt, rel_tol=1e-9):
             return ds
         game = data_game(cand, torch.zeros(1, dtype=torch.long))
         m = ds.control_dim
         if game.state_dim != ds.num_agents * ds.state_dim or (
                 m is not None and game.control_dim != ds.num_agents * m):
             return ds
-        from madg.solve.ilq import total_costs  # the costs take these parameters
-
         x = ds.states[:1].reshape(1, ds.horizon + 1, -1)
         costs = total_costs(game, x, x.new_zeros(1, ds.horizon, game.control_dim))
         if costs.shape != (1, ds.num_agents) or not bool(torch.isfinite(costs).all()):

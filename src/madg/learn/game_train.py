@@ -45,6 +45,7 @@ from madg.data.dataset import Dataset
 from madg.errors import DataError, InvalidValueError, NonFiniteError
 from madg.game.dynamics import DYNAMICS, Dynamics, dynamics_by_name, invert_controls
 from madg.game.game import Agent, Game
+from madg.learn.config import check_types
 from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
 from madg.learn.game_dynamics import (
     LearnedDynamics,
@@ -141,13 +142,11 @@ class GameTrainSettings:
     """Replays before training stops with a NonFiniteError."""
 
     def __post_init__(self) -> None:
-        choices = {"dynamics": ("auto", "known", "learned"),
-                   "latent_gauge": ("auto", "physics", "innovation")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise InvalidValueError(f"{name} must be one of {', '.join(allowed)}, got "
-                                        f"{getattr(self, name)!r}")
-        # (name, lowest value, whether the lowest is allowed); every number finite
+        check_types(self)  # declared types, Literal choices, every float finite
+        if self.dynamics not in ("auto", "known", "learned"):
+            raise InvalidValueError(f"dynamics must be one of auto, known, learned, got "
+                                    f"{self.dynamics!r}")
+        # (name, lowest value, whether the lowest is allowed)
         bounds = (("epochs", 0, True), ("batch_size", 1, True), ("restarts", 1, True),
                   ("temperature", 0, False), ("lr", 0, False), ("embedding_lr", 0, False),
                   ("clip", 0, False), ("embedding_weight", 0, True),
@@ -156,9 +155,9 @@ class GameTrainSettings:
                   ("dynamics_hidden", 1, True), ("window", 1, True))
         for name, low, closed in bounds:
             v = getattr(self, name)
-            if v is not None and not ((v >= low if closed else v > low) and v < math.inf):
-                raise InvalidValueError(f"{name} must be a finite number "
-                                        f"{'>=' if closed else '>'} {low}, got {v}")
+            if v is not None and not (v >= low if closed else v > low):
+                raise InvalidValueError(f"{name} must be {'>=' if closed else '>'} {low}, "
+                                        f"got {v}")
         if not 0 < self.recovery_lr_factor <= 1:
             raise InvalidValueError(f"recovery_lr_factor must be in (0, 1], got "
                                     f"{self.recovery_lr_factor}")

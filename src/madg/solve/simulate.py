@@ -147,17 +147,16 @@ def _step(game: Game, x: Tensor, u: Tensor, process_noise: float, noise: NoiseSo
     return nxt
 
 
-def _check_process_noise(process_noise: float) -> None:
-    if not 0 <= process_noise < math.inf:
-        raise InvalidValueError(f"process_noise must be a finite number >= 0, got "
-                                f"{process_noise}")
+def _nonnegative(name: str, value: float) -> None:
+    """InvalidValueError unless ``value`` is a finite number >= 0."""
+    if not 0 <= value < math.inf:
+        raise InvalidValueError(f"{name} must be a finite number >= 0, got {value}")
 
 
 def _covariance_scale(solution_temperature: float, temperature: float | None) -> float | None:
     """Factor turning the solution's covariances into those at ``temperature``; None: no noise."""
     tau = solution_temperature if temperature is None else temperature
-    if not 0 <= tau < math.inf:
-        raise InvalidValueError(f"temperature must be a finite number >= 0, got {tau}")
+    _nonnegative("temperature", tau)
     if tau == 0:
         return None
     if solution_temperature == 0:
@@ -172,10 +171,8 @@ def _sampling(solution_temperature: float, temperature: float | None,
               control_noise: float | None) -> Sampling:
     """The :class:`Sampling` of :func:`simulate`'s and :func:`simulate_receding`'s
     arguments (isotropic noise of 0: the mean)."""
-    if control_noise is not None and not 0 <= control_noise < math.inf:
-        raise InvalidValueError(f"control_noise must be a finite number >= 0, got "
-                                f"{control_noise}")
     if control_noise is not None:
+        _nonnegative("control_noise", control_noise)
         return Sampling(std=None if control_noise == 0 else control_noise)
     return Sampling(covariance_scale=_covariance_scale(solution_temperature, temperature))
 
@@ -229,7 +226,7 @@ def simulate(
     if game.batch_size not in (1, solution.batch_size):
         raise ShapeError(f"the game's params have batch {game.batch_size}, the solution "
                          f"{solution.batch_size}")
-    _check_process_noise(process_noise)
+    _nonnegative("process_noise", process_noise)
     sampling = _sampling(solution.temperature, temperature, control_noise)
     states, controls = policy_rollout(game, solution, x, sampling, GeneratorNoise(generator),
                                       process_noise)
@@ -405,7 +402,7 @@ def simulate_receding(
     x = game.check_state(x0)
     if steps < 1 or window < 1:
         raise InvalidValueError(f"steps and window must be >= 1, got {steps}, {window}")
-    _check_process_noise(process_noise)
+    _nonnegative("process_noise", process_noise)
     sampling = _sampling(settings.temperature, temperature, control_noise)
     roll = receding_horizon(game, x, steps, window, settings, sampling,
                             GeneratorNoise(generator), process_noise=process_noise,
