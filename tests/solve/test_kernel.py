@@ -72,7 +72,10 @@ def assert_close(fast, ref, rtol: float = 1e-9) -> None:
 
 @pytest.mark.parametrize(
     ("b", "n", "dims"),
-    [(1, 3, (1,)), (3, 4, (1, 2)), (LANES + 5, 5, (2, 1, 1)), (2 * LANES + 3, 6, (2, 2))],
+    [(1, 3, (1,)), (3, 4, (1, 2)), (LANES + 5, 5, (2, 1, 1)), (2 * LANES + 3, 6, (2, 2)),
+     # 13 controls: the value update's groups of 8, 4 and 1 controls; 9 dense states:
+     # the dynamics' columns in pairs and a single entry.
+     (5, 9, (3, 4, 3, 3))],
 )
 @pytest.mark.parametrize("keep_values", [True, False])
 def test_kernel_matches_torch_on_random_games(

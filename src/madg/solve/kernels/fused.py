@@ -37,7 +37,7 @@ from madg.solve.kernels.features import (
     feature_work,
 )
 from madg.solve.kernels.lq_pass import LANES, sparse_columns
-from madg.solve.kernels.lq_step import lq_step, step_workspace, store_values
+from madg.solve.kernels.lq_step import lq_step, step_workspace, store_values, zero
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 
 
@@ -48,12 +48,8 @@ def _block_features(Qf: np.ndarray, xs: np.ndarray, us: np.ndarray, index: np.nd
                     work: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> None:
     """Qf (N, D, D, L) <- the step-t expansion (the terminal one if ``last``) of the
     candidates b0 .. b0 + L - 1, lane by lane (:func:`.features.add_game_features`)."""
-    N, D, L = Qf.shape[0], Qf.shape[1], Qf.shape[3]
-    for i in range(N):
-        for r in range(D):
-            for c in range(D):
-                for l in range(L):
-                    Qf[i, r, c, l] = 0.0
+    L = Qf.shape[3]
+    zero(Qf)
     for l in range(L):
         q = b0 + l
         add_game_features(xs[q], us[q], t, last, costs, index[q], convexify, Qf, l, work)

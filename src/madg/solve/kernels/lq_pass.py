@@ -36,6 +36,7 @@ from madg.solve.kernels.lq_step import (
     lq_step,
     step_workspace,
     store_values,
+    zero,
 )
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 
@@ -114,11 +115,8 @@ def _lq_backward_py(
                 store_values(V_all[T, b0 : b0 + L], V)
             # The block's dynamics with games innermost (only the entries used).
             gather_dynamics(Ab, Bb, At_, Bt_, a_ptr, a_row, b_ptr, b_row)
+            zero(Qf)
             for i in range(N):
-                for r in range(D):
-                    for c in range(D):
-                        for l in range(L):
-                            Qf[i, r, c, l] = 0.0
                 for e in range(c_ptr[i], c_ptr[i + 1]):
                     r = c_idx[e] // D
                     c = c_idx[e] - r * D

@@ -27,6 +27,16 @@ def step_workspace(N: int, n: int, M: int, L: int) -> tuple[np.ndarray, ...]:
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
+def zero(a: np.ndarray) -> None:
+    """Every entry of the C-contiguous array ``a`` set to 0 in one flat loop (a loop nest
+    over its axes starts an inner loop per row: at 8 agents the rows of the stage and
+    work matrices are a fifth of the LQ step's inner loops)."""
+    flat = a.reshape(a.size)
+    for e in range(flat.size):
+        flat[e] = 0.0
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
 def gather_dynamics(
     Ab: np.ndarray, Bb: np.ndarray, At: np.ndarray, Bt: np.ndarray, a_ptr: np.ndarray,
     a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray,
@@ -81,14 +91,20 @@ def value_times_dynamics(
     n1, D, L = V.shape[0], VW.shape[1], V.shape[2]
     n = n1 - 1
     M = D - n1
+    zero(VW)
     for r in range(n1):
-        for c in range(D):
-            for l in range(L):
-                VW[r, c, l] = 0.0
         for l in range(L):
             VW[r, n, l] = V[r, n, l]
         for c in range(n):
-            for e in range(a_ptr[c], a_ptr[c + 1]):
+            # The column's entries two at a time (a unicycle's v and theta columns have
+            # three): fewer passes over the lanes.
+            e, end = a_ptr[c], a_ptr[c + 1]
+            while e + 2 <= end:
+                k, k2 = a_row[e], a_row[e + 1]
+                for l in range(L):
+                    VW[r, c, l] += V[r, k, l] * Ab[k, c, l] + V[r, k2, l] * Ab[k2, c, l]
+                e += 2
+            if e < end:
                 k = a_row[e]
                 for l in range(L):
                     VW[r, c, l] += V[r, k, l] * Ab[k, c, l]
@@ -97,6 +113,84 @@ def value_times_dynamics(
                 k = b_row[e]
                 for l in range(L):
                     VW[r, n1 + j, l] += V[r, k, l] * Bb[k, j, l]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def subtract_row_times_gains(
+    QK: np.ndarray, Qf: np.ndarray, X: np.ndarray, i: int, r: int, c0: int,
+) -> None:
+    """QK[r, c] -= sum_j Qf[i, r, n+1+j] X[j, c] for c = c0 .. n (games innermost), the
+    sum over the M controls j taken 8, then 4 at a time: one read and write of QK a
+    group instead of a control (the value update, M (n+1)^2 per agent, is most of the LQ
+    step at many agents; grouped it runs 1.5x faster at 8 agents)."""
+    n1, L = QK.shape[1], QK.shape[2]
+    M = X.shape[0]
+    j = 0
+    while j + 8 <= M:
+        for c in range(c0, n1):
+            for l in range(L):
+                QK[r, c, l] -= (
+                    Qf[i, r, n1 + j, l] * X[j, c, l]
+                    + Qf[i, r, n1 + j + 1, l] * X[j + 1, c, l]
+                    + Qf[i, r, n1 + j + 2, l] * X[j + 2, c, l]
+                    + Qf[i, r, n1 + j + 3, l] * X[j + 3, c, l]
+                    + Qf[i, r, n1 + j + 4, l] * X[j + 4, c, l]
+                    + Qf[i, r, n1 + j + 5, l] * X[j + 5, c, l]
+                    + Qf[i, r, n1 + j + 6, l] * X[j + 6, c, l]
+                    + Qf[i, r, n1 + j + 7, l] * X[j + 7, c, l])
+        j += 8
+    if j + 4 <= M:
+        for c in range(c0, n1):
+            for l in range(L):
+                QK[r, c, l] -= (
+                    Qf[i, r, n1 + j, l] * X[j, c, l]
+                    + Qf[i, r, n1 + j + 1, l] * X[j + 1, c, l]
+                    + Qf[i, r, n1 + j + 2, l] * X[j + 2, c, l]
+                    + Qf[i, r, n1 + j + 3, l] * X[j + 3, c, l])
+        j += 4
+    while j < M:
+        for c in range(c0, n1):
+            for l in range(L):
+                QK[r, c, l] -= Qf[i, r, n1 + j, l] * X[j, c, l]
+        j += 1
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def subtract_gains_times_rows(
+    V: np.ndarray, X: np.ndarray, QK: np.ndarray, i: int, r: int,
+) -> None:
+    """V[i, r, c] -= sum_j X[j, r] QK[n+1+j, c] for c = r .. n (games innermost), grouped
+    over the controls j as :func:`subtract_row_times_gains` is."""
+    n1, L = V.shape[1], V.shape[3]
+    M = X.shape[0]
+    j = 0
+    while j + 8 <= M:
+        for c in range(r, n1):
+            for l in range(L):
+                V[i, r, c, l] -= (
+                    X[j, r, l] * QK[n1 + j, c, l]
+                    + X[j + 1, r, l] * QK[n1 + j + 1, c, l]
+                    + X[j + 2, r, l] * QK[n1 + j + 2, c, l]
+                    + X[j + 3, r, l] * QK[n1 + j + 3, c, l]
+                    + X[j + 4, r, l] * QK[n1 + j + 4, c, l]
+                    + X[j + 5, r, l] * QK[n1 + j + 5, c, l]
+                    + X[j + 6, r, l] * QK[n1 + j + 6, c, l]
+                    + X[j + 7, r, l] * QK[n1 + j + 7, c, l])
+        j += 8
+    if j + 4 <= M:
+        for c in range(r, n1):
+            for l in range(L):
+                V[i, r, c, l] -= (
+                    X[j, r, l] * QK[n1 + j, c, l]
+                    + X[j + 1, r, l] * QK[n1 + j + 1, c, l]
+                    + X[j + 2, r, l] * QK[n1 + j + 2, c, l]
+                    + X[j + 3, r, l] * QK[n1 + j + 3, c, l])
+        j += 4
+    while j < M:
+        for c in range(r, n1):
+            for l in range(L):
+                V[i, r, c, l] -= X[j, r, l] * QK[n1 + j, c, l]
+        j += 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -146,11 +240,18 @@ def lq_step(
         # VW = V~ W~: x columns V A, the 1 column V's own, u columns V B.
         value_times_dynamics(VW, V[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row)
         # Qf += W~' VW: x rows A' VW, the 1 row VW's, u rows B' VW.
-        for c in range(D):
-            for l in range(L):
-                Qf[i, n, c, l] += VW[n, c, l]
+        qrow, vrow = Qf[i, n].reshape(D * L), VW[n].reshape(D * L)
+        for e in range(D * L):
+            qrow[e] += vrow[e]
         for r in range(n):
-            for e in range(a_ptr[r], a_ptr[r + 1]):
+            e, end = a_ptr[r], a_ptr[r + 1]
+            while e + 2 <= end:
+                k, k2 = a_row[e], a_row[e + 1]
+                for c in range(D):
+                    for l in range(L):
+                        Qf[i, r, c, l] += Ab[k, r, l] * VW[k, c, l] + Ab[k2, r, l] * VW[k2, c, l]
+                e += 2
+            if e < end:
                 k = a_row[e]
                 for c in range(D):
                     for l in range(L):
@@ -277,18 +378,12 @@ def lq_step(
             for c in range(c0, n1):
                 for l in range(L):
                     QK[r, c, l] = Qf[i, r, c, l]
-            for j in range(M):
-                for c in range(c0, n1):
-                    for l in range(L):
-                        QK[r, c, l] -= Qf[i, r, n1 + j, l] * X[j, c, l]
+            subtract_row_times_gains(QK, Qf, X, i, r, c0)
         for r in range(n1):
             for c in range(r, n1):
                 for l in range(L):
                     V[i, r, c, l] = QK[r, c, l]
-            for j in range(M):
-                for c in range(r, n1):
-                    for l in range(L):
-                        V[i, r, c, l] -= X[j, r, l] * QK[n1 + j, c, l]
+            subtract_gains_times_rows(V, X, QK, i, r)
             for c in range(r + 1, n1):
                 for l in range(L):
                     V[i, c, r, l] = V[i, r, c, l]
