@@ -161,3 +161,35 @@ def test_auto_merit_leaves_two_agent_games_unchanged():
     a = solve_game(game, x0)
     b = solve_game(game, x0, SolverSettings(merit="max", watchdog_after=0))
     assert torch.equal(a.states, b.states) and torch.equal(a.controls, b.controls)
+
+
+def test_extrapolation_resolves_by_agent_count():
+    from madg.errors import InvalidValueError
+
+    two, four = SolverSettings().for_agents(2), SolverSettings().for_agents(4)
+    assert (two.extrapolate_after, two.extrapolate_rate) == (15, 0.7)
+    assert (four.extrapolate_after, four.extrapolate_rate) == (6, 0.4)
+    kept = SolverSettings(extrapolate_after=9, extrapolate_rate=0.6).for_agents(4)
+    assert (kept.extrapolate_after, kept.extrapolate_rate) == (9, 0.6)
+    with pytest.raises(InvalidValueError, match="extrapolate_rate"):
+        SolverSettings(extrapolate_rate=1.5)
+
+
+def test_early_extrapolation_saves_iterations_of_four_agents_at_the_same_equilibrium():
+    # The 4-agent circle converges linearly at r ~ 0.6 from about its fifth iteration:
+    # extrapolating from the sixth (the default for three or more agents) takes fewer
+    # iterations than the two-agent thresholds (from the 15th, r >= 0.7; the negative
+    # control) and ends at the same equilibrium, within the tolerance's reach.
+    from madg.solve.benchmark import crossing_benchmark_game
+
+    game, x0 = crossing_benchmark_game(agents=4, batch=12, horizon=60, seed=0)
+    late = solve_game(game, x0, SolverSettings(extrapolate_after=15, extrapolate_rate=0.7))
+    early = solve_game(game, x0)
+    assert bool(late.converged.all()) and bool(early.converged.all())
+    saved = late.iterations.double().mean() - early.iterations.double().mean()
+    assert float(saved) >= 2.0, (late.iterations.tolist(), early.iterations.tolist())
+    tight = solve_game(game, x0, SolverSettings(tolerance=1e-8, max_iterations=100))
+    assert bool(tight.converged.all())
+    # Both are within the tolerance of the same equilibrium (positions within 1 cm).
+    for sol in (late, early):
+        assert float((sol.states - tight.states).abs().max()) < 1e-2

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from madg.errors import ShapeError
+from madg.errors import MadgError, ShapeError
 from madg.game.game import Game
 from madg.solve import kernels
 from madg.solve.expand import StageWorkspace, expand_and_solve, l2_merit
@@ -250,11 +250,14 @@ def _watchdog(worse: Tensor, settings: SolverSettings) -> Tensor | None:
 def _steady(r: Tensor, r_prev: Tensor, iterations: Tensor, settings: SolverSettings) -> Tensor:
     """Games in a steady linear regime after ``settings.extrapolate_after`` iterations:
     their last two full steps shrank the residual by nearly the same ratio, in
-    [0.7, 0.99] (below 0.7 is fast enough)."""
+    [``settings.extrapolate_rate``, 0.99] (settings resolved by ``for_agents``)."""
     if settings.max_extrapolation <= 1.0:
         return torch.zeros_like(r, dtype=torch.bool)
-    steady = (r >= 0.7) & (r <= 0.99) & ((r - r_prev).abs() <= 0.05 * r)
-    return steady & (iterations >= settings.extrapolate_after)
+    lo, after = settings.extrapolate_rate, settings.extrapolate_after
+    if lo is None or after is None:
+        raise MadgError("extrapolation settings not resolved (SolverSettings.for_agents)")
+    steady = (r >= lo) & (r <= 0.99) & ((r - r_prev).abs() <= 0.05 * r)
+    return steady & (iterations >= after)
 
 
 def solve_game(
@@ -361,7 +364,7 @@ def _solve(
         # Extrapolation first, whichever path below the other games take (so a game's
         # solve does not depend on its batch). No game has more than k + 1 iterations:
         # skip the test (and its sync) before.
-        late = k + 1 >= settings.extrapolate_after
+        late = k + 1 >= (settings.extrapolate_after or 0)
         steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx], settings) if late else None
         if steady is not None and bool(steady.any()):
             # Steady linear convergence at rate r: the step 1/(1-r) removes the slow

@@ -33,15 +33,21 @@ class SolverSettings:
     """Shorter steps 2^-1 .. 2^-K tried (in one batched call) when a full step makes no
     progress; a game with none that does is stalled."""
     max_extrapolation: float = 8.0
-    """Longest extrapolated step tried in a steady linear regime (after 15 iterations, two
-    full steps in a row that shrank the residual by nearly the same ratio r in
-    [0.7, 0.99]): the step 1/(1-r), at most this, is tried first and a full step if it
-    makes no progress. The convexified iteration converges linearly (the PSD projection
-    of the collision Hessians drops curvature), so many agents need it; 1 turns it off."""
-    extrapolate_after: int = 15
-    """Iterations before a game may take extrapolated steps (``max_extrapolation``):
-    games that converge in fewer (nearly every two-agent game) keep the plain iteration
-    and its numbers."""
+    """Longest extrapolated step tried in a steady linear regime (after
+    ``extrapolate_after`` iterations, two full steps in a row that shrank the residual by
+    nearly the same ratio r in [``extrapolate_rate``, 0.99]): the step 1/(1-r), at most
+    this, is tried first and a full step if it makes no progress. The convexified
+    iteration converges linearly (the PSD projection of the collision Hessians drops
+    curvature), so many agents need it; 1 turns it off."""
+    extrapolate_after: int | None = None
+    """Iterations before a game may take extrapolated steps (``max_extrapolation``);
+    None: 15 for games of one or two agents (nearly all converge in fewer and keep the
+    plain iteration and its numbers), 6 for three or more (they converge linearly at
+    r ~ 0.6 to 0.85 from about the fifth iteration: 3 and 4 agents take 17 to 20 % fewer
+    iterations; BENCHMARKS.md)."""
+    extrapolate_rate: float | None = None
+    """Smallest steady ratio r that extrapolates; None: 0.7 for one or two agents, 0.4
+    for three or more."""
     watchdog_after: int | None = None
     """Iterations in a row that worsened the residual (forced steps) after which a game's
     forced steps take the longest step within twice the residual instead of the least
@@ -72,20 +78,30 @@ class SolverSettings:
     max_t ||y_t||_inf < tolerance either way."""
 
     def for_agents(self, agents: int) -> SolverSettings:
-        """These settings with ``merit="auto"`` and ``watchdog_after=None`` resolved for
-        games of ``agents`` agents."""
-        if self.merit != "auto" and self.watchdog_after is not None:
-            return self
-        auto_l2 = self.merit == "auto" and agents >= 3
+        """These settings with ``merit="auto"`` and the None of ``watchdog_after``,
+        ``extrapolate_after`` and ``extrapolate_rate`` resolved for games of ``agents``
+        agents."""
+        many = agents >= 3
+        auto_l2 = self.merit == "auto" and many
         merit = "l2" if auto_l2 else ("max" if self.merit == "auto" else self.merit)
         watchdog = self.watchdog_after
         if watchdog is None:
             watchdog = 3 if auto_l2 else 0
-        return replace(self, merit=merit, watchdog_after=watchdog)
+        after = self.extrapolate_after
+        if after is None:
+            after = 6 if many else 15
+        rate = self.extrapolate_rate
+        if rate is None:
+            rate = 0.4 if many else 0.7
+        return replace(self, merit=merit, watchdog_after=watchdog, extrapolate_after=after,
+                       extrapolate_rate=rate)
 
     def __post_init__(self) -> None:
         if not self.max_extrapolation >= 1.0:
             raise InvalidValueError(f"max_extrapolation must be >= 1, got {self.max_extrapolation}")
+        if self.extrapolate_rate is not None and not 0.0 < self.extrapolate_rate < 0.99:
+            raise InvalidValueError(
+                f"extrapolate_rate must be in (0, 0.99), got {self.extrapolate_rate}")
         for name in ("tolerance", "temperature", "control_regularization",
                      "state_regularization", "divergence_threshold"):
             value = getattr(self, name)
