@@ -34,10 +34,12 @@ def _random_lq(rng, b=3, T=5, n=4, dims=(1, 2)):
     )
 
 
-@pytest.mark.parametrize(("mu", "b"), [(0.0, 3), (0.3, 70)])
-def test_record_and_adjoint_match_autograd(rng, mu, b):
-    """(70 games: two blocks of lanes, the last overlapping the first.)"""
-    lq = _random_lq(rng, b=b)
+@pytest.mark.parametrize(("mu", "b", "n", "dims"),
+                         [(0.0, 3, 4, (1, 2)), (0.3, 70, 4, (1, 2)), (0.0, 5, 6, (2, 3))])
+def test_record_and_adjoint_match_autograd(rng, mu, b, n, dims):
+    """(70 games: two blocks of lanes, the last overlapping the first; 6 states and 5
+    controls in two agents: a second shape.)"""
+    lq = _random_lq(rng, b=b, n=n, dims=dims)
     b, T, n = lq.A.shape[:3]
     rec = _record(lq, torch.full((b,), mu, dtype=torch.float64))
     assert rec is not None
