@@ -116,80 +116,36 @@ def value_times_dynamics(
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def subtract_row_times_gains(
-    QK: np.ndarray, Qf: np.ndarray, X: np.ndarray, i: int, r: int, c0: int,
-) -> None:
-    """QK[r, c] -= sum_j Qf[i, r, n+1+j] X[j, c] for c = c0 .. n (games innermost), the
-    sum over the M controls j taken 8, then 4 at a time: one read and write of QK a
-    group instead of a control (the value update, M (n+1)^2 per agent, is most of the LQ
-    step at many agents; grouped it runs 1.5x faster at 8 agents)."""
-    n1, L = QK.shape[1], QK.shape[2]
-    M = X.shape[0]
-    j = 0
-    while j + 8 <= M:
-        for c in range(c0, n1):
-            for l in range(L):
-                QK[r, c, l] -= (
-                    Qf[i, r, n1 + j, l] * X[j, c, l]
-                    + Qf[i, r, n1 + j + 1, l] * X[j + 1, c, l]
-                    + Qf[i, r, n1 + j + 2, l] * X[j + 2, c, l]
-                    + Qf[i, r, n1 + j + 3, l] * X[j + 3, c, l]
-                    + Qf[i, r, n1 + j + 4, l] * X[j + 4, c, l]
-                    + Qf[i, r, n1 + j + 5, l] * X[j + 5, c, l]
-                    + Qf[i, r, n1 + j + 6, l] * X[j + 6, c, l]
-                    + Qf[i, r, n1 + j + 7, l] * X[j + 7, c, l])
-        j += 8
-    if j + 4 <= M:
-        for c in range(c0, n1):
-            for l in range(L):
-                QK[r, c, l] -= (
-                    Qf[i, r, n1 + j, l] * X[j, c, l]
-                    + Qf[i, r, n1 + j + 1, l] * X[j + 1, c, l]
-                    + Qf[i, r, n1 + j + 2, l] * X[j + 2, c, l]
-                    + Qf[i, r, n1 + j + 3, l] * X[j + 3, c, l])
-        j += 4
-    while j < M:
-        for c in range(c0, n1):
-            for l in range(L):
-                QK[r, c, l] -= Qf[i, r, n1 + j, l] * X[j, c, l]
-        j += 1
+def _four_products(a: np.ndarray, b: np.ndarray, j: int, c: int, l: int) -> float:
+    """sum_{j'=j..j+3} a[j', l] b[j', c, l]."""
+    return (a[j, l] * b[j, c, l] + a[j + 1, l] * b[j + 1, c, l]
+            + a[j + 2, l] * b[j + 2, c, l] + a[j + 3, l] * b[j + 3, c, l])
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def subtract_gains_times_rows(
-    V: np.ndarray, X: np.ndarray, QK: np.ndarray, i: int, r: int,
-) -> None:
-    """V[i, r, c] -= sum_j X[j, r] QK[n+1+j, c] for c = r .. n (games innermost), grouped
-    over the controls j as :func:`subtract_row_times_gains` is."""
-    n1, L = V.shape[1], V.shape[3]
-    M = X.shape[0]
+def subtract_products(out: np.ndarray, a: np.ndarray, b: np.ndarray, c0: int) -> None:
+    """out[c] -= sum_j a[j] b[j, c] for c = c0 .. (games innermost: out (C, L), a (J, L),
+    b (J, C, L), all C-contiguous), the sum over j taken 8, then 4 at a time: one read
+    and write of out a group instead of a term. The value update's two contractions
+    over the controls (M (n+1)^2 per agent, most of the LQ step at many agents) run
+    1.5x faster at 8 agents grouped."""
+    C, L = out.shape
+    J = a.shape[0]
     j = 0
-    while j + 8 <= M:
-        for c in range(r, n1):
+    while j + 8 <= J:
+        for c in range(c0, C):
             for l in range(L):
-                V[i, r, c, l] -= (
-                    X[j, r, l] * QK[n1 + j, c, l]
-                    + X[j + 1, r, l] * QK[n1 + j + 1, c, l]
-                    + X[j + 2, r, l] * QK[n1 + j + 2, c, l]
-                    + X[j + 3, r, l] * QK[n1 + j + 3, c, l]
-                    + X[j + 4, r, l] * QK[n1 + j + 4, c, l]
-                    + X[j + 5, r, l] * QK[n1 + j + 5, c, l]
-                    + X[j + 6, r, l] * QK[n1 + j + 6, c, l]
-                    + X[j + 7, r, l] * QK[n1 + j + 7, c, l])
+                out[c, l] -= _four_products(a, b, j, c, l) + _four_products(a, b, j + 4, c, l)
         j += 8
-    if j + 4 <= M:
-        for c in range(r, n1):
+    if j + 4 <= J:
+        for c in range(c0, C):
             for l in range(L):
-                V[i, r, c, l] -= (
-                    X[j, r, l] * QK[n1 + j, c, l]
-                    + X[j + 1, r, l] * QK[n1 + j + 1, c, l]
-                    + X[j + 2, r, l] * QK[n1 + j + 2, c, l]
-                    + X[j + 3, r, l] * QK[n1 + j + 3, c, l])
+                out[c, l] -= _four_products(a, b, j, c, l)
         j += 4
-    while j < M:
-        for c in range(r, n1):
+    while j < J:
+        for c in range(c0, C):
             for l in range(L):
-                V[i, r, c, l] -= X[j, r, l] * QK[n1 + j, c, l]
+                out[c, l] -= a[j, l] * b[j, c, l]
         j += 1
 
 
@@ -372,18 +328,23 @@ def lq_step(
         okb[l] = good
     # V~ <- K~' Qf~ K~ with K~ = [[I], [-X]]: QK = Qf~ K~ (its rows of x~ only
     # on and above the diagonal, the symmetric part is all V~ needs), then V~.
+    Xt = np.empty((n1, M, L))  # X with its two axes swapped: Xt[r] contiguous
+    for j in range(M):
+        for r in range(n1):
+            for l in range(L):
+                Xt[r, j, l] = X[j, r, l]
     for i in range(N):
         for r in range(D):
             c0 = r if r < n1 else 0
             for c in range(c0, n1):
                 for l in range(L):
                     QK[r, c, l] = Qf[i, r, c, l]
-            subtract_row_times_gains(QK, Qf, X, i, r, c0)
+            subtract_products(QK[r], Qf[i, r][n1:], X, c0)  # - Qf~ [0; X] rows
         for r in range(n1):
             for c in range(r, n1):
                 for l in range(L):
                     V[i, r, c, l] = QK[r, c, l]
-            subtract_gains_times_rows(V, X, QK, i, r)
+            subtract_products(V[i, r], Xt[r], QK[n1:], r)  # - X' (QK's u rows)
             for c in range(r + 1, n1):
                 for l in range(L):
                     V[i, c, r, l] = V[i, r, c, l]
