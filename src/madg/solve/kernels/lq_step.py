@@ -328,7 +328,9 @@ def lq_step(
         okb[l] = good
     # V~ <- K~' Qf~ K~ with K~ = [[I], [-X]]: QK = Qf~ K~ (its rows of x~ only
     # on and above the diagonal, the symmetric part is all V~ needs), then V~.
-    Xt = np.empty((n1, M, L))  # X with its two axes swapped: Xt[r] contiguous
+    # X with its two axes swapped (Xt[r] contiguous for subtract_products), in Sw's
+    # memory: the elimination is done with it, and it is refilled from Qf next step.
+    Xt = Sw.reshape(Sw.size)[: n1 * M * L].reshape(n1, M, L)
     for j in range(M):
         for r in range(n1):
             for l in range(L):
