@@ -1,7 +1,7 @@
 """Solver benchmark: batched ECE solves of random unicycle crossing games.
 
-Runs ``madg bench solver``'s measurement for the issue's configurations (2 agents one
-game and 500 games; 3, 4 and 8 agents) and prints one JSON line per configuration
+Runs ``madg bench solver``'s measurement for the issue's configurations (2, 4 and 8 agents, one
+game alone and a batch; 3 agents) and prints one JSON line per configuration
 (median of several runs after a warm-up; ``total_s_min`` is the fastest run), with the
 1-minute load average next to it (other work on the machine inflates wall times).
 Usage:
@@ -29,7 +29,9 @@ CONFIGS = [
     {"agents": 2, "batch": 1},
     {"agents": 2, "batch": 500},
     {"agents": 3, "batch": 500},
+    {"agents": 4, "batch": 1},
     {"agents": 4, "batch": 500},
+    {"agents": 8, "batch": 1},
     {"agents": 8, "batch": 100},
 ]
 

@@ -104,3 +104,42 @@ def test_fused_parallel_build_equals_the_serial_one(agents: int) -> None:
         torch.set_num_threads(before)
     for name in ("states", "controls", "gains", "covariances", "residual", "iterations"):
         assert torch.equal(getattr(serial, name), getattr(parallel, name)), name
+
+
+@pytest.mark.parametrize("agents", [2, 3])
+def test_one_lane_build_equals_the_blocked_one(
+    agents: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The one-lane build (the lane loops' trip count a compile-time 1) must give every
+    # candidate the numbers of the blocked build, bit for bit, diverged and shifted
+    # candidates included.
+    from madg.solve.kernels import fused as fused_module
+
+    settings = SolverSettings(max_iterations=4)
+    game, x0 = crossing_benchmark_game(agents, 5, horizon=12, seed=5)
+    sol = solve_game(game, x0, settings)
+    P = sol.gains.contiguous()
+    a = -(sol.offsets + (P @ sol.states[:, :-1].unsqueeze(-1)).squeeze(-1))
+    Pa = torch.cat([P, a.unsqueeze(-1)], dim=-1).contiguous()
+    idx = torch.tensor([0, 1, 1, 2, 3, 4])
+    alpha = torch.tensor([1.0, 0.5, 1e9, 0.25, 1.0, 0.0], dtype=torch.float64)
+    mu = torch.tensor([0.0, 1e-3, 0.0, 0.0, 0.5, 0.0], dtype=torch.float64)
+    plan = _plan(game, x0, settings)
+    args = (sol.states.contiguous(), sol.controls.contiguous(), Pa, idx, alpha, mu)
+    monkeypatch.setattr(fused_module, "ONE_LANE_CANDIDATES", 0)
+    blocked = plan.evaluate(*args)
+    monkeypatch.setattr(fused_module, "ONE_LANE_CANDIDATES", 100)
+    one = plan.evaluate(*args)
+    assert torch.isinf(one.residual[2]) and int(torch.isfinite(one.residual).sum()) == 5
+    for name in ("x", "u", "Pa", "own_hessian", "V0", "residual", "residual_l2", "mu"):
+        assert torch.equal(getattr(one, name), getattr(blocked, name)), name
+
+
+def test_a_game_solved_alone_equals_it_solved_in_a_batch() -> None:
+    # Alone, a game's candidates take the one-lane build; in a batch, blocks of games.
+    game, x0 = crossing_benchmark_game(2, 6, horizon=30, seed=6)
+    batch = solve_game(game, x0)
+    alone = solve_game(game.select(torch.tensor([4])), x0[4:5])
+    assert bool(alone.converged.all())
+    for name in ("states", "controls", "gains", "covariances", "residual", "iterations"):
+        assert torch.equal(getattr(alone, name)[0], getattr(batch, name)[4]), name

@@ -4,7 +4,8 @@ numba compiles each kernel on its first call and caches it beside its source; so
 tiny games of every built-in model and feature reaches every kernel once (the fused
 candidate evaluation that solves use, and the separate kernels of the expansion, the LQ
 pass and the rollout that other callers use), so the user's first real command loads
-them instead of compiling them.
+them instead of compiling them. Each game is solved alone and in a batch of four, so both
+builds of the fused evaluation (one game a block, several) are reached.
 """
 
 from __future__ import annotations
@@ -32,22 +33,29 @@ def warm_kernels(threads: int = 1) -> None:
 
 
 def _solve_tiny(settings: SolverSettings) -> None:
-    x0 = torch.tensor([[-4.0, 0.0, 1.33, 0.0, 0.0, -4.0, 1.33, 1.57]], dtype=torch.float64)
-    with torch.no_grad():
-        uni = maxent_madg_game(x0, horizon=5)
-        solve_game(uni, x0, settings)
-        _separate_kernels(uni, x0, settings)
-        goals = torch.tensor([[[4.0, 0.0], [0.0, 4.0]]], dtype=torch.float64)
-        weights = torch.tensor([[[1.0, 0.5, 0.2], [1.0, 0.5, 0.2]]], dtype=torch.float64)
-        nav = navigation_game(goals, weights, horizon=5, control_effort=0.1)
-        xd = torch.tensor([[-4.0, 0.0, 0.0, 0.0, 0.0, -4.0, 0.0, 0.0]], dtype=torch.float64)
-        solve_game(nav, xd, settings)
-        _separate_kernels(nav, xd, settings)
+    """Each game alone (its candidates take the one-lane build of the fused kernel) and
+    as four copies (blocks of games side by side)."""
+    for copies in (1, 4):
+        x0 = torch.tensor([[-4.0, 0.0, 1.33, 0.0, 0.0, -4.0, 1.33, 1.57]],
+                          dtype=torch.float64).repeat(copies, 1)
+        with torch.no_grad():
+            uni = maxent_madg_game(x0, horizon=5)
+            solve_game(uni, x0, settings)
+            _separate_kernels(uni, x0, settings)
+            goals = torch.tensor([[[4.0, 0.0], [0.0, 4.0]]], dtype=torch.float64)
+            weights = torch.tensor([[[1.0, 0.5, 0.2], [1.0, 0.5, 0.2]]], dtype=torch.float64)
+            nav = navigation_game(goals.repeat(copies, 1, 1), weights.repeat(copies, 1, 1),
+                                  horizon=5, control_effort=0.1)
+            xd = torch.tensor([[-4.0, 0.0, 0.0, 0.0, 0.0, -4.0, 0.0, 0.0]],
+                              dtype=torch.float64).repeat(copies, 1)
+            solve_game(nav, xd, settings)
+            _separate_kernels(nav, xd, settings)
 
 
 def _separate_kernels(game: Game, x0: Tensor, settings: SolverSettings) -> None:
     """One expansion, LQ pass and closed-loop rollout through the separate kernels."""
-    u = x0.new_zeros(1, game.horizon, game.control_dim)
+    b = x0.shape[0]
+    u = x0.new_zeros(b, game.horizon, game.control_dim)
     x = game.rollout(x0, u)
-    sol, _, _ = expand_and_solve(game, x, u, x0.new_zeros(1), settings)
-    rollout(game, x0, x, u, sol.P, sol.a, x0.new_ones(1))
+    sol, _, _ = expand_and_solve(game, x, u, x0.new_zeros(b), settings)
+    rollout(game, x0, x, u, sol.P, sol.a, x0.new_ones(b))

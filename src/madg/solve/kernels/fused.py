@@ -37,18 +37,25 @@ from madg.solve.kernels.features import (
     feature_work,
 )
 from madg.solve.kernels.lq_pass import LANES, sparse_columns
-from madg.solve.kernels.lq_step import lq_step, step_workspace, store_values, zero
-from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
+from madg.solve.kernels.lq_step import (
+    ONE_LANE,
+    lq_step,
+    lq_step_one_lane,
+    step_workspace,
+    store_values,
+    zero,
+)
+from madg.solve.kernels.runtime import function_copy, parallel_kernel, serves, thread_count
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _block_features(Qf: np.ndarray, xs: np.ndarray, us: np.ndarray, index: np.ndarray,
                     b0: int, t: int, last: bool, costs: tuple[np.ndarray, ...],
                     convexify: bool,
-                    work: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> None:
+                    work: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                    L: int) -> None:
     """Qf (N, D, D, L) <- the step-t expansion (the terminal one if ``last``) of the
     candidates b0 .. b0 + L - 1, lane by lane (:func:`.features.add_game_features`)."""
-    L = Qf.shape[3]
     zero(Qf)
     for l in range(L):
         q = b0 + l
@@ -122,7 +129,7 @@ def _evaluate_py(
     N = models.shape[0]
     n1 = n + 1
     D = n1 + M
-    L = min(lanes, K)
+    L = 1 if ONE_LANE else min(lanes, K)
     nblocks = (K + L - 1) // L
     for blk in numba.prange(nblocks):
         b0 = min(blk * L, K - L)  # the last block overlaps the one before (same results)
@@ -169,7 +176,7 @@ def _evaluate_py(
                         broke = True
             bad[q] = broke
         # Terminal values V~ = [[Q_T + mu I, l_T], [l_T', 0]].
-        _block_features(Qf, xs, us, index, b0, T, True, costs, convexify, work)
+        _block_features(Qf, xs, us, index, b0, T, True, costs, convexify, work, L)
         for i in range(N):
             for r in range(n1):
                 for c in range(n1):
@@ -205,7 +212,7 @@ def _evaluate_py(
                     Bb[o + 3, c + 1, l] = dt
                 fin[l] += s
             # The step's stage costs, straight into the pass's work array.
-            _block_features(Qf, xs, us, index, b0, t, False, costs, convexify, work)
+            _block_features(Qf, xs, us, index, b0, t, False, costs, convexify, work, L)
             for i in range(N):
                 for e in range(c_ptr[i], c_ptr[i + 1]):
                     r = c_idx[e] // D
@@ -229,7 +236,7 @@ def _evaluate_py(
                     r0 = rmax[l]
                     if r0 == r0 and not y <= r0:  # a NaN y sets NaN, which sticks
                         rmax[l] = y
-        store_values(V0[0, b0 : b0 + L], V)
+        store_values(V0[0, b0 : b0 + L], V, L)
         for l in range(L):
             q = b0 + l
             res[q] = rmax[l]
@@ -240,6 +247,17 @@ def _evaluate_py(
 
 
 evaluate_candidates = parallel_kernel(_evaluate_py)
+evaluate_one_lane = parallel_kernel(
+    function_copy(_evaluate_py, "_one_lane", ONE_LANE=True, lq_step=lq_step_one_lane))
+"""The candidate evaluation in blocks of one candidate (:data:`.lq_step.ONE_LANE`): for
+calls of at most :data:`ONE_LANE_CANDIDATES` candidates, where blocks of games side by
+side have too few games to vectorize."""
+
+ONE_LANE_CANDIDATES = 2
+"""Calls of this many candidates or fewer take :data:`evaluate_one_lane` (serial); more
+take blocks of games side by side. Measured per call (crossing games, one thread): the
+one-lane build takes 0.6x the blocked one's time at one candidate, and is slower from
+three (``benchmarks/bench_solver.py``)."""
 
 
 @dataclass(frozen=True)
@@ -354,7 +372,10 @@ class FusedPlan:
         # narrower block a thread (a lane's numbers do not depend on its block's width).
         # 4 agents, 500 games, 2 threads: 11 % faster; 2 agents: 5 % slower, so not there.
         lanes = LANES if threads <= 1 or N < 3 else min(LANES, max(1, -(-K // threads)))
-        evaluate_candidates(
+        kernel = evaluate_candidates
+        if K <= ONE_LANE_CANDIDATES:
+            kernel, threads = evaluate_one_lane, 1
+        kernel(
             x0.numpy(), xbar.numpy(), ubar.numpy(), Pa.numpy(),
             index.numpy(), alpha.contiguous().numpy(), mu.contiguous().numpy(),
             *self.models, self.costs, self.convexify, self.c_ptr, self.c_idx, *self.dyn,

@@ -79,16 +79,16 @@ def _lq_adjoint_lanes_py(
         rl = np.empty((M, n1))
         acc = np.empty(L)
         for t in range(T):
-            gather_dynamics(Ab, Bb, Av[:, t], Bv[:, t], a_ptr, a_row, b_ptr, b_row)
+            gather_dynamics(Ab, Bb, Av[:, t], Bv[:, t], a_ptr, a_row, b_ptr, b_row, L)
             for m in range(M):
                 for q in range(n1):
                     for l in range(L):
                         X[m, q, l] = solv[l, t, m, q]
                         dX[m, q, l] = dsolv[l, t, m, q]
-            load_values(Vb, Vv[t + 1])
+            load_values(Vb, Vv[t + 1], L)
             for i in range(N):
                 # G = V W (sparse columns of A and B), as the forward step's
-                value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row)
+                value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
                 # Qf = W' G + C: only its control rows are read below
                 for j in range(M):
                     for q in range(D):

@@ -106,15 +106,15 @@ def _lq_backward_py(
         # Views of this block's games (indices into them are provably non-negative,
         # which lets the compiler drop negative-index handling and vectorize).
         VTb = VT[b0 : b0 + L]
-        load_values(V, VTb)
+        load_values(V, VTb, L)
         for t in range(T - 1, -1, -1):
             Cb = C[t, :, :, :, b0 : b0 + L]
             At_ = A[t, b0 : b0 + L]
             Bt_ = Bm[t, b0 : b0 + L]
             if keep_values and t == T - 1:
-                store_values(V_all[T, b0 : b0 + L], V)
+                store_values(V_all[T, b0 : b0 + L], V, L)
             # The block's dynamics with games innermost (only the entries used).
-            gather_dynamics(Ab, Bb, At_, Bt_, a_ptr, a_row, b_ptr, b_row)
+            gather_dynamics(Ab, Bb, At_, Bt_, a_ptr, a_row, b_ptr, b_row, L)
             zero(Qf)
             for i in range(N):
                 for e in range(c_ptr[i], c_ptr[i + 1]):
@@ -126,7 +126,7 @@ def _lq_backward_py(
                     owner, ctrl_start, ok[b0 : b0 + L], y_all[b0 : b0 + L, t],
                     own_all[b0 : b0 + L, t], sol_all[b0 : b0 + L, t])
             if keep_values or t == 0:
-                store_values(V_all[t if keep_values else 0, b0 : b0 + L], V)
+                store_values(V_all[t if keep_values else 0, b0 : b0 + L], V, L)
 
 
 

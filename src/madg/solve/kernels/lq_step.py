@@ -12,6 +12,17 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from madg.solve.kernels.runtime import function_copy
+
+ONE_LANE = False
+"""A compile-time constant: False in the kernels as written, where the lane count L of a
+block is read off its work arrays; True in their one-lane builds (:data:`lq_step_one_lane`,
+:data:`madg.solve.kernels.fused.evaluate_one_lane`), where every loop over a block's
+games has the constant trip count 1. The compiler then drops those loops, and the
+matrices' own loops become the innermost ones: one game alone runs 1.5x faster so
+(games innermost, a block of one game has no vector work at all). The numbers are the
+same (the same operations in the same order; tested bitwise)."""
+
 
 @numba.njit(cache=True, nogil=True)
 def step_workspace(N: int, n: int, M: int, L: int) -> tuple[np.ndarray, ...]:
@@ -39,12 +50,12 @@ def zero(a: np.ndarray) -> None:
 @numba.njit(cache=True, nogil=True, inline="always")
 def gather_dynamics(
     Ab: np.ndarray, Bb: np.ndarray, At: np.ndarray, Bt: np.ndarray, a_ptr: np.ndarray,
-    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray,
+    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray, L: int,
 ) -> None:
     """One step's dynamics of a block of L games with games innermost: Ab (n, n, L) and
     Bb (n, M, L) from At (L, n, n) and Bt (L, n, M), only at the entries of the sparse
     columns a_ptr/a_row and b_ptr/b_row (the others are left as they are: zero)."""
-    n, M, L = Ab.shape[0], Bb.shape[1], Ab.shape[2]
+    n, M = Ab.shape[0], Bb.shape[1]
     for c in range(n):
         for e in range(a_ptr[c], a_ptr[c + 1]):
             k = a_row[e]
@@ -58,10 +69,10 @@ def gather_dynamics(
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def load_values(V: np.ndarray, src: np.ndarray) -> None:
+def load_values(V: np.ndarray, src: np.ndarray, L: int) -> None:
     """V (N, n+1, n+1, L), games innermost, from src (L, n+1, N, n+1), the layout the
     passes keep values in (V_all, V0, the terminal values)."""
-    N, n1, L = V.shape[0], V.shape[1], V.shape[3]
+    N, n1 = V.shape[0], V.shape[1]
     for i in range(N):
         for r in range(n1):
             for c in range(n1):
@@ -70,9 +81,9 @@ def load_values(V: np.ndarray, src: np.ndarray) -> None:
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def store_values(dst: np.ndarray, V: np.ndarray) -> None:
+def store_values(dst: np.ndarray, V: np.ndarray, L: int) -> None:
     """The inverse of :func:`load_values`: dst (L, n+1, N, n+1) from V."""
-    N, n1, L = V.shape[0], V.shape[1], V.shape[3]
+    N, n1 = V.shape[0], V.shape[1]
     for r in range(n1):
         for i in range(N):
             for c in range(n1):
@@ -83,12 +94,12 @@ def store_values(dst: np.ndarray, V: np.ndarray) -> None:
 @numba.njit(cache=True, nogil=True, inline="always")
 def value_times_dynamics(
     VW: np.ndarray, V: np.ndarray, Ab: np.ndarray, Bb: np.ndarray, a_ptr: np.ndarray,
-    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray,
+    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray, L: int,
 ) -> None:
     """VW (n+1, D, L) = V~ W~ for one agent's values V (n+1, n+1, L) and the block's
     dynamics (games innermost): x columns V A, the 1 column V's own, u columns V B, the
     products skipping the entries of A and B outside their sparse columns."""
-    n1, D, L = V.shape[0], VW.shape[1], V.shape[2]
+    n1, D = V.shape[0], VW.shape[1]
     n = n1 - 1
     M = D - n1
     zero(VW)
@@ -123,14 +134,13 @@ def _four_products(a: np.ndarray, b: np.ndarray, j: int, c: int, l: int) -> floa
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def subtract_products(out: np.ndarray, a: np.ndarray, b: np.ndarray, c0: int) -> None:
+def subtract_products(out: np.ndarray, a: np.ndarray, b: np.ndarray, c0: int, L: int) -> None:
     """out[c] -= sum_j a[j] b[j, c] for c = c0 .. (games innermost: out (C, L), a (J, L),
     b (J, C, L), all C-contiguous), the sum over j taken 8, then 4 at a time: one read
     and write of out a group instead of a term. The value update's two contractions
     over the controls (M (n+1)^2 per agent, most of the LQ step at many agents) run
     1.5x faster at 8 agents grouped."""
-    C, L = out.shape
-    J = a.shape[0]
+    C, J = out.shape[0], a.shape[0]
     j = 0
     while j + 8 <= J:
         for c in range(c0, C):
@@ -188,13 +198,14 @@ def lq_step(
         Yo: out (L, M) y; Oo: out (L, M, M) the own-control blocks S^ii (only the block
             entries are written); So: out (L, M, n+1) [P | a].
     """
-    N, D, L = Qf.shape[0], Qf.shape[1], Qf.shape[3]
+    N, D = Qf.shape[0], Qf.shape[1]
+    L = 1 if ONE_LANE else Qf.shape[3]
     n = Ab.shape[0]
     M = Bb.shape[1]
     n1 = n + 1
     for i in range(N):
         # VW = V~ W~: x columns V A, the 1 column V's own, u columns V B.
-        value_times_dynamics(VW, V[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row)
+        value_times_dynamics(VW, V[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
         # Qf += W~' VW: x rows A' VW, the 1 row VW's, u rows B' VW.
         qrow, vrow = Qf[i, n].reshape(D * L), VW[n].reshape(D * L)
         for e in range(D * L):
@@ -341,12 +352,17 @@ def lq_step(
             for c in range(c0, n1):
                 for l in range(L):
                     QK[r, c, l] = Qf[i, r, c, l]
-            subtract_products(QK[r], Qf[i, r][n1:], X, c0)  # - Qf~ [0; X] rows
+            subtract_products(QK[r], Qf[i, r][n1:], X, c0, L)  # - Qf~ [0; X] rows
         for r in range(n1):
             for c in range(r, n1):
                 for l in range(L):
                     V[i, r, c, l] = QK[r, c, l]
-            subtract_products(V[i, r], Xt[r], QK[n1:], r)  # - X' (QK's u rows)
+            subtract_products(V[i, r], Xt[r], QK[n1:], r, L)  # - X' (QK's u rows)
             for c in range(r + 1, n1):
                 for l in range(L):
                     V[i, c, r, l] = V[i, r, c, l]
+
+
+lq_step_one_lane = numba.njit(cache=True, nogil=True)(
+    function_copy(lq_step.py_func, "_one_lane", ONE_LANE=True))
+""":func:`lq_step` for blocks of one game (:data:`ONE_LANE`)."""

@@ -57,6 +57,20 @@ def thread_count() -> int:
     return clamp_threads(torch.get_num_threads()) if scoped is None else scoped
 
 
+def function_copy(fn: Callable[..., Any], suffix: str, **constants: Any) -> Callable[..., Any]:
+    """A copy of the Python function ``fn`` named ``fn.__name__ + suffix`` (numba's cache
+    index keys a build on its function's qualified name and source file, so a copy
+    compiled differently needs a name of its own), reading the module globals named in
+    ``constants`` as those values instead (numba takes globals as compile-time
+    constants). Make copies after the module has defined everything ``fn`` reads."""
+    glb = {**fn.__globals__, **constants} if constants else fn.__globals__
+    copy = types.FunctionType(fn.__code__, glb, fn.__name__ + suffix, fn.__defaults__,
+                              fn.__closure__)
+    copy.__qualname__ = fn.__qualname__ + suffix
+    copy.__doc__ = fn.__doc__
+    return copy
+
+
 def parallel_kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
     """``fn`` compiled twice (each on first use, cached beside its source): with its
     ``prange`` loops run on numba's thread pool, else as plain loops (the parallel build
@@ -65,10 +79,7 @@ def parallel_kernel(fn: Callable[..., Any]) -> Callable[..., Any]:
     under :data:`LOCK`."""
     # A copy under another name for the serial build: numba's cache index does not key
     # on the parallel flag, so the two builds of one function would share cache entries.
-    plain = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_serial",
-                               fn.__defaults__, fn.__closure__)
-    plain.__qualname__ = fn.__qualname__ + "_serial"
-    serial = numba.njit(cache=True, nogil=True)(plain)
+    serial = numba.njit(cache=True, nogil=True)(function_copy(fn, "_serial"))
     parallel = numba.njit(cache=True, parallel=True, nogil=True)(fn)
 
     used: set[bool] = set()  # the builds called in this process (reading a dispatcher's
