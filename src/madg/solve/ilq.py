@@ -247,15 +247,9 @@ def _watchdog(worse: Tensor, settings: SolverSettings) -> Tensor | None:
         return None
     return worse >= settings.watchdog_after
 
-def _steady(r: Tensor, r_prev: Tensor, iterations: Tensor, settings: SolverSettings) -> Tensor:
-    """Games in a steady linear regime after ``settings.extrapolate_after`` iterations:
-    their last two full steps shrank the residual by nearly the same ratio, in
-    [``settings.extrapolate_rate``, 0.99] (settings resolved by ``for_agents``)."""
-    if settings.max_extrapolation <= 1.0:
-        return torch.zeros_like(r, dtype=torch.bool)
-    lo, after = settings.extrapolate_rate, settings.extrapolate_after
-    if lo is None or after is None:
-        raise MadgError("extrapolation settings not resolved (SolverSettings.for_agents)")
+def _steady(r: Tensor, r_prev: Tensor, iterations: Tensor, lo: float, after: int) -> Tensor:
+    """Games in a steady linear regime after ``after`` iterations: their last two full
+    steps shrank the residual by nearly the same ratio, in [``lo``, 0.99]."""
     steady = (r >= lo) & (r <= 0.99) & ((r - r_prev).abs() <= 0.05 * r)
     return steady & (iterations >= after)
 
@@ -299,7 +293,11 @@ def solve_game(
 def _solve(
     game: Game, x0: Tensor, settings: SolverSettings, warm_start: GameSolution | Tensor | None
 ) -> GameSolution:
-    """:func:`solve_game` with its settings resolved."""
+    """:func:`solve_game` with its settings resolved (``for_agents``)."""
+    after, rate = settings.extrapolate_after, settings.extrapolate_rate
+    if after is None or rate is None:
+        raise MadgError("extrapolation settings not resolved (SolverSettings.for_agents)")
+    extrapolates = settings.max_extrapolation > 1.0
     with torch.no_grad():
         x0 = game.check_state(x0)
     b, T, M, n = x0.shape[0], game.horizon, game.control_dim, game.state_dim
@@ -364,8 +362,8 @@ def _solve(
         # Extrapolation first, whichever path below the other games take (so a game's
         # solve does not depend on its batch). No game has more than k + 1 iterations:
         # skip the test (and its sync) before.
-        late = k + 1 >= (settings.extrapolate_after or 0)
-        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx], settings) if late else None
+        late = extrapolates and k + 1 >= after
+        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx], rate, after) if late else None
         if steady is not None and bool(steady.any()):
             # Steady linear convergence at rate r: the step 1/(1-r) removes the slow
             # mode's error at once; without progress these games take a full step below.
