@@ -363,7 +363,8 @@ def _solve(
         # solve does not depend on its batch). No game has more than k + 1 iterations:
         # skip the test (and its sync) before.
         late = extrapolates and k + 1 >= after
-        steady = _steady(ratio[idx], ratio_prev[idx], iterations[idx], rate, after) if late else None
+        steady = (_steady(ratio[idx], ratio_prev[idx], iterations[idx], rate, after)
+                  if late else None)
         if steady is not None and bool(steady.any()):
             # Steady linear convergence at rate r: the step 1/(1-r) removes the slow
             # mode's error at once; without progress these games take a full step below.

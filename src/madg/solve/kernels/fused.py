@@ -255,9 +255,9 @@ side have too few games to vectorize."""
 
 ONE_LANE_CANDIDATES = 2
 """Calls of this many candidates or fewer take :data:`evaluate_one_lane` (serial); more
-take blocks of games side by side. Measured per call (crossing games, one thread): the
-one-lane build takes 0.6x the blocked one's time at one candidate, and is slower from
-three (``benchmarks/bench_solver.py``)."""
+take blocks of games side by side. Measured on crossing games, one thread: a game alone
+solves in 0.7x the time, and from three candidates a call is faster in blocks
+(BENCHMARKS.md, fourteenth session)."""
 
 
 @dataclass(frozen=True)
