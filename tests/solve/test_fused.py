@@ -58,18 +58,30 @@ def test_fused_candidates_equal_the_separate_kernels(agents: int) -> None:
         assert torch.equal(getattr(fused, name)[good], getattr(ref, name)[good]), name
 
 
-def test_fused_first_iterate_replays_the_nominal() -> None:
+def test_fused_first_iterate_rolls_out_a_warm_start() -> None:
+    # The solver's first iterate from a warm start is one fused call of step 0: the given
+    # controls rolled out open loop (zero gains), or a solution's feedback policy.
     settings = SolverSettings()
     game, x0 = crossing_benchmark_game(2, 3, horizon=10, seed=1)
     u = 0.1 * torch.randn(3, 10, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    x = game.rollout(x0, u)
+    plan = _plan(game, x0, settings)
     zeros = x0.new_zeros(3, 10, 4, 9)
-    fused = _plan(game, x0, settings).evaluate(x, u, zeros, torch.arange(3), x0.new_zeros(3),
-                                              x0.new_zeros(3), replay=True)
-    ref, res, _ = expand_and_solve(game, x, u, x0.new_zeros(3), settings)
-    assert torch.equal(fused.x, x) and torch.equal(fused.u, u)
+    fused = plan.evaluate(x0.new_zeros(3, 11, 8), u, zeros, torch.arange(3), x0.new_zeros(3),
+                          x0.new_zeros(3))
+    assert torch.equal(fused.u, u)
+    # torch's unicycle step and the kernel's may differ in the last bit
+    torch.testing.assert_close(fused.x, game.rollout(x0, u), rtol=0, atol=1e-14)
+    ref, res, _ = expand_and_solve(game, fused.x, u, x0.new_zeros(3), settings)
     assert torch.equal(fused.residual, res)
     assert torch.equal(fused.P, ref.P) and torch.equal(fused.Z, ref.Z)
+    ws = solve_game(game, x0, SolverSettings(max_iterations=3))
+    x1 = x0 + 0.05
+    Pa = torch.cat([ws.gains, ws.gains.new_zeros(3, 10, 4, 1)], dim=-1)
+    policy = _plan(game, x1, settings).evaluate(ws.states, ws.controls, Pa, torch.arange(3),
+                                                x0.new_zeros(3), x0.new_zeros(3))
+    xr, ur = rollout(game, x1, ws.states, ws.controls, ws.gains, ws.controls.new_zeros(3, 10, 4),
+                     x0.new_zeros(3))
+    assert torch.equal(policy.x, xr) and torch.equal(policy.u, ur)
 
 
 def test_solve_game_is_the_same_without_the_fused_path(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -79,13 +79,16 @@ def rollout(
     return torch.stack(xs, dim=1), torch.stack(us, dim=1)
 
 
-def _initial_controls(
+def _warm_nominal(
     game: Game, x0: Tensor, warm_start: GameSolution | Tensor | None
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """The nominal (x_bar, u_bar) and gains P whose closed-loop rollout from x0,
+    u_t = u_bar_t - P_t (x_t - x_bar_t), is the first iterate: zero controls, the given
+    controls (B, T, M) or (T, M) (open loop, P None) or a previous solution's feedback
+    policy, checked against the game."""
     b, T, M = x0.shape[0], game.horizon, game.control_dim
     if warm_start is None:
-        u = x0.new_zeros(b, T, M)
-        return game.rollout(x0, u), u
+        return x0.new_zeros(b, T + 1, game.state_dim), x0.new_zeros(b, T, M), None
     if isinstance(warm_start, GameSolution):
         ws = warm_start
         if ws.batch_size != b or ws.horizon != T or ws.gains.shape[-2:] != (M, game.state_dim):
@@ -93,16 +96,7 @@ def _initial_controls(
                 f"warm start has batch {ws.batch_size}, horizon {ws.horizon}; the game needs "
                 f"batch {b}, horizon {T}, M={M}, n={game.state_dim}"
             )
-        zeros = x0.new_zeros(b)
-        return rollout(
-            game,
-            x0,
-            ws.states.to(x0),
-            ws.controls.to(x0),
-            ws.gains.to(x0),
-            ws.controls.new_zeros(ws.controls.shape).to(x0),
-            zeros,
-        )
+        return ws.states.to(x0), ws.controls.to(x0), ws.gains.to(x0)
     u = warm_start.to(x0)
     if u.ndim == 2:
         u = u.unsqueeze(0).expand(b, -1, -1)
@@ -110,7 +104,18 @@ def _initial_controls(
         raise ShapeError(f"warm-start controls must be (B={b}, T={T}, M={M}), got {tuple(u.shape)}")
     if not torch.isfinite(u).all():
         raise ShapeError("warm-start controls contain NaN or inf")
-    return game.rollout(x0, u), u
+    return x0.new_zeros(b, T + 1, game.state_dim), u, None
+
+
+def _initial_controls(
+    game: Game, x0: Tensor, warm_start: GameSolution | Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """The first iterate's states and controls (:func:`_warm_nominal`, rolled out)."""
+    xbar, ubar, P = _warm_nominal(game, x0, warm_start)
+    if P is None:
+        return game.rollout(x0, ubar), ubar
+    zeros = x0.new_zeros(x0.shape[0])
+    return rollout(game, x0, xbar, ubar, P, ubar.new_zeros(ubar.shape), zeros)
 
 
 @dataclass
@@ -311,16 +316,15 @@ def _solve(
     )
     first = None
     if plan is not None:
-        zero_gains = x0.new_zeros(b, T, M, n + 1)
-        if warm_start is None:  # the rollout of zero controls, in the same call
-            xbar, ubar = x0.new_zeros(b, T + 1, n), x0.new_zeros(b, T, M)
-            first = plan.evaluate(xbar, ubar, zero_gains, torch.arange(b), x0.new_zeros(b), mu)
-            xbar, ubar = first.x, first.u
-        else:
-            xbar, ubar = _initial_controls(game, x0, warm_start)
-            xbar, ubar = xbar.detach().contiguous(), ubar.detach().contiguous()
-            first = plan.evaluate(xbar, ubar, zero_gains, torch.arange(b), x0.new_zeros(b), mu,
-                                  replay=True)
+        # The first iterate's rollout (of zero controls, the warm start's controls or its
+        # feedback policy) in the same call as its expansion and LQ solve.
+        xbar, ubar, P = _warm_nominal(game, x0, warm_start)
+        Pa = x0.new_zeros(b, T, M, n + 1)
+        if P is not None:
+            Pa[..., :n] = P
+        first = plan.evaluate(xbar.detach().contiguous(), ubar.detach().contiguous(), Pa,
+                              torch.arange(b), x0.new_zeros(b), mu)
+        xbar, ubar = first.x, first.u
     else:
         xbar, ubar = _initial_controls(game, x0, warm_start)
         xbar, ubar = xbar.detach(), ubar.detach()

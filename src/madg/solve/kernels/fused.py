@@ -86,7 +86,6 @@ def _evaluate_py(
     ctrl_start: np.ndarray,
     control_floor: float,
     divergence: float,
-    replay: bool,
     lanes: int,
     xs: np.ndarray,
     us: np.ndarray,
@@ -113,8 +112,7 @@ def _evaluate_py(
         a_ptr .. b_row: the entries of A and B that can be nonzero (sparse columns).
         owner, ctrl_start: the controls' agents (:func:`.lq_pass._lq_backward_py`).
         control_floor: added to each agent's own-control diagonal; divergence: a
-            rollout with |x| above it is bad; replay: take the nominals of game g as the
-            candidate's trajectory instead of a rollout (the first iterate).
+            rollout with |x| above it is bad.
         lanes: candidates per block.
         xs: out (K, T+1, n); us: out (K, T, M); sol: out (K, T, M, n+1) [P | a];
         own: out, zero on entry, (K, T, M, M) S^ii; V0: out (1, K, n+1, N, n+1) the
@@ -151,14 +149,7 @@ def _evaluate_py(
             for k in range(n):
                 x[k] = x0[g, k]
                 xs[q, 0, k] = x[k]
-            for t in range(T if replay else 0):
-                for j in range(M):
-                    us[q, t, j] = ubar[g, t, j]
-                    if not np.isfinite(us[q, t, j]):
-                        broke = True
-                for k in range(n):
-                    xs[q, t + 1, k] = xbar[g, t + 1, k]
-            for t in range(0 if replay else T):
+            for t in range(T):
                 for j in range(M):
                     s = ubar[g, t, j] - al * Pa[g, t, j, n]
                     for k in range(n):
@@ -357,7 +348,7 @@ class FusedPlan:
         return out
 
     def _call(self, xbar: Tensor, ubar: Tensor, Pa: Tensor, index: Tensor, alpha: Tensor,
-              mu: Tensor, replay: bool) -> tuple[Tensor, ...]:
+              mu: Tensor) -> tuple[Tensor, ...]:
         T, n, N, M = self.shape
         K = index.shape[0]
         x0 = self.x0
@@ -379,7 +370,7 @@ class FusedPlan:
             x0.numpy(), xbar.numpy(), ubar.numpy(), Pa.numpy(),
             index.numpy(), alpha.contiguous().numpy(), mu.contiguous().numpy(),
             *self.models, self.costs, self.convexify, self.c_ptr, self.c_idx, *self.dyn,
-            self.owner, self.ctrl_start, self.control_floor, self.divergence, replay, lanes,
+            self.owner, self.ctrl_start, self.control_floor, self.divergence, lanes,
             xs.numpy(), us.numpy(), sol.numpy(), own.numpy(), V0.numpy(), res.numpy(),
             ss.numpy(), ok.numpy(), bad.numpy(),
             threads=threads,
@@ -387,16 +378,15 @@ class FusedPlan:
         return xs, us, sol, own, V0, res, ss, ok, bad
 
     def evaluate(self, xbar: Tensor, ubar: Tensor, Pa: Tensor, index: Tensor, alpha: Tensor,
-                 mu: Tensor, replay: bool = False) -> Candidates:
+                 mu: Tensor) -> Candidates:
         """The candidates (index, alpha, mu) (K,) of the nominals (xbar, ubar, Pa) of every
         game (:func:`_evaluate_py`), with the regularization of
         :func:`madg.solve.regularize.solve_regularized`: a candidate whose LQ game is
         ill-posed is evaluated again with mu * 10 (from 1e-3), up to ``max_increases``
-        times. With ``replay`` the candidates are the nominals themselves (x0[g] must be
-        xbar[g, 0])."""
+        times. The solver's first iterate is such a call too: the step 0 and the nominal's
+        gains (zero, or a warm start's) roll out the nominal's controls."""
         index = index.to(torch.int64)
-        xs, us, sol, own, V0, res, ss, ok, bad = self._call(xbar, ubar, Pa, index, alpha, mu,
-                                                        replay)
+        xs, us, sol, own, V0, res, ss, ok, bad = self._call(xbar, ubar, Pa, index, alpha, mu)
         # The bookkeeping on numpy views (a torch call costs several times a numpy one).
         okn, badn = ok.numpy(), bad.numpy()
         for r in range(self.max_increases):
@@ -407,7 +397,7 @@ class FusedPlan:
                 mu = mu.clone()
             redo = torch.from_numpy(redo_n)
             mu[redo] = torch.clamp(mu[redo] * 10.0, min=1e-3)
-            sub = self._call(xbar, ubar, Pa, index[redo], alpha[redo], mu[redo], replay)
+            sub = self._call(xbar, ubar, Pa, index[redo], alpha[redo], mu[redo])
             for full, part in zip((xs, us, sol, own), sub[:4], strict=True):
                 full[redo] = part
             V0[:, redo] = sub[4]
