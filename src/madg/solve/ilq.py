@@ -318,12 +318,12 @@ def _solve(
     if plan is not None:
         # The first iterate's rollout (of zero controls, the warm start's controls or its
         # feedback policy) in the same call as its expansion and LQ solve.
-        xbar, ubar, P = _warm_nominal(game, x0, warm_start)
-        Pa = x0.new_zeros(b, T, M, n + 1)
-        if P is not None:
-            Pa[..., :n] = P
-        first = plan.evaluate(xbar.detach().contiguous(), ubar.detach().contiguous(), Pa,
-                              torch.arange(b), x0.new_zeros(b), mu)
+        xbar, ubar, gains = _warm_nominal(game, x0, warm_start)
+        nominal_Pa = x0.new_zeros(b, T, M, n + 1)
+        if gains is not None:
+            nominal_Pa[..., :n] = gains
+        first = plan.evaluate(xbar.detach().contiguous(), ubar.detach().contiguous(),
+                              nominal_Pa, torch.arange(b), x0.new_zeros(b), mu)
         xbar, ubar = first.x, first.u
     else:
         xbar, ubar = _initial_controls(game, x0, warm_start)
