@@ -418,17 +418,16 @@ def describe_costs(game: Any, x: Tensor) -> tuple[tuple[np.ndarray, ...], np.nda
     # The stage entries written (homogeneous indices: controls at k + 1).
     D = n + 1 + game.control_dim
     pattern = np.zeros((game.num_agents, D, D), dtype=bool)
-    for row, *_rest in local:
-        i, k = row[0], row[2]
-        zi = [c + 1 if c >= n else c for c in row[3 : 3 + k]]
-        pattern[i][np.ix_(zi, zi)] = True
-        pattern[i][zi, n] = pattern[i][n, zi] = True
-    for row, *_rest in pairs:
-        i, p0 = row[0], row[2]
-        for o in row[4:]:
-            zi = [p0, p0 + 1, o, o + 1]
-            pattern[i][np.ix_(zi, zi)] = True
-            pattern[i][zi, n] = pattern[i][n, zi] = True
+    blocks = [(row[0], [c + 1 if c >= n else c for c in row[3 : 3 + row[2]]])
+              for row, *_rest in local]
+    blocks += [(row[0], [row[2], row[2] + 1, o, o + 1]) for row, *_rest in pairs
+               for o in row[4:]]
+    for i, zi in blocks:  # at most 4 x 4 entries a block: scalar writes beat np.ix_
+        pi = pattern[i]
+        for r in zi:
+            pi[r, n] = pi[n, r] = True
+            for c in zi:
+                pi[r, c] = True
     return arrays, pattern
 
 
