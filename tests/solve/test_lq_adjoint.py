@@ -35,10 +35,11 @@ def _random_lq(rng, b=3, T=5, n=4, dims=(1, 2)):
 
 
 @pytest.mark.parametrize(("mu", "b", "n", "dims"),
-                         [(0.0, 3, 4, (1, 2)), (0.3, 70, 4, (1, 2)), (0.0, 5, 6, (2, 3))])
+                         [(0.0, 3, 4, (1, 2)), (0.3, 70, 4, (1, 2)), (0.0, 5, 6, (2, 3)),
+                          (0.0, 1, 4, (1, 2)), (0.3, 2, 6, (2, 3))])
 def test_record_and_adjoint_match_autograd(rng, mu, b, n, dims):
     """(70 games: two blocks of lanes, the last overlapping the first; 6 states and 5
-    controls in two agents: a second shape.)"""
+    controls in two agents: a second shape; one and two games: the one-lane build.)"""
     lq = _random_lq(rng, b=b, n=n, dims=dims)
     b, T, n = lq.A.shape[:3]
     rec = _record(lq, torch.full((b,), mu, dtype=torch.float64))
@@ -67,6 +68,24 @@ def test_record_and_adjoint_match_autograd(rng, mu, b, n, dims):
         if k in ("Q", "R", "Q_T"):
             w, h = 0.5 * (w + w.mT), 0.5 * (h + h.mT)
         torch.testing.assert_close(h, w, rtol=1e-9, atol=1e-10, msg=k)
+
+
+def test_one_lane_adjoint_equals_the_blocked_one(rng):
+    # One or two games take the one-lane build of the adjoint: each game's adjoints must
+    # be bitwise those it gets in a block of five.
+    lq = _random_lq(rng, b=5, n=6, dims=(2, 3))
+    C, X, V_all, _ = _record(lq, torch.zeros(5, dtype=torch.float64))
+    owner = np.repeat(np.arange(2), (2, 3)).astype(np.int64)
+    seeds = rng.standard_normal(X.shape)
+    block = lq_adjoint_lanes(lq.A.numpy(), lq.B.numpy(), C, owner, V_all, X, seeds)
+    for games in ([3], [1, 4]):
+        g = np.array(games)
+        alone = lq_adjoint_lanes(
+            np.ascontiguousarray(lq.A.numpy()[g]), np.ascontiguousarray(lq.B.numpy()[g]),
+            np.ascontiguousarray(C[..., g]), owner, np.ascontiguousarray(V_all[:, g]),
+            np.ascontiguousarray(X[g]), np.ascontiguousarray(seeds[g]))
+        for k, v in alone.items():
+            assert np.array_equal(v, block[k][g]), (games, k)
 
 
 def test_compiled_backward_matches_the_torch_reference():

@@ -23,8 +23,13 @@ import numba
 import numpy as np
 
 from madg.solve.kernels.lq_pass import LANES, nonzero_pattern, sparse_columns
-from madg.solve.kernels.lq_step import gather_dynamics, load_values, value_times_dynamics
-from madg.solve.kernels.runtime import parallel_kernel, thread_count
+from madg.solve.kernels.lq_step import (
+    ONE_LANE,
+    gather_dynamics,
+    load_values,
+    value_times_dynamics,
+)
+from madg.solve.kernels.runtime import function_copy, parallel_kernel, thread_count
 
 
 def _lq_adjoint_lanes_py(
@@ -50,7 +55,7 @@ def _lq_adjoint_lanes_py(
     N = C.shape[1]
     n1 = n + 1
     D = n1 + M
-    L = min(lanes, nb)
+    L = 1 if ONE_LANE else min(lanes, nb)
     nblocks = (nb + L - 1) // L
     for blk in numba.prange(nblocks):
         b0 = min(blk * L, nb - L)
@@ -259,6 +264,9 @@ def _lq_adjoint_lanes_py(
 
 
 _adjoint_lanes = parallel_kernel(_lq_adjoint_lanes_py)
+_adjoint_one_lane = parallel_kernel(
+    function_copy(_lq_adjoint_lanes_py, "_one_lane", ONE_LANE=True))
+"""The adjoint in blocks of one game (:data:`.lq_step.ONE_LANE`), for one or two games."""
 
 
 def lq_adjoint_lanes(
@@ -291,10 +299,12 @@ def lq_adjoint_lanes(
             "r": np.empty((nb, T, N, M)), "Q_T": np.empty((nb, N, n, n)),
             "l_T": np.empty((nb, N, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
         }
-    _adjoint_lanes(A, Bm, C, owner, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row,
-                   ga_ptr, ga_row, gb_ptr, gb_row, lanes, out["Q"], out["l"], out["R"],
-                   out["H"], out["r"], out["Q_T"], out["l_T"], out["A"], out["B"],
-                   threads=thread_count())
+    kernel, threads = _adjoint_lanes, thread_count()
+    if nb <= 2:  # too few games to fill a block's vectors
+        kernel, threads = _adjoint_one_lane, 1
+    kernel(A, Bm, C, owner, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row, ga_ptr, ga_row,
+           gb_ptr, gb_row, lanes, out["Q"], out["l"], out["R"], out["H"], out["r"],
+           out["Q_T"], out["l_T"], out["A"], out["B"], threads=threads)
     return out
 
 
