@@ -107,7 +107,8 @@ def warmup(s: WarmupSettings) -> int:
     for threads in builds:
         kind = "parallel" if threads > 1 else "serial"
         print(f"madg warmup: {kind} build of the solver's CPU kernels "
-              "(compiles on first use, about 10 s serial and 30 s parallel; "
+              "(compiles on first use: about 45 s serial, with the gradient's kernels, "
+              "and 35 s parallel on two cores; "
               "loads from numba's cache afterwards) ...", flush=True)
         t0 = time.perf_counter()
         warm_kernels(threads)

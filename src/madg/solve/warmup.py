@@ -5,7 +5,8 @@ tiny games of every built-in model and feature reaches every kernel once (the fu
 candidate evaluation that solves use, and the separate kernels of the expansion, the LQ
 pass and the rollout that other callers use), so the user's first real command loads
 them instead of compiling them. Each game is solved alone and in a batch of four, so both
-builds of the fused evaluation (one game a block, several) are reached.
+builds of the fused evaluation (one game a block, several) are reached; with one thread,
+the implicit gradient of a tiny solve reaches the adjoint kernels.
 """
 
 from __future__ import annotations
@@ -22,14 +23,32 @@ from madg.solve.ilq import SolverSettings, rollout, solve_game
 def warm_kernels(threads: int = 1) -> None:
     """Solve two tiny games (unicycles with the MaxEnt-MADG costs; double integrators
     with the paper's costs and a control effort) with ``threads`` kernel threads (1:
-    the serial build; more: the parallel one)."""
+    the serial build; more: the parallel one). With one thread, also the implicit
+    gradient of a tiny solve (the LQ adjoint and the rollout's adjoint, which `madg
+    infer`'s path loss runs serially); their parallel builds, which only a library
+    caller's gradient on several threads uses, compile on first use (about 27 s more
+    here)."""
     settings = SolverSettings(max_iterations=3)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)  # a solve runs its kernels on torch's thread count
     try:
         _solve_tiny(settings)
+        if threads == 1:
+            _gradient_tiny(settings)
     finally:
         torch.set_num_threads(before)
+
+
+def _gradient_tiny(settings: SolverSettings) -> None:
+    """The implicit gradient of one crossing game and of four (the adjoint's one-lane
+    build and its blocks of games)."""
+    from madg.solve.benchmark import crossing_benchmark_game
+    from madg.solve.implicit import solve_game_differentiable
+
+    for copies in (1, 4):
+        game, x0 = crossing_benchmark_game(batch=copies, horizon=5)
+        x = x0.clone().requires_grad_(True)
+        solve_game_differentiable(game, x, settings).states.sum().backward()
 
 
 def _solve_tiny(settings: SolverSettings) -> None:
