@@ -39,13 +39,15 @@ from madg.solve.kernels.features import (
 from madg.solve.kernels.lq_pass import LANES, sparse_columns
 from madg.solve.kernels.lq_step import (
     ONE_LANE,
+    ONE_LANE_MAX,
     lq_step,
     lq_step_one_lane,
+    one_lane_copy,
     step_workspace,
     store_values,
     zero,
 )
-from madg.solve.kernels.runtime import function_copy, parallel_kernel, serves, thread_count
+from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -238,13 +240,12 @@ def _evaluate_py(
 
 
 evaluate_candidates = parallel_kernel(_evaluate_py)
-evaluate_one_lane = parallel_kernel(
-    function_copy(_evaluate_py, "_one_lane", ONE_LANE=True, lq_step=lq_step_one_lane))
+evaluate_one_lane = parallel_kernel(one_lane_copy(_evaluate_py, lq_step=lq_step_one_lane))
 """The candidate evaluation in blocks of one candidate (:data:`.lq_step.ONE_LANE`): for
 calls of at most :data:`ONE_LANE_CANDIDATES` candidates, where blocks of games side by
 side have too few games to vectorize."""
 
-ONE_LANE_CANDIDATES = 2
+ONE_LANE_CANDIDATES = ONE_LANE_MAX
 """Calls of this many candidates or fewer take :data:`evaluate_one_lane` (serial); more
 take blocks of games side by side. Measured on crossing games, one thread: a game alone
 solves in 0.7x the time, and from three candidates a call is faster in blocks

@@ -25,11 +25,13 @@ import numpy as np
 from madg.solve.kernels.lq_pass import LANES, nonzero_pattern, sparse_columns
 from madg.solve.kernels.lq_step import (
     ONE_LANE,
+    ONE_LANE_MAX,
     gather_dynamics,
     load_values,
+    one_lane_copy,
     value_times_dynamics,
 )
-from madg.solve.kernels.runtime import function_copy, parallel_kernel, thread_count
+from madg.solve.kernels.runtime import parallel_kernel, thread_count
 
 
 def _lq_adjoint_lanes_py(
@@ -264,8 +266,7 @@ def _lq_adjoint_lanes_py(
 
 
 _adjoint_lanes = parallel_kernel(_lq_adjoint_lanes_py)
-_adjoint_one_lane = parallel_kernel(
-    function_copy(_lq_adjoint_lanes_py, "_one_lane", ONE_LANE=True))
+_adjoint_one_lane = parallel_kernel(one_lane_copy(_lq_adjoint_lanes_py))
 """The adjoint in blocks of one game (:data:`.lq_step.ONE_LANE`), for one or two games."""
 
 
@@ -300,7 +301,7 @@ def lq_adjoint_lanes(
             "l_T": np.empty((nb, N, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
         }
     kernel, threads = _adjoint_lanes, thread_count()
-    if nb <= 2:  # too few games to fill a block's vectors
+    if nb <= ONE_LANE_MAX:  # too few games to fill a block's vectors
         kernel, threads = _adjoint_one_lane, 1
     kernel(A, Bm, C, owner, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row, ga_ptr, ga_row,
            gb_ptr, gb_row, lanes, out["Q"], out["l"], out["R"], out["H"], out["r"],

@@ -9,6 +9,8 @@ are compiled again.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 import numpy as np
 
@@ -22,6 +24,18 @@ games has the constant trip count 1. The compiler then drops those loops, and th
 matrices' own loops become the innermost ones: one game alone runs 1.5x faster so
 (games innermost, a block of one game has no vector work at all). The numbers are the
 same (the same operations in the same order; tested bitwise)."""
+
+ONE_LANE_MAX = 2
+"""Calls of at most this many games (or candidates) take the one-lane builds; from three
+or four, blocks of games side by side are as fast or faster (BENCHMARKS.md, fourteenth
+session)."""
+
+
+def one_lane_copy(fn: Any, **overrides: Any) -> Any:
+    """The Python function of the kernel ``fn`` for its one-lane build: :data:`ONE_LANE`
+    read as True, and the globals in ``overrides`` (the one-lane builds of the kernels it
+    calls) replaced (:func:`.runtime.function_copy`)."""
+    return function_copy(getattr(fn, "py_func", fn), "_one_lane", ONE_LANE=True, **overrides)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -363,6 +377,5 @@ def lq_step(
                     V[i, c, r, l] = V[i, r, c, l]
 
 
-lq_step_one_lane = numba.njit(cache=True, nogil=True)(
-    function_copy(lq_step.py_func, "_one_lane", ONE_LANE=True))
+lq_step_one_lane = numba.njit(cache=True, nogil=True)(one_lane_copy(lq_step))
 """:func:`lq_step` for blocks of one game (:data:`ONE_LANE`)."""
