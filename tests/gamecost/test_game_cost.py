@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from madg.errors import ShapeError
 from madg.game.dynamics import DoubleIntegrator
 from madg.learn.game_cost import GameCost, GameCostNet, GameCostSpec
 from madg.learn.game_train import GameModel, GameTrainSettings
@@ -13,11 +14,15 @@ from madg.solve.derivatives import batched_gradient_hessian
 from madg.solve.ilq import SolverSettings, solve_game
 
 
-def _net(goal: bool = False, terminal: bool = False, scale: float = 1.0) -> GameCostNet:
-    net = GameCostNet(GameCostSpec(goal_conditioned=goal, terminal=terminal)).double()
+def _net(goal: bool = False, terminal: bool = False, scale: float = 1.0,
+         anchored: bool = False) -> GameCostNet:
+    net = GameCostNet(GameCostSpec(goal_conditioned=goal, terminal=terminal,
+                                   anchored=anchored)).double()
     with torch.no_grad():
         for p in net.parameters():  # random, not the near-constant initialisation
             p.normal_(0.0, scale)
+        if anchored:
+            net.anchor_std.uniform_(0.5, 2.0)
         net.state_std.uniform_(0.5, 2.0)
         net.rel_std.uniform_(0.5, 2.0)
         net.control_std.uniform_(0.5, 2.0)
@@ -26,17 +31,19 @@ def _net(goal: bool = False, terminal: bool = False, scale: float = 1.0) -> Game
 
 
 @pytest.mark.parametrize("N", [1, 2, 3])
-@pytest.mark.parametrize("goal", [False, True])
-def test_expansion_matches_autodiff(N: int, goal: bool) -> None:
-    net = _net(goal=goal, terminal=True)
+@pytest.mark.parametrize(("goal", "anchored"), [(False, False), (True, False), (False, True),
+                                                (True, True)])
+def test_expansion_matches_autodiff(N: int, goal: bool, anchored: bool) -> None:
+    net = _net(goal=goal, terminal=True, anchored=anchored)
     S = 6
     x, u, e = torch.randn(S, N, 4), torch.randn(S, N, 2), torch.randn(S, N, 8)
     g = torch.randn(S, N, 2) if goal else None
-    ex = net.expansion(x, u, e, g)
+    a = torch.randn(S, N, 4) if anchored else None
+    ex = net.expansion(x, u, e, g, a)
     nx = 4 * N
 
     def f(z: torch.Tensor) -> torch.Tensor:
-        return net.value(z[:, :nx].reshape(S, N, 4), z[:, nx:].reshape(S, N, 2), e, g)
+        return net.value(z[:, :nx].reshape(S, N, 4), z[:, nx:].reshape(S, N, 2), e, g, a)
 
     z = torch.cat([x.reshape(S, -1), u.reshape(S, -1)], -1)
     assert torch.allclose(f(z), ex.value, atol=1e-10)
@@ -51,10 +58,10 @@ def test_expansion_matches_autodiff(N: int, goal: bool) -> None:
         torch.testing.assert_close(ex.control_hessian[:, i], hess[:, c, c])
         assert hess[:, c, :nx].abs().max() == 0  # no control-state cross term
     # terminal cost
-    end = net.expansion(x, None, e, g)
+    end = net.expansion(x, None, e, g, a)
     xt = x.reshape(S, -1)
-    grad, hess = batched_gradient_hessian(lambda w: net.value(w.reshape(S, N, 4), None, e, g)[:, 0],
-                                          xt)
+    grad, hess = batched_gradient_hessian(
+        lambda w: net.value(w.reshape(S, N, 4), None, e, g, a)[:, 0], xt)
     torch.testing.assert_close(end.state_gradient[:, 0], grad)
     torch.testing.assert_close(end.state_hessian[:, 0], hess)
 
@@ -69,6 +76,29 @@ def test_a_wrong_hessian_fails_the_check() -> None:
     _, hess = batched_gradient_hessian(
         lambda w: net.value(w[:, :8].reshape(S, N, 4), w[:, 8:].reshape(S, N, 2), e)[:, 0], z)
     assert not torch.allclose(0.9 * ex.state_hessian[:, 0], hess[:, :8, :8], atol=1e-6)
+
+
+def test_an_anchored_cost_depends_on_the_anchor_and_needs_one() -> None:
+    """The anchored cost reads each agent's first state (moving it changes the cost);
+    the plain cost has no such input, and the anchored one refuses to run without it."""
+    S, N = 5, 2
+    x, u, e = torch.randn(S, N, 4), torch.randn(S, N, 2), torch.randn(S, N, 8)
+    a = torch.randn(S, N, 4)
+    net = _net(anchored=True)
+    moved = a + torch.tensor([1.0, 0.0, 0.0, 0.0])
+    assert (net.value(x, u, e, None, a) - net.value(x, u, e, None, moved)).abs().min() > 1e-6
+    with pytest.raises(ShapeError, match="first states"):
+        net.value(x, u, e)
+    plain = _net()
+    torch.testing.assert_close(plain.value(x, u, e, None, a), plain.value(x, u, e))
+    # the game's agents read it from their params, each its own first state
+    model = GameModel(cost=net.float(), dynamics=DoubleIntegrator(0.1),
+                      dynamics_name="double_integrator", dt=0.1,
+                      embeddings=torch.zeros(S, N, 8), settings=GameTrainSettings())
+    with pytest.raises(ShapeError, match="first states"):
+        model.game(e.float(), 5)
+    game = model.game(e.float(), 5, anchors=a.float())
+    assert torch.equal(game.params[1]["anchor"], a[:, 1].float().double())
 
 
 @pytest.mark.parametrize("scale", [0.1, 1.0, 5.0])

@@ -4,6 +4,7 @@ across N, state-only data and the N-agent crossing scenario."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -11,9 +12,10 @@ import torch
 from madg.data.dataset import Dataset
 from madg.data.scenarios import get_scenario
 from madg.errors import MadgError, NonFiniteError
-from madg.evaluate.protocol import EvaluationSettings, evaluate_predictor
+from madg.evaluate.protocol import EvaluationSettings, PredictionInfo, evaluate_predictor
 from madg.game.dynamics import DoubleIntegrator
 from madg.learn import game_train
+from madg.learn.game_checkpoint import load_game_model, save_game_model
 from madg.learn.game_predictor import GamePredictor, GamePredictorSettings
 from madg.learn.game_train import GameTrainSettings, train_game_cost
 from madg.solve.ilq import SolverSettings
@@ -88,6 +90,32 @@ def test_goal_conditioned_mode_uses_the_data_goals() -> None:
     ev = evaluate_predictor(GamePredictor(model, PRED, data=data), data,
                             EvaluationSettings(observed=4))
     assert torch.isfinite(ev.predicted).all()
+
+
+def test_anchored_mode_trains_and_predicts_from_each_prefix_start(tmp_path: Path) -> None:
+    """The anchored cost reads each episode's first state in training and each
+    prefix's first state in prediction: moving only the prefixes' first step (the
+    anchor) moves the prediction of a model trained anchored."""
+    data = _data()
+    model = train_game_cost(data, GameTrainSettings(epochs=1, batch_size=4, hidden=8,
+                                                    embedding_dim=2, anchored=True))
+    assert model.cost.spec.anchored and torch.all(model.cost.anchor_std > 1e-3)
+    predictor = GamePredictor(model, PRED, data=data)
+    ev = evaluate_predictor(predictor, data, EvaluationSettings(observed=4))
+    assert torch.isfinite(ev.predicted).all()
+    obs = data.states[:3, :5].float()
+    info = PredictionInfo(observed=4, steps=5, dt=data.dt, dynamics=data.dynamics,
+                          scenario=data.scenario, episodes=torch.arange(3),
+                          controls=None if data.controls is None else data.controls[:3, :4])
+    e = predictor.fit_embeddings(obs, info)
+    moved = obs.clone()
+    moved[:, 0, :, 0] += 1.0
+    a = predictor.predict_from(obs, e, 5)
+    b = predictor.predict_from(moved, e, 5)
+    assert (a - b).abs().max() > 1e-4
+    path = save_game_model(model, tmp_path / "anchored.pt")  # the checkpoint keeps it
+    again = GamePredictor(load_game_model(path), PRED, data=data)
+    torch.testing.assert_close(again.predict_from(obs, e, 5), a)
 
 
 def test_a_non_finite_epoch_is_replayed_once_with_a_smaller_step(monkeypatch) -> None:

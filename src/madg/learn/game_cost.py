@@ -65,6 +65,12 @@ class GameCostSpec:
     needs ``params["goal"]``)."""
     terminal: bool = False
     """Add a learned terminal cost phi_term at the final state."""
+    anchored: bool = False
+    """The agent's state relative to its state at the episode's first observed step,
+    x_i - x_i0 (normalised), is an input of the self and terminal terms (and the game
+    needs ``params["anchor"]`` = x_i0): a cost that can say "keep to the line I started
+    on" or "stop 5 m ahead of where I started", which an absolute state cannot say the
+    same way for every start."""
     position: tuple[int, int] = (0, 1)
     """Indices of the planar position in an agent's state."""
     control_floor: float = 1e-2
@@ -171,6 +177,12 @@ def _others(N: int, device: torch.device) -> Tensor:
     return torch.stack([torch.cat([idx[:i], idx[i + 1:]]) for i in range(N)])
 
 
+def anchors_of(spec: GameCostSpec, states: Tensor) -> Tensor | None:
+    """The agents' first states (E, N, n) of episodes or prefixes (E, T+1, N, n) where
+    the cost is anchored (:attr:`GameCostSpec.anchored`), else None."""
+    return states[:, 0] if spec.anchored else None
+
+
 class GameCostNet(nn.Module):
     """The shared networks of cost (1) and their normalisation (buffers, physical
     units outside). Any number of agents N >= 1."""
@@ -180,12 +192,13 @@ class GameCostNet(nn.Module):
     rel_std: Tensor
     control_std: Tensor
     goal_std: Tensor
+    anchor_std: Tensor
 
     def __init__(self, spec: GameCostSpec) -> None:
         super().__init__()
         self.spec = spec
         n, m, d, h = spec.state_dim, spec.control_dim, spec.embedding_dim, spec.hidden
-        self_in = n + (2 if spec.goal_conditioned else 0)
+        self_in = n + (2 if spec.goal_conditioned else 0) + (n if spec.anchored else 0)
         self.self_net = HessianMLP(self_in, d, h, spec.layers, spec.activation)
         self.pair_net = HessianMLP(n + 1, d, h, spec.layers, spec.activation)
         self.terminal_net = (HessianMLP(self_in, d, h, spec.layers, spec.activation)
@@ -204,6 +217,8 @@ class GameCostNet(nn.Module):
         self.register_buffer("rel_std", torch.ones(n))
         self.register_buffer("control_std", torch.ones(m))
         self.register_buffer("goal_std", torch.ones(2))
+        if spec.anchored:
+            self.register_buffer("anchor_std", torch.ones(n))
 
     # ---- normalisation -----------------------------------------------------------
     @torch.no_grad()
@@ -227,6 +242,9 @@ class GameCostNet(nn.Module):
             p = states[..., list(self.spec.position)]
             off = (goals.unsqueeze(-3) - p).reshape(-1, 2).to(self.goal_std)
             self.goal_std.copy_(off.std(0).clamp(min=1e-3))
+        if self.spec.anchored:  # states (E, T+1, N, n): offsets from each episode's start
+            off = (states - states[:, :1]).reshape(-1, n).to(self.anchor_std)
+            self.anchor_std.copy_(off.std(0).clamp(min=1e-3))
 
     # ---- the pieces of (1) -------------------------------------------------------
     def control_matrix(self, e: Tensor) -> Tensor:
@@ -240,7 +258,8 @@ class GameCostNet(nn.Module):
         eye = torch.eye(m, dtype=raw.dtype, device=raw.device)
         return L @ L.transpose(-1, -2) + self.spec.control_floor * eye
 
-    def _self_inputs(self, x: Tensor, goal: Tensor | None) -> tuple[Tensor, Tensor]:
+    def _self_inputs(self, x: Tensor, goal: Tensor | None,
+                     anchor: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Self-term inputs v (..., p) and their constant Jacobian (p, n) in x_i."""
         n = self.spec.state_dim
         J = torch.diag(1.0 / self.state_std)
@@ -254,6 +273,11 @@ class GameCostNet(nn.Module):
             Jg[0, pos[0]] = -1.0 / self.goal_std[0]
             Jg[1, pos[1]] = -1.0 / self.goal_std[1]
             J = torch.cat([J, Jg], dim=0)
+        if self.spec.anchored:
+            if anchor is None:
+                raise ShapeError("the anchored cost needs the agents' first states (anchors)")
+            v = torch.cat([v, (x - anchor) / self.anchor_std], dim=-1)
+            J = torch.cat([J, torch.diag(1.0 / self.anchor_std)], dim=0)
         return v, J
 
     def _pair_inputs(self, delta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -285,11 +309,12 @@ class GameCostNet(nn.Module):
 
     # ---- values and expansions ---------------------------------------------------
     def value(self, x: Tensor, u: Tensor | None, e: Tensor,
-              goal: Tensor | None = None) -> Tensor:
+              goal: Tensor | None = None, anchor: Tensor | None = None) -> Tensor:
         """Every agent's cost (S, N) at joint states x (S, N, n), controls u (S, N, m)
-        (None: the terminal step) with embeddings e (S, N, d) and goals (S, N, 2)."""
+        (None: the terminal step) with embeddings e (S, N, d), goals (S, N, 2) and
+        anchors (S, N, n)."""
         S, N, n = x.shape
-        v, _ = self._self_inputs(x, goal)
+        v, _ = self._self_inputs(x, goal, anchor)
         if u is None:
             if self.terminal_net is not None:
                 return self.terminal_net(v, e)
@@ -305,12 +330,13 @@ class GameCostNet(nn.Module):
         return c + 0.5 * torch.einsum("sni,snij,snj->sn", un, R, un)
 
     def expansion(self, x: Tensor, u: Tensor | None, e: Tensor,
-                  goal: Tensor | None = None) -> Expansion:
+                  goal: Tensor | None = None, anchor: Tensor | None = None) -> Expansion:
         """Values and derivatives (:class:`Expansion`) of every agent's stage cost (u
-        given) or terminal cost (u None) at x (S, N, n), e (S, N, d), goals (S, N, 2)."""
+        given) or terminal cost (u None) at x (S, N, n), e (S, N, d), goals (S, N, 2),
+        anchors (S, N, n)."""
         S, N, n = x.shape
         m = self.spec.control_dim
-        v, Jv = self._self_inputs(x, goal)
+        v, Jv = self._self_inputs(x, goal, anchor)
         Jv = Jv.t()  # (n, p), the same for every sample
         terminal = u is None
         net = self.terminal_net if terminal else self.self_net
@@ -369,7 +395,8 @@ class GameCost:
     """Agent ``agent``'s learned stage cost, a madg ``Cost``:
     (x (S, N n) joint, u (S, N m) joint or None, t (S,), params) -> (S,), with the
     agent's embedding ``params["embedding"]`` (S, d) (and ``params["goal"]`` (S, 2) in
-    the goal-conditioned mode). The other agents' embeddings do not enter agent i's
+    the goal-conditioned mode, ``params["anchor"]`` (S, n), its first state, in the
+    anchored mode). The other agents' embeddings do not enter agent i's
     cost. Runs in the network's dtype and returns the solver's."""
 
     def __init__(self, net: GameCostNet, agent: int, num_agents: int) -> None:
@@ -383,11 +410,20 @@ class GameCost:
         S = x.shape[0]
         xs = x.to(dtype).reshape(S, N, -1)
         e = params["embedding"].to(dtype).unsqueeze(1).expand(S, N, -1)
-        goal = params.get("goal")
-        gs = None if goal is None else goal.to(dtype).unsqueeze(1).expand(S, N, -1)
+        gs, an = self._context(params, S, N, dtype)
         us = None if u is None else u.to(dtype).reshape(S, N, -1)
         # Only agent i's row is used: every agent's row is computed with e_i, cheap at N <= 4.
-        return net.value(xs, us, e, gs)[:, i].to(x.dtype)
+        return net.value(xs, us, e, gs, an)[:, i].to(x.dtype)
+
+    @staticmethod
+    def _context(params: Params, S: int, N: int,
+                 dtype: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
+        """This agent's goal (S, N, 2) and anchor (S, N, n), each for every row, or None."""
+        out = []
+        for key in ("goal", "anchor"):
+            v = params.get(key)
+            out.append(None if v is None else v.to(dtype).unsqueeze(1).expand(S, N, -1))
+        return out[0], out[1]
 
     @torch.no_grad()
     def quadratize(self, x: Tensor, u: Tensor | None, t: Tensor,
@@ -401,10 +437,9 @@ class GameCost:
         xs = x.to(dtype).reshape(S, N, -1)
         n = xs.shape[-1]
         e = params["embedding"].to(dtype).unsqueeze(1).expand(S, N, -1)
-        goal = params.get("goal")
-        gs = None if goal is None else goal.to(dtype).unsqueeze(1).expand(S, N, -1)
+        gs, an = self._context(params, S, N, dtype)
         us = None if u is None else u.to(dtype).reshape(S, N, -1)
-        ex = net.expansion(xs, us, e, gs)
+        ex = net.expansion(xs, us, e, gs, an)
         gx, hx = ex.state_gradient[:, i], ex.state_hessian[:, i]
         if us is None:
             return gx.to(x.dtype), hx.to(x.dtype)

@@ -256,6 +256,7 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
     times the regression term; the game's networks frozen. Keeps the epoch of the best
     held-out NLL (the regression's state included). Returns (NLL before, after, epochs
     run), or None where the data has no controls to score."""
+    from madg.learn.game_cost import anchors_of
     from madg.learn.game_likelihood import game_log_likelihood
 
     controls = model.observed_controls(train.states.to(states.device), train.controls,
@@ -275,7 +276,8 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
         e = enc(states[idx, : k + 1])
         lik = game_log_likelihood(model.cost, jac, states[idx], u[idx], e,
                                   None if goals is None else goals[idx], tau,
-                                  model.control_noise_std)
+                                  model.control_noise_std,
+                                  anchors_of(model.cost.spec, states[idx]))
         count = int(lik.ok.sum()) * T * N * m
         return -lik.log_prob.sum() / max(count, 1), e
 

@@ -126,6 +126,9 @@ def teacher_labels(model: GameModel, data: Dataset, settings: GuidedSettings,
     if model.embeddings.shape[:2] != (E, N):
         raise DataError(f"the model's embeddings {tuple(model.embeddings.shape[:2])} are "
                         f"not those of this data's {split} split ({E} episodes, {N} agents)")
+    if model.cost.spec.anchored:
+        raise DataError("the guided policy does not take the agents' first states: train "
+                        "it on a model without anchored")
     goals = (train.params["goal"].float().to(model.device)
              if model.cost.spec.goal_conditioned else None)
     game = model.game(model.embeddings, T, goals)
@@ -187,9 +190,9 @@ class GuidedPredictor:
 
     def __init__(self, model: GameModel, policy: GuidedPolicy,
                  fitter: GamePredictor | None = None) -> None:
-        if model.cost.spec.goal_conditioned:
-            raise DataError("the guided policy does not take goals: train it on a model "
-                            "without goal_conditioned")
+        if model.cost.spec.goal_conditioned or model.cost.spec.anchored:
+            raise DataError("the guided policy does not take goals or first states: train "
+                            "it on a model without goal_conditioned or anchored")
         self.model, self.policy = model, policy
         self.fitter = fitter or GamePredictor(model)
 

@@ -70,10 +70,12 @@ def lq_expansion(
     controls: Tensor,
     embeddings: Tensor,
     goals: Tensor | None = None,
+    anchors: Tensor | None = None,
 ) -> LQGame:
     """The LQ game (deviation coordinates) of the learned game around the
     demonstration: states (B, T+1, N, n), controls (B, T, N, m), embeddings (B, N, d),
-    goals (B, N, 2) or None."""
+    goals (B, N, 2) or None, anchors (B, N, n) (the episodes' first states, for an
+    anchored cost) or None."""
     B, T1, N, n = states.shape
     T, m = T1 - 1, controls.shape[-1]
     d = embeddings.shape[-1]
@@ -82,8 +84,9 @@ def lq_expansion(
     u = controls.reshape(BT, N, m)
     e = embeddings.unsqueeze(1).expand(B, T, N, d).reshape(BT, N, d)
     g = None if goals is None else goals.unsqueeze(1).expand(B, T, N, 2).reshape(BT, N, 2)
-    run = net.expansion(x, u, e, g)
-    end = net.expansion(states[:, T], None, embeddings, goals)
+    a = None if anchors is None else anchors.unsqueeze(1).expand(B, T, N, n).reshape(BT, N, n)
+    run = net.expansion(x, u, e, g, a)
+    end = net.expansion(states[:, T], None, embeddings, goals, anchors)
     Ai, Bi = jacobians(x.reshape(BT * N, n), u.reshape(BT * N, m))
     A = _block_diagonal(Ai.reshape(BT, N, n, n)).reshape(B, T, N * n, N * n)
     Bm = _block_diagonal(Bi.reshape(BT, N, n, m)).reshape(B, T, N * n, N * m)
@@ -187,9 +190,10 @@ def game_log_likelihood(
     goals: Tensor | None = None,
     temperature: float = 1.0,
     control_noise: float = 0.0,
+    anchors: Tensor | None = None,
 ) -> GameLikelihood:
     """The equilibrium log-likelihood (B, T, N) of demonstrations states (B, T+1, N, n),
     controls (B, T, N, m) under the learned game with embeddings (B, N, d) (``control_noise``:
-    :func:`lq_log_likelihood`)."""
-    lq = lq_expansion(net, jacobians, states, controls, embeddings, goals)
+    :func:`lq_log_likelihood`; ``anchors``: :func:`lq_expansion`)."""
+    lq = lq_expansion(net, jacobians, states, controls, embeddings, goals, anchors)
     return lq_log_likelihood(lq, temperature, control_noise=control_noise)

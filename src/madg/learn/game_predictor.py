@@ -36,6 +36,7 @@ from torch import Tensor
 from madg.data.dataset import Dataset
 from madg.errors import DataError, InvalidValueError, NonFiniteError
 from madg.evaluate.protocol import PredictionInfo
+from madg.learn.game_cost import anchors_of
 from madg.learn.game_likelihood import game_log_likelihood
 from madg.learn.game_train import GameModel
 from madg.learn.losses import embedding_loss
@@ -170,6 +171,7 @@ class GamePredictor:
         E, k1, N, n = observed.shape
         k = k1 - 1
         x = observed.float()
+        anchors = anchors_of(model.cost.spec, x)
         dyn = model.dynamics
         controls = model.observed_controls(observed, info.controls, info.dynamics)
         if controls is None:
@@ -199,9 +201,9 @@ class GamePredictor:
         xfit = torch.cat([x, tail], dim=1)
         u_fixed = torch.cat([controls.float(), tail_u], dim=1)
         if not use_encoder and s.candidates > 0:
-            e0 = self._best_candidates(xfit, u_fixed, k, goals, e0)
+            e0 = self._best_candidates(xfit, u_fixed, k, goals, e0, anchors)
         if s.continuation == "equilibrium" and pad > 0:
-            sol = self.solve(x[:, -1], e0, pad, goals)
+            sol = self.solve(x[:, -1], e0, pad, goals, anchors)
             tail = sol.states[:, 1:].reshape(E, pad, N, n).float()
             tail_u = sol.controls.reshape(E, pad, N, -1).float()
             xfit = torch.cat([x, tail], dim=1)
@@ -214,7 +216,7 @@ class GamePredictor:
                 u = torch.cat([controls.float(), tail_u], dim=1)
                 lik = game_log_likelihood(cost, dyn.jacobians,  # type: ignore[attr-defined]
                                           xfit, u, e, goals, model.settings.temperature,
-                                          model.control_noise_std)
+                                          model.control_noise_std, anchors)
                 lp = lik.log_prob[:, :k]
                 count = max(int(lik.ok.sum()) * k * N, 1)
                 loss = -lp.sum() / count + s.embedding_weight * embedding_loss(e)[0]
@@ -255,7 +257,7 @@ class GamePredictor:
 
     @torch.no_grad()
     def _best_candidates(self, xfit: Tensor, u: Tensor, k: int, goals: Tensor | None,
-                         e0: Tensor) -> Tensor:
+                         e0: Tensor, anchors: Tensor | None = None) -> Tensor:
         """Per agent, the training embedding (of ``candidates`` evenly spaced ones, and
         the mean) under which its observed controls are most likely."""
         model = self.model
@@ -265,8 +267,8 @@ class GamePredictor:
         E, N = e0.shape[:2]
         best = e0.clone()
         lp0 = game_log_likelihood(model.cost, model.jacobians(), xfit, u, e0, goals,
-                                  model.settings.temperature,
-                                  model.control_noise_std).log_prob[:, :k].sum(1)
+                                  model.settings.temperature, model.control_noise_std,
+                                  anchors).log_prob[:, :k].sum(1)
         best_lp = lp0
         chunk = max(1, 400 // max(E, 1))
         for c0 in range(0, C, chunk):
@@ -275,8 +277,9 @@ class GamePredictor:
             ec = cs.repeat_interleave(E, 0).unsqueeze(1).expand(c * E, N, -1)
             lp = game_log_likelihood(model.cost, model.jacobians(), _tile(xfit, c), _tile(u, c),
                                      ec, None if goals is None else _tile(goals, c),
-                                     model.settings.temperature,
-                                     model.control_noise_std).log_prob[:, :k].sum(1)
+                                     model.settings.temperature, model.control_noise_std,
+                                     None if anchors is None else _tile(anchors, c),
+                                     ).log_prob[:, :k].sum(1)
             lp = lp.reshape(c, E, N)
             for j in range(c):
                 better = lp[j] > best_lp
@@ -285,10 +288,11 @@ class GamePredictor:
         return best
 
     def solve(self, x0: Tensor, embeddings: Tensor, horizon: int,
-              goals: Tensor | None = None) -> GameSolution:
-        """The learned game's equilibrium from joint states x0 (E, N, n)."""
+              goals: Tensor | None = None, anchors: Tensor | None = None) -> GameSolution:
+        """The learned game's equilibrium from joint states x0 (E, N, n) (``anchors``:
+        the episodes' first states (E, N, n), for an anchored cost)."""
         E, N, n = x0.shape
-        game = self.model.game(embeddings, horizon, goals)
+        game = self.model.game(embeddings, horizon, goals, anchors)
         with _frozen(self.model.cost, self.model.dynamics):
             sol = solve_game(game, x0.reshape(E, N * n).to(torch.float64), self.settings.solver)
         self.report.solves += 1
@@ -302,15 +306,16 @@ class GamePredictor:
         E, _, N, n = observed.shape
         s = self.settings
         x0 = observed[:, -1].to(torch.float64)
+        anchors = anchors_of(self.model.cost.spec, observed)
         if s.receding is None:
-            sol = self.solve(x0, embeddings, steps, goals)
+            sol = self.solve(x0, embeddings, steps, goals, anchors)
             return sol.states[:, 1:].reshape(E, steps, N, n)
         out: list[Tensor] = []
         x = x0
         done = 0
         while done < steps:
             horizon = steps - done if s.window is None else min(s.window, steps - done)
-            sol = self.solve(x, embeddings, horizon, goals)
+            sol = self.solve(x, embeddings, horizon, goals, anchors)
             take = min(s.receding, horizon)
             part = sol.states[:, 1 : take + 1].reshape(E, take, N, n)
             out.append(part)

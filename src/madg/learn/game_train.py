@@ -30,7 +30,6 @@ and said so, before training stops with a NonFiniteError.
 
 from __future__ import annotations
 
-import copy
 import functools
 import math
 import time
@@ -42,7 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from madg.data.dataset import Dataset
-from madg.errors import DataError, InvalidValueError, NonFiniteError
+from madg.errors import DataError, InvalidValueError, NonFiniteError, ShapeError
 from madg.game.dynamics import DYNAMICS, Dynamics, dynamics_by_name, invert_controls
 from madg.game.game import Agent, Game
 from madg.learn.config import check_types
@@ -55,6 +54,7 @@ from madg.learn.game_dynamics import (
 )
 from madg.learn.game_likelihood import Jacobians, game_log_likelihood
 from madg.learn.losses import embedding_loss
+from madg.learn.training_state import restore, snapshot
 
 if TYPE_CHECKING:
     from madg.learn.game_encoder import EmbeddingEncoder
@@ -86,6 +86,9 @@ class GameTrainSettings:
     """Weight of the paper's embedding loss."""
     goal_conditioned: bool = False
     """Give the data's goals to the cost as an input (needs ``params["goal"]``)."""
+    anchored: bool = False
+    """Give each agent's state relative to its first state in the episode to the cost
+    as an input (:attr:`madg.learn.game_cost.GameCostSpec.anchored`)."""
     terminal: bool = True
     """Learn a terminal cost as well (crossing, k = 10: test ADE 0.59 with it, 0.84
     without, same 30-epoch schedule)."""
@@ -247,10 +250,14 @@ class GameModel:
         """(d,) the mean training embedding (the start of a new agent's fit)."""
         return self.embeddings.reshape(-1, self.embeddings.shape[-1]).mean(0)
 
-    def game(self, embeddings: Tensor, horizon: int, goals: Tensor | None = None) -> Game:
+    def game(self, embeddings: Tensor, horizon: int, goals: Tensor | None = None,
+             anchors: Tensor | None = None) -> Game:
         """The learned game of B episodes with embeddings (B, N, d) (and goals (B, N, 2)
-        in the goal-conditioned mode), any N."""
+        in the goal-conditioned mode, the agents' first states (B, N, n) in the anchored
+        one), any N."""
         B, N, _ = embeddings.shape
+        if self.cost.spec.anchored and anchors is None:
+            raise ShapeError("the anchored learned game needs the agents' first states")
         agents = tuple(Agent(dynamics=self.dynamics, cost=GameCost(self.cost, i, N),
                              name=f"agent{i}") for i in range(N))
         params = []
@@ -258,6 +265,8 @@ class GameModel:
             p = {"embedding": embeddings[:, i].detach().to(torch.float64)}
             if goals is not None:
                 p["goal"] = goals[:, i].detach().to(torch.float64)
+            if anchors is not None and self.cost.spec.anchored:
+                p["anchor"] = anchors[:, i].detach().to(torch.float64)
             params.append(p)
         return Game(agents=agents, horizon=horizon, dt=self.dt, params=tuple(params))
 
@@ -346,7 +355,8 @@ def train_game_cost(
             dyn = ld
         spec = GameCostSpec(state_dim=n, control_dim=m, embedding_dim=s.embedding_dim,
                             hidden=s.hidden, layers=s.layers, activation=s.activation,
-                            goal_conditioned=s.goal_conditioned, terminal=s.terminal)
+                            goal_conditioned=s.goal_conditioned, terminal=s.terminal,
+                            anchored=s.anchored)
         net = GameCostNet(spec).float().to(dev)  # float32 whatever the default dtype
     net.fit_normalisation(states, controls if controls is not None
                           else torch.ones(2, m, device=dev), goals)
@@ -395,7 +405,8 @@ def train_game_cost(
             u = controls[ep.unsqueeze(1), steps[:, :-1]]
         e = emb[ep]
         g = None if goals is None else goals[ep]
-        lik = game_log_likelihood(net, jac, x, u, e, g, s.temperature, sigma)
+        anchors = states[ep, 0] if s.anchored else None  # the episode's start, any window
+        lik = game_log_likelihood(net, jac, x, u, e, g, s.temperature, sigma, anchors)
         ok = lik.ok
         count = int(ok.sum()) * L * N * m
         nll = -lik.log_prob.sum() / max(count, 1)
@@ -408,7 +419,7 @@ def train_game_cost(
         return loss, {"nll": float(nll.detach()), "embedding": float(emb_l.detach()),
                       "dynamics": float(dyn_l.detach())}, int((~ok).sum())
 
-    good_state = _snapshot(net, dyn, emb, opt)
+    good_state = snapshot(net, dyn, emb, opt)
     recoveries = 0
     lr_scale = 1.0
     epoch = 0
@@ -449,12 +460,12 @@ def train_game_cost(
                         f"{data.dt:g} s: check their units" if big > 1e3 else ""))
             recoveries += 1
             lr_scale *= s.recovery_lr_factor
-            _restore(good_state, net, dyn, emb, opt)
+            restore(good_state, net, dyn, emb, opt)
             if log:
                 log(f"epoch {epoch}: non-finite state ({nonfinite} steps); recovered from the "
                     f"last good state, step x{lr_scale:g}")
             continue
-        good_state = _snapshot(net, dyn, emb, opt)
+        good_state = snapshot(net, dyn, emb, opt)
         done = max(steps_done, 1)
         m_ = EpochMetrics(epoch=epoch, nll=sums["nll"] / done,
                           embedding=sums["embedding"] / done, dynamics=sums["dynamics"] / done,
@@ -471,26 +482,6 @@ def train_game_cost(
         epoch += 1
     model.embeddings = emb.detach().clone()
     return model
-
-
-def _snapshot(net: nn.Module, dyn: object, emb: Tensor,
-              opt: torch.optim.Optimizer) -> dict[str, object]:
-    return {
-        "net": copy.deepcopy(net.state_dict()),
-        "dyn": copy.deepcopy(dyn.state_dict()) if isinstance(dyn, nn.Module) else None,
-        "emb": emb.detach().clone(),
-        "opt": copy.deepcopy(opt.state_dict()),
-    }
-
-
-def _restore(state: dict[str, object], net: nn.Module, dyn: object, emb: Tensor,
-             opt: torch.optim.Optimizer) -> None:
-    net.load_state_dict(state["net"])  # type: ignore[arg-type]
-    if isinstance(dyn, nn.Module):
-        dyn.load_state_dict(state["dyn"])  # type: ignore[arg-type]
-    with torch.no_grad():
-        emb.copy_(state["emb"])  # type: ignore[arg-type]
-    opt.load_state_dict(state["opt"])  # type: ignore[arg-type]
 
 
 def settings_dict(s: GameTrainSettings) -> dict[str, object]:

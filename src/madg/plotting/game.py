@@ -79,9 +79,13 @@ def cost_grids(model: Any, data: Dataset, episode: int, step: int, agent: int = 
     goals = None
     if net.spec.goal_conditioned:
         goals = data.params["goal"][episode].to(dtype).unsqueeze(0).expand(G, N, 2)
+    anchors = None
+    if net.spec.anchored:  # every row is agent i's cost: its own first state for all
+        anchors = xs[0, agent].to(dtype).expand(G, N, -1)
     with torch.no_grad():
         learned = net.value(joint.to(dtype), joint.new_zeros(G, N, m).to(dtype),
-                            e.to(dtype).unsqueeze(0).expand(G, N, -1), goals)[:, agent]
+                            e.to(dtype).unsqueeze(0).expand(G, N, -1), goals,
+                            anchors)[:, agent]
     learned = learned.reshape(resolution, resolution).double()
     return gx, gy, learned - learned.min(), _true_cost(data, episode, step, agent, joint)
 
