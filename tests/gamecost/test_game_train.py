@@ -118,6 +118,17 @@ def test_anchored_mode_trains_and_predicts_from_each_prefix_start(tmp_path: Path
     torch.testing.assert_close(again.predict_from(obs, e, 5), a)
 
 
+def test_anchored_auto_is_on_exactly_where_the_controls_are_latent() -> None:
+    one = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2)
+    assert not train_game_cost(_data(), one).cost.spec.anchored  # recorded controls
+    latent = _data(controls=False, dynamics="unknown")
+    assert train_game_cost(latent, one).cost.spec.anchored
+    off = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, anchored=False)
+    assert not train_game_cost(latent, off).cost.spec.anchored
+    with pytest.raises(MadgError, match="anchored must be bool or 'auto'"):
+        GameTrainSettings(anchored="yes")  # type: ignore[arg-type]
+
+
 def test_a_non_finite_epoch_is_replayed_once_with_a_smaller_step(monkeypatch) -> None:
     calls = {"n": 0}
     real = game_train.game_log_likelihood

@@ -53,6 +53,22 @@ def _accepts(t: Any, value: Any) -> bool:
     return isinstance(value, t) if isinstance(t, type) else True
 
 
+def _describe(t: Any) -> str:
+    """The settings type ``t`` in words: "one of 'a', 'b'", "float", "bool or 'auto'"."""
+    origin = typing.get_origin(t)
+    if origin is Literal:
+        return "one of " + ", ".join(map(repr, typing.get_args(t)))
+    if origin in (typing.Union, types.UnionType):
+        parts = []
+        for a in typing.get_args(t):
+            if typing.get_origin(a) is Literal:
+                parts += [repr(v) for v in typing.get_args(a)]
+            else:
+                parts.append("None" if a is type(None) else getattr(a, "__name__", str(a)))
+        return " or ".join(parts)
+    return getattr(t, "__name__", str(t))
+
+
 def check_types(obj: Any, prefix: str = "") -> None:
     """InvalidValueError naming the first field of the settings dataclass ``obj`` whose
     value is not of its declared type (a choice not offered, a string for a number),
@@ -61,10 +77,7 @@ def check_types(obj: Any, prefix: str = "") -> None:
         cls: type = type(obj)
         t, value = _hints(cls)[f.name], getattr(obj, f.name)
         if not _accepts(t, value):
-            choices = typing.get_args(t) if typing.get_origin(t) is Literal else None
-            want = ("one of " + ", ".join(map(repr, choices)) if choices
-                    else getattr(t, "__name__", str(t)))
-            raise InvalidValueError(f"{prefix}{f.name} must be {want}, got {value!r}")
+            raise InvalidValueError(f"{prefix}{f.name} must be {_describe(t)}, got {value!r}")
         # No setting of training is meaningful as NaN or infinity. (A MadgError, not a
         # ValueError: tyro would catch that inside a nested config and print a box.)
         if isinstance(value, float) and not math.isfinite(value):

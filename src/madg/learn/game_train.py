@@ -86,9 +86,11 @@ class GameTrainSettings:
     """Weight of the paper's embedding loss."""
     goal_conditioned: bool = False
     """Give the data's goals to the cost as an input (needs ``params["goal"]``)."""
-    anchored: bool = False
+    anchored: bool | Literal["auto"] = "auto"
     """Give each agent's state relative to its first state in the episode to the cost
-    as an input (:attr:`madg.learn.game_cost.GameCostSpec.anchored`)."""
+    as an input (:attr:`madg.learn.game_cost.GameCostSpec.anchored`). "auto": where the
+    controls are latent (no recorded controls, unknown dynamics), not otherwise
+    (measured on val and test: docs/game_cost.md)."""
     terminal: bool = True
     """Learn a terminal cost as well (crossing, k = 10: test ADE 0.59 with it, 0.84
     without, same 30-epoch schedule)."""
@@ -356,7 +358,7 @@ def train_game_cost(
         spec = GameCostSpec(state_dim=n, control_dim=m, embedding_dim=s.embedding_dim,
                             hidden=s.hidden, layers=s.layers, activation=s.activation,
                             goal_conditioned=s.goal_conditioned, terminal=s.terminal,
-                            anchored=s.anchored)
+                            anchored=latent if s.anchored == "auto" else bool(s.anchored))
         net = GameCostNet(spec).float().to(dev)  # float32 whatever the default dtype
     net.fit_normalisation(states, controls if controls is not None
                           else torch.ones(2, m, device=dev), goals)
@@ -405,7 +407,7 @@ def train_game_cost(
             u = controls[ep.unsqueeze(1), steps[:, :-1]]
         e = emb[ep]
         g = None if goals is None else goals[ep]
-        anchors = states[ep, 0] if s.anchored else None  # the episode's start, any window
+        anchors = states[ep, 0] if spec.anchored else None  # the episode's start, any window
         lik = game_log_likelihood(net, jac, x, u, e, g, s.temperature, sigma, anchors)
         ok = lik.ok
         count = int(ok.sum()) * L * N * m
