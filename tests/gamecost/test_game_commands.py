@@ -36,7 +36,7 @@ def test_train_game_on_state_only_data_with_known_dynamics(tmp_path: Path, capsy
     assert "train-game: 2/2" in out  # one progress line per epoch off a terminal
     settings = json.loads((run / "settings.json").read_text())["settings"]["train"]
     assert settings["dynamics"] == "known" and settings["control_dim"] == 2
-    assert settings["anchored"] is False  # "auto", resolved: the controls are not latent
+    assert settings["anchored"] is False
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [0, 1]
     assert all(torch.isfinite(torch.tensor(float(r["nll"]))) for r in rows)
@@ -64,11 +64,9 @@ def test_train_game_on_unknown_dynamics_learns_latent_controls(tmp_path: Path, c
     written = json.loads((run / "settings.json").read_text())
     settings = written["settings"]["train"]
     assert settings["dynamics"] == "learned" and settings["control_dim"] == 3
-    assert settings["anchored"] is True  # "auto", resolved: latent controls
     model = load_game_model(run / "game_model.pt")
-    assert model.learned_dynamics and model.control_dim == 3 and model.cost.spec.anchored
+    assert model.learned_dynamics and model.control_dim == 3
     out = capsys.readouterr().out
-    assert "anchored cost" in out
     # latent controls: both gauges trained, the one of lower val ADE kept and said
     sel = written["candidate_selection"]
     ades = sel["val_ade"]

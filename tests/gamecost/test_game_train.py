@@ -118,14 +118,11 @@ def test_anchored_mode_trains_and_predicts_from_each_prefix_start(tmp_path: Path
     torch.testing.assert_close(again.predict_from(obs, e, 5), a)
 
 
-def test_anchored_auto_is_on_exactly_where_the_controls_are_latent() -> None:
+def test_anchored_is_off_by_default_and_a_bad_value_is_named() -> None:
     one = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2)
-    assert not train_game_cost(_data(), one).cost.spec.anchored  # recorded controls
     latent = _data(controls=False, dynamics="unknown")
-    assert train_game_cost(latent, one).cost.spec.anchored
-    off = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, anchored=False)
-    assert not train_game_cost(latent, off).cost.spec.anchored
-    with pytest.raises(MadgError, match="anchored must be bool or 'auto'"):
+    assert not train_game_cost(latent, one).cost.spec.anchored
+    with pytest.raises(MadgError, match="anchored must be bool, got 'yes'"):
         GameTrainSettings(anchored="yes")  # type: ignore[arg-type]
 
 

@@ -76,9 +76,9 @@ def _load(path: Path) -> Any:
 
 
 def resolve_game_settings(data: Any, s: GameTrainSettings) -> GameTrainSettings:
-    """The settings with the dynamics mode, the control size and the anchoring made
-    explicit for this data (what the run will use; written to settings.json). One-line
-    errors for a ``control_dim`` the data contradicts."""
+    """The settings with the dynamics mode and the control size made explicit for this
+    data (what the run will use; written to settings.json). One-line errors for a
+    ``control_dim`` the data contradicts."""
     from madg.game.dynamics import dynamics_by_name
     from madg.learn.game_train import resolve_dynamics
 
@@ -98,10 +98,7 @@ def resolve_game_settings(data: Any, s: GameTrainSettings) -> GameTrainSettings:
     if s.goal_conditioned and "goal" not in data.params:
         raise DataError("--goal-conditioned needs the data's goals (params['goal']); this "
                         "data set has none")
-    # "auto" anchoring: on where the controls are latent (GameTrainSettings.anchored)
-    anchored = (mode == "learned" and data.controls is None) if s.anchored == "auto" else (
-        bool(s.anchored))
-    return replace(s, dynamics=mode, control_dim=m, anchored=anchored)
+    return replace(s, dynamics=mode, control_dim=m)
 
 
 def _write_metrics(path: Path, history: list[Any], columns: list[str]) -> None:
