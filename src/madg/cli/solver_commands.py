@@ -94,25 +94,22 @@ class WarmupSettings:
 
     parallel: bool = True
     """Also compile the parallel build (used by solves on two or more torch threads)."""
+    side_by_side: bool | None = None
+    """Compile the serial and the parallel build at once, in two processes.
+    None: where two cores or more are usable (numba compiles on one)."""
 
 
 def warmup(s: WarmupSettings) -> int:
     """Compile (or load) every compiled kernel by solving tiny games of each built-in
     model and feature, with the serial build and optionally the parallel one."""
-    import time
+    from madg.solve.warmup import warm_builds
 
-    from madg.solve.warmup import warm_kernels
-
-    builds = (1, 2) if s.parallel else (1,)
-    for threads in builds:
-        kind = "parallel" if threads > 1 else "serial"
-        print(f"madg warmup: {kind} build of the solver's CPU kernels "
-              "(compiles on first use: about 45 s serial, with the gradient's kernels, "
-              "and 35 s parallel on two cores; "
-              "loads from numba's cache afterwards) ...", flush=True)
-        t0 = time.perf_counter()
-        warm_kernels(threads)
-        print(f"madg warmup: {kind} build ready in {time.perf_counter() - t0:.1f} s", flush=True)
+    print("madg warmup: the solver's CPU kernels (numba compiles them on first use: "
+          "about 60 s for both builds side by side on two cores, 45 s serial and 35 s "
+          "parallel one after the other; later runs load them from numba's cache)",
+          flush=True)
+    warm_builds(s.parallel, s.side_by_side,
+                report=lambda line: print(f"madg warmup: {line}", flush=True))
     return 0
 
 

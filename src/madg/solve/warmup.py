@@ -7,13 +7,24 @@ pass and the rollout that other callers use), so the user's first real command l
 them instead of compiling them. Each game is solved alone and in a batch of four, so both
 builds of the fused evaluation (one game a block, several) are reached; with one thread,
 the implicit gradient of a tiny solve reaches the adjoint kernels.
+
+The serial and parallel builds are separate functions with cache entries of their own,
+and numba compiles on one core, so :func:`warm_builds` compiles the two side by side in
+two processes where the machine has two cores or more (on 2 cores: about 66 s against
+106 s one after the other).
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
+from madg.errors import SolverError
 from madg.game.game import Game
 from madg.game.library import maxent_madg_game, navigation_game
 from madg.solve.expand import expand_and_solve
@@ -37,6 +48,45 @@ def warm_kernels(threads: int = 1) -> None:
             _gradient_tiny(settings)
     finally:
         torch.set_num_threads(before)
+
+
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def warm_builds(parallel: bool = True, side_by_side: bool | None = None,
+                report: Callable[[str], None] = print) -> None:
+    """Warm the serial build, and the parallel one when ``parallel``. ``side_by_side``
+    (None: where there are two cores or more) compiles the serial build in a child
+    process while this one compiles the parallel build. ``report`` gets one line as
+    each build starts and is ready. Raises SolverError when the child's warm-up fails."""
+    import time
+
+    if side_by_side is None:
+        side_by_side = usable_cores() >= 2
+    if not (parallel and side_by_side):
+        for threads in (1, 2) if parallel else (1,):
+            kind = "parallel" if threads > 1 else "serial"
+            report(f"{kind} build ...")
+            t0 = time.perf_counter()
+            warm_kernels(threads)
+            report(f"{kind} build ready in {time.perf_counter() - t0:.1f} s")
+        return
+    report("serial and parallel builds side by side, in two processes ...")
+    t0 = time.perf_counter()
+    child = subprocess.Popen(
+        [sys.executable, "-c", "from madg.solve.warmup import warm_kernels; warm_kernels(1)"])
+    try:
+        warm_kernels(2)
+    finally:
+        code = child.wait()
+    if code != 0:
+        raise SolverError(f"the serial build's warm-up (a child process) exited with {code}")
+    report(f"serial and parallel builds ready in {time.perf_counter() - t0:.1f} s")
 
 
 def _gradient_tiny(settings: SolverSettings) -> None:
