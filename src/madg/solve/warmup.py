@@ -10,7 +10,7 @@ the implicit gradient of a tiny solve reaches the adjoint kernels.
 
 The serial and parallel builds are separate functions with cache entries of their own,
 and numba compiles on one core, so :func:`warm_builds` compiles the two side by side in
-two processes where the machine has two cores or more (on 2 cores: about 66 s against
+two processes where the machine has two cores or more (on 2 cores: about 63 s against
 106 s one after the other).
 """
 
@@ -43,7 +43,9 @@ def warm_kernels(threads: int = 1) -> None:
     before = torch.get_num_threads()
     torch.set_num_threads(threads)  # a solve runs its kernels on torch's thread count
     try:
-        _solve_tiny(settings)
+        # Blocks of one game take the serial build whatever the thread count: alone
+        # they are the serial warm-up's (which may be compiling them beside this one).
+        _solve_tiny(settings, (1, 4) if threads == 1 else (4,))
         if threads == 1:
             _gradient_tiny(settings)
     finally:
@@ -101,10 +103,10 @@ def _gradient_tiny(settings: SolverSettings) -> None:
         solve_game_differentiable(game, x, settings).states.sum().backward()
 
 
-def _solve_tiny(settings: SolverSettings) -> None:
-    """Each game alone (its candidates take the one-lane build of the fused kernel) and
-    as four copies (blocks of games side by side)."""
-    for copies in (1, 4):
+def _solve_tiny(settings: SolverSettings, batches: tuple[int, ...]) -> None:
+    """Each game alone (its candidates take the one-lane build of the fused kernel, the
+    serial one), as four copies (blocks of games side by side), or both."""
+    for copies in batches:
         x0 = torch.tensor([[-4.0, 0.0, 1.33, 0.0, 0.0, -4.0, 1.33, 1.57]],
                           dtype=torch.float64).repeat(copies, 1)
         with torch.no_grad():
