@@ -67,16 +67,23 @@ def test_train_game_on_unknown_dynamics_learns_latent_controls(tmp_path: Path, c
     model = load_game_model(run / "game_model.pt")
     assert model.learned_dynamics and model.control_dim == 3
     out = capsys.readouterr().out
-    # latent controls: both gauges trained, the one of lower val ADE kept and said
+    # latent controls: both gauges, each plain and anchored, trained; the one of lower
+    # val ADE kept and said
+    assert settings["anchored"] == "auto"
     sel = written["candidate_selection"]
     ades = sel["val_ade"]
-    assert set(ades) == {"physics", "innovation"} and all(v == v for v in ades.values())
-    assert sel["chosen"] == min(ades, key=ades.get) == model.settings.latent_gauge
+    assert set(ades) == {"physics", "physics, anchored", "innovation",
+                         "innovation, anchored"} and all(v == v for v in ades.values())
+    assert sel["chosen"] == min(ades, key=ades.get)
+    assert sel["latent_gauge"] == model.settings.latent_gauge
+    assert sel["anchored"] == model.cost.spec.anchored == ("anchored" in sel["chosen"])
+    assert model.settings.anchored is model.cost.spec.anchored  # the kept one, resolved
     basis = {"physics": "orthonormal", "innovation": "innovation"}[sel["chosen"]]
     assert model.dynamics.control_basis == basis  # type: ignore[attr-defined]
     assert "kept: " in out
     assert main(["train-game", str(path), "--out", str(tmp_path / "plain"), "--no-encoder",
-                 "--control-dim", "3", "--latent-gauge", "innovation", *TINY]) == 0
+                 "--control-dim", "3", "--latent-gauge", "innovation", "--anchored", "False",
+                 *TINY]) == 0
     plain = tmp_path / "plain"
     fixed = load_game_model(plain / "game_model.pt")
     assert fixed.encoder is None and fixed.settings.latent_gauge == "innovation"

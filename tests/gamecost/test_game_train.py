@@ -3,6 +3,7 @@ across N, state-only data and the N-agent crossing scenario."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -118,11 +119,24 @@ def test_anchored_mode_trains_and_predicts_from_each_prefix_start(tmp_path: Path
     torch.testing.assert_close(again.predict_from(obs, e, 5), a)
 
 
-def test_anchored_is_off_by_default_and_a_bad_value_is_named() -> None:
-    one = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2)
+def test_anchored_auto_is_a_choice_only_where_the_controls_are_latent() -> None:
+    """"auto" (the default): with latent controls the plain and the anchored cost are
+    both candidates of the val-based selection; with recorded controls, and in one call
+    of train_game_cost, off."""
+    from madg.learn.game_select import candidates
+
+    one = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, restarts=1)
+    assert one.anchored == "auto"
     latent = _data(controls=False, dynamics="unknown")
     assert not train_game_cost(latent, one).cost.spec.anchored
-    with pytest.raises(MadgError, match="anchored must be bool, got 'yes'"):
+    fixed = dataclasses.replace(one, latent_gauge="physics")
+    assert [(lab, a) for lab, _, a, _ in candidates(latent, fixed)] == [
+        ("plain", False), ("anchored", True)]
+    assert [a for _, _, a, _ in candidates(_data(), one)] == [False]  # recorded controls
+    on = dataclasses.replace(fixed, anchored=True)
+    assert [a for _, _, a, _ in candidates(latent, on)] == [True]
+    assert [a for _, _, a, _ in candidates(_data(), on)] == [True]
+    with pytest.raises(MadgError, match="anchored must be bool or 'auto', got 'yes'"):
         GameTrainSettings(anchored="yes")  # type: ignore[arg-type]
 
 

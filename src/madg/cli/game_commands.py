@@ -76,8 +76,10 @@ def _load(path: Path) -> Any:
 
 
 def resolve_game_settings(data: Any, s: GameTrainSettings) -> GameTrainSettings:
-    """The settings with the dynamics mode and the control size made explicit for this
-    data (what the run will use; written to settings.json). One-line errors for a
+    """The settings with the dynamics mode, the control size and (with recorded
+    controls or known dynamics) the anchoring made explicit for this data (what the run
+    will use; written to settings.json; with latent controls an "auto" anchoring stays,
+    the candidate selection says which was kept). One-line errors for a
     ``control_dim`` the data contradicts."""
     from madg.game.dynamics import dynamics_by_name
     from madg.learn.game_train import resolve_dynamics
@@ -98,7 +100,9 @@ def resolve_game_settings(data: Any, s: GameTrainSettings) -> GameTrainSettings:
     if s.goal_conditioned and "goal" not in data.params:
         raise DataError("--goal-conditioned needs the data's goals (params['goal']); this "
                         "data set has none")
-    return replace(s, dynamics=mode, control_dim=m)
+    latent = mode == "learned" and data.controls is None
+    anchored = False if s.anchored == "auto" and not latent else s.anchored
+    return replace(s, dynamics=mode, control_dim=m, anchored=anchored)
 
 
 def _write_metrics(path: Path, history: list[Any], columns: list[str]) -> None:

@@ -21,6 +21,11 @@ scores each by the evaluation protocol on the val split (the learned game's ADE 
 k observed steps) and keeps the better. Data with controls, or with known dynamics,
 train once. Data without val episodes keep "physics", and say so.
 
+With ``anchored="auto"`` (the default) and latent controls, the anchored cost (each
+agent's state relative to its first one as an input) and the plain one are candidates
+too: on outside data anchoring helped on two sets and hurt on a held-out third, and the
+lower val ADE picked the better variant on all six measured (docs/game_cost.md).
+
 ``restarts`` R > 1 trains R initialisations of each candidate the same way and keeps
 the lowest val ADE (one training run in five of the crossing ended in a worse optimum,
 test ADE 0.45 against 0.31-0.36, and its val ADE ranked it last: BENCHMARKS.md).
@@ -45,9 +50,10 @@ GAUGES: tuple[Gauge, Gauge] = ("physics", "innovation")
 @dataclass(frozen=True)
 class CandidateSelection:
     """The candidate kept and each candidate's val ADE (None: not scored). Candidates
-    are the latent gauges (latent controls, ``latent_gauge="auto"``) times the
-    ``restarts`` initialisations, labelled "physics", "innovation", "restart 1", or
-    "innovation, restart 1"."""
+    are the latent gauges (latent controls, ``latent_gauge="auto"``) times the cost's
+    anchoring (latent controls, ``anchored="auto"``) times the ``restarts``
+    initialisations, labelled "physics", "innovation", "restart 1", or "innovation,
+    anchored, restart 1"."""
 
     chosen: str
     val_ade: dict[str, float | None]
@@ -55,6 +61,7 @@ class CandidateSelection:
     reason: str
     latent_gauge: str = "physics"
     restart: int = 0
+    anchored: bool = False
 
 
 def restart_seed(seed: int, restart: int) -> int:
@@ -69,15 +76,23 @@ def needs_gauge(data: Dataset, settings: GameTrainSettings) -> bool:
     return data.controls is None and resolve_dynamics(data, settings) == "learned"
 
 
-def candidates(data: Dataset, settings: GameTrainSettings) -> list[tuple[str, str, int]]:
-    """(label, latent gauge, restart) of every training :func:`train_game_model` runs:
-    the gauges where latent controls and ``latent_gauge="auto"``, times the restarts."""
+def candidates(data: Dataset, settings: GameTrainSettings
+               ) -> list[tuple[str, str, bool, int]]:
+    """(label, latent gauge, anchored, restart) of every training :func:`train_game_model`
+    runs: the gauges where latent controls and ``latent_gauge="auto"``, times the plain
+    and the anchored cost where latent controls and ``anchored="auto"``, times the
+    restarts."""
+    latent = needs_gauge(data, settings)
     gauges: tuple[str, ...] = ((settings.latent_gauge,) if settings.latent_gauge != "auto"
-                               or not needs_gauge(data, settings) else GAUGES)
+                               or not latent else GAUGES)
+    anchorings: tuple[bool, ...] = ((False, True) if settings.anchored == "auto" and latent
+                                    else (settings.anchored is True,))
     restarts = max(1, settings.restarts)
     return [(", ".join(p for p in (g if len(gauges) > 1 else "",
-                                   f"restart {r}" if restarts > 1 else "") if p), g, r)
-            for g in gauges for r in range(restarts)]
+                                   "anchored" if a and len(anchorings) > 1 else "",
+                                   f"restart {r}" if restarts > 1 else "") if p) or "plain",
+             g, a, r)
+            for g in gauges for a in anchorings for r in range(restarts)]
 
 
 def _val_ade(model: GameModel, data: Dataset, k: int) -> float:
@@ -114,26 +129,29 @@ def train_game_model(
 
     todo = candidates(data, settings)
     if len(todo) == 1:  # nothing to choose ("auto" means nothing here)
-        model, enc = one(settings)
+        _, gauge, anchored, _ = todo[0]
+        model, enc = one(replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
+                                 anchored=anchored))
         return model, enc, None
     k = min(observed, data.horizon - 1)
     if data.split_subset("val").num_episodes == 0 or data.horizon < 3:
-        gauge = "physics" if any(g == "physics" for _, g, _ in todo) else todo[0][1]
-        model, enc = one(replace(settings, latent_gauge=gauge))  # type: ignore[arg-type]
+        gauge = "physics" if any(g == "physics" for _, g, _, _ in todo) else todo[0][1]
+        model, enc = one(replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
+                                 anchored=False))
         return model, enc, CandidateSelection(gauge, {}, k, f"no val episodes to choose on: "
-                                              f"{gauge}, restart 0", gauge, 0)
+                                              f"{gauge}, plain, restart 0", gauge, 0, False)
     results = {}
-    for label, gauge, r in todo:
+    for label, gauge, anchored, r in todo:
         if log:
             log(f"candidate {label}: training (the lowest val ADE of {len(todo)} is kept)")
         cand = replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
-                       seed=restart_seed(settings.seed, r))
+                       anchored=anchored, seed=restart_seed(settings.seed, r))
         model, enc = one(cand)
         ade = _val_ade(model, data, k)
-        results[label] = (model, enc, ade, gauge, r)
+        results[label] = (model, enc, ade, gauge, anchored, r)
         if log:
             log(f"candidate {label}: val ADE {ade:.4f} (k = {k})")
     chosen = min(results, key=lambda c: results[c][2])
-    model, enc, _, gauge, r = results[chosen]
+    model, enc, _, gauge, anchored, r = results[chosen]
     return model, enc, CandidateSelection(chosen, {c: v[2] for c, v in results.items()}, k,
-                                      "lower val ADE", gauge, r)
+                                          "lower val ADE", gauge, r, anchored)

@@ -86,11 +86,14 @@ class GameTrainSettings:
     """Weight of the paper's embedding loss."""
     goal_conditioned: bool = False
     """Give the data's goals to the cost as an input (needs ``params["goal"]``)."""
-    anchored: bool = False
+    anchored: bool | Literal["auto"] = "auto"
     """Give each agent's state relative to its first state in the episode to the cost
-    as an input (:attr:`madg.learn.game_cost.GameCostSpec.anchored`). Off by default: on
-    outside data with latent controls it helped on two sets, hurt on a third and was
-    level on two (docs/game_cost.md)."""
+    as an input (:attr:`madg.learn.game_cost.GameCostSpec.anchored`). "auto": where the
+    controls are latent, both variants are candidates of
+    :func:`madg.learn.game_select.train_game_model` and the lower val ADE is kept (on
+    outside data anchoring helped on two sets, hurt on a third and was level on two,
+    and val ADE picked the better every time: docs/game_cost.md); with recorded
+    controls, or in one call of :func:`train_game_cost`, off."""
     terminal: bool = True
     """Learn a terminal cost as well (crossing, k = 10: test ADE 0.59 with it, 0.84
     without, same 30-epoch schedule)."""
@@ -358,7 +361,7 @@ def train_game_cost(
         spec = GameCostSpec(state_dim=n, control_dim=m, embedding_dim=s.embedding_dim,
                             hidden=s.hidden, layers=s.layers, activation=s.activation,
                             goal_conditioned=s.goal_conditioned, terminal=s.terminal,
-                            anchored=s.anchored)
+                            anchored=s.anchored is True)
         net = GameCostNet(spec).float().to(dev)  # float32 whatever the default dtype
     net.fit_normalisation(states, controls if controls is not None
                           else torch.ones(2, m, device=dev), goals)
