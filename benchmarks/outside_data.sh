@@ -3,7 +3,8 @@
 # the defaults were never tuned on, the controls dropped (and for some sets the
 # velocities too), then `madg train-game` and `madg evaluate` with every default.
 # Usage: bash benchmarks/outside_data.sh OUT_DIR [SEED [NAME ...]]   (one table per data set;
-# NAME: only those of the sets below)
+# NAME: only those of the sets below). TRAIN_ARGS: extra train-game flags (for example
+# "--anchored False"); RUN: the run folder's name in each set's folder (default run).
 set -euo pipefail
 out=${1:?usage: outside_data.sh OUT_DIR [SEED]}
 seed=${2:-11}
@@ -11,6 +12,8 @@ shift $(( $# < 2 ? $# : 2 ))
 only=" $* "
 madg=${MADG:-.venv/bin/madg}
 py=${PYTHON:-.venv/bin/python}
+run=${RUN:-run}
+read -r -a train_args <<<"${TRAIN_ARGS:-}"
 mkdir -p "$out"
 
 # name | generate flags | kept: states (controls dropped) or positions (velocities derived)
@@ -43,11 +46,14 @@ arrays.update({k: z[k] for k in ("dt", "split") if k in z.files})
 np.savez(dst, **arrays)
 PY
   $madg import "$d/user.npz" --out "$d/user.h5" --overwrite > /dev/null
-  /usr/bin/time -f "%e s wall" $madg train-game "$d/user.h5" --out "$d/run" --seed 0 \
-    > "$d/train.log" 2> "$d/train.time" || { echo "train-game failed: $d/train.log"; continue; }
-  $madg evaluate "$d/run" "$d/user.h5" --methods learned_game constant_velocity \
-    cv_least_squares recurrent_bc forecaster --out "$d/evaluate.json" --overwrite > "$d/evaluate.txt" 2>&1 \
-    || { echo "evaluate failed: $d/evaluate.txt"; continue; }
-  echo "train-game: $(tail -1 "$d/train.time")"
-  cat "$d/evaluate.txt"
+  r="$d/$run"
+  /usr/bin/time -f "%e s wall" $madg train-game "$d/user.h5" --out "$r" --seed 0 \
+    --overwrite "${train_args[@]}" > "$r.train.log" 2> "$r.train.time" \
+    || { echo "train-game failed: $r.train.log"; continue; }
+  $madg evaluate "$r" "$d/user.h5" --methods learned_game constant_velocity \
+    cv_least_squares recurrent_bc forecaster --out "$r.evaluate.json" --overwrite \
+    > "$r.evaluate.txt" 2>&1 || { echo "evaluate failed: $r.evaluate.txt"; continue; }
+  echo "train-game: $(tail -1 "$r.train.time")"
+  grep "^kept" "$r.train.log" || true
+  cat "$r.evaluate.txt"
 done
