@@ -67,13 +67,13 @@ def test_train_game_on_unknown_dynamics_learns_latent_controls(tmp_path: Path, c
     model = load_game_model(run / "game_model.pt")
     assert model.learned_dynamics and model.control_dim == 3
     out = capsys.readouterr().out
-    # latent controls: both gauges, each plain and anchored, trained; the one of lower
-    # val ADE kept and said
+    # latent controls: both gauges trained, the physics one plain and anchored; the one
+    # of lower val ADE kept and said
     assert settings["anchored"] == "auto"
     sel = written["candidate_selection"]
     ades = sel["val_ade"]
-    assert set(ades) == {"physics", "physics, anchored", "innovation",
-                         "innovation, anchored"} and all(v == v for v in ades.values())
+    assert set(ades) == {"physics", "physics, anchored", "innovation"}
+    assert all(v == v for v in ades.values())
     assert sel["chosen"] == min(ades, key=ades.get)
     assert sel["latent_gauge"] == model.settings.latent_gauge
     assert sel["anchored"] == model.cost.spec.anchored == ("anchored" in sel["chosen"])

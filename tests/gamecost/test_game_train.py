@@ -120,9 +120,9 @@ def test_anchored_mode_trains_and_predicts_from_each_prefix_start(tmp_path: Path
 
 
 def test_anchored_auto_is_a_choice_only_where_the_controls_are_latent() -> None:
-    """"auto" (the default): with latent controls the plain and the anchored cost are
-    both candidates of the val-based selection; with recorded controls, and in one call
-    of train_game_cost, off."""
+    """"auto" (the default): with latent controls the plain and the anchored cost of the
+    physics gauge are both candidates of the val-based selection; in the innovation
+    gauge, with recorded controls, and in one call of train_game_cost, off."""
     from madg.learn.game_select import candidates
 
     one = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, restarts=1)
@@ -133,6 +133,11 @@ def test_anchored_auto_is_a_choice_only_where_the_controls_are_latent() -> None:
     assert [(lab, a) for lab, _, a, _ in candidates(latent, fixed)] == [
         ("plain", False), ("anchored", True)]
     assert [a for _, _, a, _ in candidates(_data(), one)] == [False]  # recorded controls
+    both = [(lab, g, a) for lab, g, a, _ in candidates(latent, one)]
+    assert both == [("physics", "physics", False), ("physics, anchored", "physics", True),
+                    ("innovation", "innovation", False)]  # the innovation gauge: plain
+    innovation = dataclasses.replace(one, latent_gauge="innovation")
+    assert [a for _, _, a, _ in candidates(latent, innovation)] == [False]
     on = dataclasses.replace(fixed, anchored=True)
     assert [a for _, _, a, _ in candidates(latent, on)] == [True]
     assert [a for _, _, a, _ in candidates(_data(), on)] == [True]

@@ -21,10 +21,12 @@ scores each by the evaluation protocol on the val split (the learned game's ADE 
 k observed steps) and keeps the better. Data with controls, or with known dynamics,
 train once. Data without val episodes keep "physics", and say so.
 
-With ``anchored="auto"`` (the default) and latent controls, the anchored cost (each
-agent's state relative to its first one as an input) and the plain one are candidates
-too: on outside data anchoring helped on two sets and hurt on a held-out third, and the
-lower val ADE picked the better variant on all six measured (docs/game_cost.md).
+With ``anchored="auto"`` (the default) and latent controls, the physics gauge's
+candidates are the anchored cost (each agent's state relative to its first one as an
+input) and the plain one: on outside data anchoring helped on four sets and hurt on a
+held-out fifth, and the lower val ADE picked the variant better on test on all eight
+sets measured (docs/game_cost.md). The innovation gauge stays plain (anchoring moved
+its val ADE by 0.002 or less on five sets and worsened it on a sixth).
 
 ``restarts`` R > 1 trains R initialisations of each candidate the same way and keeps
 the lowest val ADE (one training run in five of the crossing ended in a worse optimum,
@@ -79,20 +81,29 @@ def needs_gauge(data: Dataset, settings: GameTrainSettings) -> bool:
 def candidates(data: Dataset, settings: GameTrainSettings
                ) -> list[tuple[str, str, bool, int]]:
     """(label, latent gauge, anchored, restart) of every training :func:`train_game_model`
-    runs: the gauges where latent controls and ``latent_gauge="auto"``, times the plain
-    and the anchored cost where latent controls and ``anchored="auto"``, times the
+    runs: the gauges where latent controls and ``latent_gauge="auto"``, for the physics
+    gauge the plain and the anchored cost where ``anchored="auto"``, times the
     restarts."""
     latent = needs_gauge(data, settings)
     gauges: tuple[str, ...] = ((settings.latent_gauge,) if settings.latent_gauge != "auto"
                                or not latent else GAUGES)
-    anchorings: tuple[bool, ...] = ((False, True) if settings.anchored == "auto" and latent
-                                    else (settings.anchored is True,))
     restarts = max(1, settings.restarts)
+
+    def anchorings(gauge: str) -> tuple[bool, ...]:
+        # "auto": the anchored cost beside the plain one in the physics gauge only. In the
+        # innovation gauge the drift carries the motion: anchoring moved val ADE by at
+        # most 0.002 on five outside sets and worsened it by 0.014 on a sixth, and never
+        # gave the best candidate (docs/game_cost.md).
+        if settings.anchored != "auto":
+            return (settings.anchored is True,)
+        return (False, True) if latent and gauge == "physics" else (False,)
+
+    choose_anchoring = any(len(anchorings(g)) > 1 for g in gauges)
     return [(", ".join(p for p in (g if len(gauges) > 1 else "",
-                                   "anchored" if a and len(anchorings) > 1 else "",
+                                   "anchored" if a and choose_anchoring else "",
                                    f"restart {r}" if restarts > 1 else "") if p) or "plain",
              g, a, r)
-            for g in gauges for a in anchorings for r in range(restarts)]
+            for g in gauges for a in anchorings(g) for r in range(restarts)]
 
 
 def _val_ade(model: GameModel, data: Dataset, k: int) -> float:

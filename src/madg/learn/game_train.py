@@ -89,11 +89,11 @@ class GameTrainSettings:
     anchored: bool | Literal["auto"] = "auto"
     """Give each agent's state relative to its first state in the episode to the cost
     as an input (:attr:`madg.learn.game_cost.GameCostSpec.anchored`). "auto": where the
-    controls are latent, both variants are candidates of
+    controls are latent, both variants of the physics gauge are candidates of
     :func:`madg.learn.game_select.train_game_model` and the lower val ADE is kept (on
-    outside data anchoring helped on two sets, hurt on a third and was level on two,
-    and val ADE picked the better every time: docs/game_cost.md); with recorded
-    controls, or in one call of :func:`train_game_cost`, off."""
+    outside data val ADE picked the variant better on test on all eight sets measured:
+    docs/game_cost.md); with recorded controls, in the innovation gauge, or in one call
+    of :func:`train_game_cost`, off."""
     terminal: bool = True
     """Learn a terminal cost as well (crossing, k = 10: test ADE 0.59 with it, 0.84
     without, same 30-epoch schedule)."""
