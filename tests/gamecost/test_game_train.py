@@ -141,6 +141,12 @@ def test_anchored_auto_is_a_choice_only_where_the_controls_are_latent() -> None:
     on = dataclasses.replace(fixed, anchored=True)
     assert [a for _, _, a, _ in candidates(latent, on)] == [True]
     assert [a for _, _, a, _ in candidates(_data(), on)] == [True]
+    from madg.learn.game_select import train_game_model
+
+    model, _, sel = train_game_model(latent, one)  # no val episodes: nothing to choose on
+    assert sel is not None and sel.reason.startswith("no val episodes")
+    assert (sel.latent_gauge, sel.anchored, sel.val_ade) == ("physics", False, {})
+    assert not model.cost.spec.anchored and model.settings.anchored is False
     with pytest.raises(MadgError, match="anchored must be bool or 'auto', got 'yes'"):
         GameTrainSettings(anchored="yes")  # type: ignore[arg-type]
 
