@@ -219,3 +219,32 @@ def test_train_game_keeps_the_better_of_two_initialisations_by_default(tmp_path:
     assert "candidate restart 1: val ADE" in out and "kept: restart " in out
     settings = json.loads((run / "settings.json").read_text())["settings"]["train"]
     assert settings["restarts"] == 2
+
+
+def test_candidates_are_scored_with_regression_encoders_and_only_the_kept_one_fine_tuned(
+) -> None:
+    """finetune="chosen" (the default): the candidates' val ADEs are those of their
+    regression encoders (= "all" with no fine-tuning), and the kept candidate's encoder
+    is the one "all" gives it."""
+    from madg.learn.game_encoder import EncoderSettings
+    from madg.learn.game_select import train_game_model
+
+    data = goal_seeking(E=24, T=10, N=2, seed=4)
+    s = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, restarts=2)
+    enc = EncoderSettings(hidden=8, min_observed=3, max_observed=6, epochs=5,
+                          likelihood_epochs=2, likelihood_batch=8)
+    model, res, sel = train_game_model(data, s, enc, observed=4)
+    _, _, regression = train_game_model(
+        data, s, dataclasses.replace(enc, likelihood_epochs=0), observed=4)
+    assert sel is not None and regression is not None
+    assert sel.val_ade == regression.val_ade and sel.chosen == regression.chosen
+    assert res is not None and res.pending is None and res.metrics.likelihood_epochs == 2
+    assert model.encoder is res.encoder
+    every, res_all, sel_all = train_game_model(data, s, enc, observed=4, finetune="all")
+    assert sel_all is not None and res_all is not None
+    assert sel_all.chosen == sel.chosen  # on this data both keep restart 0 ...
+    assert sel_all.val_ade != sel.val_ade  # ... scored with fine-tuned encoders there
+    for a, b in zip(res.encoder.state_dict().values(),  # the same encoder
+                    res_all.encoder.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    torch.testing.assert_close(model.embeddings, every.embeddings, rtol=0, atol=0)

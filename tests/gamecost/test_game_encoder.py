@@ -170,3 +170,36 @@ def test_likelihood_fine_tuning_lowers_the_held_out_episodes_nll() -> None:
     assert after < before - 0.01, (before, after)
     # the game's networks are untouched and remain trainable
     assert all(p.requires_grad for p in model.cost.parameters())
+
+
+def test_a_deferred_fine_tuning_gives_the_one_call_encoder_bit_for_bit() -> None:
+    """train_embedding_encoder(finetune=False) then finish_embedding_encoder is the
+    single call, parameter for parameter and in the residual scale; before it finishes,
+    the encoder is the regression's with a residual scale of its own."""
+    from madg.learn.game_encoder import finish_embedding_encoder
+
+    data = goal_seeking(E=60, T=12, N=2, seed=3, val=0.2, test=0.0)
+    model = train_game_cost(data, GameTrainSettings(epochs=15, hidden=16, embedding_dim=2,
+                                                    batch_size=16))
+    s = EncoderSettings(**{**ENC.__dict__, "epochs": 30, "likelihood_epochs": 3,
+                           "likelihood_lr": 3e-3})
+    once = train_embedding_encoder(model, data, s)
+    deferred = train_embedding_encoder(model, data, s, finetune=False)
+    regression = train_embedding_encoder(model, data, EncoderSettings(
+        **{**s.__dict__, "likelihood_epochs": 0}))
+    assert once.pending is None and deferred.pending is not None
+    assert deferred.metrics.likelihood_epochs == 0 and deferred.metrics.holdout_nll is None
+    for a, b in zip(deferred.encoder.state_dict().values(),
+                    regression.encoder.state_dict().values(), strict=True):
+        assert torch.equal(a, b)  # the regression's encoder, residual scale included
+    done = finish_embedding_encoder(deferred, model, data)
+    assert done.pending is None and done.metrics.likelihood_epochs == 3
+    assert done.metrics.holdout_nll == once.metrics.holdout_nll
+    changed = False
+    for (k, a), b, r in zip(done.encoder.state_dict().items(),
+                            once.encoder.state_dict().values(),
+                            regression.encoder.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+        changed |= not torch.equal(a, r)
+    assert changed  # the fine-tuning moved it (else the comparison proves nothing)
+    assert finish_embedding_encoder(done, model, data) is done

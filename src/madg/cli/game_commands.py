@@ -20,7 +20,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -61,6 +61,11 @@ class TrainGameSettings:
     (:mod:`madg.learn.game_encoder`, seeded by --seed; saved in game_model.pt, its
     held-out errors in encoder.json); --no-encoder: the predictor starts from candidate
     training embeddings instead."""
+    finetune: Literal["chosen", "all"] = "chosen"
+    """Where there are candidates to choose from: score them with their regression
+    encoders and fine-tune only the kept one's by the likelihood ("chosen"), or
+    fine-tune every candidate's before scoring it ("all", the choice before the
+    seventeenth session; slower by a fine-tuning per candidate)."""
     overwrite: bool = False
     """Replace a model already in --out (else an error)."""
     progress: bool = True
@@ -220,7 +225,7 @@ def run_train_game(s: TrainGameSettings) -> int:
 
         model, enc, selection = train_game_model(
             data, resolved, EncoderSettings(seed=resolved.seed) if s.encoder else None,
-            log=log, on_epoch=on_epoch, device=device)
+            log=log, on_epoch=on_epoch, device=device, finetune=s.finetune)
     if selection is not None:
         _write_metrics(metrics, model.history, columns)  # the kept candidate's epochs
         write_json(out / SETTINGS_FILE, {**json.loads((out / SETTINGS_FILE).read_text()),

@@ -105,8 +105,8 @@ def warmup(s: WarmupSettings) -> int:
     from madg.solve.warmup import warm_builds
 
     print("madg warmup: the solver's CPU kernels (numba compiles them on first use: "
-          "about 60 s for both builds side by side on two cores, 45 s serial and 35 s "
-          "parallel one after the other; later runs load them from numba's cache)",
+          "about 70 s for both builds side by side on two cores, about 120 s one after "
+          "the other; later runs load them from numba's cache)",
           flush=True)
     warm_builds(s.parallel, s.side_by_side,
                 report=lambda line: print(f"madg warmup: {line}", flush=True))

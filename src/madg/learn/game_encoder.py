@@ -233,11 +233,32 @@ class EncoderMetrics:
 
 
 @dataclass
+class _Pending:
+    """What the likelihood fine-tuning of a regression-only encoder needs to run later
+    exactly as it would have run at once (:func:`finish_embedding_encoder`)."""
+
+    states: Tensor
+    target: Tensor
+    fit: Tensor
+    hold: Tensor
+    ks_eval: list[int]
+    generator_state: Tensor
+    settings: EncoderSettings
+    regression_epochs: int
+    best_epoch: int
+    seconds: float
+
+
+@dataclass
 class EncoderResult:
     """The trained encoder and its held-out metrics."""
 
     encoder: EmbeddingEncoder
     metrics: EncoderMetrics
+    pending: _Pending | None = None
+    """Set where the likelihood fine-tuning was deferred (``finetune=False``): the
+    encoder is the regression's, with its own residual scale, until
+    :func:`finish_embedding_encoder` runs the fine-tuning."""
 
 
 def _prefix_mse(enc: EmbeddingEncoder, states: Tensor, target: Tensor, k: int) -> Tensor:
@@ -325,11 +346,15 @@ def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset
 def train_embedding_encoder(model: GameModel, data: Dataset,
                             settings: EncoderSettings | None = None,
                             log: Callable[[str], None] | None = None,
-                            device: str | torch.device | None = None) -> EncoderResult:
+                            device: str | torch.device | None = None,
+                            finetune: bool = True) -> EncoderResult:
     """Train an :class:`EmbeddingEncoder` on the training split of ``data`` (the episodes
     ``model`` was trained on, in order) to regress ``model.embeddings``; same seed, same
     numbers. The game's networks are not touched. ``device``: where the encoder trains
-    (None: the model's; the random draws are made on the CPU)."""
+    (None: the model's; the random draws are made on the CPU). ``finetune=False`` stops
+    after the regression (its residual scale and metrics set, ``pending`` kept):
+    :func:`finish_embedding_encoder` then runs the likelihood fine-tuning, and the
+    encoder it gives is the one a single call gives, bit for bit."""
     s = settings or EncoderSettings()
     dev = model.device if device is None else torch.device(device)
     train = data.split_subset("train")
@@ -385,27 +410,64 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
             break
     enc.load_state_dict(best_state)
     enc.eval()
+    pending = _Pending(states, target, fit, hold, ks_eval, gen.get_state(), s, epoch + 1,
+                       best_epoch, time.perf_counter() - start)
+    if finetune or s.likelihood_epochs == 0:
+        return _finish(enc, model, data, log, pending)
+    result = EncoderResult(enc, _metrics(enc, pending, None), pending)
+    if log:
+        log(f"encoder: held-out mse {result.metrics.holdout_mse:.4f} by regression "
+            f"(epoch {best_epoch + 1} of {epoch + 1}, {pending.seconds:.0f} s); "
+            f"likelihood fine-tuning deferred")
+    return result
+
+
+def _metrics(enc: EmbeddingEncoder, p: _Pending,
+             tuned: tuple[float, float, int] | None, seconds: float = 0.0) -> EncoderMetrics:
+    """Set ``enc``'s residual scale from the held-out episodes and return its metrics."""
+    states, target, hold = p.states, p.target, p.hold
+    with torch.no_grad():
+        for j, k in enumerate(range(enc.min_observed, enc.max_observed + 1)):
+            enc.residual_std[j] = _prefix_mse(enc, states[hold], target[hold], k).sqrt()
+    mean_guess = target[p.fit].reshape(-1, target.shape[-1]).mean(0)
+    mean_mse = float(((target[hold] - mean_guess) ** 2).mean())
+    by_k = {k: float(_prefix_mse(enc, states[hold], target[hold], k).mean())
+            for k in p.ks_eval}
+    return EncoderMetrics(epochs=p.regression_epochs, best_epoch=p.best_epoch,
+                          holdout_mse=float(torch.tensor(list(by_k.values())).mean()),
+                          mean_embedding_mse=mean_mse, mse_by_k=by_k,
+                          seconds=p.seconds + seconds,
+                          regression_nll=None if tuned is None else tuned[0],
+                          holdout_nll=None if tuned is None else tuned[1],
+                          likelihood_epochs=0 if tuned is None else tuned[2])
+
+
+def finish_embedding_encoder(result: EncoderResult, model: GameModel, data: Dataset,
+                             log: Callable[[str], None] | None = None) -> EncoderResult:
+    """Run the likelihood fine-tuning that :func:`train_embedding_encoder` deferred
+    (``finetune=False``), from the regression's state and random stream, and set the
+    encoder's residual scale and metrics as a single call would. A result with nothing
+    pending is returned as it is."""
+    if result.pending is None:
+        return result
+    return _finish(result.encoder, model, data, log, result.pending)
+
+
+def _finish(enc: EmbeddingEncoder, model: GameModel, data: Dataset,
+            log: Callable[[str], None] | None, p: _Pending) -> EncoderResult:
+    s = p.settings
+    start = time.perf_counter()
     tuned = None
     if s.likelihood_epochs > 0:
-        tuned = _likelihood_finetune(enc, model, train, states, target, fit, hold, ks_eval,
-                                     s, gen, log)
-    with torch.no_grad():
-        for j, k in enumerate(range(kmin, kmax + 1)):
-            enc.residual_std[j] = _prefix_mse(enc, states[hold], target[hold], k).sqrt()
-    mean_guess = target[fit].reshape(-1, target.shape[-1]).mean(0)
-    mean_mse = float(((target[hold] - mean_guess) ** 2).mean())
-    by_k = {k: float(_prefix_mse(enc, states[hold], target[hold], k).mean()) for k in ks_eval}
-    if tuned is not None:  # the fine-tuned encoder's own error
-        best = float(torch.tensor(list(by_k.values())).mean())
-    metrics = EncoderMetrics(epochs=epoch + 1, best_epoch=best_epoch, holdout_mse=best,
-                             mean_embedding_mse=mean_mse, mse_by_k=by_k,
-                             seconds=time.perf_counter() - start,
-                             regression_nll=None if tuned is None else tuned[0],
-                             holdout_nll=None if tuned is None else tuned[1],
-                             likelihood_epochs=0 if tuned is None else tuned[2])
+        gen = torch.Generator()
+        gen.set_state(p.generator_state)
+        tuned = _likelihood_finetune(enc, model, data.split_subset("train"), p.states,
+                                     p.target, p.fit, p.hold, p.ks_eval, s, gen, log)
+    metrics = _metrics(enc, p, tuned, time.perf_counter() - start)
     if log:
-        log(f"encoder: held-out mse {best:.4f} against the mean embedding's {mean_mse:.4f} "
-            f"(epoch {best_epoch + 1} of {epoch + 1}, {metrics.seconds:.0f} s)"
+        log(f"encoder: held-out mse {metrics.holdout_mse:.4f} against the mean embedding's "
+            f"{metrics.mean_embedding_mse:.4f} (epoch {p.best_epoch + 1} of "
+            f"{p.regression_epochs}, {metrics.seconds:.0f} s)"
             + ("" if tuned is None else f"; held-out nll {tuned[1]:.4f} after likelihood "
                f"fine-tuning ({tuned[0]:.4f} by regression)"))
     enc.eval()

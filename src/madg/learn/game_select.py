@@ -28,6 +28,12 @@ held-out fifth, and the lower val ADE picked the variant better on test on all e
 sets measured (docs/game_cost.md). The innovation gauge stays plain (anchoring moved
 its val ADE by 0.002 or less on five sets and worsened it on a sixth).
 
+Candidates are scored with their regression encoders, and only the kept one's encoder
+is then fine-tuned by the likelihood (``finetune="chosen"``; the kept encoder is the
+one ``"all"`` gives it, bit for bit). The fine-tuning is about half of a candidate's
+encoder time (44 s of 91 s on the crossing). On three sets the choice was the one of
+``"all"`` (docs/game_cost.md).
+
 ``restarts`` R > 1 trains R initialisations of each candidate the same way and keeps
 the lowest val ADE (one training run in five of the crossing ended in a worse optimum,
 test ADE 0.45 against 0.31-0.36, and its val ADE ranked it last: BENCHMARKS.md).
@@ -42,7 +48,12 @@ from typing import Literal
 import torch
 
 from madg.data.dataset import Dataset
-from madg.learn.game_encoder import EncoderResult, EncoderSettings, train_embedding_encoder
+from madg.learn.game_encoder import (
+    EncoderResult,
+    EncoderSettings,
+    finish_embedding_encoder,
+    train_embedding_encoder,
+)
 from madg.learn.game_train import EpochMetrics, GameModel, GameTrainSettings, train_game_cost
 
 Gauge = Literal["physics", "innovation"]
@@ -123,18 +134,23 @@ def train_game_model(
     log: Callable[[str], None] | None = None,
     on_epoch: Callable[[EpochMetrics], None] | None = None,
     device: str | torch.device = "cpu",
+    finetune: Literal["chosen", "all"] = "chosen",
 ) -> tuple[GameModel, EncoderResult | None, CandidateSelection | None]:
     """Train the learned game on ``data``'s train split and (``encoder`` not None) its
     embedding encoder; once per candidate (the latent gauges where latent controls and
     ``latent_gauge="auto"``, times ``settings.restarts`` initialisations), keeping the
-    lowest val ADE after ``observed`` steps. Returns the model, the encoder's result and
-    the selection (None where there was nothing to choose)."""
+    lowest val ADE after ``observed`` steps. ``finetune="chosen"`` (the default) scores
+    the candidates with their regression encoders and fine-tunes only the kept one's by
+    the likelihood (its encoder is then the one ``"all"`` gives it, bit for bit);
+    ``"all"`` fine-tunes every candidate's before scoring it. Returns the model, the
+    encoder's result and the selection (None where there was nothing to choose)."""
 
-    def one(s: GameTrainSettings) -> tuple[GameModel, EncoderResult | None]:
+    def one(s: GameTrainSettings, tune: bool = True) -> tuple[GameModel, EncoderResult | None]:
         model = train_game_cost(data, s, log=log, on_epoch=on_epoch, device=device)
         enc = None
         if encoder is not None:
-            enc = train_embedding_encoder(model, data, encoder, log=log, device=device)
+            enc = train_embedding_encoder(model, data, encoder, log=log, device=device,
+                                          finetune=tune)
             model.encoder = enc.encoder
         return model, enc
 
@@ -157,12 +173,17 @@ def train_game_model(
             log(f"candidate {label}: training (the lowest val ADE of {len(todo)} is kept)")
         cand = replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
                        anchored=anchored, seed=restart_seed(settings.seed, r))
-        model, enc = one(cand)
+        model, enc = one(cand, tune=finetune == "all")
         ade = _val_ade(model, data, k)
         results[label] = (model, enc, ade, gauge, anchored, r)
         if log:
             log(f"candidate {label}: val ADE {ade:.4f} (k = {k})")
     chosen = min(results, key=lambda c: results[c][2])
     model, enc, _, gauge, anchored, r = results[chosen]
+    if enc is not None and enc.pending is not None:
+        if log:
+            log(f"candidate {chosen} kept: the encoder's likelihood fine-tuning")
+        enc = finish_embedding_encoder(enc, model, data, log=log)
+        model.encoder = enc.encoder
     return model, enc, CandidateSelection(chosen, {c: v[2] for c, v in results.items()}, k,
                                           "lower val ADE", gauge, r, anchored)

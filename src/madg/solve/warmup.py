@@ -10,8 +10,8 @@ the implicit gradient of a tiny solve reaches the adjoint kernels.
 
 The serial and parallel builds are separate functions with cache entries of their own,
 and numba compiles on one core, so :func:`warm_builds` compiles the two side by side in
-two processes where the machine has two cores or more (on 2 cores: about 63 s against
-106 s one after the other).
+two processes where the machine has two cores or more (on the 2-core host, caches cold:
+70 s against 121 s one after the other, medians of 3 pairs, BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Callable
 
 import torch
@@ -66,8 +67,6 @@ def warm_builds(parallel: bool = True, side_by_side: bool | None = None,
     (None: where there are two cores or more) compiles the serial build in a child
     process while this one compiles the parallel build. ``report`` gets one line as
     each build starts and is ready. Raises SolverError when the child's warm-up fails."""
-    import time
-
     if side_by_side is None:
         side_by_side = usable_cores() >= 2
     if not (parallel and side_by_side):
