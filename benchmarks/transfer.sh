@@ -37,18 +37,17 @@ import sys
 
 import torch
 
-from madg.evaluate.statistics import bootstrap_indices, bootstrap_means, paired_difference
+from madg.evaluate.statistics import paired_difference
+from madg.evaluate.study.intervals import ratio_interval
 
 transfer, native = (json.load(open(p)) for p in sys.argv[1:])
 lg = "learned game"
 a = torch.tensor(transfer["episodes"][lg]["ade"], dtype=torch.float64)
 b = torch.tensor(native["episodes"][lg]["ade"], dtype=torch.float64)
-idx = bootstrap_indices(a.numel())
-ratio = bootstrap_means(a, idx) / bootstrap_means(b, idx)
-lo, hi = torch.quantile(ratio, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
+r = ratio_interval(a, b)
 print(f"{a.numel()} test episodes: ADE of the 2-agent model {a.mean():.3f}, of the model "
-      f"trained on this data {b.mean():.3f}; ratio {a.mean() / b.mean():.3f} "
-      f"[{lo:.3f}, {hi:.3f}] (target <= 1.5)")
+      f"trained on this data {b.mean():.3f}; ratio {float(r.estimate):.3f} "
+      f"[{float(r.low):.3f}, {float(r.high):.3f}] (target <= 1.5)")
 for key, metrics in transfer["episodes"].items():
     if key == lg:
         continue

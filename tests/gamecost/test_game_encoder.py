@@ -192,7 +192,7 @@ def test_a_deferred_fine_tuning_gives_the_one_call_encoder_bit_for_bit() -> None
     for a, b in zip(deferred.encoder.state_dict().values(),
                     regression.encoder.state_dict().values(), strict=True):
         assert torch.equal(a, b)  # the regression's encoder, residual scale included
-    done = finish_embedding_encoder(deferred, model, data)
+    done = finish_embedding_encoder(deferred, model)
     assert done.pending is None and done.metrics.likelihood_epochs == 3
     assert done.metrics.holdout_nll == once.metrics.holdout_nll
     changed = False
@@ -202,4 +202,4 @@ def test_a_deferred_fine_tuning_gives_the_one_call_encoder_bit_for_bit() -> None
         assert torch.equal(a, b), k
         changed |= not torch.equal(a, r)
     assert changed  # the fine-tuning moved it (else the comparison proves nothing)
-    assert finish_embedding_encoder(done, model, data) is done
+    assert finish_embedding_encoder(done, model) is done

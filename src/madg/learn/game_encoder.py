@@ -237,6 +237,7 @@ class _Pending:
     """What the likelihood fine-tuning of a regression-only encoder needs to run later
     exactly as it would have run at once (:func:`finish_embedding_encoder`)."""
 
+    train: Dataset
     states: Tensor
     target: Tensor
     fit: Tensor
@@ -410,10 +411,10 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
             break
     enc.load_state_dict(best_state)
     enc.eval()
-    pending = _Pending(states, target, fit, hold, ks_eval, gen.get_state(), s, epoch + 1,
+    pending = _Pending(train, states, target, fit, hold, ks_eval, gen.get_state(), s, epoch + 1,
                        best_epoch, time.perf_counter() - start)
     if finetune or s.likelihood_epochs == 0:
-        return _finish(enc, model, data, log, pending)
+        return _finish(enc, model, log, pending)
     result = EncoderResult(enc, _metrics(enc, pending, None), pending)
     if log:
         log(f"encoder: held-out mse {result.metrics.holdout_mse:.4f} by regression "
@@ -442,7 +443,7 @@ def _metrics(enc: EmbeddingEncoder, p: _Pending,
                           likelihood_epochs=0 if tuned is None else tuned[2])
 
 
-def finish_embedding_encoder(result: EncoderResult, model: GameModel, data: Dataset,
+def finish_embedding_encoder(result: EncoderResult, model: GameModel,
                              log: Callable[[str], None] | None = None) -> EncoderResult:
     """Run the likelihood fine-tuning that :func:`train_embedding_encoder` deferred
     (``finetune=False``), from the regression's state and random stream, and set the
@@ -450,18 +451,18 @@ def finish_embedding_encoder(result: EncoderResult, model: GameModel, data: Data
     pending is returned as it is."""
     if result.pending is None:
         return result
-    return _finish(result.encoder, model, data, log, result.pending)
+    return _finish(result.encoder, model, log, result.pending)
 
 
-def _finish(enc: EmbeddingEncoder, model: GameModel, data: Dataset,
-            log: Callable[[str], None] | None, p: _Pending) -> EncoderResult:
+def _finish(enc: EmbeddingEncoder, model: GameModel, log: Callable[[str], None] | None,
+            p: _Pending) -> EncoderResult:
     s = p.settings
     start = time.perf_counter()
     tuned = None
     if s.likelihood_epochs > 0:
         gen = torch.Generator()
         gen.set_state(p.generator_state)
-        tuned = _likelihood_finetune(enc, model, data.split_subset("train"), p.states,
+        tuned = _likelihood_finetune(enc, model, p.train, p.states,
                                      p.target, p.fit, p.hold, p.ks_eval, s, gen, log)
     metrics = _metrics(enc, p, tuned, time.perf_counter() - start)
     if log:

@@ -183,7 +183,7 @@ def train_game_model(
     if enc is not None and enc.pending is not None:
         if log:
             log(f"candidate {chosen} kept: the encoder's likelihood fine-tuning")
-        enc = finish_embedding_encoder(enc, model, data, log=log)
+        enc = finish_embedding_encoder(enc, model, log=log)
         model.encoder = enc.encoder
     return model, enc, CandidateSelection(chosen, {c: v[2] for c, v in results.items()}, k,
                                           "lower val ADE", gauge, r, anchored)
