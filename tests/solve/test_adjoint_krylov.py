@@ -51,6 +51,90 @@ def test_batched_gmres_solves_each_system_to_its_tolerance(restart):
     assert out.products == int(out.products_per_system.max())
 
 
+@pytest.mark.parametrize("restart", [60, 4])
+def test_gmres_payload_is_the_payload_of_the_solution(restart):
+    # A payload linear and row-wise in v (here v -> v C_b and v -> (v . c_b)) combined
+    # over the basis vectors must equal the payload of the solution itself, also across
+    # restarts; a system stopped early keeps its own.
+    g = torch.Generator().manual_seed(1)
+    b, d = 5, 12
+    A = torch.eye(d, dtype=torch.float64) + 0.5 * torch.randn(
+        b, d, d, generator=g, dtype=torch.float64) / d**0.5
+    Cm = torch.randn(b, d, 3, generator=g, dtype=torch.float64)
+    c = torch.randn(b, d, generator=g, dtype=torch.float64)
+    rhs = torch.randn(b, d, generator=g, dtype=torch.float64)
+    rhs[3] = 0.0
+
+    def mv(v):
+        return (A @ v[..., None])[..., 0], [(v[:, None] @ Cm)[:, 0], (v * c).sum(1)]
+
+    out = batched_gmres(mv, rhs, 1e-12 * rhs.norm(dim=1), 200, restart, payload=True)
+    assert bool(out.converged.all())
+    torch.testing.assert_close(out.payload[0], (out.solution[:, None] @ Cm)[:, 0],
+                               rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out.payload[1], (out.solution * c).sum(1), rtol=1e-10,
+                               atol=1e-12)
+    assert float(out.payload[0][3].abs().max()) == 0.0
+    # the negative control: the payload is not the right-hand side's
+    assert not torch.allclose(out.payload[1], (rhs * c).sum(1))
+
+
+def test_per_game_parameters_skip_the_last_product_with_the_same_gradient(monkeypatch):
+    # x0 (a row per game), the first agent's weights (one row for all games: expanded
+    # to a row per game for the products) and the second agent's goals (a row per game):
+    # GMRES keeps each product's pull-back to them, and the gradient is the one of the
+    # path that pulls delta back in one more product.
+    from madg.solve.benchmark import crossing_benchmark_game
+    from madg.solve.compiled_adjoint import _CompiledAdjoint
+
+    game, x0 = crossing_benchmark_game(batch=6, horizon=25, seed=3)
+    settings = dataclasses.replace(TIGHT, max_iterations=300)
+    adjoint = AdjointSettings(tolerance=1e-12, iterations=100, policies=False)
+
+    def grads(per_game):
+        monkeypatch.setattr(_CompiledAdjoint, "_per_game", lambda self: per_game)
+        w = game.params[0]["weights"].clone().requires_grad_(True)
+        ref = game.params[1]["reference"].clone().requires_grad_(True)
+        x = x0.clone().requires_grad_(True)
+        g = game.with_params([{**game.params[0], "weights": w},
+                              {**game.params[1], "reference": ref}])
+        stats: list[AdjointStats] = []
+        sol = solve_game_differentiable(g, x, settings, adjoint=adjoint, stats=stats)
+        assert bool(sol.converged.all())
+        out = torch.autograd.grad((sol.states[..., :2] ** 2).sum(), [w, x, ref])
+        return out, stats[0].products
+
+    fast, p_fast = grads(True)
+    slow, p_slow = grads(False)
+    assert p_fast == p_slow - 1
+    assert fast[0].shape == (1, 3)
+    for a, b in zip(fast, slow, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert float(fast[0].abs().max()) > 0 and float(fast[2].abs().max()) > 0
+
+
+def test_the_per_game_test_sees_shared_tensors():
+    # a tensor of a cost (shared by every game) rules the payload out; private
+    # parameters and x0 alone allow it
+    from madg.solve.benchmark import crossing_benchmark_game
+    from madg.solve.compiled_adjoint import _CompiledAdjoint
+    from madg.solve.implicit import _thetas
+
+    game, x0 = crossing_benchmark_game(batch=3, horizon=10, seed=0)
+    w = game.params[0]["weights"].clone().requires_grad_(True)
+    g = game.with_params([{**game.params[0], "weights": w}, *game.params[1:]])
+    sol = solve_game(g, x0)
+    x = x0.clone().requires_grad_(True)
+    eng = _CompiledAdjoint(g, sol, x, _thetas(g, x), TIGHT, GMRES)
+    eng._setup()
+    assert eng._per_game()
+    mlp, _, mx0 = mlp_cost_game(0, 3)
+    msol = solve_game(mlp, mx0)
+    meng = _CompiledAdjoint(mlp, msol, mx0, _thetas(mlp, mx0), TIGHT, GMRES)
+    meng._setup()
+    assert meng.thetas and not meng._per_game()
+
+
 def test_batched_gmres_flags_a_system_whose_products_are_not_finite():
     b, d = 3, 5
     A = torch.eye(d, dtype=torch.float64).repeat(b, 1, 1) * 2.0

@@ -10,8 +10,9 @@ import torch
 
 from madg.solve import SolverSettings
 from madg.solve.benchmark import crossing_benchmark_game
+from madg.solve.compiled_adjoint import _record
 from madg.solve.differentiable import shift_states, solve_lq_autograd
-from madg.solve.implicit import AdjointSettings, _record, solve_game_differentiable
+from madg.solve.implicit import AdjointSettings, solve_game_differentiable
 from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes
 from madg.solve.lq import LQGame
 
@@ -112,8 +113,8 @@ def test_moving_entries_include_jacobian_entries_zero_at_the_nominal():
     """At rest with heading 0 the unicycle's Jacobian entries s = sin(theta) dt, -v s and
     v c are exactly zero in every game and step, yet move with the nominal: the LQ
     adjoint must still form their adjoints (else their gradients would be dropped)."""
+    from madg.solve.compiled_adjoint import _moving
     from madg.solve.differentiable import differentiable_expansion
-    from madg.solve.implicit import _moving
 
     game, x0 = crossing_benchmark_game(batch=3, horizon=4)
     b, n = x0.shape

@@ -38,6 +38,7 @@ from madg.game.game import Game
 from madg.solve.ilq import SolverSettings
 from madg.solve.lq import LQGame, LQSolution, homogeneous_stage, solve_lq_game
 from madg.solve.regularize import PSDClip, project_psd2
+from madg.solve.scatter import scatter_columns
 
 
 def _closed_form_cost(cost: object) -> bool:
@@ -185,12 +186,13 @@ def _generic_cost_blocks(
 
 def _scatter(parts: list[tuple[Tensor, list[int]]], S: int, size: int, like: Tensor) -> Tensor:
     """sum_k of values (S, K_k) added at flat coordinates idx_k (K_k,) of a (S, size)
-    zero tensor, in one out-of-place ``index_add`` (its backward is one gather)."""
+    zero tensor, in one out-of-place ``index_add`` whose backward is one gather
+    (:func:`madg.solve.scatter.scatter_columns`)."""
     if not parts:
         return like.new_zeros(S, size)
     vals = torch.cat([v for v, _ in parts], dim=1)
     idx = torch.tensor([k for _, ix in parts for k in ix], device=like.device)
-    return like.new_zeros(S, size).index_add(1, idx, vals)
+    return scatter_columns(vals, idx, size)
 
 
 def _feature_blocks(

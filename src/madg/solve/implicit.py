@@ -19,9 +19,9 @@ batched GMRES solve per game (:mod:`madg.solve.krylov`, one batched vector-Jacob
 product through F per iteration, each game stopping at its tolerance), or the fixed-point
 (Neumann) iteration w <- g + (dF/dz)' w (``AdjointSettings.method``). For LQ games without
 control regularization dF/dz = 0 and the first product settles it. The forward solve
-keeps its compiled path. On the CPU the backward
-(:class:`_CompiledAdjoint`) differentiates only the expansion with autograd and reverses
-the LQ recursion and the rollout in compiled kernels (:mod:`madg.solve.kernels.lq_adjoint`);
+keeps its compiled path. On the CPU the backward (:mod:`madg.solve.compiled_adjoint`)
+differentiates only the expansion with autograd and reverses the LQ recursion and the
+rollout in compiled kernels (:mod:`madg.solve.kernels.lq_adjoint`);
 elsewhere (CUDA, kernels off, ``AdjointSettings.compiled=False``) F is evaluated in torch
 and its products are autograd's, the reference the tests compare the compiled path with.
 """
@@ -32,24 +32,20 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from madg.errors import MadgError
 from madg.game.game import Game
+from madg.solve.compiled_adjoint import _CompiledAdjoint, _tensors
 from madg.solve.differentiable import (
-    _dynamics_jacobians,
     differentiable_expansion,
-    shift_states,
     solve_regularized,
 )
 from madg.solve.ilq import GameSolution, SolverSettings, solve_game, total_costs
-from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes, rollout_adjoint
-from madg.solve.kernels.lq_pass import lq_pass
 from madg.solve.kernels.runtime import kernel_available
 from madg.solve.krylov import AdjointStats, solve_adjoint
-from madg.solve.lq import LQGame, ece_covariance
+from madg.solve.lq import ece_covariance
 
 ADJOINT_METHODS = ("gmres", "fixed_point")
 
@@ -97,25 +93,6 @@ class AdjointSettings:
         if self.tolerance is not None:
             return self
         return dataclasses.replace(self, tolerance=max(0.1 * settings.tolerance, 1e-12))
-
-
-def _tensors(obj: Any, depth: int = 0) -> list[Tensor]:
-    """Tensors held by a cost or dynamics model (module parameters, dataclass fields,
-    a feature cost's features), two levels deep."""
-    if isinstance(obj, Tensor):
-        return [obj]
-    if isinstance(obj, torch.nn.Module):
-        return list(obj.parameters())
-    if depth > 2:
-        return []
-    out: list[Tensor] = []
-    if isinstance(obj, (tuple, list)):
-        for v in obj:
-            out += _tensors(v, depth + 1)
-    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        for f in dataclasses.fields(obj):
-            out += _tensors(getattr(obj, f.name), depth + 1)
-    return out
 
 
 def needs_gradient(game: Game, x0: Tensor) -> bool:
@@ -176,236 +153,6 @@ class _AdjointHook:
         if self.stats is not None:
             self.stats.append(stats)
         return g + delta
-
-
-_LQ_FIELDS = ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T")
-
-
-class _CompiledAdjoint:
-    """The backward pass of the equilibrium with the LQ recursion and the rollout reversed
-    in compiled form: one torch expansion at z* (in the graph), the LQ recursion recorded
-    once (numba), then per vector-Jacobian product v -> (dF/dz)'v, v'dF/dtheta: the
-    rollout's adjoint (torch, no graph; at the fixed point the rollout runs on the
-    nominal, so the gains' own adjoint vanishes), the LQ adjoint (numba) and one
-    autograd pass through the expansion only."""
-
-    def __init__(self, game: Game, sol: GameSolution, x0: Tensor, thetas: list[Tensor],
-                 settings: SolverSettings, adjoint: AdjointSettings,
-                 stats: list[AdjointStats] | None = None) -> None:
-        self.game, self.settings, self.adjoint = game, settings, adjoint
-        self.stats = stats
-        self.x0, self.thetas = x0, thetas
-        states, controls = sol.states.detach(), sol.controls.detach()
-        self.dtype = states.dtype
-        b, T1, n = states.shape
-        self.shape = (b, T1 - 1, n, controls.shape[-1])
-        self.z0 = torch.cat([states.flatten(1), controls.flatten(1)], 1).requires_grad_(True)
-        self.z_states, self.z_controls = states, controls
-        self.lq: LQGame | None = None
-        self.buffers: dict[str, np.ndarray] | None = None  # the LQ adjoint's outputs
-
-    def _setup(self) -> None:
-        b, T, n, M = self.shape
-        z0 = self.z0
-        with torch.enable_grad():  # (backward passes run with grad mode off)
-            x = z0[:, : (T + 1) * n].view(b, T + 1, n)
-            u = z0[:, (T + 1) * n :].view(b, T, M)
-            lq, bad = differentiable_expansion(self.game, x, u, self.settings)
-        self.lq, self.bad = lq, bad
-        self.moving = _moving(self.game, lq, x.detach(), u.detach())
-        plain = {k: getattr(lq, k).detach().to(torch.float64) for k in _LQ_FIELDS}
-        base = LQGame.trusted(control_dims=lq.control_dims, **plain)
-        s = self.settings
-        mu = torch.full((b,), s.state_regularization, dtype=torch.float64)
-        rec = _record(base, mu)
-        for _ in range(s.max_regularization_increases):  # the solver's shift rule
-            if rec is None or bool(rec[3].all()):
-                break
-            mu = torch.where(rec[3], mu, torch.clamp(mu * 10.0, min=1e-3))
-            rec = _record(base, mu)
-        if rec is None:
-            raise RuntimeError("the compiled LQ pass did not serve the adjoint's LQ game")
-        C, X, V_all, ok = rec
-        self.C_np, self.X, self.V_all = C, X, V_all
-        self.A_np, self.B_np = plain["A"].contiguous().numpy(), plain["B"].contiguous().numpy()
-        self.owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
-        ok = ok.clone()
-        self.P_np = np.ascontiguousarray(X[..., :n])
-        self.P = torch.from_numpy(self.P_np).to(self.dtype)
-        self.A, self.B = plain["A"].to(self.dtype), plain["B"].to(self.dtype)
-        # games whose LQ approximation failed get no gradient (as the solver flags them)
-        self.dead = ~ok | bad
-
-    def vjp(
-        self, vx: Tensor, vu: Tensor, need_z: bool, need_theta: bool = True
-    ) -> tuple[Tensor | None, list[Tensor | None]]:
-        """(dF/dz)'v (B, dim z) (when ``need_z``) and v'dF/dtheta for v = (vx, vu) (when
-        ``need_theta``, else a list of None)."""
-        if self.lq is None:
-            self._setup()
-        assert self.lq is not None
-        b, T, n, M = self.shape
-        live = (~self.dead).to(vx.dtype)
-        vx, vu = vx * live[:, None, None], vu * live[:, None, None]
-        lam_np, nu_np = rollout_adjoint(self.A_np, self.B_np, self.P_np,
-                                        vx.to(torch.float64).contiguous().numpy(),
-                                        vu.to(torch.float64).contiguous().numpy())
-        lam_all = torch.from_numpy(lam_np).to(self.dtype)  # (b, T+1, n)
-        nu_all = torch.from_numpy(nu_np).to(self.dtype)  # (b, T, M): d u_bar; da = -nu
-        dsol = np.zeros(self.X.shape)
-        dsol[..., n] = -nu_np
-        adj = lq_adjoint_lanes(self.A_np, self.B_np, self.C_np, self.owner, self.V_all,
-                               self.X, dsol, self.moving, out=self.buffers)
-        self.buffers = adj
-        seeds = {k: torch.from_numpy(v).to(self.dtype) for k, v in adj.items()}
-        lq = self.lq
-        outs, grads = [], []
-        for k in _LQ_FIELDS:
-            v = getattr(lq, k)
-            if v is not None and v.requires_grad:
-                outs.append(v)
-                grads.append(seeds[k])
-        thetas = self.thetas if need_theta else []
-        inputs = ([self.z0] if need_z else []) + thetas
-        got: list[Tensor | None] = [None] * len(inputs)
-        if outs:
-            got = list(torch.autograd.grad(outs, inputs, grads, retain_graph=True,
-                                           allow_unused=True))
-        dz = None
-        if need_z:
-            dz = got.pop(0)
-            # u_t = u_bar_t - P_t (x_t - x_bar_t) - a_t: d x_bar_t = P_t' nu_t
-            dxb = torch.nn.functional.pad((self.P.mT @ nu_all.unsqueeze(-1)).squeeze(-1),
-                                          (0, 0, 0, 1))
-            roll = torch.cat([dxb.flatten(1), nu_all.flatten(1)], 1)
-            dz = roll if dz is None else dz + roll
-        if not need_theta:
-            return dz, [None] * len(self.thetas)
-        # theta's pull-back through the rollout: x0, and the dynamics' own tensors
-        dth = got
-        for j, th in enumerate(self.thetas):
-            if th is self.x0:
-                lam0, prev = lam_all[:, 0], dth[j]
-                dth[j] = lam0 if prev is None else prev + lam0
-        dyn = [j for j, th in enumerate(self.thetas) if th is not self.x0
-               and any(th is q for a in self.game.agents for q in _tensors(a.dynamics))]
-        if dyn:
-            lam_next = lam_all[:, 1:]  # lambda_{t+1}, (b, T, n)
-            with torch.enable_grad():
-                xs = self.z_states[:, :T].reshape(b * T, n)
-                us = self.z_controls.reshape(b * T, M)
-                nxt = self.game.step(xs, us)
-                gd = torch.autograd.grad(nxt, [self.thetas[j] for j in dyn],
-                                         lam_next.reshape(b * T, n), allow_unused=True)
-            for j, gj in zip(dyn, gd, strict=True):
-                prev = dth[j]
-                if gj is not None:
-                    dth[j] = gj if prev is None else prev + gj
-        return dz, dth
-
-    def backward(self, gx: Tensor, gu: Tensor) -> list[Tensor | None]:
-        b, T, n, M = self.shape
-        split = (T + 1) * n
-
-        def parts(v: Tensor) -> tuple[Tensor, Tensor]:
-            return v[:, :split].view(b, T + 1, n), v[:, split:].view(b, T, M)
-
-        def jvp(v: Tensor) -> Tensor:
-            dz, _ = self.vjp(*parts(v), need_z=True, need_theta=False)
-            assert dz is not None
-            return dz
-
-        g = torch.cat([gx.flatten(1), gu.flatten(1)], 1)
-        if self.adjoint.iterations == 0:  # the one-step gradient
-            return self.vjp(gx, gu, need_z=False)[1]
-        # the first product gives both J'g and g'dF/dtheta (w = g + delta)
-        first, total = self.vjp(gx, gu, need_z=True)
-        assert first is not None
-        delta, stats = solve_adjoint(first, g, jvp, self.adjoint)
-        if bool((delta != 0).any()):
-            _, rest = self.vjp(*parts(delta), need_z=False)
-            stats = dataclasses.replace(stats, products=stats.products + 1)
-            total = [r if t is None else t if r is None else t + r
-                     for t, r in zip(total, rest, strict=True)]
-        if self.stats is not None:
-            self.stats.append(stats)
-        return total
-
-
-def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """Masks (n, n), (n, M) of the entries of A and B whose adjoint the pull-back needs:
-    those in the graph and nonzero in some game and step, at the nominal or at a randomly
-    moved one of the first 16 games (an entry zero at both is zero as a function, almost
-    surely: a Jacobian entry such as -v sin(heading) vanishes at heading 0 but not
-    nearby)."""
-    b, T1, n = x.shape
-    M = u.shape[-1]
-    masks = []
-    with torch.no_grad():  # a few games' moved nominals (the models are the same for all)
-        s = min(b, 16)
-        gen = torch.Generator(device=x.device).manual_seed(0)
-        dx = 0.1 * torch.randn(x[:s, :-1].shape, generator=gen, dtype=x.dtype, device=x.device)
-        du = 0.1 * torch.randn(u[:s].shape, generator=gen, dtype=u.dtype, device=u.device)
-        A2, B2 = _dynamics_jacobians(game, x[:s, :-1] + dx, u[:s] + du)
-    for v, v2, shape in ((lq.A, A2, (n, n)), (lq.B, B2, (n, M))):
-        if not v.requires_grad:
-            masks.append(np.zeros(shape, dtype=np.bool_))
-            continue
-        nz = (v.detach() != 0).flatten(0, 1).any(0) | (v2.detach() != 0).flatten(0, 1).any(0)
-        masks.append(nz.numpy())
-    return masks[0], masks[1]
-
-
-def _stage_games_last(g: LQGame) -> Tensor:
-    """:func:`homogeneous_stage` of ``g`` laid out (T, N, D, D, b), games innermost (the
-    compiled LQ pass's layout), written block by block (no concatenation, no copy)."""
-    b, T, N, n, _ = g.Q.shape
-    M = g.R.shape[-1]
-    n1 = n + 1
-    Cs = g.Q.new_empty(T, N, n1 + M, n1 + M, b)
-    Cs[:, :, n, n, :] = 0.0
-    if g.H is None:
-        Cs[:, :, n1:, :n, :] = 0.0
-        Cs[:, :, :n, n1:, :] = 0.0
-    if g.r is None:
-        Cs[:, :, n1:, n, :] = 0.0
-        Cs[:, :, n, n1:, :] = 0.0
-
-    def put(rows: slice, cols: slice, v: Tensor) -> None:
-        Cs[:, :, rows, cols, :] = v.permute(1, 2, 3, 4, 0)
-
-    x, one, u = slice(0, n), slice(n, n1), slice(n1, n1 + M)
-    put(x, x, g.Q)
-    put(x, one, g.l.unsqueeze(-1))
-    put(one, x, g.l.unsqueeze(-2))
-    put(u, u, g.R)
-    if g.H is not None:
-        put(u, x, g.H)
-        put(x, u, g.H.mT)
-    if g.r is not None:
-        put(u, one, g.r.unsqueeze(-1))
-        put(one, u, g.r.unsqueeze(-2))
-    return Cs
-
-
-def _record(lq: LQGame, mu: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, Tensor] | None:
-    """The compiled LQ pass of ``lq`` shifted by mu (:func:`shift_states`), every step's
-    values kept: (C (T, N, D, D, b), [P a] (b, T, M, n+1), V_all (T+1, b, n+1, N, n+1),
-    ok (b,)) as the adjoint kernel reads them; None where the kernel does not serve."""
-    g = lq if bool((mu == 0).all()) else shift_states(lq, mu)
-    A, Bm = g.A, g.B
-    b, T, n, _ = A.shape
-    N = g.num_agents
-    Cs = _stage_games_last(g)  # (T, N, D, D, b)
-    C = Cs.permute(4, 0, 1, 2, 3)  # lq_pass's own permutation of it is then free
-    VT = A.new_zeros(b, N, n + 1, n + 1)
-    VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = g.Q_T, g.l_T, g.l_T
-    out = lq_pass(g, C, A.transpose(0, 1), Bm.transpose(0, 1), VT.transpose(1, 2).contiguous(),
-                  True)
-    if out is None:
-        return None
-    sol_t, _, _, ok, V_all = out
-    return Cs.numpy(), sol_t.transpose(0, 1).contiguous().numpy(), V_all.numpy(), ok
 
 
 class _Equilibrium(torch.autograd.Function):

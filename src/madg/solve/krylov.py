@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
@@ -44,20 +44,35 @@ class KrylovResult:
     """Calls of the product (each on the whole batch)."""
     products_per_system: Tensor
     """(B,) int: products each system needed until it stopped."""
+    payload: list[Tensor]
+    """With a matvec that also returns a payload (``payload=True``): the payloads'
+    combination that makes the solution, sum_k y_bk p_k(b) over the basis vectors v_k
+    (each payload (B, ...) linear in v, row b depending on v_b only): the payload of the
+    solution itself, without a product of it. Else empty."""
 
 
 def batched_gmres(
-    matvec: Callable[[Tensor], Tensor],
+    matvec: Callable[[Tensor], Any],
     rhs: Tensor,
     atol: Tensor,
     max_products: int,
     restart: int = 60,
+    payload: bool = False,
 ) -> KrylovResult:
     """Solve A_b x_b = rhs_b (rhs (B, d)) by GMRES from x = 0, per system until
     |rhs_b - A_b x_b| <= atol_b (B,) or ``max_products`` products of ``matvec`` (a (B, d)
     -> (B, d) batched, linear, row-wise map: row b of its output depends only on row b
-    of its input)."""
+    of its input). With ``payload``, matvec(v) returns (A v, [p_1(v), ...]), each p_j a
+    (B, ...) map linear and row-wise in v, and the result's ``payload`` is [p_j(x)]
+    (:attr:`KrylovResult.payload`)."""
+    if not payload:
+        plain = matvec
+
+        def matvec(v: Tensor) -> tuple[Tensor, list[Tensor]]:
+            return plain(v), []
+
     B, d = rhs.shape
+    xp: list[Tensor] | None = None  # the payload of x
     tiny = torch.finfo(rhs.dtype).tiny
     x = torch.zeros_like(rhs)
     r = rhs
@@ -71,8 +86,9 @@ def batched_gmres(
     while products < max_products and not bool(done.all()):
         m = min(restart, max_products - products)
         beta = r.norm(dim=1)
-        V = rhs.new_zeros(m + 1, B, d)
-        V[0] = torch.where(done[:, None], 0.0, r / beta.clamp(min=tiny)[:, None])
+        # the basis, a vector a product (a (m + 1, B, d) block zeroed ahead costs its page
+        # faults whether or not the products fill it: 90 MB at 500 crossing games)
+        V = [torch.where(done[:, None], 0.0, r / beta.clamp(min=tiny)[:, None])]
         H = rhs.new_zeros(B, m + 1, m)
         cs = rhs.new_zeros(B, m)
         sn = rhs.new_zeros(B, m)
@@ -80,8 +96,10 @@ def batched_gmres(
         s[:, 0] = torch.where(done, 0.0, beta)
         active = ~done
         k = 0
+        pays: list[list[Tensor]] = []
         for j in range(m):
-            w = matvec(V[j])
+            w, pj = matvec(V[j])
+            pays.append(pj)
             products += 1
             used += active.long()
             bad = active & ~torch.isfinite(w).all(1)
@@ -94,8 +112,8 @@ def batched_gmres(
                 w = w - h[:, None] * V[i]
             hn = w.norm(dim=1)
             H[:, j + 1, j] = hn
-            V[j + 1] = torch.where((frozen | (hn <= tiny))[:, None], 0.0,
-                                   w / hn.clamp(min=tiny)[:, None])
+            V.append(torch.where((frozen | (hn <= tiny))[:, None], 0.0,
+                                 w / hn.clamp(min=tiny)[:, None]))
             for i in range(j):  # the earlier rotations on the new column
                 hi, hi1 = H[:, i, j].clone(), H[:, i + 1, j].clone()
                 H[:, i, j] = cs[:, i] * hi + sn[:, i] * hi1
@@ -124,11 +142,18 @@ def batched_gmres(
             if not bool(active.any()):
                 break
         y = torch.linalg.solve_triangular(H[:, :k, :k], s[:, :k, None], upper=True)[..., 0]
-        x_new = x + torch.einsum("kbd,bk->bd", V[:k], y)
+        x_new = x + sum(V[i] * y[:, i, None] for i in range(k))
         x = torch.where(finite[:, None], x_new, x)
+        if payload:
+            step = [sum(pays[i][q] * y[:, i].view(-1, *([1] * (pays[i][q].ndim - 1)))
+                        for i in range(k)) for q in range(len(pays[0]))]
+            if xp is None:
+                xp = [torch.zeros_like(p) for p in pays[0]]
+            xp = [torch.where(finite.view(-1, *([1] * (a.ndim - 1))), a + st, a)
+                  for a, st in zip(xp, step, strict=True)]
         done = done | ~finite | (res <= atol)
         if products < max_products and not bool(done.all()):
-            ax = matvec(x)  # the true residual to restart from
+            ax, _ = matvec(x)  # the true residual to restart from
             products += 1
             used += (~done).long()
             r = rhs - ax
@@ -138,7 +163,8 @@ def batched_gmres(
             res = torch.where(done, res, r.norm(dim=1))
             done = done | ~finite | (res <= atol)
     return KrylovResult(solution=x, residual=res, converged=finite & (res <= atol),
-                        finite=finite, products=products, products_per_system=used)
+                        finite=finite, products=products, products_per_system=used,
+                        payload=xp or [])
 
 
 @dataclass(frozen=True)
@@ -165,6 +191,27 @@ def solve_adjoint(
     product jvp(v) = J'v: GMRES on (I - J') delta = J'g, or the rest of the Neumann series
     delta = sum_{k>=1} J'^k g. Games whose products do not stay finite get delta = 0 (the
     one-step gradient)."""
+    delta, stats, _ = _solve_adjoint(first, g, jvp, adjoint, payload=False)
+    return delta, stats
+
+
+def solve_adjoint_with_payload(
+    first: Tensor, g: Tensor, jvp: Callable[[Tensor], tuple[Tensor, list[Tensor]]],
+    adjoint: AdjointSettings,
+) -> tuple[Tensor, AdjointStats, list[Tensor]]:
+    """:func:`solve_adjoint` by GMRES whose product also returns a payload linear and
+    row-wise in v (jvp(v) = (J'v, [p_j(v)])): also returns [p_j(delta)], combined from the
+    basis vectors' payloads (:attr:`KrylovResult.payload`; empty: delta = 0), so that no
+    product of delta itself is needed."""
+    if adjoint.method != "gmres":
+        raise ValueError("a payload needs the GMRES adjoint")
+    return _solve_adjoint(first, g, jvp, adjoint, payload=True)
+
+
+def _solve_adjoint(
+    first: Tensor, g: Tensor, jvp: Callable[[Tensor], Any], adjoint: AdjointSettings,
+    payload: bool,
+) -> tuple[Tensor, AdjointStats, list[Tensor]]:
     if adjoint.tolerance is None:
         raise ValueError("solve_adjoint needs a resolved tolerance (AdjointSettings.resolved)")
     tol = adjoint.tolerance
@@ -173,13 +220,22 @@ def solve_adjoint(
     finite = torch.isfinite(first).all(1)
     first = torch.where(finite[:, None], first, torch.zeros_like(first))
     if adjoint.method == "gmres":
-        out = batched_gmres(lambda v: v - jvp(v), first,
-                            tol * gnorm, adjoint.iterations, adjoint.restart)
-        delta = torch.where((finite & out.finite)[:, None], out.solution,
-                            torch.zeros_like(out.solution))
+        if payload:
+            def matvec(v: Tensor) -> tuple[Tensor, list[Tensor]]:
+                jv, pv = jvp(v)
+                return v - jv, pv
+        else:
+            def matvec(v: Tensor) -> Tensor:  # type: ignore[misc]
+                return v - jvp(v)
+        out = batched_gmres(matvec, first, tol * gnorm, adjoint.iterations,
+                            adjoint.restart, payload=payload)
+        keep = finite & out.finite
+        delta = torch.where(keep[:, None], out.solution, torch.zeros_like(out.solution))
+        pays = [torch.where(keep.view(-1, *([1] * (p.ndim - 1))), p, torch.zeros_like(p))
+                for p in out.payload]
         stats = AdjointStats("gmres", out.products + 1, out.products_per_system + 1,
                              out.residual / gnorm.clamp(min=1e-300), out.converged)
-        return delta, stats
+        return delta, stats, pays
     scale = g.abs().amax(1).clamp(min=1e-300)
     v, delta = first, first.clone()
     step = v.abs().amax(1) / scale
@@ -199,4 +255,4 @@ def solve_adjoint(
     delta = torch.where(finite[:, None], delta, torch.zeros_like(delta))
     stats = AdjointStats("fixed_point", products, used, step,
                          finite & (step <= tol))
-    return delta, stats
+    return delta, stats, []

@@ -34,24 +34,18 @@ from madg.solve.kernels.lq_step import (
 from madg.solve.kernels.runtime import parallel_kernel, thread_count
 
 
-def _lq_adjoint_lanes_py(
-    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
-    V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray, a_ptr: np.ndarray,
-    a_row: np.ndarray, b_ptr: np.ndarray, b_row: np.ndarray, ga_ptr: np.ndarray,
-    ga_row: np.ndarray, gb_ptr: np.ndarray, gb_row: np.ndarray, lanes: int,
-    dQo: np.ndarray, dlo: np.ndarray, dRo: np.ndarray, dHo: np.ndarray, dro: np.ndarray,
-    dQT: np.ndarray, dlT: np.ndarray, dA: np.ndarray, dB: np.ndarray,
+def _lq_adjoint_prepare_py(
+    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, V_all: np.ndarray,
+    sol: np.ndarray, a_ptr: np.ndarray, a_row: np.ndarray, b_ptr: np.ndarray,
+    b_row: np.ndarray, lanes: int, Qc_all: np.ndarray, Si_all: np.ndarray,
+    X_all: np.ndarray,
 ) -> None:
-    """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes the adjoints of the
-    stage blocks (dQo, dlo, dRo, dHo, dro: (b, T, N, ...)), of the terminal values (dQT,
-    dlT: (b, N, ...)) and of the dynamics (dA (b, T, n, n), dB (b, T, n, M)), with games
-    in blocks of ``lanes`` side by side, innermost (SIMD), the products with W skipping
-    the entries of A and B that are zero in every game and step (a_ptr, a_row / b_ptr,
-    b_row: compressed sparse columns, as :mod:`.lq_pass`), reading the recursion
-    :mod:`.lq_pass` recorded: V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1) and C
-    (T, N, D, D, b), games innermost (only its control rows). dA and dB are written on
-    the entries ga_*, gb_* (compressed sparse columns: the entries of A and B that may
-    move with the nominal or the parameters), and left as they are elsewhere."""
+    """What every product of :func:`_lq_adjoint_lanes_py` reads and no seed changes, once
+    per backward pass, games innermost: Qc_all (T, N, M, D, b) the control rows of Q^i
+    (W'V^i_{t+1}W + C^i), Si_all
+    (T, M, M, b) S^-T (Gauss-Jordan with partial pivoting, per game; zero where S is
+    exactly singular: such games are flagged and get no gradient) and X_all (T, M, n+1,
+    b) the solution [P a]. Arguments as :func:`_lq_adjoint_lanes_py`'s."""
     nb, T, n = A.shape[0], A.shape[1], A.shape[2]
     M = Bm.shape[3]
     N = C.shape[1]
@@ -61,50 +55,130 @@ def _lq_adjoint_lanes_py(
     nblocks = (nb + L - 1) // L
     for blk in numba.prange(nblocks):
         b0 = min(blk * L, nb - L)
-        # views of the block's games: their indices are provably non-negative, which lets
-        # the compiler drop negative-index handling and vectorize (as in .lq_pass)
-        Av, Bv, solv, dsolv = A[b0 : b0 + L], Bm[b0 : b0 + L], sol[b0 : b0 + L], dsol[b0 : b0 + L]
-        dAv, dBv = dA[b0 : b0 + L], dB[b0 : b0 + L]
-        dQv, dlv, dRv = dQo[b0 : b0 + L], dlo[b0 : b0 + L], dRo[b0 : b0 + L]
-        dHv, drv = dHo[b0 : b0 + L], dro[b0 : b0 + L]
-        dQTv, dlTv = dQT[b0 : b0 + L], dlT[b0 : b0 + L]
+        Av, Bv, solv = A[b0 : b0 + L], Bm[b0 : b0 + L], sol[b0 : b0 + L]
         Vv, Cv = V_all[:, b0 : b0 + L], C[..., b0 : b0 + L]
+        Qcv, Siv, Xv = Qc_all[..., b0 : b0 + L], Si_all[..., b0 : b0 + L], X_all[..., b0 : b0 + L]
         Vb = np.empty((N, n1, n1, L))
         G = np.empty((N, n1, D, L))
-        Qf = np.empty((N, D, D, L))
+        Ab = np.zeros((n, n, L))
+        Bb = np.zeros((n, M, L))
+        Sa = np.empty((M, 2 * M))
+        for t in range(T):
+            gather_dynamics(Ab, Bb, Av[:, t], Bv[:, t], a_ptr, a_row, b_ptr, b_row, L)
+            load_values(Vb, Vv[t + 1], L)
+            for i in range(N):
+                value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
+                # the control rows of Q^i = W' G + C
+                for j in range(M):
+                    for q in range(D):
+                        for l in range(L):
+                            Qcv[t, i, j, q, l] = Cv[t, i, n1 + j, q, l]
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                Qcv[t, i, j, q, l] += Bb[k, j, l] * G[i, k, q, l]
+            for m in range(M):
+                for q in range(n1):
+                    for l in range(L):
+                        Xv[t, m, q, l] = solv[l, t, m, q]
+            # S^-T game by game: [S' | I] reduced to [I | S^-T]
+            for l in range(L):
+                for m in range(M):
+                    o = owner[m]
+                    for q in range(M):
+                        Sa[q, m] = Qcv[t, o, m, n1 + q, l]  # S transposed
+                        Sa[q, M + m] = 1.0 if q == m else 0.0
+                singular = False
+                for c in range(M):
+                    piv = c
+                    big = abs(Sa[c, c])
+                    for r in range(c + 1, M):
+                        if abs(Sa[r, c]) > big:
+                            big, piv = abs(Sa[r, c]), r
+                    if big == 0.0:
+                        singular = True
+                        break
+                    if piv != c:
+                        for q in range(2 * M):
+                            Sa[c, q], Sa[piv, q] = Sa[piv, q], Sa[c, q]
+                    d = 1.0 / Sa[c, c]
+                    for q in range(2 * M):
+                        Sa[c, q] *= d
+                    for r in range(M):
+                        if r != c:
+                            f = Sa[r, c]
+                            if f != 0.0:
+                                for q in range(2 * M):
+                                    Sa[r, q] -= f * Sa[c, q]
+                for r in range(M):
+                    for q in range(M):
+                        Siv[t, r, q, l] = 0.0 if singular else Sa[r, M + q]
+
+
+def _lq_adjoint_lanes_py(
+    A: np.ndarray, Bm: np.ndarray, owner: np.ndarray, V_all: np.ndarray,
+    Qc_all: np.ndarray, Si_all: np.ndarray, X_all: np.ndarray,
+    dsol: np.ndarray, a_ptr: np.ndarray, a_row: np.ndarray, b_ptr: np.ndarray,
+    b_row: np.ndarray, ga_ptr: np.ndarray, ga_row: np.ndarray, gb_ptr: np.ndarray,
+    gb_row: np.ndarray, lanes: int, dQo: np.ndarray, dlo: np.ndarray, dRo: np.ndarray,
+    dHo: np.ndarray, dro: np.ndarray, dQT: np.ndarray, dlT: np.ndarray, dA: np.ndarray,
+    dB: np.ndarray,
+) -> None:
+    """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes the adjoints of the
+    stage blocks (dQo, dlo, dRo, dHo, dro: (N, b, T, ...), agent-major: one agent's
+    block of them is contiguous, what the expansion's backward reads), of the terminal
+    values (dQT, dlT: (N, b, ...)) and of the dynamics (dA (b, T, n, n), dB (b, T, n,
+    M)), with games in blocks of ``lanes`` side by side, innermost (SIMD), the products
+    with W skipping the entries of A and B that are zero in every game and step (a_ptr,
+    a_row / b_ptr, b_row: compressed sparse columns, as :mod:`.lq_pass`), reading what
+    :func:`_lq_adjoint_prepare_py` kept of the recursion :mod:`.lq_pass` recorded, and
+    its values V_all (T+1, b, n+1, N, n+1), from which G = V W is formed again (keeping
+    G for every step, T N (n+1) D a game, was slower: 56 MB read back per product at
+    500 crossing games, 0.88x the first build's time against 0.82x). dA and dB are
+    written on the entries ga_*, gb_* (compressed sparse columns: the entries of A and B
+    that may move with the nominal or the parameters), and left as they are elsewhere."""
+    nb, T, n = A.shape[0], A.shape[1], A.shape[2]
+    M = Bm.shape[3]
+    N = Qc_all.shape[1]
+    n1 = n + 1
+    D = n1 + M
+    L = 1 if ONE_LANE else min(lanes, nb)
+    nblocks = (nb + L - 1) // L
+    for blk in numba.prange(nblocks):
+        b0 = min(blk * L, nb - L)
+        # views of the block's games: their indices are provably non-negative, which lets
+        # the compiler drop negative-index handling and vectorize (as in .lq_pass)
+        Av, Bv, dsolv = A[b0 : b0 + L], Bm[b0 : b0 + L], dsol[b0 : b0 + L]
+        dAv, dBv = dA[b0 : b0 + L], dB[b0 : b0 + L]
+        dQv, dlv, dRv = dQo[:, b0 : b0 + L], dlo[:, b0 : b0 + L], dRo[:, b0 : b0 + L]
+        dHv, drv = dHo[:, b0 : b0 + L], dro[:, b0 : b0 + L]
+        dQTv, dlTv = dQT[:, b0 : b0 + L], dlT[:, b0 : b0 + L]
+        Qcv, Siv, Xv = Qc_all[..., b0 : b0 + L], Si_all[..., b0 : b0 + L], X_all[..., b0 : b0 + L]
+        Vb = np.empty((N, n1, n1, L))
+        G = np.empty((N, n1, D, L))
         dQ = np.empty((N, D, D, L))
         dV = np.zeros((N, n1, n1, L))
         dVs = np.empty((n1, n1, L))
         KdV = np.empty((D, n1, L))
         X = np.empty((M, n1, L))
         dX = np.empty((M, n1, L))
+        dY = np.empty((M, n1, L))
         E = np.empty((n1, D, L))
         dQs = np.empty((D, D, L))
         Ab = np.zeros((n, n, L))
         Bb = np.zeros((n, M, L))
-        Sl = np.empty((M, M))
-        rl = np.empty((M, n1))
         acc = np.empty(L)
         for t in range(T):
             gather_dynamics(Ab, Bb, Av[:, t], Bv[:, t], a_ptr, a_row, b_ptr, b_row, L)
             for m in range(M):
                 for q in range(n1):
                     for l in range(L):
-                        X[m, q, l] = solv[l, t, m, q]
+                        X[m, q, l] = Xv[t, m, q, l]
                         dX[m, q, l] = dsolv[l, t, m, q]
-            load_values(Vb, Vv[t + 1], L)
+            load_values(Vb, V_all[t + 1, b0 : b0 + L], L)
             for i in range(N):
                 # G = V W (sparse columns of A and B), as the forward step's
                 value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
-                # Qf = W' G + C: only its control rows are read below
-                for j in range(M):
-                    for q in range(D):
-                        for l in range(L):
-                            Qf[i, n1 + j, q, l] = Cv[t, i, n1 + j, q, l]
-                        for e in range(b_ptr[j], b_ptr[j + 1]):
-                            k = b_row[e]
-                            for l in range(L):
-                                Qf[i, n1 + j, q, l] += Bb[k, j, l] * G[i, k, q, l]
             for i in range(N):
                 for p in range(n1):
                     for q in range(n1):
@@ -135,62 +209,42 @@ def _lq_adjoint_lanes_py(
                     for q in range(n1):
                         for p in range(D):
                             for l in range(L):
-                                dX[m, q, l] -= 2.0 * Qf[i, n1 + m, p, l] * KdV[p, q, l]
-            # S' dY = dX per game (partial pivoting); dS = -dY X'
-            for l in range(L):
-                for m in range(M):
-                    o = owner[m]
-                    for q in range(M):
-                        Sl[q, m] = Qf[o, n1 + m, n1 + q, l]  # S transposed
-                    for q in range(n1):
-                        rl[m, q] = dX[m, q, l]
-                for c in range(M):
-                    piv = c
-                    big = abs(Sl[c, c])
-                    for r in range(c + 1, M):
-                        if abs(Sl[r, c]) > big:
-                            big, piv = abs(Sl[r, c]), r
-                    if piv != c:
-                        for q in range(M):
-                            Sl[c, q], Sl[piv, q] = Sl[piv, q], Sl[c, q]
-                        for q in range(n1):
-                            rl[c, q], rl[piv, q] = rl[piv, q], rl[c, q]
-                    d = Sl[c, c]
-                    for r in range(c + 1, M):
-                        f = Sl[r, c] / d
-                        for q in range(c, M):
-                            Sl[r, q] -= f * Sl[c, q]
-                        for q in range(n1):
-                            rl[r, q] -= f * rl[c, q]
-                for c in range(M - 1, -1, -1):
-                    for q in range(n1):
-                        s = rl[c, q]
-                        for r in range(c + 1, M):
-                            s -= Sl[c, r] * rl[r, q]
-                        rl[c, q] = s / Sl[c, c]
-                for m in range(M):
-                    o = owner[m]
-                    for q in range(n1):
-                        dQ[o, n1 + m, q, l] += rl[m, q]
-                    for q in range(M):
-                        s = 0.0
-                        for r in range(n1):
-                            s += rl[m, r] * X[q, r, l]
-                        dQ[o, n1 + m, n1 + q, l] -= s
-            # the blocks of C ([[Q, l, H'], [l', 0, r'], [H, r, R]]), game by game: each
-            # game's entries are contiguous in the outputs
-            for l in range(L):
-                for i in range(N):
+                                dX[m, q, l] -= 2.0 * Qcv[t, i, m, p, l] * KdV[p, q, l]
+            # dY = S^-T dX (S' dY = dX), dS = -dY X'
+            for m in range(M):
+                for q in range(n1):
+                    for l in range(L):
+                        dY[m, q, l] = 0.0
+                    for p in range(M):
+                        for l in range(L):
+                            dY[m, q, l] += Siv[t, m, p, l] * dX[p, q, l]
+            for m in range(M):
+                o = owner[m]
+                for q in range(n1):
+                    for l in range(L):
+                        dQ[o, n1 + m, q, l] += dY[m, q, l]
+                for q in range(M):
+                    for l in range(L):
+                        acc[l] = 0.0
+                    for r in range(n1):
+                        for l in range(L):
+                            acc[l] += dY[m, r, l] * X[q, r, l]
+                    for l in range(L):
+                        dQ[o, n1 + m, n1 + q, l] -= acc[l]
+            # the blocks of C ([[Q, l, H'], [l', 0, r'], [H, r, R]]), agent by agent and
+            # game by game: each (agent, game)'s entries are contiguous in the outputs
+            for i in range(N):
+                for l in range(L):
                     for p in range(n):
                         for q in range(n):
-                            dQv[l, t, i, p, q] = dQ[i, p, q, l]
-                        dlv[l, t, i, p] = dQ[i, p, n, l] + dQ[i, n, p, l]
+                            dQv[i, l, t, p, q] = dQ[i, p, q, l]
+                        dlv[i, l, t, p] = dQ[i, p, n, l] + dQ[i, n, p, l]
                     for j in range(M):
                         for q in range(M):
-                            dRv[l, t, i, j, q] = dQ[i, n1 + j, n1 + q, l]
+                            dRv[i, l, t, j, q] = dQ[i, n1 + j, n1 + q, l]
                         for q in range(n):
-                            dHv[l, t, i, j, q] = dQ[i, n1 + j, q, l] + dQ[i, q, n1 + j, l]
-                        drv[l, t, i, j] = dQ[i, n1 + j, n, l] + dQ[i, n, n1 + j, l]
+                            dHv[i, l, t, j, q] = dQ[i, n1 + j, q, l] + dQ[i, q, n1 + j, l]
+                        drv[i, l, t, j] = dQ[i, n1 + j, n, l] + dQ[i, n, n1 + j, l]
             for i in range(N):
                 # E = W dQ
                 for k in range(n1):
@@ -260,53 +314,88 @@ def _lq_adjoint_lanes_py(
             for p in range(n):
                 for q in range(n):
                     for l in range(L):
-                        dQTv[l, i, p, q] = dV[i, p, q, l]
+                        dQTv[i, l, p, q] = dV[i, p, q, l]
                 for l in range(L):
-                    dlTv[l, i, p] = dV[i, p, n, l] + dV[i, n, p, l]
+                    dlTv[i, l, p] = dV[i, p, n, l] + dV[i, n, p, l]
 
 
+_prepare_lanes = parallel_kernel(_lq_adjoint_prepare_py)
+_prepare_one_lane = parallel_kernel(one_lane_copy(_lq_adjoint_prepare_py))
 _adjoint_lanes = parallel_kernel(_lq_adjoint_lanes_py)
 _adjoint_one_lane = parallel_kernel(one_lane_copy(_lq_adjoint_lanes_py))
 """The adjoint in blocks of one game (:data:`.lq_step.ONE_LANE`), for one or two games."""
+
+
+class LQAdjoint:
+    """The adjoint of one recorded LQ recursion, prepared for many seeds: what no seed
+    changes (:func:`_lq_adjoint_prepare_py`) is computed once here, and each call runs
+    :func:`_lq_adjoint_lanes_py` for one set of seeds.
+
+    Args: the recursion :func:`madg.solve.kernels.lq_pass.lq_pass` recorded (A (b, T,
+    n, n), Bm (b, T, n, M), C (T, N, D, D, b) with any state shift included: the adjoint
+    reads only its control rows; owner (M,) the agent of each control; V_all (T+1, b,
+    n+1, N, n+1), sol (b, T, M, n+1)); ``moving``: (n, n), (n, M) masks of the entries of
+    A and B whose adjoints are wanted (the others are returned as 0), all by default;
+    ``lanes``: games side by side.
+    """
+
+    def __init__(
+        self, A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
+        V_all: np.ndarray, sol: np.ndarray,
+        moving: tuple[np.ndarray, np.ndarray] | None = None, lanes: int = LANES,
+    ) -> None:
+        nb, T, n = A.shape[:3]
+        N, M = C.shape[1], Bm.shape[3]
+        n1, D = n + 1, n + 1 + M
+        self.A, self.Bm, self.owner, self.V_all, self.lanes = A, Bm, owner, V_all, lanes
+        self.a_cols = sparse_columns(nonzero_pattern(A.reshape(nb * T, n, n)))
+        self.b_cols = sparse_columns(nonzero_pattern(Bm.reshape(nb * T, n, M)))
+        if moving is None:
+            moving = (np.ones((n, n), dtype=np.bool_), np.ones((n, M), dtype=np.bool_))
+        self.moving_cols = (*sparse_columns(moving[0]), *sparse_columns(moving[1]))
+        self.Qc_all = np.empty((T, N, M, D, nb))
+        self.Si_all = np.empty((T, M, M, nb))
+        self.X_all = np.empty((T, M, n1, nb))
+        self.one_lane = nb <= ONE_LANE_MAX  # too few games to fill a block's vectors
+        prepare = _prepare_one_lane if self.one_lane else _prepare_lanes
+        prepare(A, Bm, C, owner, V_all, sol, *self.a_cols, *self.b_cols, lanes,
+                self.Qc_all, self.Si_all, self.X_all,
+                threads=1 if self.one_lane else thread_count())
+        # the outputs, reused by every call (fresh arrays cost page faults each time),
+        # agent-major, and the views of them in the LQ game's layout
+        self.out = {
+            "Q": np.empty((N, nb, T, n, n)), "l": np.empty((N, nb, T, n)),
+            "R": np.empty((N, nb, T, M, M)), "H": np.empty((N, nb, T, M, n)),
+            "r": np.empty((N, nb, T, M)), "Q_T": np.empty((N, nb, n, n)),
+            "l_T": np.empty((N, nb, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
+        }
+        self.views = {k: v if k in ("A", "B") else
+                      np.moveaxis(v, 0, 1 if k in ("Q_T", "l_T") else 2)
+                      for k, v in self.out.items()}
+
+    def __call__(self, dsol: np.ndarray) -> dict[str, np.ndarray]:
+        """Adjoints of the LQ game's fields (A, B, Q, l, R, H, r, Q_T, l_T, by name, in
+        their shapes: (b, T, N, n, n) for Q, ...) for seeds dsol (b, T, M, n+1) =
+        [dP da]; the arrays are views of this object's (agent-major for the cost
+        blocks), overwritten by its next call."""
+        out = self.out
+        kernel = _adjoint_one_lane if self.one_lane else _adjoint_lanes
+        kernel(self.A, self.Bm, self.owner, self.V_all, self.Qc_all, self.Si_all,
+               self.X_all, dsol, *self.a_cols, *self.b_cols,
+               *self.moving_cols, self.lanes, out["Q"], out["l"], out["R"], out["H"],
+               out["r"], out["Q_T"], out["l_T"], out["A"], out["B"],
+               threads=1 if self.one_lane else thread_count())
+        return self.views
 
 
 def lq_adjoint_lanes(
     A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
     V_all: np.ndarray, sol: np.ndarray, dsol: np.ndarray,
     moving: tuple[np.ndarray, np.ndarray] | None = None, lanes: int = LANES,
-    out: dict[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Adjoints of the LQ game's fields (A, B, Q, l, R, H, r, Q_T, l_T, by name) of the
-    recursion :func:`madg.solve.kernels.lq_pass.lq_pass`
-    recorded (V_all (T+1, b, n+1, N, n+1), sol (b, T, M, n+1); C (T, N, D, D, b) with any
-    state shift included: the adjoint reads only the control rows, which it leaves alone)
-    for seeds dsol = [dP da]
-    (:func:`_lq_adjoint_lanes_py`). ``moving``: (n, n), (n, M) masks of the entries of A
-    and B whose adjoints are wanted (the others are returned as 0); all by default.
-    ``out``: the arrays of an earlier call on games of the same shape and masks, reused
-    (fresh arrays cost page faults on every call)."""
-    nb, T, n = A.shape[:3]
-    N, M = C.shape[1], Bm.shape[3]
-    a_ptr, a_row = sparse_columns(nonzero_pattern(A.reshape(nb * T, n, n)))
-    b_ptr, b_row = sparse_columns(nonzero_pattern(Bm.reshape(nb * T, n, M)))
-    if moving is None:
-        moving = (np.ones((n, n), dtype=np.bool_), np.ones((n, M), dtype=np.bool_))
-    ga_ptr, ga_row = sparse_columns(moving[0])
-    gb_ptr, gb_row = sparse_columns(moving[1])
-    if out is None:
-        out = {
-            "Q": np.empty((nb, T, N, n, n)), "l": np.empty((nb, T, N, n)),
-            "R": np.empty((nb, T, N, M, M)), "H": np.empty((nb, T, N, M, n)),
-            "r": np.empty((nb, T, N, M)), "Q_T": np.empty((nb, N, n, n)),
-            "l_T": np.empty((nb, N, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
-        }
-    kernel, threads = _adjoint_lanes, thread_count()
-    if nb <= ONE_LANE_MAX:  # too few games to fill a block's vectors
-        kernel, threads = _adjoint_one_lane, 1
-    kernel(A, Bm, C, owner, V_all, sol, dsol, a_ptr, a_row, b_ptr, b_row, ga_ptr, ga_row,
-           gb_ptr, gb_row, lanes, out["Q"], out["l"], out["R"], out["H"], out["r"],
-           out["Q_T"], out["l_T"], out["A"], out["B"], threads=threads)
-    return out
+    """Adjoints of the LQ game's fields for one set of seeds dsol = [dP da]
+    (:class:`LQAdjoint`, prepared and called once)."""
+    return dict(LQAdjoint(A, Bm, C, owner, V_all, sol, moving, lanes)(dsol))
 
 
 def _rollout_adjoint_py(
