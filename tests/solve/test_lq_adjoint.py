@@ -13,7 +13,7 @@ from madg.solve.benchmark import crossing_benchmark_game
 from madg.solve.compiled_adjoint import _record
 from madg.solve.differentiable import shift_states, solve_lq_autograd
 from madg.solve.implicit import AdjointSettings, solve_game_differentiable
-from madg.solve.kernels.lq_adjoint import lq_adjoint_lanes
+from madg.solve.kernels.lq_adjoint import LQAdjoint, lq_adjoint_lanes
 from madg.solve.lq import LQGame
 
 
@@ -122,8 +122,41 @@ def test_moving_entries_include_jacobian_entries_zero_at_the_nominal():
     u = torch.zeros(b, 4, game.control_dim, dtype=torch.float64)
     lq, _ = differentiable_expansion(game, x, u)
     at_nominal = (lq.A.detach() != 0).flatten(0, 1).any(0)
-    mask_a, mask_b = _moving(game, lq, x.detach(), u)
+    (mask_a, mask_b), wanted = _moving(game, lq, x.detach(), u, SolverSettings())
     for r, c in ((1, 2), (0, 3), (1, 3), (5, 6), (4, 7), (5, 7)):
         assert not bool(at_nominal[r, c]) and bool(mask_a[r, c]), (r, c)
     assert bool(torch.from_numpy(mask_a)[at_nominal].all())
     assert not mask_b.any()  # B is constant: nothing in the graph
+    # the cost blocks: every entry in the graph and nonzero at the nominal is wanted; a
+    # block outside the graph (R, r: constant in the states; H: no state-control terms)
+    # is not
+    for k in ("Q", "l", "R", "H", "r", "Q_T", "l_T"):
+        v = getattr(lq, k)
+        lead = 1 if k in ("Q_T", "l_T") else 2
+        nz = (v.detach() != 0).flatten(0, lead - 1).any(0)
+        assert wanted[k].shape == tuple(nz.shape), k
+        if v.requires_grad:
+            assert bool(torch.from_numpy(wanted[k])[nz].all()), k
+        else:
+            assert not wanted[k].any(), k
+    assert wanted["Q"].any() and wanted["l"].any() and not wanted["R"].any()
+
+
+def test_masked_adjoint_writes_only_the_wanted_entries(rng):
+    # entries outside the masks come back zero, those inside as without masks
+    lq = _random_lq(rng, b=5, n=6, dims=(2, 3))
+    C, X, V_all, _ = _record(lq, torch.zeros(5, dtype=torch.float64))
+    owner = np.repeat(np.arange(2), (2, 3)).astype(np.int64)
+    seeds = rng.standard_normal(X.shape)
+    full = {k: v.copy() for k, v in LQAdjoint(lq.A.numpy(), lq.B.numpy(), C, owner, V_all,
+                                              X)(seeds).items()}
+    shapes = {"Q": (2, 6, 6), "l": (2, 6), "R": (2, 5, 5), "H": (2, 5, 6), "r": (2, 5),
+              "Q_T": (2, 6, 6), "l_T": (2, 6)}
+    wanted = {k: rng.random(sh) < 0.5 for k, sh in shapes.items()}
+    got = LQAdjoint(lq.A.numpy(), lq.B.numpy(), C, owner, V_all, X, wanted=wanted)(seeds)
+    for k, m in wanted.items():
+        lead = 1 if k in ("Q_T", "l_T") else 2
+        sel = (slice(None),) * lead
+        np.testing.assert_array_equal(got[k][sel + (m,)], full[k][sel + (m,)], err_msg=k)
+        assert not got[k][sel + (~m,)].any(), k
+        assert full[k][sel + (~m,)].any(), k  # the negative control

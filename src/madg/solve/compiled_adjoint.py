@@ -16,7 +16,6 @@ from torch import Tensor
 
 from madg.game.game import Game
 from madg.solve.differentiable import (
-    _dynamics_jacobians,
     differentiable_expansion,
     shift_states,
 )
@@ -84,7 +83,8 @@ class _CompiledAdjoint:
             u = z0[:, (T + 1) * n :].view(b, T, M)
             lq, bad = differentiable_expansion(self._rows_game(), x, u, self.settings)
         self.lq, self.bad = lq, bad
-        self.moving = _moving(self.game, lq, x.detach(), u.detach())
+        self.moving, self.wanted = _moving(self.game, lq, x.detach(), u.detach(),
+                                           self.settings)
         plain = {k: getattr(lq, k).detach().to(torch.float64) for k in _LQ_FIELDS}
         base = LQGame.trusted(control_dims=lq.control_dims, **plain)
         s = self.settings
@@ -153,7 +153,7 @@ class _CompiledAdjoint:
         dsol[..., n] = -nu_np
         if self.adjoint_lq is None:  # what no seed changes, once per backward pass
             self.adjoint_lq = LQAdjoint(self.A_np, self.B_np, self.C_np, self.owner,
-                                        self.V_all, self.X, self.moving)
+                                        self.V_all, self.X, self.moving, self.wanted)
         adj = self.adjoint_lq(dsol)
         seeds = {k: torch.from_numpy(v).to(self.dtype) for k, v in adj.items()}
         lq = self.lq
@@ -265,28 +265,34 @@ class _CompiledAdjoint:
                 for g, th in zip(grads, self.thetas, strict=True)]
 
 
-def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """Masks (n, n), (n, M) of the entries of A and B whose adjoint the pull-back needs:
-    those in the graph and nonzero in some game and step, at the nominal or at a randomly
-    moved one of the first 16 games (an entry zero at both is zero as a function, almost
+def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor, settings: SolverSettings
+            ) -> tuple[tuple[np.ndarray, np.ndarray], dict[str, np.ndarray]]:
+    """Masks of the LQ coefficients' entries whose adjoint the pull-back needs: those in
+    the graph and nonzero in some game and step, at the nominal or at a randomly moved
+    one of the first 16 games (an entry zero at both is zero as a function, almost
     surely: a Jacobian entry such as -v sin(heading) vanishes at heading 0 but not
-    nearby)."""
-    b, T1, n = x.shape
-    M = u.shape[-1]
-    masks = []
+    nearby; a proximity Hessian is zero while the agents are apart, and so is its
+    derivative). Returns ((n, n), (n, M)) for A and B, and by cost field (Q (N, n, n),
+    l (N, n), R, H, r, Q_T, l_T) those of the cost blocks."""
+    b = x.shape[0]
     with torch.no_grad():  # a few games' moved nominals (the models are the same for all)
         s = min(b, 16)
         gen = torch.Generator(device=x.device).manual_seed(0)
-        dx = 0.1 * torch.randn(x[:s, :-1].shape, generator=gen, dtype=x.dtype, device=x.device)
+        dx = 0.1 * torch.randn(x[:s].shape, generator=gen, dtype=x.dtype, device=x.device)
         du = 0.1 * torch.randn(u[:s].shape, generator=gen, dtype=u.dtype, device=u.device)
-        A2, B2 = _dynamics_jacobians(game, x[:s, :-1] + dx, u[:s] + du)
-    for v, v2, shape in ((lq.A, A2, (n, n)), (lq.B, B2, (n, M))):
+        moved, _ = differentiable_expansion(game.select(torch.arange(s, device=x.device)),
+                                            x[:s] + dx, u[:s] + du, settings)
+    out: dict[str, np.ndarray] = {}
+    for k in ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T"):
+        v, v2 = getattr(lq, k), getattr(moved, k)
+        lead = 1 if k in ("Q_T", "l_T") else 2  # the games' (and steps') axes
+        shape = v.shape[lead:]
         if not v.requires_grad:
-            masks.append(np.zeros(shape, dtype=np.bool_))
+            out[k] = np.zeros(tuple(shape), dtype=np.bool_)
             continue
-        nz = (v.detach() != 0).flatten(0, 1).any(0) | (v2.detach() != 0).flatten(0, 1).any(0)
-        masks.append(nz.numpy())
-    return masks[0], masks[1]
+        out[k] = ((v.detach() != 0).flatten(0, lead - 1).any(0)
+                  | (v2.detach() != 0).flatten(0, lead - 1).any(0)).numpy()
+    return (out.pop("A"), out.pop("B")), out
 
 
 def _stage_games_last(g: LQGame) -> Tensor:

@@ -37,12 +37,10 @@ from madg.solve.kernels.runtime import parallel_kernel, thread_count
 def _lq_adjoint_prepare_py(
     A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, V_all: np.ndarray,
     sol: np.ndarray, a_ptr: np.ndarray, a_row: np.ndarray, b_ptr: np.ndarray,
-    b_row: np.ndarray, lanes: int, Qc_all: np.ndarray, Si_all: np.ndarray,
-    X_all: np.ndarray,
+    b_row: np.ndarray, lanes: int, Si_all: np.ndarray, X_all: np.ndarray,
 ) -> None:
     """What every product of :func:`_lq_adjoint_lanes_py` reads and no seed changes, once
-    per backward pass, games innermost: Qc_all (T, N, M, D, b) the control rows of Q^i
-    (W'V^i_{t+1}W + C^i), Si_all
+    per backward pass, games innermost: Si_all
     (T, M, M, b) S^-T (Gauss-Jordan with partial pivoting, per game; zero where S is
     exactly singular: such games are flagged and get no gradient) and X_all (T, M, n+1,
     b) the solution [P a]. Arguments as :func:`_lq_adjoint_lanes_py`'s."""
@@ -57,9 +55,10 @@ def _lq_adjoint_prepare_py(
         b0 = min(blk * L, nb - L)
         Av, Bv, solv = A[b0 : b0 + L], Bm[b0 : b0 + L], sol[b0 : b0 + L]
         Vv, Cv = V_all[:, b0 : b0 + L], C[..., b0 : b0 + L]
-        Qcv, Siv, Xv = Qc_all[..., b0 : b0 + L], Si_all[..., b0 : b0 + L], X_all[..., b0 : b0 + L]
+        Siv, Xv = Si_all[..., b0 : b0 + L], X_all[..., b0 : b0 + L]
         Vb = np.empty((N, n1, n1, L))
         G = np.empty((N, n1, D, L))
+        Qc = np.empty((N, M, D, L))
         Ab = np.zeros((n, n, L))
         Bb = np.zeros((n, M, L))
         Sa = np.empty((M, 2 * M))
@@ -72,11 +71,11 @@ def _lq_adjoint_prepare_py(
                 for j in range(M):
                     for q in range(D):
                         for l in range(L):
-                            Qcv[t, i, j, q, l] = Cv[t, i, n1 + j, q, l]
+                            Qc[i, j, q, l] = Cv[t, i, n1 + j, q, l]
                         for e in range(b_ptr[j], b_ptr[j + 1]):
                             k = b_row[e]
                             for l in range(L):
-                                Qcv[t, i, j, q, l] += Bb[k, j, l] * G[i, k, q, l]
+                                Qc[i, j, q, l] += Bb[k, j, l] * G[i, k, q, l]
             for m in range(M):
                 for q in range(n1):
                     for l in range(L):
@@ -86,7 +85,7 @@ def _lq_adjoint_prepare_py(
                 for m in range(M):
                     o = owner[m]
                     for q in range(M):
-                        Sa[q, m] = Qcv[t, o, m, n1 + q, l]  # S transposed
+                        Sa[q, m] = Qc[o, m, n1 + q, l]  # S transposed
                         Sa[q, M + m] = 1.0 if q == m else 0.0
                 singular = False
                 for c in range(M):
@@ -116,11 +115,13 @@ def _lq_adjoint_prepare_py(
 
 
 def _lq_adjoint_lanes_py(
-    A: np.ndarray, Bm: np.ndarray, owner: np.ndarray, V_all: np.ndarray,
-    Qc_all: np.ndarray, Si_all: np.ndarray, X_all: np.ndarray,
+    A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, V_all: np.ndarray,
+    Si_all: np.ndarray, X_all: np.ndarray,
     dsol: np.ndarray, a_ptr: np.ndarray, a_row: np.ndarray, b_ptr: np.ndarray,
     b_row: np.ndarray, ga_ptr: np.ndarray, ga_row: np.ndarray, gb_ptr: np.ndarray,
-    gb_row: np.ndarray, lanes: int, dQo: np.ndarray, dlo: np.ndarray, dRo: np.ndarray,
+    gb_row: np.ndarray, mQ: np.ndarray, ml: np.ndarray, mR: np.ndarray, mH: np.ndarray,
+    mr: np.ndarray, mQT: np.ndarray, mlT: np.ndarray, lanes: int, dQo: np.ndarray,
+    dlo: np.ndarray, dRo: np.ndarray,
     dHo: np.ndarray, dro: np.ndarray, dQT: np.ndarray, dlT: np.ndarray, dA: np.ndarray,
     dB: np.ndarray,
 ) -> None:
@@ -132,14 +133,15 @@ def _lq_adjoint_lanes_py(
     with W skipping the entries of A and B that are zero in every game and step (a_ptr,
     a_row / b_ptr, b_row: compressed sparse columns, as :mod:`.lq_pass`), reading what
     :func:`_lq_adjoint_prepare_py` kept of the recursion :mod:`.lq_pass` recorded, and
-    its values V_all (T+1, b, n+1, N, n+1), from which G = V W is formed again (keeping
-    G for every step, T N (n+1) D a game, was slower: 56 MB read back per product at
-    500 crossing games, 0.88x the first build's time against 0.82x). dA and dB are
+    the recursion's values V_all (T+1, b, n+1, N, n+1) and stage matrices C (T, N, D, D,
+    b), from which G = V W and the control rows of Q^i are formed again (keeping G for
+    every step, T N (n+1) D a game, was slower: 56 MB read back per product at 500
+    crossing games; so were the control rows read back). dA and dB are
     written on the entries ga_*, gb_* (compressed sparse columns: the entries of A and B
     that may move with the nominal or the parameters), and left as they are elsewhere."""
     nb, T, n = A.shape[0], A.shape[1], A.shape[2]
     M = Bm.shape[3]
-    N = Qc_all.shape[1]
+    N = C.shape[1]
     n1 = n + 1
     D = n1 + M
     L = 1 if ONE_LANE else min(lanes, nb)
@@ -149,13 +151,15 @@ def _lq_adjoint_lanes_py(
         # views of the block's games: their indices are provably non-negative, which lets
         # the compiler drop negative-index handling and vectorize (as in .lq_pass)
         Av, Bv, dsolv = A[b0 : b0 + L], Bm[b0 : b0 + L], dsol[b0 : b0 + L]
+        Cv = C[..., b0 : b0 + L]
         dAv, dBv = dA[b0 : b0 + L], dB[b0 : b0 + L]
         dQv, dlv, dRv = dQo[:, b0 : b0 + L], dlo[:, b0 : b0 + L], dRo[:, b0 : b0 + L]
         dHv, drv = dHo[:, b0 : b0 + L], dro[:, b0 : b0 + L]
         dQTv, dlTv = dQT[:, b0 : b0 + L], dlT[:, b0 : b0 + L]
-        Qcv, Siv, Xv = Qc_all[..., b0 : b0 + L], Si_all[..., b0 : b0 + L], X_all[..., b0 : b0 + L]
+        Siv, Xv = Si_all[..., b0 : b0 + L], X_all[..., b0 : b0 + L]
         Vb = np.empty((N, n1, n1, L))
         G = np.empty((N, n1, D, L))
+        Qc = np.empty((N, M, D, L))
         dQ = np.empty((N, D, D, L))
         dV = np.zeros((N, n1, n1, L))
         dVs = np.empty((n1, n1, L))
@@ -177,8 +181,18 @@ def _lq_adjoint_lanes_py(
                         dX[m, q, l] = dsolv[l, t, m, q]
             load_values(Vb, V_all[t + 1, b0 : b0 + L], L)
             for i in range(N):
-                # G = V W (sparse columns of A and B), as the forward step's
+                # G = V W (sparse columns of A and B), as the forward step's, and the
+                # control rows of Q^i = W'G + C (formed here: read back from memory they
+                # cost more than they take to form)
                 value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
+                for j in range(M):
+                    for q in range(D):
+                        for l in range(L):
+                            Qc[i, j, q, l] = Cv[t, i, n1 + j, q, l]
+                        for e in range(b_ptr[j], b_ptr[j + 1]):
+                            k = b_row[e]
+                            for l in range(L):
+                                Qc[i, j, q, l] += Bb[k, j, l] * G[i, k, q, l]
             for i in range(N):
                 for p in range(n1):
                     for q in range(n1):
@@ -209,7 +223,7 @@ def _lq_adjoint_lanes_py(
                     for q in range(n1):
                         for p in range(D):
                             for l in range(L):
-                                dX[m, q, l] -= 2.0 * Qcv[t, i, m, p, l] * KdV[p, q, l]
+                                dX[m, q, l] -= 2.0 * Qc[i, m, p, l] * KdV[p, q, l]
             # dY = S^-T dX (S' dY = dX), dS = -dY X'
             for m in range(M):
                 for q in range(n1):
@@ -233,18 +247,24 @@ def _lq_adjoint_lanes_py(
                         dQ[o, n1 + m, n1 + q, l] -= acc[l]
             # the blocks of C ([[Q, l, H'], [l', 0, r'], [H, r, R]]), agent by agent and
             # game by game: each (agent, game)'s entries are contiguous in the outputs
+            # (only the entries in the masks: the others stay as they are, zero)
             for i in range(N):
                 for l in range(L):
                     for p in range(n):
                         for q in range(n):
-                            dQv[i, l, t, p, q] = dQ[i, p, q, l]
-                        dlv[i, l, t, p] = dQ[i, p, n, l] + dQ[i, n, p, l]
+                            if mQ[i, p, q]:
+                                dQv[i, l, t, p, q] = dQ[i, p, q, l]
+                        if ml[i, p]:
+                            dlv[i, l, t, p] = dQ[i, p, n, l] + dQ[i, n, p, l]
                     for j in range(M):
                         for q in range(M):
-                            dRv[i, l, t, j, q] = dQ[i, n1 + j, n1 + q, l]
+                            if mR[i, j, q]:
+                                dRv[i, l, t, j, q] = dQ[i, n1 + j, n1 + q, l]
                         for q in range(n):
-                            dHv[i, l, t, j, q] = dQ[i, n1 + j, q, l] + dQ[i, q, n1 + j, l]
-                        drv[i, l, t, j] = dQ[i, n1 + j, n, l] + dQ[i, n, n1 + j, l]
+                            if mH[i, j, q]:
+                                dHv[i, l, t, j, q] = dQ[i, n1 + j, q, l] + dQ[i, q, n1 + j, l]
+                        if mr[i, j]:
+                            drv[i, l, t, j] = dQ[i, n1 + j, n, l] + dQ[i, n, n1 + j, l]
             for i in range(N):
                 # E = W dQ
                 for k in range(n1):
@@ -313,10 +333,12 @@ def _lq_adjoint_lanes_py(
         for i in range(N):
             for p in range(n):
                 for q in range(n):
+                    if mQT[i, p, q]:
+                        for l in range(L):
+                            dQTv[i, l, p, q] = dV[i, p, q, l]
+                if mlT[i, p]:
                     for l in range(L):
-                        dQTv[i, l, p, q] = dV[i, p, q, l]
-                for l in range(L):
-                    dlTv[i, l, p] = dV[i, p, n, l] + dV[i, n, p, l]
+                        dlTv[i, l, p] = dV[i, p, n, l] + dV[i, n, p, l]
 
 
 _prepare_lanes = parallel_kernel(_lq_adjoint_prepare_py)
@@ -336,38 +358,51 @@ class LQAdjoint:
     reads only its control rows; owner (M,) the agent of each control; V_all (T+1, b,
     n+1, N, n+1), sol (b, T, M, n+1)); ``moving``: (n, n), (n, M) masks of the entries of
     A and B whose adjoints are wanted (the others are returned as 0), all by default;
-    ``lanes``: games side by side.
+    ``wanted``: masks of the cost blocks' entries whose adjoints are wanted, by field
+    (Q (N, n, n), l (N, n), R (N, M, M), H (N, M, n), r (N, M), Q_T, l_T: the others
+    are returned as 0, and their writes, most of a product's output at the crossing,
+    skipped), all by default; ``lanes``: games side by side.
     """
 
     def __init__(
         self, A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray,
         V_all: np.ndarray, sol: np.ndarray,
-        moving: tuple[np.ndarray, np.ndarray] | None = None, lanes: int = LANES,
+        moving: tuple[np.ndarray, np.ndarray] | None = None,
+        wanted: dict[str, np.ndarray] | None = None, lanes: int = LANES,
     ) -> None:
         nb, T, n = A.shape[:3]
         N, M = C.shape[1], Bm.shape[3]
-        n1, D = n + 1, n + 1 + M
-        self.A, self.Bm, self.owner, self.V_all, self.lanes = A, Bm, owner, V_all, lanes
+        n1 = n + 1
+        self.A, self.Bm, self.C, self.owner = A, Bm, C, owner
+        self.V_all, self.lanes = V_all, lanes
         self.a_cols = sparse_columns(nonzero_pattern(A.reshape(nb * T, n, n)))
         self.b_cols = sparse_columns(nonzero_pattern(Bm.reshape(nb * T, n, M)))
         if moving is None:
             moving = (np.ones((n, n), dtype=np.bool_), np.ones((n, M), dtype=np.bool_))
         self.moving_cols = (*sparse_columns(moving[0]), *sparse_columns(moving[1]))
-        self.Qc_all = np.empty((T, N, M, D, nb))
+        shapes = {"Q": (N, n, n), "l": (N, n), "R": (N, M, M), "H": (N, M, n), "r": (N, M),
+                  "Q_T": (N, n, n), "l_T": (N, n)}
+        wanted = wanted or {}
+        self.masks = tuple(np.ascontiguousarray(wanted[k], dtype=np.bool_) if k in wanted
+                           else np.ones(sh, dtype=np.bool_) for k, sh in shapes.items())
+        for k, mask in zip(shapes, self.masks, strict=True):
+            if mask.shape != shapes[k]:
+                raise ValueError(f"the mask of {k} has shape {mask.shape}, not {shapes[k]}")
         self.Si_all = np.empty((T, M, M, nb))
         self.X_all = np.empty((T, M, n1, nb))
         self.one_lane = nb <= ONE_LANE_MAX  # too few games to fill a block's vectors
         prepare = _prepare_one_lane if self.one_lane else _prepare_lanes
         prepare(A, Bm, C, owner, V_all, sol, *self.a_cols, *self.b_cols, lanes,
-                self.Qc_all, self.Si_all, self.X_all,
+                self.Si_all, self.X_all,
                 threads=1 if self.one_lane else thread_count())
         # the outputs, reused by every call (fresh arrays cost page faults each time),
-        # agent-major, and the views of them in the LQ game's layout
+        # agent-major, zero outside the masks, and the views of them in the LQ game's
+        # layout
         self.out = {
-            "Q": np.empty((N, nb, T, n, n)), "l": np.empty((N, nb, T, n)),
-            "R": np.empty((N, nb, T, M, M)), "H": np.empty((N, nb, T, M, n)),
-            "r": np.empty((N, nb, T, M)), "Q_T": np.empty((N, nb, n, n)),
-            "l_T": np.empty((N, nb, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
+            "Q": np.zeros((N, nb, T, n, n)), "l": np.zeros((N, nb, T, n)),
+            "R": np.zeros((N, nb, T, M, M)), "H": np.zeros((N, nb, T, M, n)),
+            "r": np.zeros((N, nb, T, M)), "Q_T": np.zeros((N, nb, n, n)),
+            "l_T": np.zeros((N, nb, n)), "A": np.zeros_like(A), "B": np.zeros_like(Bm),
         }
         self.views = {k: v if k in ("A", "B") else
                       np.moveaxis(v, 0, 1 if k in ("Q_T", "l_T") else 2)
@@ -380,9 +415,9 @@ class LQAdjoint:
         blocks), overwritten by its next call."""
         out = self.out
         kernel = _adjoint_one_lane if self.one_lane else _adjoint_lanes
-        kernel(self.A, self.Bm, self.owner, self.V_all, self.Qc_all, self.Si_all,
-               self.X_all, dsol, *self.a_cols, *self.b_cols,
-               *self.moving_cols, self.lanes, out["Q"], out["l"], out["R"], out["H"],
+        kernel(self.A, self.Bm, self.C, self.owner, self.V_all, self.Si_all, self.X_all,
+               dsol, *self.a_cols, *self.b_cols,
+               *self.moving_cols, *self.masks, self.lanes, out["Q"], out["l"], out["R"], out["H"],
                out["r"], out["Q_T"], out["l_T"], out["A"], out["B"],
                threads=1 if self.one_lane else thread_count())
         return self.views
@@ -395,7 +430,7 @@ def lq_adjoint_lanes(
 ) -> dict[str, np.ndarray]:
     """Adjoints of the LQ game's fields for one set of seeds dsol = [dP da]
     (:class:`LQAdjoint`, prepared and called once)."""
-    return dict(LQAdjoint(A, Bm, C, owner, V_all, sol, moving, lanes)(dsol))
+    return dict(LQAdjoint(A, Bm, C, owner, V_all, sol, moving, lanes=lanes)(dsol))
 
 
 def _rollout_adjoint_py(
