@@ -109,12 +109,17 @@ def test_compiled_backward_matches_the_torch_reference():
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-8)
 
 
-def test_moving_entries_include_jacobian_entries_zero_at_the_nominal():
+@pytest.mark.parametrize("masked", [True, False])
+def test_moving_entries_include_jacobian_entries_zero_at_the_nominal(monkeypatch, masked):
     """At rest with heading 0 the unicycle's Jacobian entries s = sin(theta) dt, -v s and
     v c are exactly zero in every game and step, yet move with the nominal: the LQ
     adjoint must still form their adjoints (else their gradients would be dropped)."""
+    from madg.solve import compiled_adjoint
     from madg.solve.compiled_adjoint import _moving
     from madg.solve.differentiable import differentiable_expansion
+
+    # masked: the cost blocks' masks from a moved nominal (as from 64 games); else whole
+    monkeypatch.setattr(compiled_adjoint, "MASKED_COSTS_FROM", 1 if masked else 10**9)
 
     game, x0 = crossing_benchmark_game(batch=3, horizon=4)
     b, n = x0.shape
@@ -140,6 +145,9 @@ def test_moving_entries_include_jacobian_entries_zero_at_the_nominal():
         else:
             assert not wanted[k].any(), k
     assert wanted["Q"].any() and wanted["l"].any() and not wanted["R"].any()
+    # at rest the two agents' proximity terms are zero (they are apart): only the masked
+    # path leaves their coupling out
+    assert bool(wanted["Q"].all()) != masked
 
 
 def test_masked_adjoint_writes_only_the_wanted_entries(rng):
@@ -160,3 +168,25 @@ def test_masked_adjoint_writes_only_the_wanted_entries(rng):
         np.testing.assert_array_equal(got[k][sel + (m,)], full[k][sel + (m,)], err_msg=k)
         assert not got[k][sel + (~m,)].any(), k
         assert full[k][sel + (~m,)].any(), k  # the negative control
+
+
+def test_the_masked_cost_adjoints_give_the_whole_gradient(monkeypatch):
+    # from 64 games only the cost entries in the masks are written: the gradient must be
+    # the one with every entry written
+    from madg.solve import compiled_adjoint
+
+    game, x0 = crossing_benchmark_game(batch=70, horizon=15, seed=4)
+    s = SolverSettings(tolerance=1e-10, max_iterations=200)
+    adj = AdjointSettings(tolerance=1e-12, iterations=100, policies=False)
+    out = {}
+    for start in (64, 10**9):
+        monkeypatch.setattr(compiled_adjoint, "MASKED_COSTS_FROM", start)
+        w = game.params[0]["weights"].clone().requires_grad_(True)
+        goal = game.params[1]["reference"].clone().requires_grad_(True)
+        x = x0.clone().requires_grad_(True)
+        g = game.with_params([{**game.params[0], "weights": w},
+                              {**game.params[1], "reference": goal}])
+        sol = solve_game_differentiable(g, x, s, adjoint=adj)
+        out[start] = torch.autograd.grad((sol.states[..., :2] ** 2).sum(), [w, goal, x])
+    for a, b in zip(out[64], out[10**9], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

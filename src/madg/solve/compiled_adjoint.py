@@ -16,6 +16,7 @@ from torch import Tensor
 
 from madg.game.game import Game
 from madg.solve.differentiable import (
+    _dynamics_jacobians,
     differentiable_expansion,
     shift_states,
 )
@@ -265,6 +266,12 @@ class _CompiledAdjoint:
                 for g, th in zip(grads, self.thetas, strict=True)]
 
 
+MASKED_COSTS_FROM = 64
+"""Games from which the cost blocks' masks are found (one more expansion, at a moved
+nominal of 16 games, ~9 ms): below, every entry of a block in the graph is written (the
+writes the masks save are then a few hundred microseconds)."""
+
+
 def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor, settings: SolverSettings
             ) -> tuple[tuple[np.ndarray, np.ndarray], dict[str, np.ndarray]]:
     """Masks of the LQ coefficients' entries whose adjoint the pull-back needs: those in
@@ -273,25 +280,34 @@ def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor, settings: SolverSettin
     surely: a Jacobian entry such as -v sin(heading) vanishes at heading 0 but not
     nearby; a proximity Hessian is zero while the agents are apart, and so is its
     derivative). Returns ((n, n), (n, M)) for A and B, and by cost field (Q (N, n, n),
-    l (N, n), R, H, r, Q_T, l_T) those of the cost blocks."""
+    l (N, n), R, H, r, Q_T, l_T) those of the cost blocks (below
+    :data:`MASKED_COSTS_FROM` games: all of a block in the graph)."""
     b = x.shape[0]
+    costs = b >= MASKED_COSTS_FROM
     with torch.no_grad():  # a few games' moved nominals (the models are the same for all)
         s = min(b, 16)
         gen = torch.Generator(device=x.device).manual_seed(0)
         dx = 0.1 * torch.randn(x[:s].shape, generator=gen, dtype=x.dtype, device=x.device)
         du = 0.1 * torch.randn(u[:s].shape, generator=gen, dtype=u.dtype, device=u.device)
-        moved, _ = differentiable_expansion(game.select(torch.arange(s, device=x.device)),
-                                            x[:s] + dx, u[:s] + du, settings)
+        if costs:
+            moved, _ = differentiable_expansion(game.select(torch.arange(s, device=x.device)),
+                                                x[:s] + dx, u[:s] + du, settings)
+            moved_fields = {k: getattr(moved, k) for k in _LQ_FIELDS}
+        else:
+            A2, B2 = _dynamics_jacobians(game, x[:s, :-1] + dx[:, :-1], u[:s] + du)
+            moved_fields = {"A": A2, "B": B2}
     out: dict[str, np.ndarray] = {}
-    for k in ("A", "B", "Q", "l", "R", "H", "r", "Q_T", "l_T"):
-        v, v2 = getattr(lq, k), getattr(moved, k)
+    for k in _LQ_FIELDS:
+        v = getattr(lq, k)
         lead = 1 if k in ("Q_T", "l_T") else 2  # the games' (and steps') axes
-        shape = v.shape[lead:]
+        shape = tuple(v.shape[lead:])
         if not v.requires_grad:
-            out[k] = np.zeros(tuple(shape), dtype=np.bool_)
-            continue
-        out[k] = ((v.detach() != 0).flatten(0, lead - 1).any(0)
-                  | (v2.detach() != 0).flatten(0, lead - 1).any(0)).numpy()
+            out[k] = np.zeros(shape, dtype=np.bool_)
+        elif k not in moved_fields:
+            out[k] = np.ones(shape, dtype=np.bool_)
+        else:
+            out[k] = ((v.detach() != 0).flatten(0, lead - 1).any(0)
+                      | (moved_fields[k].detach() != 0).flatten(0, lead - 1).any(0)).numpy()
     return (out.pop("A"), out.pop("B")), out
 
 
