@@ -266,7 +266,7 @@ def test_default_adjoint_tolerance_follows_the_solver_tolerance():
     from madg.solve import SolverSettings
 
     assert AdjointSettings().resolved(SolverSettings(tolerance=1e-3)).tolerance == \
-        pytest.approx(1e-4)
+        pytest.approx(1e-3)
     assert AdjointSettings().resolved(SolverSettings(tolerance=1e-14)).tolerance == 1e-12
     fixed = AdjointSettings(tolerance=1e-9)
     assert fixed.resolved(SolverSettings(tolerance=1e-3)) is fixed
@@ -275,7 +275,7 @@ def test_default_adjoint_tolerance_follows_the_solver_tolerance():
 def test_default_adjoint_is_as_accurate_as_a_tight_one_at_the_solver_tolerance():
     """At the default solver tolerance the equilibrium is only 1e-3 from its fixed point,
     so its gradient is that far from the exact one whatever the adjoint: the default
-    adjoint (a tenth of the solver's tolerance) matches a 1e-10 adjoint's error against the
+    adjoint (at the solver's tolerance) matches a 1e-10 adjoint's error against the
     exact gradient in fewer products; the one-step gradient (no adjoint) is measurably
     worse, the negative control."""
     from madg.solve import SolverSettings

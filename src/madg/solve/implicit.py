@@ -64,9 +64,11 @@ class AdjointSettings:
     tolerance: float | None = None
     """GMRES: stop a game when |g - (I - dF/dz)' w| <= tolerance |g| (2-norms);
     fixed point: when every game's update is below this, relative to its |g| (inf-norm).
-    None (default): a tenth of the solver's tolerance, at least 1e-12 (:meth:`resolved`):
-    the equilibrium itself is only that close to its fixed point, and a tighter adjoint
-    buys products, not accuracy."""
+    None (default): the solver's tolerance, at least 1e-12 (:meth:`resolved`): the
+    equilibrium itself is only that close to its fixed point, and a tighter adjoint buys
+    products, not accuracy (500 crossing games at solver tolerance 1e-3: the gradient
+    1.301e-3 from the exact one with an adjoint of 1e-4, 7 products; 1.318e-3 with 1e-3,
+    6 products)."""
     restart: int = 60
     """GMRES restarts every this many products (its basis: restart x B x dim z values)."""
     policies: bool = True
@@ -88,11 +90,11 @@ class AdjointSettings:
                             f"{self.tolerance}")
 
     def resolved(self, settings: SolverSettings) -> AdjointSettings:
-        """These settings with the tolerance set: the given one, or (None) a tenth of the
-        solver's tolerance, at least 1e-12."""
+        """These settings with the tolerance set: the given one, or (None) the solver's
+        tolerance, at least 1e-12."""
         if self.tolerance is not None:
             return self
-        return dataclasses.replace(self, tolerance=max(0.1 * settings.tolerance, 1e-12))
+        return dataclasses.replace(self, tolerance=max(settings.tolerance, 1e-12))
 
 
 def needs_gradient(game: Game, x0: Tensor) -> bool:
