@@ -34,6 +34,30 @@ from madg.solve.kernels.lq_step import (
 from madg.solve.kernels.runtime import parallel_kernel, thread_count
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _products_and_control_rows(
+    G: np.ndarray, Qc: np.ndarray, Vb: np.ndarray, Ct: np.ndarray, Ab: np.ndarray,
+    Bb: np.ndarray, a_ptr: np.ndarray, a_row: np.ndarray, b_ptr: np.ndarray,
+    b_row: np.ndarray, L: int,
+) -> None:
+    """For every agent i of a block (games innermost): G^i (n+1, D, L) = V^i W (the
+    values Vb (N, n+1, n+1, L), the sparse columns of A and B, as the forward step's) and
+    Qc^i (M, D, L), the control rows of Q^i = W'G^i + C^i (Ct (N, D, D, L): one step's
+    stage matrices)."""
+    N, n1, D = G.shape[0], G.shape[1], G.shape[2]
+    M = Qc.shape[1]
+    for i in range(N):
+        value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
+        for j in range(M):
+            for q in range(D):
+                for l in range(L):
+                    Qc[i, j, q, l] = Ct[i, n1 + j, q, l]
+                for e in range(b_ptr[j], b_ptr[j + 1]):
+                    k = b_row[e]
+                    for l in range(L):
+                        Qc[i, j, q, l] += Bb[k, j, l] * G[i, k, q, l]
+
+
 def _lq_adjoint_prepare_py(
     A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, V_all: np.ndarray,
     sol: np.ndarray, a_ptr: np.ndarray, a_row: np.ndarray, b_ptr: np.ndarray,
@@ -65,17 +89,7 @@ def _lq_adjoint_prepare_py(
         for t in range(T):
             gather_dynamics(Ab, Bb, Av[:, t], Bv[:, t], a_ptr, a_row, b_ptr, b_row, L)
             load_values(Vb, Vv[t + 1], L)
-            for i in range(N):
-                value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
-                # the control rows of Q^i = W' G + C
-                for j in range(M):
-                    for q in range(D):
-                        for l in range(L):
-                            Qc[i, j, q, l] = Cv[t, i, n1 + j, q, l]
-                        for e in range(b_ptr[j], b_ptr[j + 1]):
-                            k = b_row[e]
-                            for l in range(L):
-                                Qc[i, j, q, l] += Bb[k, j, l] * G[i, k, q, l]
+            _products_and_control_rows(G, Qc, Vb, Cv[t], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
             for m in range(M):
                 for q in range(n1):
                     for l in range(L):
@@ -180,19 +194,9 @@ def _lq_adjoint_lanes_py(
                         X[m, q, l] = Xv[t, m, q, l]
                         dX[m, q, l] = dsolv[l, t, m, q]
             load_values(Vb, V_all[t + 1, b0 : b0 + L], L)
-            for i in range(N):
-                # G = V W (sparse columns of A and B), as the forward step's, and the
-                # control rows of Q^i = W'G + C (formed here: read back from memory they
-                # cost more than they take to form)
-                value_times_dynamics(G[i], Vb[i], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
-                for j in range(M):
-                    for q in range(D):
-                        for l in range(L):
-                            Qc[i, j, q, l] = Cv[t, i, n1 + j, q, l]
-                        for e in range(b_ptr[j], b_ptr[j + 1]):
-                            k = b_row[e]
-                            for l in range(L):
-                                Qc[i, j, q, l] += Bb[k, j, l] * G[i, k, q, l]
+            # G = V W and the control rows of Q (formed again: read back from memory they
+            # cost more than they take to form)
+            _products_and_control_rows(G, Qc, Vb, Cv[t], Ab, Bb, a_ptr, a_row, b_ptr, b_row, L)
             for i in range(N):
                 for p in range(n1):
                     for q in range(n1):
