@@ -10,7 +10,10 @@ min |beta e_1 - H y| kept triangular by Givens rotations, whose last rotated ent
 residual norm; restarted every ``restart`` products. A game stops when its residual
 estimate is at most its ``atol``; from then on its basis vectors are zero and its
 Hessenberg columns the identity, so its solution no longer moves while the others go on
-(the product still runs on the whole batch).
+(the product still runs on the whole batch). A product may also return a payload, any
+other map linear and row-wise in v (here the pull-back to per-game parameters); the
+solution's payload is then combined from the basis vectors' with the solution's own
+coefficients, without a product of the solution.
 """
 
 from __future__ import annotations
