@@ -4,8 +4,10 @@ backward pass of the implicit gradient (:mod:`madg.solve.implicit`) on the CPU.
 The compiled LQ pass (:func:`madg.solve.kernels.lq_pass.lq_pass`, every step's values
 kept) records the homogeneous recursion of :func:`madg.solve.lq.solve_lq_game` (the one
 :func:`madg.solve.differentiable.solve_lq_autograd` writes for autograd);
-:func:`lq_adjoint_lanes` takes adjoints of the gains P and offsets a and returns those of
-the homogeneous stage matrices C_t, of the terminal values and of the dynamics (A_t, B_t),
+:class:`LQAdjoint` (prepared once per recursion, called once per set of seeds;
+:func:`lq_adjoint_lanes` for one set) takes adjoints of the gains P and offsets a and
+returns those of the homogeneous stage matrices C_t, of the terminal values and of the
+dynamics (A_t, B_t),
 what autograd through ``solve_lq_autograd`` gives (tests/solve/test_lq_adjoint.py
 compares them in float64). Per step, with
 W = [[A, 0, B], [0, 1, 0]] and agent i's Q^i = W'V^i_{t+1}W + C^i_t:
