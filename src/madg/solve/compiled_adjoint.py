@@ -132,6 +132,10 @@ class _CompiledAdjoint:
                     q[k] = v
             params.append(q)
         self.row_thetas = [rows.get(id(th), th) for th in self.thetas]
+        own = {id(v) for p in self.game.params for v in p.values()} - shared
+        self.separable = all(th is self.x0 or (id(th) in own and row.ndim >= 1
+                                               and row.shape[0] == b)
+                             for th, row in zip(self.thetas, self.row_thetas, strict=True))
         return self.game.with_params(params)
 
     def vjp(
@@ -206,14 +210,8 @@ class _CompiledAdjoint:
         """Whether row b of every row theta reaches game b only (x0, and private
         parameters with a row per game or expanded to one, not shared with a cost or
         dynamics): then a pull-back to them is row-wise in the seeds, as GMRES's payload
-        must be."""
-        b = self.shape[0]
-        params = {id(v) for p in self.game.params for v in p.values()}
-        shared = {id(t) for a in self.game.agents for m in (a.cost, a.dynamics)
-                  for t in _tensors(m)}
-        return all(th is self.x0 or (id(th) in params and id(th) not in shared
-                                     and row.ndim >= 1 and row.shape[0] == b)
-                   for th, row in zip(self.thetas, self.row_thetas, strict=True))
+        must be (found with :attr:`row_thetas`, :meth:`_rows_game`)."""
+        return self.separable
 
     def backward(self, gx: Tensor, gu: Tensor) -> list[Tensor | None]:
         b, T, n, M = self.shape
