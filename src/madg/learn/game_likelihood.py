@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from madg.learn.game_cost import GameCostNet
+from madg.solve.compiled_lq import compiled_lq_serves, solve_lq_compiled
 from madg.solve.differentiable import solve_lq_autograd
 from madg.solve.lq import LQGame, LQSolution, solve_lq_game
 
@@ -122,12 +123,13 @@ def _shifted(lq: LQGame, index: Tensor, mu: float) -> LQGame:
 
 
 def _solve(lq: LQGame, temperature: float) -> LQSolution:
-    """The LQ pass: written for autograd when a graph is needed (O(T) backward), else
-    the solver's (compiled where it serves)."""
+    """The LQ pass: where a graph is needed, the compiled pass with its compiled adjoint
+    on the CPU, else written for autograd (O(T) backward); without a graph the solver's
+    (compiled where it serves)."""
     if torch.is_grad_enabled() and any(
         v is not None and v.requires_grad for v in (lq.A, lq.B, lq.Q, lq.l, lq.R, lq.r,
                                                    lq.Q_T, lq.l_T)):
-        return solve_lq_autograd(lq)
+        return solve_lq_compiled(lq) if compiled_lq_serves(lq) else solve_lq_autograd(lq)
     return solve_lq_game(lq, temperature, check=False, keep_values=False, covariance=False)
 
 

@@ -15,14 +15,13 @@ import torch
 from torch import Tensor
 
 from madg.game.game import Game
+from madg.solve.compiled_lq import record_lq
 from madg.solve.differentiable import (
     _dynamics_jacobians,
     differentiable_expansion,
-    shift_states,
 )
 from madg.solve.ilq import GameSolution, SolverSettings
 from madg.solve.kernels.lq_adjoint import LQAdjoint, rollout_adjoint
-from madg.solve.kernels.lq_pass import lq_pass
 from madg.solve.krylov import AdjointStats, solve_adjoint, solve_adjoint_with_payload
 from madg.solve.lq import LQGame
 
@@ -309,53 +308,9 @@ def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor, settings: SolverSettin
     return (out.pop("A"), out.pop("B")), out
 
 
-def _stage_games_last(g: LQGame) -> Tensor:
-    """:func:`homogeneous_stage` of ``g`` laid out (T, N, D, D, b), games innermost (the
-    compiled LQ pass's layout), written block by block (no concatenation, no copy)."""
-    b, T, N, n, _ = g.Q.shape
-    M = g.R.shape[-1]
-    n1 = n + 1
-    Cs = g.Q.new_empty(T, N, n1 + M, n1 + M, b)
-    Cs[:, :, n, n, :] = 0.0
-    if g.H is None:
-        Cs[:, :, n1:, :n, :] = 0.0
-        Cs[:, :, :n, n1:, :] = 0.0
-    if g.r is None:
-        Cs[:, :, n1:, n, :] = 0.0
-        Cs[:, :, n, n1:, :] = 0.0
-
-    def put(rows: slice, cols: slice, v: Tensor) -> None:
-        Cs[:, :, rows, cols, :] = v.permute(1, 2, 3, 4, 0)
-
-    x, one, u = slice(0, n), slice(n, n1), slice(n1, n1 + M)
-    put(x, x, g.Q)
-    put(x, one, g.l.unsqueeze(-1))
-    put(one, x, g.l.unsqueeze(-2))
-    put(u, u, g.R)
-    if g.H is not None:
-        put(u, x, g.H)
-        put(x, u, g.H.mT)
-    if g.r is not None:
-        put(u, one, g.r.unsqueeze(-1))
-        put(one, u, g.r.unsqueeze(-2))
-    return Cs
-
-
 def _record(lq: LQGame, mu: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, Tensor] | None:
     """The compiled LQ pass of ``lq`` shifted by mu (:func:`shift_states`), every step's
     values kept: (C (T, N, D, D, b), [P a] (b, T, M, n+1), V_all (T+1, b, n+1, N, n+1),
     ok (b,)) as the adjoint kernel reads them; None where the kernel does not serve."""
-    g = lq if bool((mu == 0).all()) else shift_states(lq, mu)
-    A, Bm = g.A, g.B
-    b, T, n, _ = A.shape
-    N = g.num_agents
-    Cs = _stage_games_last(g)  # (T, N, D, D, b)
-    C = Cs.permute(4, 0, 1, 2, 3)  # lq_pass's own permutation of it is then free
-    VT = A.new_zeros(b, N, n + 1, n + 1)
-    VT[..., :n, :n], VT[..., :n, n], VT[..., n, :n] = g.Q_T, g.l_T, g.l_T
-    out = lq_pass(g, C, A.transpose(0, 1), Bm.transpose(0, 1), VT.transpose(1, 2).contiguous(),
-                  True)
-    if out is None:
-        return None
-    sol_t, _, _, ok, V_all = out
-    return Cs.numpy(), sol_t.transpose(0, 1).contiguous().numpy(), V_all.numpy(), ok
+    rec = record_lq(lq, mu)
+    return None if rec is None else (rec.C, rec.sol, rec.V_all, rec.ok)

@@ -35,6 +35,7 @@ import torch
 from torch import Tensor
 
 from madg.game.game import Game
+from madg.solve.compiled_lq import compiled_lq_serves, solve_lq_compiled
 from madg.solve.ilq import SolverSettings
 from madg.solve.lq import LQGame, LQSolution, homogeneous_stage, solve_lq_game
 from madg.solve.regularize import PSDClip, project_psd2
@@ -471,6 +472,12 @@ def solve_regularized(
     tau = settings.temperature if temperature is None else temperature
     if mu is None:
         mu = lq.A.new_full((b,), settings.state_regularization)
+        first = lq if bool((mu == 0).all()) else shift_states(lq, mu)
+        if _needs_graph(first) and compiled_lq_serves(first):
+            # the compiled solve is its own probe: a second solve only where it failed
+            sol = solve_lq_compiled(first)
+            if bool(sol.ok.all()):
+                return RegularizedLQ(solution=sol, shift=mu, ok=sol.ok)
         with torch.no_grad():
             plain = _detached(lq)
             probe = plain if bool((mu == 0).all()) else shift_states(plain, mu)
@@ -485,7 +492,8 @@ def solve_regularized(
                 ).ok
     shifted = lq if bool((mu == 0).all()) else shift_states(lq, mu)
     if _needs_graph(shifted):
-        sol = solve_lq_autograd(shifted)
+        sol = solve_lq_compiled(shifted) if compiled_lq_serves(shifted) else \
+            solve_lq_autograd(shifted)
     else:
         sol = solve_lq_game(shifted, tau, check=False, keep_values=False, covariance=False)
     return RegularizedLQ(solution=sol, shift=mu, ok=sol.ok)

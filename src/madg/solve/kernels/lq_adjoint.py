@@ -133,7 +133,8 @@ def _lq_adjoint_prepare_py(
 def _lq_adjoint_lanes_py(
     A: np.ndarray, Bm: np.ndarray, C: np.ndarray, owner: np.ndarray, V_all: np.ndarray,
     Si_all: np.ndarray, X_all: np.ndarray,
-    dsol: np.ndarray, a_ptr: np.ndarray, a_row: np.ndarray, b_ptr: np.ndarray,
+    dsol: np.ndarray, drows: np.ndarray, dV0: np.ndarray, seeded: bool,
+    a_ptr: np.ndarray, a_row: np.ndarray, b_ptr: np.ndarray,
     b_row: np.ndarray, ga_ptr: np.ndarray, ga_row: np.ndarray, gb_ptr: np.ndarray,
     gb_row: np.ndarray, mQ: np.ndarray, ml: np.ndarray, mR: np.ndarray, mH: np.ndarray,
     mr: np.ndarray, mQT: np.ndarray, mlT: np.ndarray, lanes: int, dQo: np.ndarray,
@@ -141,7 +142,10 @@ def _lq_adjoint_lanes_py(
     dHo: np.ndarray, dro: np.ndarray, dQT: np.ndarray, dlT: np.ndarray, dA: np.ndarray,
     dB: np.ndarray,
 ) -> None:
-    """The adjoint for seeds dsol (b, T, M, n+1) = [dP da]: writes the adjoints of the
+    """The adjoint for seeds dsol (b, T, M, n+1) = [dP da] (and, where ``seeded``,
+    drows (b, T, M, D), seeds of the control rows of the Q^i, rows_m = Q^{owner(m)}_{n+1+m,
+    :}, whose columns n and n+1.. are the control gradients y and the coupled matrix S, and
+    dV0 (b, N, n+1, n+1), seeds of the first step's values V^i_0): writes the adjoints of the
     stage blocks (dQo, dlo, dRo, dHo, dro: (N, b, T, ...), agent-major: one agent's
     block of them is contiguous, what the expansion's backward reads), of the terminal
     values (dQT, dlT: (N, b, ...)) and of the dynamics (dA (b, T, n, n), dB (b, T, n,
@@ -167,6 +171,7 @@ def _lq_adjoint_lanes_py(
         # views of the block's games: their indices are provably non-negative, which lets
         # the compiler drop negative-index handling and vectorize (as in .lq_pass)
         Av, Bv, dsolv = A[b0 : b0 + L], Bm[b0 : b0 + L], dsol[b0 : b0 + L]
+        drowsv, dV0v = drows[b0 : b0 + L], dV0[b0 : b0 + L]
         Cv = C[..., b0 : b0 + L]
         dAv, dBv = dA[b0 : b0 + L], dB[b0 : b0 + L]
         dQv, dlv, dRv = dQo[:, b0 : b0 + L], dlo[:, b0 : b0 + L], dRo[:, b0 : b0 + L]
@@ -188,6 +193,12 @@ def _lq_adjoint_lanes_py(
         Ab = np.zeros((n, n, L))
         Bb = np.zeros((n, M, L))
         acc = np.empty(L)
+        if seeded:
+            for i in range(N):
+                for p in range(n1):
+                    for q in range(n1):
+                        for l in range(L):
+                            dV[i, p, q, l] = dV0v[l, i, p, q]
         for t in range(T):
             gather_dynamics(Ab, Bb, Av[:, t], Bv[:, t], a_ptr, a_row, b_ptr, b_row, L)
             for m in range(M):
@@ -251,6 +262,10 @@ def _lq_adjoint_lanes_py(
                             acc[l] += dY[m, r, l] * X[q, r, l]
                     for l in range(L):
                         dQ[o, n1 + m, n1 + q, l] -= acc[l]
+                if seeded:  # the rows' own seeds (y and S)
+                    for q in range(D):
+                        for l in range(L):
+                            dQ[o, n1 + m, q, l] += drowsv[l, t, m, q]
             # the blocks of C ([[Q, l, H'], [l', 0, r'], [H, r, R]]), agent by agent and
             # game by game: each (agent, game)'s entries are contiguous in the outputs
             # (only the entries in the masks: the others stay as they are, zero)
@@ -414,15 +429,23 @@ class LQAdjoint:
                       np.moveaxis(v, 0, 1 if k in ("Q_T", "l_T") else 2)
                       for k, v in self.out.items()}
 
-    def __call__(self, dsol: np.ndarray) -> dict[str, np.ndarray]:
+    def __call__(self, dsol: np.ndarray, drows: np.ndarray | None = None,
+                 dV0: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Adjoints of the LQ game's fields (A, B, Q, l, R, H, r, Q_T, l_T, by name, in
         their shapes: (b, T, N, n, n) for Q, ...) for seeds dsol (b, T, M, n+1) =
-        [dP da]; the arrays are views of this object's (agent-major for the cost
+        [dP da] and, optionally, drows (b, T, M, D) of the control rows (y, S) and dV0
+        (b, N, n+1, n+1) of the first step's values (:func:`_lq_adjoint_lanes_py`; both
+        or neither); the arrays are views of this object's (agent-major for the cost
         blocks), overwritten by its next call."""
         out = self.out
+        seeded = drows is not None
+        if seeded != (dV0 is not None):
+            raise ValueError("drows and dV0 are given together or not at all")
+        if drows is None or dV0 is None:
+            drows = dV0 = np.zeros((1, 1, 1, 1))
         kernel = _adjoint_one_lane if self.one_lane else _adjoint_lanes
         kernel(self.A, self.Bm, self.C, self.owner, self.V_all, self.Si_all, self.X_all,
-               dsol, *self.a_cols, *self.b_cols,
+               dsol, drows, dV0, seeded, *self.a_cols, *self.b_cols,
                *self.moving_cols, *self.masks, self.lanes, out["Q"], out["l"], out["R"], out["H"],
                out["r"], out["Q_T"], out["l_T"], out["A"], out["B"],
                threads=1 if self.one_lane else thread_count())
