@@ -49,13 +49,13 @@ def test_the_full_study_has_two_data_seeds_and_the_curve_and_methods_select() ->
     assert full.data_seeds == 2 and full.curve_ks == FULL_CURVE_KS == (5, 10, 20, 30)
     default = StudySettings().resolved()
     assert default.data_seeds == 1 and default.curve_ks == () and default.trains_madg
-    # the learned game's restarts: 2 in the full study, 1 in the default one, and the
+    # the learned game's restarts: 2 in the full and the default study, and the
     # study's budget reaches the method (fit_method's settings)
     from madg.evaluate.study.methods import method_settings
 
-    assert full.game_restarts == 2 and default.game_restarts == 1
+    assert full.game_restarts == 2 and default.game_restarts == 2
     assert method_settings(full).game_restarts == 2
-    assert method_settings(default).game_restarts == 1
+    assert method_settings(default).game_restarts == 2
     chosen = StudySettings(methods=("forecaster", "oracle"), full=True).resolved()
     assert chosen.baselines == ("forecaster", "oracle") and not chosen.trains_madg
     assert StudySettings(methods=("madg_mean_embedding",)).resolved().baselines == ()

@@ -196,7 +196,8 @@ def test_restarts_train_independent_initialisations_and_keep_the_lowest_val_ade(
     from madg.learn.game_select import restart_seed, train_game_model
 
     data = goal_seeking(E=12, T=10, N=2, seed=4)
-    s = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, restarts=2)
+    s = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, restarts=2,
+                          restart_choice="val_ade")
     model, enc, sel = train_game_model(data, s, observed=4)
     assert enc is None and sel is not None
     assert set(sel.val_ade) == {"restart 0", "restart 1"}
@@ -209,6 +210,39 @@ def test_restarts_train_independent_initialisations_and_keep_the_lowest_val_ade(
     assert none is None and one.settings.seed == 0
 
 
+def test_restarts_by_training_nll_keep_the_lowest_and_train_one_encoder() -> None:
+    """restart_choice="nll" (the default): both restarts' costs trained, the one of lower
+    final training NLL kept (the plain training of its seed, bit for bit), and only its
+    encoder trained; the other's NLL is reported as dropped."""
+    from madg.learn.game_encoder import EncoderSettings
+    from madg.learn.game_select import final_nll, restart_seed, train_game_model
+
+    data = goal_seeking(E=24, T=10, N=2, seed=4)
+    s = GameTrainSettings(epochs=3, batch_size=4, hidden=8, embedding_dim=2, restarts=2)
+    assert s.restart_choice == "nll"
+    plain = [train_game_cost(data, dataclasses.replace(s, seed=restart_seed(0, r)))
+             for r in range(2)]
+    nlls = [final_nll(m) for m in plain]
+    assert nlls[0] != nlls[1]
+    best = int(nlls[1] < nlls[0])
+    logs: list[str] = []
+    enc = EncoderSettings(hidden=8, min_observed=3, max_observed=6, epochs=3,
+                          likelihood_epochs=0)
+    model, res, sel = train_game_model(data, s, enc, observed=4, log=logs.append)
+    assert sel is not None and res is not None and model.encoder is res.encoder
+    assert sel.chosen == f"restart {best}" and sel.restart == best
+    assert set(sel.val_ade) == {"restart 0", "restart 1"}
+    assert all(v is None for v in sel.val_ade.values())  # nothing scored on val
+    assert "training NLL" in sel.reason and f"restart {1 - best}" in sel.reason
+    torch.testing.assert_close(model.embeddings, plain[best].embeddings, rtol=0, atol=0)
+    assert sum("encoder" in line and "held-out" in line for line in logs) >= 1
+    assert not any(line.startswith("candidate") and "val ADE" in line for line in logs)
+    # the median of the last three epochs: one epoch's spike does not decide
+    spiky = dataclasses.replace(plain[0], history=[
+        dataclasses.replace(plain[0].history[-1], nll=v) for v in (0.5, 9.0, 0.6)])
+    assert final_nll(spiky) == 0.6
+
+
 def test_train_game_keeps_the_better_of_two_initialisations_by_default(tmp_path: Path,
                                                                        capsys) -> None:
     path = _data(tmp_path, "data.h5")
@@ -216,9 +250,9 @@ def test_train_game_keeps_the_better_of_two_initialisations_by_default(tmp_path:
     tiny = [a for a in TINY if a not in ("--restarts", "1")]
     assert main(["train-game", str(path), "--out", str(run), "--no-progress", *tiny]) == 0
     out = capsys.readouterr().out
-    assert "candidate restart 1: val ADE" in out and "kept: restart " in out
+    assert "candidate restart 1: training NLL" in out and "kept: training NLL" in out
     settings = json.loads((run / "settings.json").read_text())["settings"]["train"]
-    assert settings["restarts"] == 2
+    assert settings["restarts"] == 2 and settings["restart_choice"] == "nll"
 
 
 def test_candidates_are_scored_with_regression_encoders_and_only_the_kept_one_fine_tuned(
@@ -230,7 +264,8 @@ def test_candidates_are_scored_with_regression_encoders_and_only_the_kept_one_fi
     from madg.learn.game_select import train_game_model
 
     data = goal_seeking(E=24, T=10, N=2, seed=4)
-    s = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, restarts=2)
+    s = GameTrainSettings(epochs=1, batch_size=4, hidden=8, embedding_dim=2, restarts=2,
+                          restart_choice="val_ade")
     enc = EncoderSettings(hidden=8, min_observed=3, max_observed=6, epochs=5,
                           likelihood_epochs=2, likelihood_batch=8)
     model, res, sel = train_game_model(data, s, enc, observed=4)

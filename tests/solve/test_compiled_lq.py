@@ -110,7 +110,8 @@ def test_gradcheck_and_no_gradients_of_gradients(rng):
     assert torch.autograd.gradcheck(f, values, eps=1e-6, atol=1e-6)
     P = f(*values)[0]
     (g,) = torch.autograd.grad(P.sum(), values[4], create_graph=True)
-    with pytest.raises(RuntimeError, match="once_differentiable|differentiate|does not require grad"):
+    with pytest.raises(RuntimeError,
+                       match="once_differentiable|differentiate|does not require grad"):
         g.sum().backward()
 
 

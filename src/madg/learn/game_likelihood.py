@@ -3,10 +3,12 @@
 Reference note (inverse-games.md) Sec. 1: expand the game around the demonstration
 (x_bar, u_bar): the dynamics to first order (A_t, B_t), every agent's cost to second order
 (:meth:`madg.learn.game_cost.GameCostNet.expansion`, forward-mode derivatives of the
-networks), solve the LQ game once with the ECE recursion (madg's
-:func:`madg.solve.lq.solve_lq_game`, its torch pass, so gradients flow to the cost, the
-embeddings and a learned dynamics model), and score each agent's demonstrated control,
-du = 0, under its ECE Gaussian policy N(-a_t, Sigma_t), Sigma = tau (S^ii)^-1:
+networks), solve the LQ game once with the ECE recursion (madg's LQ recursion in the
+graph: on the CPU the compiled pass with its compiled adjoint,
+:func:`madg.solve.compiled_lq.solve_lq_compiled`, else autograd through its torch pass;
+so gradients flow to the cost, the embeddings and a learned dynamics model), and score
+each agent's demonstrated control, du = 0, under its ECE Gaussian policy
+N(-a_t, Sigma_t), Sigma = tau (S^ii)^-1:
 
     log p_{t,i} = -1/(2 tau) a' S^ii a + 1/2 log det S^ii - m/2 log(2 pi tau).
 

@@ -34,13 +34,20 @@ one ``"all"`` gives it, bit for bit). The fine-tuning is about half of a candida
 encoder time (44 s of 91 s on the crossing). On three sets the choice was the one of
 ``"all"`` (docs/game_cost.md).
 
-``restarts`` R > 1 trains R initialisations of each candidate the same way and keeps
-the lowest val ADE (one training run in five of the crossing ended in a worse optimum,
-test ADE 0.45 against 0.31-0.36, and its val ADE ranked it last: BENCHMARKS.md).
+``restarts`` R > 1 trains R initialisations of each candidate (one training run in five
+of the crossing ended in a worse optimum, test ADE 0.45 against 0.31-0.36: BENCHMARKS.md)
+and keeps one. ``restart_choice="nll"`` (the default) keeps the restart of lowest final
+training NLL (:func:`final_nll`), the objective the trainings minimise, so only the kept
+restart's encoder is trained: the worse optima end at a higher NLL (0.71-0.73 against
+0.59-0.63), and on the five pairs of seeds measured the NLL picked the run that val ADE
+picks, or one within 0.03 m of test ADE of it. ``"val_ade"`` trains each restart's
+encoder and keeps the lowest val ADE (twice the encoder time).
 """
 
 from __future__ import annotations
 
+import math
+import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
@@ -138,15 +145,26 @@ def train_game_model(
 ) -> tuple[GameModel, EncoderResult | None, CandidateSelection | None]:
     """Train the learned game on ``data``'s train split and (``encoder`` not None) its
     embedding encoder; once per candidate (the latent gauges where latent controls and
-    ``latent_gauge="auto"``, times ``settings.restarts`` initialisations), keeping the
-    lowest val ADE after ``observed`` steps. ``finetune="chosen"`` (the default) scores
+    ``latent_gauge="auto"``, times ``settings.restarts`` initialisations, the restarts
+    first reduced to one by their training NLL where ``restart_choice="nll"``), keeping
+    the lowest val ADE after ``observed`` steps. ``finetune="chosen"`` (the default) scores
     the candidates with their regression encoders and fine-tunes only the kept one's by
     the likelihood (its encoder is then the one ``"all"`` gives it, bit for bit);
     ``"all"`` fine-tunes every candidate's before scoring it. Returns the model, the
     encoder's result and the selection (None where there was nothing to choose)."""
 
-    def one(s: GameTrainSettings, tune: bool = True) -> tuple[GameModel, EncoderResult | None]:
-        model = train_game_cost(data, s, log=log, on_epoch=on_epoch, device=device)
+    def train(s: GameTrainSettings) -> GameModel:
+        return train_game_cost(data, s, log=log, on_epoch=on_epoch, device=device)
+
+    todo = candidates(data, settings)
+    trained: dict[str, GameModel] = {}  # the restarts kept by their training NLL
+    dropped: dict[str, float] = {}
+    if settings.restart_choice == "nll" and settings.restarts > 1:
+        todo, trained, dropped = _restarts_by_nll(todo, settings, train, log)
+
+    def one(s: GameTrainSettings, tune: bool = True,
+            label: str | None = None) -> tuple[GameModel, EncoderResult | None]:
+        model = trained[label] if label in trained else train(s)
         enc = None
         if encoder is not None:
             enc = train_embedding_encoder(model, data, encoder, log=log, device=device,
@@ -154,26 +172,34 @@ def train_game_model(
             model.encoder = enc.encoder
         return model, enc
 
-    todo = candidates(data, settings)
-    if len(todo) == 1:  # nothing to choose ("auto" means nothing here)
-        _, gauge, anchored, _ = todo[0]
+    if len(todo) == 1:  # nothing (more) to choose ("auto" means nothing here)
+        label, gauge, anchored, r = todo[0]
         model, enc = one(replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
-                                 anchored=anchored))
-        return model, enc, None
+                                 anchored=anchored, seed=restart_seed(settings.seed, r)),
+                         label=label)
+        if not dropped:
+            return model, enc, None
+        return model, enc, CandidateSelection(
+            label, {label: None, **{c: None for c in dropped}}, min(observed, data.horizon - 1),
+            _nll_reason(label, trained, dropped), gauge, r, anchored)
     k = min(observed, data.horizon - 1)
     if data.split_subset("val").num_episodes == 0 or data.horizon < 3:
         gauge = "physics" if any(g == "physics" for _, g, _, _ in todo) else todo[0][1]
+        plain = next((c for c, g, a, _ in todo if g == gauge and not a), None)
+        r = next((q for c, g, a, q in todo if c == plain), 0)
         model, enc = one(replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
-                                 anchored=False))
+                                 anchored=False, seed=restart_seed(settings.seed, r)),
+                         label=plain)
         return model, enc, CandidateSelection(gauge, {}, k, f"no val episodes to choose on: "
-                                              f"{gauge}, plain, restart 0", gauge, 0, False)
+                                              f"{gauge}, plain, restart {r}", gauge, r, False)
     results = {}
     for label, gauge, anchored, r in todo:
         if log:
-            log(f"candidate {label}: training (the lowest val ADE of {len(todo)} is kept)")
+            log(f"candidate {label}: {'scoring' if label in trained else 'training'} (the "
+                f"lowest val ADE of {len(todo)} is kept)")
         cand = replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
                        anchored=anchored, seed=restart_seed(settings.seed, r))
-        model, enc = one(cand, tune=finetune == "all")
+        model, enc = one(cand, tune=finetune == "all", label=label)
         ade = _val_ade(model, data, k)
         results[label] = (model, enc, ade, gauge, anchored, r)
         if log:
@@ -185,5 +211,53 @@ def train_game_model(
             log(f"candidate {chosen} kept: the encoder's likelihood fine-tuning")
         enc = finish_embedding_encoder(enc, model, log=log)
         model.encoder = enc.encoder
-    return model, enc, CandidateSelection(chosen, {c: v[2] for c, v in results.items()}, k,
-                                          "lower val ADE", gauge, r, anchored)
+    reason = "lower val ADE" + (f"; {_nll_reason(chosen, trained, dropped)}" if dropped else "")
+    return model, enc, CandidateSelection(
+        chosen, {**{c: v[2] for c, v in results.items()}, **{c: None for c in dropped}}, k,
+        reason, gauge, r, anchored)
+
+
+def final_nll(model: GameModel) -> float:
+    """A training's final NLL: the median of its last three epochs' mean NLLs (one
+    epoch's spike does not decide)."""
+    tail = [m.nll for m in model.history[-3:]]
+    return float(statistics.median(tail)) if tail else math.inf
+
+
+def _restarts_by_nll(
+    todo: list[tuple[str, str, bool, int]], settings: GameTrainSettings,
+    train: Callable[[GameTrainSettings], GameModel], log: Callable[[str], None] | None,
+) -> tuple[list[tuple[str, str, bool, int]], dict[str, GameModel], dict[str, float]]:
+    """The restarts of each (gauge, anchoring) trained, the one of lowest
+    :func:`final_nll` kept: (the candidates left, one per (gauge, anchoring), their
+    trained models by label, the dropped restarts' NLLs by label)."""
+    groups: dict[tuple[str, bool], list[tuple[str, str, bool, int]]] = {}
+    for c in todo:
+        groups.setdefault((c[1], c[2]), []).append(c)
+    left, kept, dropped = [], {}, {}
+    for (gauge, anchored), group in groups.items():
+        runs = []
+        for label, _, _, r in group:
+            if log:
+                log(f"candidate {label}: training (the lowest training NLL of {len(group)} "
+                    "restarts is kept)")
+            m = train(replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
+                              anchored=anchored, seed=restart_seed(settings.seed, r)))
+            runs.append((final_nll(m), label, m))
+            if log:
+                log(f"candidate {label}: training NLL {runs[-1][0]:.4f}")
+        best = min(range(len(runs)), key=lambda j: runs[j][0])
+        left.append(group[best])
+        kept[runs[best][1]] = runs[best][2]
+        dropped.update({lab: v for j, (v, lab, _) in enumerate(runs) if j != best})
+        dropped_here = [f"{lab} {v:.4f}" for j, (v, lab, _) in enumerate(runs) if j != best]
+        if log:
+            log(f"candidate {runs[best][1]} kept: training NLL {runs[best][0]:.4f} "
+                f"(dropped: {', '.join(dropped_here)})")
+    return left, kept, dropped
+
+
+def _nll_reason(label: str, kept: dict[str, GameModel], dropped: dict[str, float]) -> str:
+    nlls = ", ".join(f"{c} {v:.4f}" for c, v in dropped.items())
+    own = f"{final_nll(kept[label]):.4f}" if label in kept else "?"
+    return f"restarts by lower training NLL ({label} {own}; dropped {nlls})"

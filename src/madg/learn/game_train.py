@@ -126,8 +126,11 @@ class GameTrainSettings:
     one call of :func:`train_game_cost` takes it as "physics")."""
     restarts: int = 2
     """Initialisations (seeds seed + 100003 r) trained by :func:`madg.learn.game_select.
-    train_game_model`, the lowest val ADE kept. 2: crossing test ADE 0.331 +- 0.026 over 5
-    seeds against 0.352 +- 0.057 with 1 (BENCHMARKS.md). The study sets its own."""
+    train_game_model`, one kept by ``restart_choice``. 2: crossing test ADE 0.331 +- 0.026
+    over 5 seeds against 0.352 +- 0.057 with 1 (BENCHMARKS.md). The study sets its own."""
+    restart_choice: Literal["nll", "val_ade"] = "nll"
+    """"nll": the restart of lowest training NLL (median of its last 3 epochs' means; no
+    encoder per restart); "val_ade": each restart's encoder trained, lowest val ADE."""
     control_noise: float = 0.0
     """The demonstrated controls are scored as observed with Gaussian noise of this std,
     a fraction of the training controls' std (0: the plain equilibrium likelihood). It

@@ -10,8 +10,8 @@ own-control Hessians S^ii, control gradients y and the first step's values (Z, z
 differentiable in every field of the LQ game (A, B, Q, l, R, H, r, Q_T, l_T), in float64
 whatever the game's dtype (float32 games are solved in float64 and their results and
 gradients cast back). Q, R and Q_T are symmetric in every LQ game: their gradients are
-the symmetric parts (what any symmetric perturbation sees). The equilibrium likelihood of the learned game's training
-(:mod:`madg.learn.game_likelihood`), the policies of
+the symmetric parts (what any symmetric perturbation sees). The equilibrium likelihood
+of the learned game's training (:mod:`madg.learn.game_likelihood`), the policies of
 :func:`madg.solve.implicit.solve_game_differentiable` and the likelihood of
 :mod:`madg.solve.likelihood` take it where the kernels serve (CPU; first derivatives:
 gradients of gradients go through the torch recursion).

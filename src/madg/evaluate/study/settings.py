@@ -138,12 +138,14 @@ class StudySettings:
     ``full``: 40; crossing val split, k = 10: 1 x 32 ADE 0.291, 4 x 20 0.310)."""
     game_epochs: int = 30
     """Training epochs of the learned game cost (GameTrainSettings.epochs)."""
-    game_restarts: int = 1
-    """Initialisations of each learned-game training, the lowest val ADE kept
-    (GameTrainSettings.restarts; ``full``: at least 2, whose 5-seed test ADE on the
-    crossing is 0.331 +- 0.026 against one's 0.352 +- 0.057, BENCHMARKS.md). The
-    default study keeps 1: its seeds 0 and 1 give the same learned-game ADE (0.321)
-    either way, and 2 take its fresh-clone time from 5 min 54 s to 8 min 48 s."""
+    game_restarts: int = 2
+    """Initialisations of each learned-game training, the lowest training NLL kept
+    (GameTrainSettings.restarts and restart_choice; the 5-seed test ADE on the crossing
+    was 0.331 +- 0.026 with 2 against 0.352 +- 0.057 with 1, BENCHMARKS.md). 2 since the
+    nineteenth session: with one, the study's learned-game figure is one draw of a
+    training with bad optima (seed 1 ended at NLL 0.818 and test ADE ~0.48 once the LQ
+    solve's rounding changed), and by NLL the second restart costs its cost training
+    only (~60 s a job), not a second encoder."""
     full: bool = False
     """The whole study: at least 5 seeds, every ablation and method, the inverse game at
     full settings, the curve against k (5, 10, 20, 30) for every method."""
