@@ -145,3 +145,18 @@ def test_the_learned_games_likelihood_gradient_is_the_torch_recursions(rng, monk
         else:
             torch.testing.assert_close(h, w, rtol=1e-9, atol=1e-10)
     assert np.isfinite(out[""][0].numpy()).all()
+
+
+def test_writing_into_an_output_leaves_the_gradient_alone(rng):
+    # the outputs are copies, not views of what the backward reads
+    lq = _random_lq(rng, b=3, n=4, dims=(1, 2))
+    R = lq.R.clone().requires_grad_(True)
+    g = LQGame.trusted(control_dims=lq.control_dims, R=R,
+                       **{k: getattr(lq, k) for k in FIELDS if k != "R"})
+    (want,) = torch.autograd.grad(solve_lq_compiled(g).a.sum(), R)
+    sol = solve_lq_compiled(g)
+    loss = sol.a.sum()
+    with torch.no_grad():
+        sol.P.mul_(100.0)  # an output the loss does not use, written in place
+    (got,) = torch.autograd.grad(loss, R)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)

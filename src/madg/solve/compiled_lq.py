@@ -137,7 +137,9 @@ class _CompiledLQ(torch.autograd.Function):
         ctx.dtypes = [None if v is None else v.dtype for v in values]
         ctx.mark_non_differentiable(rec.ok)
         ctx.set_materialize_grads(False)
-        cast = (lambda t: t.to(dtype)) if dtype != torch.float64 else (lambda t: t)
+        # copies (not views of the recording the backward reads: a caller's in-place
+        # write to an output must not change the gradient)
+        cast = (lambda t: t.to(dtype)) if dtype != torch.float64 else (lambda t: t.clone())
         return (cast(sol[..., :n]), cast(sol[..., n]), cast(rec.own), cast(rec.y),
                 cast(V0[:, None, :, :n, :n]), cast(V0[:, None, :, :n, n]), rec.ok)
 
