@@ -10,7 +10,7 @@ import torch
 
 from madg.solve import SolverSettings
 from madg.solve.benchmark import crossing_benchmark_game
-from madg.solve.compiled_adjoint import _record
+from madg.solve.compiled_lq import record_lq
 from madg.solve.differentiable import shift_states, solve_lq_autograd
 from madg.solve.implicit import AdjointSettings, solve_game_differentiable
 from madg.solve.kernels.lq_adjoint import LQAdjoint, lq_adjoint_lanes
@@ -43,9 +43,9 @@ def test_record_and_adjoint_match_autograd(rng, mu, b, n, dims):
     controls in two agents: a second shape; one and two games: the one-lane build.)"""
     lq = _random_lq(rng, b=b, n=n, dims=dims)
     b, T, n = lq.A.shape[:3]
-    rec = _record(lq, torch.full((b,), mu, dtype=torch.float64))
+    rec = record_lq(lq, torch.full((b,), mu, dtype=torch.float64))
     assert rec is not None
-    C, X, V_all, ok = rec
+    C, X, V_all, ok = rec.C, rec.sol, rec.V_all, rec.ok
     assert bool(ok.all())
     owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
     leaves = {k: getattr(lq, k).clone().requires_grad_(True)
@@ -75,7 +75,9 @@ def test_one_lane_adjoint_equals_the_blocked_one(rng):
     # One or two games take the one-lane build of the adjoint: each game's adjoints must
     # be bitwise those it gets in a block of five.
     lq = _random_lq(rng, b=5, n=6, dims=(2, 3))
-    C, X, V_all, _ = _record(lq, torch.zeros(5, dtype=torch.float64))
+    rec = record_lq(lq, torch.zeros(5, dtype=torch.float64))
+    assert rec is not None
+    C, X, V_all = rec.C, rec.sol, rec.V_all
     owner = np.repeat(np.arange(2), (2, 3)).astype(np.int64)
     seeds = rng.standard_normal(X.shape)
     block = lq_adjoint_lanes(lq.A.numpy(), lq.B.numpy(), C, owner, V_all, X, seeds)
@@ -153,7 +155,9 @@ def test_moving_entries_include_jacobian_entries_zero_at_the_nominal(monkeypatch
 def test_masked_adjoint_writes_only_the_wanted_entries(rng):
     # entries outside the masks come back zero, those inside as without masks
     lq = _random_lq(rng, b=5, n=6, dims=(2, 3))
-    C, X, V_all, _ = _record(lq, torch.zeros(5, dtype=torch.float64))
+    rec = record_lq(lq, torch.zeros(5, dtype=torch.float64))
+    assert rec is not None
+    C, X, V_all = rec.C, rec.sol, rec.V_all
     owner = np.repeat(np.arange(2), (2, 3)).astype(np.int64)
     seeds = rng.standard_normal(X.shape)
     full = {k: v.copy() for k, v in LQAdjoint(lq.A.numpy(), lq.B.numpy(), C, owner, V_all,

@@ -249,15 +249,14 @@ def _restarts_by_nll(
         best = min(range(len(runs)), key=lambda j: runs[j][0])
         left.append(group[best])
         kept[runs[best][1]] = runs[best][2]
-        dropped.update({lab: v for j, (v, lab, _) in enumerate(runs) if j != best})
-        dropped_here = [f"{lab} {v:.4f}" for j, (v, lab, _) in enumerate(runs) if j != best]
+        here = {lab: v for j, (v, lab, _) in enumerate(runs) if j != best}
+        dropped.update(here)
         if log:
             log(f"candidate {runs[best][1]} kept: training NLL {runs[best][0]:.4f} "
-                f"(dropped: {', '.join(dropped_here)})")
+                f"(dropped: {', '.join(f'{c} {v:.4f}' for c, v in here.items())})")
     return left, kept, dropped
 
 
 def _nll_reason(label: str, kept: dict[str, GameModel], dropped: dict[str, float]) -> str:
     nlls = ", ".join(f"{c} {v:.4f}" for c, v in dropped.items())
-    own = f"{final_nll(kept[label]):.4f}" if label in kept else "?"
-    return f"restarts by lower training NLL ({label} {own}; dropped {nlls})"
+    return f"restarts by lower training NLL ({label} {final_nll(kept[label]):.4f}; dropped {nlls})"

@@ -89,16 +89,16 @@ class _CompiledAdjoint:
         base = LQGame.trusted(control_dims=lq.control_dims, **plain)
         s = self.settings
         mu = torch.full((b,), s.state_regularization, dtype=torch.float64)
-        rec = _record(base, mu)
+        rec = record_lq(base, mu)
         for _ in range(s.max_regularization_increases):  # the solver's shift rule
-            if rec is None or bool(rec[3].all()):
+            if rec is None or bool(rec.ok.all()):
                 break
-            mu = torch.where(rec[3], mu, torch.clamp(mu * 10.0, min=1e-3))
-            rec = _record(base, mu)
+            mu = torch.where(rec.ok, mu, torch.clamp(mu * 10.0, min=1e-3))
+            rec = record_lq(base, mu)
         if rec is None:
             raise RuntimeError("the compiled LQ pass did not serve the adjoint's LQ game")
-        C, X, V_all, ok = rec
-        self.C_np, self.X, self.V_all = C, X, V_all
+        X, ok = rec.sol, rec.ok
+        self.C_np, self.X, self.V_all = rec.C, X, rec.V_all
         self.A_np, self.B_np = plain["A"].contiguous().numpy(), plain["B"].contiguous().numpy()
         self.owner = np.repeat(np.arange(len(lq.control_dims)), lq.control_dims).astype(np.int64)
         ok = ok.clone()
@@ -307,10 +307,3 @@ def _moving(game: Game, lq: LQGame, x: Tensor, u: Tensor, settings: SolverSettin
                       | (moved_fields[k].detach() != 0).flatten(0, lead - 1).any(0)).numpy()
     return (out.pop("A"), out.pop("B")), out
 
-
-def _record(lq: LQGame, mu: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, Tensor] | None:
-    """The compiled LQ pass of ``lq`` shifted by mu (:func:`shift_states`), every step's
-    values kept: (C (T, N, D, D, b), [P a] (b, T, M, n+1), V_all (T+1, b, n+1, N, n+1),
-    ok (b,)) as the adjoint kernel reads them; None where the kernel does not serve."""
-    rec = record_lq(lq, mu)
-    return None if rec is None else (rec.C, rec.sol, rec.V_all, rec.ok)

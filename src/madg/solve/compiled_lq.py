@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from madg.solve.kernels.lq_adjoint import LQAdjoint
+from madg.solve.kernels.lq_adjoint import LQAdjoint, cost_block_shapes
 from madg.solve.kernels.lq_pass import lq_pass
 from madg.solve.kernels.runtime import kernel_available
 from madg.solve.lq import LQGame, LQSolution
@@ -175,9 +175,8 @@ class _CompiledLQ(torch.autograd.Function):
                 V[..., :n, n] = dzeta[:, 0].to(f64)
             drows, dV0 = rows.numpy(), V.numpy()
         need = dict(zip(_FIELDS, ctx.needs_input_grad[1:], strict=True))
-        shapes = {"Q": (N, n, n), "l": (N, n), "R": (N, M, M), "H": (N, M, n), "r": (N, M),
-                  "Q_T": (N, n, n), "l_T": (N, n)}
-        wanted = {k: np.full(sh, need[k], dtype=np.bool_) for k, sh in shapes.items()}
+        wanted = {k: np.full(sh, need[k], dtype=np.bool_)
+                  for k, sh in cost_block_shapes(N, n, M).items()}
         moving = (np.full((n, n), need["A"], dtype=np.bool_),
                   np.full((n, M), need["B"], dtype=np.bool_))
         adj = LQAdjoint(g.A.numpy(), g.B.numpy(), rec.C, owner, rec.V_all, rec.sol,

@@ -369,6 +369,13 @@ _adjoint_one_lane = parallel_kernel(one_lane_copy(_lq_adjoint_lanes_py))
 """The adjoint in blocks of one game (:data:`.lq_step.ONE_LANE`), for one or two games."""
 
 
+def cost_block_shapes(N: int, n: int, M: int) -> dict[str, tuple[int, ...]]:
+    """The per-step (per-game) shapes of the cost blocks' adjoints, by LQ field: what
+    :class:`LQAdjoint`'s ``wanted`` masks have."""
+    return {"Q": (N, n, n), "l": (N, n), "R": (N, M, M), "H": (N, M, n), "r": (N, M),
+            "Q_T": (N, n, n), "l_T": (N, n)}
+
+
 class LQAdjoint:
     """The adjoint of one recorded LQ recursion, prepared for many seeds: what no seed
     changes (:func:`_lq_adjoint_prepare_py`) is computed once here, and each call runs
@@ -401,8 +408,7 @@ class LQAdjoint:
         if moving is None:
             moving = (np.ones((n, n), dtype=np.bool_), np.ones((n, M), dtype=np.bool_))
         self.moving_cols = (*sparse_columns(moving[0]), *sparse_columns(moving[1]))
-        shapes = {"Q": (N, n, n), "l": (N, n), "R": (N, M, M), "H": (N, M, n), "r": (N, M),
-                  "Q_T": (N, n, n), "l_T": (N, n)}
+        shapes = cost_block_shapes(N, n, M)
         wanted = wanted or {}
         self.masks = tuple(np.ascontiguousarray(wanted[k], dtype=np.bool_) if k in wanted
                            else np.ones(sh, dtype=np.bool_) for k, sh in shapes.items())
