@@ -5,7 +5,26 @@ cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
-.venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev]"
+pip_install() { .venv/bin/python -m pip install -q --disable-pip-version-check "$@"; }
+# uv installs the same pins as pip in ~13 s instead of ~60 s on a fresh machine (it
+# fetches and unpacks in parallel). It does not read pip's configuration, so pip's
+# find-links (where this machine keeps its CPU build of torch) are passed on. pip is
+# the fallback wherever uv cannot be had or fails; MADG_SETUP_PIP=1 forces it.
+UV=uv==0.13.15
+if [ "${MADG_SETUP_PIP:-0}" != 1 ] && pip_install "$UV" 2>/dev/null; then
+  links=${PIP_FIND_LINKS:-$(.venv/bin/python -m pip config get global.find-links 2>/dev/null || true)}
+  if ! .venv/bin/uv pip install -q --python .venv/bin/python ${links:+--find-links "$links"} \
+      -r requirements.txt -e ".[dev]"; then
+    echo "setup: uv failed; installing with pip" >&2
+    pip_install -r requirements.txt
+    pip_install -e ".[dev]"
+  fi
+else
+  pip_install -r requirements.txt
+  pip_install -e ".[dev]"
+fi
+# The pinned torch must be the build that was asked for (a CUDA wheel of several GB
+# where the machine's CPU build was not found says so here, not in a test).
+.venv/bin/python -c "import torch, madg; print(f'setup: torch {torch.__version__}, madg installed')"
 # Compile the solver's CPU kernels now (numba caches them), not inside the first command.
 .venv/bin/madg warmup
