@@ -91,9 +91,10 @@ def test_ablations_train_at_a_matched_budget() -> None:
     control, n = ablation_config(base, ABLATIONS["all_terms"][1], 400)
     assert n is None and control == base
     small, n = ablation_config(base, ABLATIONS["episodes_100"][1], 400)
-    assert n == 100 and (small.epochs, small.patience) == (32, 32)  # same gradient steps
+    # same gradient steps, validated at the same ones
+    assert n == 100 and (small.epochs, small.patience, small.val_every) == (32, 32, 4)
     big, _ = ablation_config(base, ABLATIONS["episodes_2000"][1], 400)
-    assert big.epochs == 2
+    assert big.epochs == 2 and big.val_every == 1
     no_cost, _ = ablation_config(base, ABLATIONS["no_cost"][1], 400)
     assert no_cost.loss.ece == 0 and no_cost.loss.entropy == 0 and no_cost.epochs == 8
 

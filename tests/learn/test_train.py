@@ -76,6 +76,35 @@ def test_same_seed_same_numbers_and_another_seed_other_numbers(data: Dataset) ->
     assert _strip(a.history) != _strip(c.history)
 
 
+def test_validating_every_few_epochs_leaves_training_alone(data: Dataset,
+                                                          tmp_path: Path) -> None:
+    """val_every: the same training trajectory (validation draws no randomness), the
+    validation columns on epochs 2, 4 and the last only, the best epoch one of them,
+    patience counted in epochs; the metrics CSV and the loss figure take the gaps."""
+    from madg.plotting.learn import plot_losses
+
+    cfg = replace(TINY, epochs=5)
+    every = train(data, cfg)
+    some = train(data, replace(cfg, val_every=2), tmp_path / "run")
+    trained = [{k: v for k, v in r.items() if k.startswith("train_") and "seconds" not in k}
+               for r in every.history]
+    assert trained == [{k: v for k, v in r.items() if k.startswith("train_")
+                        and "seconds" not in k} for r in some.history]
+    assert [("val_ade" in r) for r in some.history] == [False, True, False, True, True]
+    for r, full in zip(some.history, every.history, strict=True):
+        if "val_ade" in r:
+            assert r["val_ade"] == full["val_ade"]
+    assert some.best_epoch in (2, 4, 5)
+    rows = read_metrics_csv(tmp_path / "run" / "metrics.csv")
+    assert math.isnan(rows[0]["val_ade"]) and math.isfinite(rows[1]["val_ade"])
+    assert plot_losses(rows, tmp_path / "losses.png").stat().st_size > 0
+    # patience in epochs: no improvement can be waited out for fewer than 4 epochs
+    patient = train(data, replace(cfg, epochs=12, val_every=2, patience=4, min_delta=10.0))
+    assert patient.best_epoch == 2 and patient.epochs == 6
+    with pytest.raises(MadgError, match="val_every"):
+        replace(cfg, val_every=0)
+
+
 def test_checkpoints_and_resume_give_an_identical_continuation(data: Dataset,
                                                                tmp_path: Path) -> None:
     cfg = replace(TINY, epochs=4)

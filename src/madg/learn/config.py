@@ -272,6 +272,11 @@ class TrainConfig:
     """Validation protocol: steps k of each validation episode observed; the embeddings
     of agents not seen in training are fitted on them, the losses and the rollout
     error (val_ade, val_fde) are measured on the rest."""
+    val_every: int = 1
+    """Validate every this many epochs (and after the last); patience still counts
+    epochs. The study's data-size variants, whose epochs are scaled up to match the
+    gradient steps of the full data, validate as often in gradient steps as the full
+    run (validation costs as much on any training size)."""
     val_adapt_steps: int = 50
     """Adam steps fitting the validation embeddings each epoch (from the mean embedding,
     as for new agents at test time)."""
@@ -299,6 +304,8 @@ class TrainConfig:
             raise MadgError(f"lr must be > 0, got {self.lr}")
         if self.val_observed < 1:
             raise MadgError(f"val_observed must be >= 1, got {self.val_observed}")
+        if self.val_every < 1:
+            raise MadgError(f"val_every must be >= 1, got {self.val_every}")
         if self.patience < 0 or self.val_adapt_steps < 0 or self.grad_clip < 0:
             raise MadgError("patience, val_adapt_steps and grad_clip must be >= 0")
 

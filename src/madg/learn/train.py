@@ -410,27 +410,30 @@ def _train(data: Dataset, config: TrainConfig, run_dir: Path | None, resume: boo
             row: dict[str, float] = {"epoch": float(epoch + 1), "lr": lr}
             row.update({f"train_{k}": float(v) for k, v in zip(keys, vec, strict=True)})
             model.eval()
-            val, val_emb = validate(model, ep_val, initial_embeddings(model, ep_val.slots), config)
-            row.update({f"val_{k}": v for k, v in val.items()})
+            validated = (epoch + 1) % config.val_every == 0 or epoch + 1 == config.epochs
+            if validated:
+                val, val_emb = validate(model, ep_val, initial_embeddings(model, ep_val.slots),
+                                        config)
+                row.update({f"val_{k}": v for k, v in val.items()})
             row["train_seconds"] = t_pass
             row["seconds"] = time.perf_counter() - t_epoch
-            if metric not in row:
+            if validated and metric not in row:
                 raise MadgError(f"early_stopping_metric {metric!r} is not a metric; "
                                 f"choose from {', '.join(c for c in row if c.startswith('val_'))}")
-            if not math.isfinite(row[metric]):
+            if validated and not math.isfinite(row[metric]):
                 raise NonFiniteError(f"validation metric {metric} is not finite at epoch "
                                      f"{epoch + 1}; training stopped"
                                      + (f", the last good checkpoint is kept in {run_dir}"
                                         if run_dir is not None else ""))
             history.append(row)
-            if _improved(row[metric], best_value, config.min_delta):
+            if validated and _improved(row[metric], best_value, config.min_delta):
                 best_value, best_epoch, bad_epochs = row[metric], epoch + 1, 0
                 best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
                 best_val_emb = val_emb
                 if run_dir is not None and info.is_main:
                     save_checkpoint(run_dir / "best.pt", state(epoch + 1))
-            else:
-                bad_epochs += 1
+            elif validated:  # patience counts epochs (since the best), validated or not
+                bad_epochs = epoch + 1 - best_epoch
             if run_dir is not None and info.is_main:
                 save_checkpoint(run_dir / "last.pt", state(epoch + 1))
                 write_metrics_csv(run_dir / METRICS_FILE, history)

@@ -41,8 +41,10 @@ def plot_losses(history: Sequence[dict[str, float]], path: Path, title: str = ""
     if not history:
         raise DataError("no epochs to plot (empty metrics)")
     epochs = [r["epoch"] for r in history]
+    # Validation columns may be absent from some epochs (TrainConfig.val_every).
+    present = {c for r in history for c in r}
     panels = [(k, lab) for k, lab in _PANELS
-              if f"train_{k}" in history[0] or f"val_{k}" in history[0]]
+              if f"train_{k}" in present or f"val_{k}" in present]
     cols = 4
     rows = math.ceil(len(panels) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False)
@@ -50,11 +52,13 @@ def plot_losses(history: Sequence[dict[str, float]], path: Path, title: str = ""
         positive = True
         for split, style in (("train", "-"), ("val", "--")):
             col = f"{split}_{key}"
-            if col not in history[0]:
+            if col not in present:
                 continue
-            ys = [r.get(col, math.nan) for r in history]
+            kept = [(e, r[col]) for e, r in zip(epochs, history, strict=True)
+                    if not math.isnan(r.get(col, math.nan))]  # (a CSV's blanks read as NaN)
+            xs, ys = [e for e, _ in kept], [y for _, y in kept]
             positive &= all(y > 0 for y in ys if math.isfinite(y))
-            ax.plot(epochs, ys, style, label=split, lw=1.5)
+            ax.plot(xs, ys, style, label=split, lw=1.5)
         if positive:
             ax.set_yscale("log")
         ax.set_title(label, fontsize=10)

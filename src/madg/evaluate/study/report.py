@@ -208,8 +208,9 @@ def _ablation_lines(s: StudySettings, res: Results) -> list[str]:
                      f"{_fmt(res.summary(m, 'adaptation_gain'))} |")
     lines += ["", f"Matched budget: every variant, the all-terms control included, trains "
               f"for at most {s.ablation_epochs} epochs with the same patience (madg's main "
-              f"model: {s.epochs}); the data-size variants scale epochs and patience by "
-              "the study's training episodes / theirs, the same number of gradient steps. "
+              f"model: {s.epochs}); the data-size variants scale epochs, patience and the "
+              "validation interval by the study's training episodes / theirs, the same "
+              "number of gradient steps, validated at the same ones. "
               "Compare a variant with all_terms (better = lower ADE than the control)."]
     return lines
 

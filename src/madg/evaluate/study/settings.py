@@ -108,8 +108,9 @@ class StudySettings:
     ablations: tuple[str, ...] = DEFAULT_ABLATIONS
     """Ablation variants (names in madg.evaluate.study.ABLATIONS; ``full``: all). Every
     variant trains for ``ablation_epochs`` with the main runs' patience; the data-size
-    variants scale epochs and patience by 400 / their training episodes, so that every
-    variant takes the same number of gradient steps."""
+    variants scale epochs, patience and the validation interval by 400 / their training
+    episodes, so that every variant takes the same number of gradient steps and is
+    validated at the same ones."""
     adapt_steps: int = 150
     """Adam steps fitting a held-out agent's embedding."""
     adaptation_ks: tuple[int, ...] = (2, 5, 10, 20, 30)
@@ -379,15 +380,17 @@ DEFAULT_TRAIN = 400
 def ablation_config(cfg: Any, overrides: Mapping[str, Any], full_train: int = DEFAULT_TRAIN
                     ) -> tuple[Any, int | None]:
     """An ablation's training configuration and its number of training episodes (None:
-    the study's); a data-size variant's epochs and patience are scaled by
-    ``full_train`` / its episodes (the same number of gradient steps)."""
+    the study's); a data-size variant's epochs, patience and validation interval
+    (``val_every``) are scaled by ``full_train`` / its episodes (the same gradient steps,
+    validated at the same ones)."""
     from madg.learn.config import merge
 
     n_train = overrides.get("train_episodes")
     if n_train:  # matched gradient steps: epochs (and patience) x 400 / n_train
         scale = max(1, full_train) / int(n_train)
         cfg = replace(cfg, epochs=max(1, round(cfg.epochs * scale)),
-                      patience=max(1, round(cfg.patience * scale)) if cfg.patience else 0)
+                      patience=max(1, round(cfg.patience * scale)) if cfg.patience else 0,
+                      val_every=max(1, round(cfg.val_every * scale)))
     # Data-set overrides (training episodes, agents) are the study's business.
     rest = {k: v for k, v in overrides.items()
             if k not in ("train_episodes", "agents", "scenario")}
