@@ -13,7 +13,7 @@ import torch
 
 from madg.cli.main import main
 from madg.data.io import save
-from madg.errors import DataError
+from madg.errors import DataError, InvalidValueError
 from madg.learn.game_checkpoint import load_game_model, save_game_model
 from madg.learn.game_train import GameTrainSettings, train_game_cost
 from madg.testing import goal_seeking
@@ -241,6 +241,44 @@ def test_restarts_by_training_nll_keep_the_lowest_and_train_one_encoder() -> Non
     spiky = dataclasses.replace(plain[0], history=[
         dataclasses.replace(plain[0].history[-1], nll=v) for v in (0.5, 9.0, 0.6)])
     assert final_nll(spiky) == 0.6
+
+
+def test_restarts_chosen_early_train_on_to_the_numbers_of_one_run_through() -> None:
+    """restart_epochs=2 of 5: both restarts train 2 epochs in turns, the one of lower
+    NLL at epoch 2 (median of its epochs 1-2) trains on; it ends bit for bit as the
+    plain 5-epoch training of its seed (pausing a training changes nothing), and the
+    other stops at 2 epochs. Negative control: the rule at epoch 2 is not the final one
+    on these seeds, so a choice made at the end would differ."""
+    from madg.learn.game_select import final_nll, restart_seed, train_game_model
+    from madg.learn.game_train import game_training
+
+    data = goal_seeking(E=24, T=10, N=2, seed=6)
+    s = GameTrainSettings(epochs=5, batch_size=4, hidden=8, embedding_dim=2, restarts=2,
+                          restart_epochs=2, lr=1e-2)
+    plain = [train_game_cost(data, dataclasses.replace(s, seed=restart_seed(0, r)))
+             for r in range(2)]
+    early = [final_nll(m, 2) for m in plain]
+    best = int(early[1] < early[0])
+    assert best != int(final_nll(plain[1]) < final_nll(plain[0]))  # the negative control
+    logs: list[str] = []
+    model, _, sel = train_game_model(data, s, None, observed=4, log=logs.append)
+    assert sel is not None and sel.restart == best and "at epoch 2" in sel.reason
+    assert len(model.history) == 5 and model.settings.seed == restart_seed(0, best)
+    torch.testing.assert_close(model.embeddings, plain[best].embeddings, rtol=0, atol=0)
+    for p, q in zip(model.cost.state_dict().values(), plain[best].cost.state_dict().values(),
+                    strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    assert [h.nll for h in model.history] == [h.nll for h in plain[best].history]
+    assert any("training for 2 of 5 epochs" in line for line in logs)
+    # two trainings advanced in turns give each its own numbers
+    a, b = (game_training(data, dataclasses.replace(s, seed=restart_seed(0, r)))
+            for r in range(2))
+    for _ in range(5):
+        ma, mb = next(a), next(b)
+    assert [h.nll for h in ma.history] == [h.nll for h in plain[0].history]
+    assert [h.nll for h in mb.history] == [h.nll for h in plain[1].history]
+    with pytest.raises(InvalidValueError, match="restart_epochs"):
+        GameTrainSettings(restart_epochs=0)
 
 
 def test_train_game_keeps_the_better_of_two_initialisations_by_default(tmp_path: Path,

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -61,7 +61,13 @@ from madg.learn.game_encoder import (
     finish_embedding_encoder,
     train_embedding_encoder,
 )
-from madg.learn.game_train import EpochMetrics, GameModel, GameTrainSettings, train_game_cost
+from madg.learn.game_train import (
+    EpochMetrics,
+    GameModel,
+    GameTrainSettings,
+    game_training,
+    train_game_cost,
+)
 
 Gauge = Literal["physics", "innovation"]
 GAUGES: tuple[Gauge, Gauge] = ("physics", "innovation")
@@ -156,11 +162,14 @@ def train_game_model(
     def train(s: GameTrainSettings) -> GameModel:
         return train_game_cost(data, s, log=log, on_epoch=on_epoch, device=device)
 
+    def start(s: GameTrainSettings) -> Iterator[GameModel]:
+        return game_training(data, s, log=log, on_epoch=on_epoch, device=device)
+
     todo = candidates(data, settings)
     trained: dict[str, GameModel] = {}  # the restarts kept by their training NLL
     dropped: dict[str, float] = {}
     if settings.restart_choice == "nll" and settings.restarts > 1:
-        todo, trained, dropped = _restarts_by_nll(todo, settings, train, log)
+        todo, trained, dropped = _restarts_by_nll(todo, settings, start, log)
 
     def one(s: GameTrainSettings, tune: bool = True,
             label: str | None = None) -> tuple[GameModel, EncoderResult | None]:
@@ -181,7 +190,7 @@ def train_game_model(
             return model, enc, None
         return model, enc, CandidateSelection(
             label, {label: None, **{c: None for c in dropped}}, min(observed, data.horizon - 1),
-            _nll_reason(label, trained, dropped), gauge, r, anchored)
+            _nll_reason(label, trained, dropped, settings), gauge, r, anchored)
     k = min(observed, data.horizon - 1)
     if data.split_subset("val").num_episodes == 0 or data.horizon < 3:
         gauge = "physics" if any(g == "physics" for _, g, _, _ in todo) else todo[0][1]
@@ -211,26 +220,30 @@ def train_game_model(
             log(f"candidate {chosen} kept: the encoder's likelihood fine-tuning")
         enc = finish_embedding_encoder(enc, model, log=log)
         model.encoder = enc.encoder
-    reason = "lower val ADE" + (f"; {_nll_reason(chosen, trained, dropped)}" if dropped else "")
+    reason = "lower val ADE" + (f"; {_nll_reason(chosen, trained, dropped, settings)}"
+                                if dropped else "")
     return model, enc, CandidateSelection(
         chosen, {**{c: v[2] for c, v in results.items()}, **{c: None for c in dropped}}, k,
         reason, gauge, r, anchored)
 
 
-def final_nll(model: GameModel) -> float:
-    """A training's final NLL: the median of its last three epochs' mean NLLs (one
-    epoch's spike does not decide)."""
-    tail = [m.nll for m in model.history[-3:]]
+def final_nll(model: GameModel, epochs: int | None = None) -> float:
+    """A training's final NLL (at ``epochs``, None: the last): the median of its last
+    three epochs' mean NLLs (one epoch's spike does not decide)."""
+    tail = [m.nll for m in model.history[:epochs][-3:]]
     return float(statistics.median(tail)) if tail else math.inf
 
 
 def _restarts_by_nll(
     todo: list[tuple[str, str, bool, int]], settings: GameTrainSettings,
-    train: Callable[[GameTrainSettings], GameModel], log: Callable[[str], None] | None,
+    start: Callable[[GameTrainSettings], Iterator[GameModel]],
+    log: Callable[[str], None] | None,
 ) -> tuple[list[tuple[str, str, bool, int]], dict[str, GameModel], dict[str, float]]:
-    """The restarts of each (gauge, anchoring) trained, the one of lowest
-    :func:`final_nll` kept: (the candidates left, one per (gauge, anchoring), their
-    trained models by label, the dropped restarts' NLLs by label)."""
+    """The restarts of each (gauge, anchoring) trained for ``settings.restart_epochs``
+    epochs (None: all of them), the one of lowest :func:`final_nll` then kept and
+    trained to the end: (the candidates left, one per (gauge, anchoring), their trained
+    models by label, the dropped restarts' NLLs by label)."""
+    trial = trial_epochs(settings)
     groups: dict[tuple[str, bool], list[tuple[str, str, bool, int]]] = {}
     for c in todo:
         groups.setdefault((c[1], c[2]), []).append(c)
@@ -239,24 +252,41 @@ def _restarts_by_nll(
         runs = []
         for label, _, _, r in group:
             if log:
-                log(f"candidate {label}: training (the lowest training NLL of {len(group)} "
-                    "restarts is kept)")
-            m = train(replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
-                              anchored=anchored, seed=restart_seed(settings.seed, r)))
-            runs.append((final_nll(m), label, m))
+                log(f"candidate {label}: training for {trial} of {settings.epochs} epochs "
+                    f"(the lowest training NLL of {len(group)} restarts is kept)")
+            it = start(replace(settings, latent_gauge=gauge,  # type: ignore[arg-type]
+                               anchored=anchored, seed=restart_seed(settings.seed, r)))
+            m = next(it)
+            for _ in range(trial - 1):
+                m = next(it)
+            runs.append((final_nll(m), label, m, it))
             if log:
-                log(f"candidate {label}: training NLL {runs[-1][0]:.4f}")
+                log(f"candidate {label}: training NLL {runs[-1][0]:.4f} at epoch {trial}")
         best = min(range(len(runs)), key=lambda j: runs[j][0])
+        model = runs[best][2]
+        if trial < settings.epochs:
+            *_, model = runs[best][3]  # the kept restart trains on to the end
         left.append(group[best])
-        kept[runs[best][1]] = runs[best][2]
-        here = {lab: v for j, (v, lab, _) in enumerate(runs) if j != best}
+        kept[runs[best][1]] = model
+        here = {lab: v for j, (v, lab, _, _) in enumerate(runs) if j != best}
         dropped.update(here)
         if log:
-            log(f"candidate {runs[best][1]} kept: training NLL {runs[best][0]:.4f} "
-                f"(dropped: {', '.join(f'{c} {v:.4f}' for c, v in here.items())})")
+            log(f"candidate {runs[best][1]} kept: training NLL {runs[best][0]:.4f} at epoch "
+                f"{trial}, {final_nll(kept[runs[best][1]]):.4f} at the end (dropped: "
+                f"{', '.join(f'{c} {v:.4f}' for c, v in here.items())})")
     return left, kept, dropped
 
 
-def _nll_reason(label: str, kept: dict[str, GameModel], dropped: dict[str, float]) -> str:
+def trial_epochs(settings: GameTrainSettings) -> int:
+    """The epochs every restart trains before the choice by NLL."""
+    if settings.restart_epochs is None:
+        return settings.epochs
+    return min(settings.restart_epochs, settings.epochs)
+
+
+def _nll_reason(label: str, kept: dict[str, GameModel], dropped: dict[str, float],
+                settings: GameTrainSettings) -> str:
+    trial = trial_epochs(settings)
     nlls = ", ".join(f"{c} {v:.4f}" for c, v in dropped.items())
-    return f"restarts by lower training NLL ({label} {final_nll(kept[label]):.4f}; dropped {nlls})"
+    return (f"restarts by lower training NLL at epoch {trial} ({label} "
+            f"{final_nll(kept[label], trial):.4f}; dropped {nlls})")

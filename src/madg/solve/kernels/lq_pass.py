@@ -101,6 +101,10 @@ def _lq_backward_py(
     for blk in numba.prange(nblocks):
         b0 = min(blk * L, Bsz - L)  # the last block overlaps the one before (same results)
         V, VW, Qf, Sw, X, QK, Ab, Bb, piv_ok, Sl, Lc = step_workspace(N, n, M, L)
+        # y through a contiguous block, as the fused kernel passes it: lq_step then has
+        # one signature (a strided view of y_all would make numba compile it twice, ~7 s
+        # more per build in the warm-up)
+        Yw = np.empty((L, M))
         for l in range(L):
             ok[b0 + l] = True
         # Views of this block's games (indices into them are provably non-negative,
@@ -123,8 +127,11 @@ def _lq_backward_py(
                     for l in range(L):
                         Qf[i, r, c, l] = Cb[i, r, c, l]
             lq_step(Qf, V, VW, Ab, Bb, Sw, X, QK, piv_ok, Sl, Lc, a_ptr, a_row, b_ptr, b_row,
-                    owner, ctrl_start, ok[b0 : b0 + L], y_all[b0 : b0 + L, t],
+                    owner, ctrl_start, ok[b0 : b0 + L], Yw,
                     own_all[b0 : b0 + L, t], sol_all[b0 : b0 + L, t])
+            for l in range(L):
+                for j in range(M):
+                    y_all[b0 + l, t, j] = Yw[l, j]
             if keep_values or t == 0:
                 store_values(V_all[t if keep_values else 0, b0 : b0 + L], V, L)
 
