@@ -24,6 +24,7 @@ from madg.solve.ilq import GameSolution, SolverSettings
 from madg.solve.kernels.lq_adjoint import LQAdjoint, rollout_adjoint
 from madg.solve.krylov import AdjointStats, solve_adjoint, solve_adjoint_with_payload
 from madg.solve.lq import LQGame
+from madg.solve.shift import grow_shift
 
 if TYPE_CHECKING:
     from madg.solve.implicit import AdjointSettings
@@ -89,14 +90,17 @@ class _CompiledAdjoint:
         base = LQGame.trusted(control_dims=lq.control_dims, **plain)
         s = self.settings
         mu = torch.full((b,), s.state_regularization, dtype=torch.float64)
-        rec = record_lq(base, mu)
-        for _ in range(s.max_regularization_increases):  # the solver's shift rule
-            if rec is None or bool(rec.ok.all()):
-                break
-            mu = torch.where(rec.ok, mu, torch.clamp(mu * 10.0, min=1e-3))
-            rec = record_lq(base, mu)
-        if rec is None:
-            raise RuntimeError("the compiled LQ pass did not serve the adjoint's LQ game")
+        recs = []
+
+        def probe(m: Tensor) -> Tensor:  # the solver's shift rule, on recorded passes
+            rec = record_lq(base, m)
+            if rec is None:
+                raise RuntimeError("the compiled LQ pass did not serve the adjoint's LQ game")
+            recs.append(rec)
+            return rec.ok
+
+        grow_shift(mu, probe(mu), probe, s.max_regularization_increases)
+        rec = recs[-1]
         X, ok = rec.sol, rec.ok
         self.C_np, self.X, self.V_all = rec.C, X, rec.V_all
         self.A_np, self.B_np = plain["A"].contiguous().numpy(), plain["B"].contiguous().numpy()

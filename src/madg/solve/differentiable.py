@@ -40,6 +40,7 @@ from madg.solve.ilq import SolverSettings
 from madg.solve.lq import LQGame, LQSolution, homogeneous_stage, solve_lq_game
 from madg.solve.regularize import PSDClip, project_psd2
 from madg.solve.scatter import scatter_columns
+from madg.solve.shift import grow_shift
 
 
 def _closed_form_cost(cost: object) -> bool:
@@ -480,16 +481,13 @@ def solve_regularized(
                 return RegularizedLQ(solution=sol, shift=mu, ok=sol.ok)
         with torch.no_grad():
             plain = _detached(lq)
-            probe = plain if bool((mu == 0).all()) else shift_states(plain, mu)
-            ok = solve_lq_game(probe, tau, check=False, keep_values=False, covariance=False).ok
-            for _ in range(settings.max_regularization_increases):
-                if bool(ok.all()):
-                    break
-                mu = torch.where(ok, mu, torch.clamp(mu * 10.0, min=1e-3))
-                ok = solve_lq_game(
-                    shift_states(plain, mu), tau, check=False, keep_values=False,
-                    covariance=False,
-                ).ok
+
+            def probe(m: Tensor) -> Tensor:
+                g = plain if bool((m == 0).all()) else shift_states(plain, m)
+                return solve_lq_game(g, tau, check=False, keep_values=False,
+                                     covariance=False).ok
+
+            mu, _ = grow_shift(mu, probe(mu), probe, settings.max_regularization_increases)
     shifted = lq if bool((mu == 0).all()) else shift_states(lq, mu)
     if _needs_graph(shifted):
         sol = solve_lq_compiled(shifted) if compiled_lq_serves(shifted) else \

@@ -42,6 +42,7 @@ from madg.game.game import Game
 from madg.solve import kernels
 from madg.solve.expand import StageWorkspace, expand_and_solve, l2_merit
 from madg.solve.lq import LQSolution, ece_covariance
+from madg.solve.shift import lowered_shift
 from madg.solve.solution import GameSolution, SolverSettings, total_costs
 
 __all__ = ["GameSolution", "SolverSettings", "solve_game", "total_costs"]
@@ -175,10 +176,7 @@ def _line_search_round(
     game) each candidate is one step of one compiled call."""
     # Every game once, in order (idx comes sorted from nonzero): no gathers.
     whole = group == 1 and idx.numel() == it.x.shape[0]
-    mu_try = (it.mu if whole else it.mu[idx]) * 0.1
-    mu_try = torch.where(
-        mu_try < 1e-3, torch.full_like(mu_try, settings.state_regularization), mu_try
-    )
+    mu_try = lowered_shift(it.mu if whole else it.mu[idx], settings.state_regularization)
     csol: LQSolution | kernels.Candidates
     if plan is not None and it.Pa is not None:
         csol = plan.evaluate(it.x, it.u, it.Pa, idx, alpha, mu_try)

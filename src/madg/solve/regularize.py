@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from madg.solve.lq import LQGame, LQSolution, homogeneous_stage, solve_lq_game
+from madg.solve.shift import raised_shift
 
 
 def project_psd2(h: Tensor) -> Tensor:
@@ -104,7 +105,7 @@ def solve_regularized(
         bad = torch.nonzero(~sol.ok).flatten()
         if bad.numel() == 0:
             break
-        mu[bad] = torch.clamp(mu[bad] * 10.0, min=1e-3)
+        mu[bad] = raised_shift(mu[bad])
         sub = solve_lq_game(
             shift_regularize(lq.select(bad), mu[bad]),
             temperature,

@@ -48,6 +48,7 @@ from madg.solve.kernels.lq_step import (
     zero,
 )
 from madg.solve.kernels.runtime import parallel_kernel, serves, thread_count
+from madg.solve.shift import raised_shift
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -397,7 +398,7 @@ class FusedPlan:
             if r == 0:
                 mu = mu.clone()
             redo = torch.from_numpy(redo_n)
-            mu[redo] = torch.clamp(mu[redo] * 10.0, min=1e-3)
+            mu[redo] = raised_shift(mu[redo])
             sub = self._call(xbar, ubar, Pa, index[redo], alpha[redo], mu[redo])
             for full, part in zip((xs, us, sol, own), sub[:4], strict=True):
                 full[redo] = part
