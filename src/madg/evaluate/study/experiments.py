@@ -128,9 +128,12 @@ def madg_job(data: Dataset, s: StudySettings, out: Path, cfg: Any, key: RunKey,
         for kk in s.adaptation_ks:
             if not 1 <= kk < data.horizon:
                 continue
-            at_k = EvaluationSettings(observed=kk)
-            e2 = evaluate_predictor(predictor, data, at_k)
-            e0 = evaluate_predictor(initial, data, at_k)
+            if kk == s.observed:  # the evaluations above (the same fits, seed and k)
+                e2, e0 = ev, ev0
+            else:
+                at_k = EvaluationSettings(observed=kk)
+                e2 = evaluate_predictor(predictor, data, at_k)
+                e0 = evaluate_predictor(initial, data, at_k)
             curve.append((kk, e2.ade, e0.ade))
         res.curves.setdefault(method, {})["adaptation_k"] = [[float(c) for c in row]
                                                              for row in curve]
