@@ -12,8 +12,12 @@ pip_install() { .venv/bin/python -m pip install -q --disable-pip-version-check "
 # the fallback wherever uv cannot be had or fails; MADG_SETUP_PIP=1 forces it.
 UV=uv==0.13.15
 if [ "${MADG_SETUP_PIP:-0}" != 1 ] && pip_install "$UV" 2>/dev/null; then
-  links=${PIP_FIND_LINKS:-$(.venv/bin/python -m pip config get global.find-links 2>/dev/null || true)}
-  if ! .venv/bin/uv pip install -q --python .venv/bin/python ${links:+--find-links "$links"} \
+  links=()  # pip's find-links: a list separated by white space
+  for l in ${PIP_FIND_LINKS:-$(.venv/bin/python -m pip config get global.find-links 2>/dev/null || true)}; do
+    # (pip skips a location that is not there; uv would fail on it)
+    if [ -e "$l" ] || [[ "$l" == *://* ]]; then links+=(--find-links "$l"); fi
+  done
+  if ! .venv/bin/uv pip install -q --python .venv/bin/python ${links[@]+"${links[@]}"} \
       -r requirements.txt -e ".[dev]"; then
     echo "setup: uv failed; installing with pip" >&2
     pip_install -r requirements.txt
@@ -23,8 +27,8 @@ else
   pip_install -r requirements.txt
   pip_install -e ".[dev]"
 fi
-# The pinned torch must be the build that was asked for (a CUDA wheel of several GB
-# where the machine's CPU build was not found says so here, not in a test).
+# Which torch build was installed (a CUDA wheel of several GB, where the machine's CPU
+# build was not found, shows here).
 .venv/bin/python -c "import torch, madg; print(f'setup: torch {torch.__version__}, madg installed')"
 # Compile the solver's CPU kernels now (numba caches them), not inside the first command.
 .venv/bin/madg warmup
