@@ -249,7 +249,12 @@ def test_restarts_chosen_early_train_on_to_the_numbers_of_one_run_through() -> N
     plain 5-epoch training of its seed (pausing a training changes nothing), and the
     other stops at 2 epochs. Negative control: the rule at epoch 2 is not the final one
     on these seeds, so a choice made at the end would differ."""
-    from madg.learn.game_select import final_nll, restart_seed, train_game_model
+    from madg.learn.game_select import (
+        final_nll,
+        restart_seed,
+        train_game_model,
+        training_epochs,
+    )
     from madg.learn.game_train import game_training
 
     data = goal_seeking(E=24, T=10, N=2, seed=6)
@@ -261,8 +266,12 @@ def test_restarts_chosen_early_train_on_to_the_numbers_of_one_run_through() -> N
     best = int(early[1] < early[0])
     assert best != int(final_nll(plain[1]) < final_nll(plain[0]))  # the negative control
     logs: list[str] = []
-    model, _, sel = train_game_model(data, s, None, observed=4, log=logs.append)
+    epochs: list[int] = []
+    model, _, sel = train_game_model(data, s, None, observed=4, log=logs.append,
+                                     on_epoch=lambda m: epochs.append(m.epoch))
     assert sel is not None and sel.restart == best and "at epoch 2" in sel.reason
+    # 2 + 2 epochs in turns, then the kept one's 3 more (a progress bar's total)
+    assert epochs == [0, 1, 0, 1, 2, 3, 4] and training_epochs(data, s) == 7
     assert len(model.history) == 5 and model.settings.seed == restart_seed(0, best)
     torch.testing.assert_close(model.embeddings, plain[best].embeddings, rtol=0, atol=0)
     for p, q in zip(model.cost.state_dict().values(), plain[best].cost.state_dict().values(),

@@ -159,7 +159,7 @@ def run_train_game(s: TrainGameSettings) -> int:
     from madg.data.io import write_json
     from madg.learn.game_checkpoint import save_game_model
     from madg.learn.game_encoder import EncoderSettings
-    from madg.learn.game_select import candidates, train_game_model
+    from madg.learn.game_select import train_game_model, training_epochs
     from madg.learn.game_train import EpochMetrics
     from madg.progress import Progress
 
@@ -199,9 +199,8 @@ def run_train_game(s: TrainGameSettings) -> int:
     # metrics.csv grows by a row per finished epoch (flushed: it can be watched, and a
     # run that stops keeps the epochs it finished)
     metrics = out / METRICS_FILE
-    trainings = len(candidates(data, resolved))
     with metrics.open("w", newline="") as fh, Progress(
-            "train-game", total=resolved.epochs * trainings, enabled=s.progress,
+            "train-game", total=training_epochs(data, resolved), enabled=s.progress,
             every_step=True) as bar:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()

@@ -277,6 +277,17 @@ def _restarts_by_nll(
     return left, kept, dropped
 
 
+def training_epochs(data: Dataset, settings: GameTrainSettings) -> int:
+    """The epochs :func:`train_game_model` trains in all (a progress bar's total): each
+    candidate's ``epochs``, less those the restarts dropped by NLL do not run."""
+    todo = candidates(data, settings)
+    if settings.restart_choice != "nll" or settings.restarts <= 1:
+        return len(todo) * settings.epochs
+    groups = len({(g, a) for _, g, a, _ in todo})
+    return len(todo) * trial_epochs(settings) + groups * (settings.epochs
+                                                          - trial_epochs(settings))
+
+
 def trial_epochs(settings: GameTrainSettings) -> int:
     """The epochs every restart trains before the choice by NLL."""
     if settings.restart_epochs is None:
