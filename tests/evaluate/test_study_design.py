@@ -56,6 +56,15 @@ def test_the_full_study_has_two_data_seeds_and_the_curve_and_methods_select() ->
     assert full.game_restarts == 2 and default.game_restarts == 2
     assert method_settings(full).game_restarts == 2
     assert method_settings(default).game_restarts == 2
+    # the early choice of a restart is the study's (validated on its data), not the
+    # library's default
+    from madg.learn.game_train import GameTrainSettings
+
+    assert method_settings(default).game_restart_epochs == 12
+    assert method_settings(StudySettings(game_restart_epochs=None)).game_restart_epochs is None
+    assert GameTrainSettings().restart_epochs is None
+    with pytest.raises(InvalidValueError, match="game_restart_epochs"):
+        StudySettings(game_restart_epochs=0)
     chosen = StudySettings(methods=("forecaster", "oracle"), full=True).resolved()
     assert chosen.baselines == ("forecaster", "oracle") and not chosen.trains_madg
     assert StudySettings(methods=("madg_mean_embedding",)).resolved().baselines == ()

@@ -82,11 +82,13 @@ class GameTrainSettings:
     restart_choice: Literal["nll", "val_ade"] = "nll"
     """"nll": the restart of lowest training NLL (median of its last 3 epochs' means; no
     encoder per restart); "val_ade": each restart's encoder trained, lowest val ADE."""
-    restart_epochs: int | None = 12
+    restart_epochs: int | None = None
     """"nll": the epochs every restart trains before the choice; the kept one then
     trains on to ``epochs`` (the numbers of one run through), the others stop. None:
-    all train to the end. On 6 crossing seeds the choice at 12 of 30 epochs was the
-    final one in 6 (docs/game_cost.md)."""
+    all train to the end. The study takes 12 of 30 (StudySettings.game_restart_epochs:
+    on its crossing data the choice at 12 was the final one for 6 seeds of 6); on
+    positions-only outside data it was not (2 of 3 candidates differ on the dt 0.2
+    crossing: docs/game_cost.md), hence no early choice by default."""
     control_noise: float = 0.0
     """The demonstrated controls are scored as observed with Gaussian noise of this std,
     a fraction of the training controls' std (0: the plain equilibrium likelihood). It

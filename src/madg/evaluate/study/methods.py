@@ -35,13 +35,16 @@ class MethodSettings:
     """Training epochs of the learned game cost."""
     game_restarts: int = 2
     """Initialisations of the learned game's training, the lowest val ADE kept."""
+    game_restart_epochs: int | None = 12
+    """Epochs each restart trains before the choice (GameTrainSettings.restart_epochs)."""
 
 
 def method_settings(s: Any) -> MethodSettings:
     """The budgets of :func:`fit_method` of a study's settings (a ``StudySettings``)."""
     return MethodSettings(quick=s.quick, inverse_starts=s.inverse_starts,
                           inverse_steps=s.inverse_steps, game_epochs=s.game_epochs,
-                          game_restarts=s.game_restarts)
+                          game_restarts=s.game_restarts,
+                          game_restart_epochs=s.game_restart_epochs)
 
 
 @dataclass(frozen=True)
@@ -121,7 +124,7 @@ def fit_method(name: str, data: Dataset, observed: int, seed: int = 0,
 
     goals = name == "learned_game_goals"
     gt = GameTrainSettings(epochs=ms.game_epochs, seed=seed, goal_conditioned=goals,
-                           restarts=ms.game_restarts)
+                           restarts=ms.game_restarts, restart_epochs=ms.game_restart_epochs)
     # The embeddings from the amortised encoder alone (docs/game_cost.md, chosen on val).
     gp = GamePredictorSettings()
     es = EncoderSettings(seed=seed, epochs=20 if ms.quick else 400)

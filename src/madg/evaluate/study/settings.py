@@ -147,6 +147,11 @@ class StudySettings:
     training with bad optima (seed 1 ended at NLL 0.818 and test ADE ~0.48 once the LQ
     solve's rounding changed), and by NLL the second restart costs its cost training
     only (~60 s a job), not a second encoder."""
+    game_restart_epochs: int | None = 12
+    """Epochs each restart trains before the choice by NLL; the kept one trains on to
+    ``game_epochs`` (GameTrainSettings.restart_epochs; None: all to the end). On the
+    study's crossing data the choice at 12 of 30 was the final one for 6 model seeds of 6
+    (benchmarks/restart_choice.py), and it saves ~40 s of each learned-game job."""
     full: bool = False
     """The whole study: at least 5 seeds, every ablation and method, the inverse game at
     full settings, the curve against k (5, 10, 20, 30) for every method."""
@@ -188,9 +193,11 @@ class StudySettings:
         if self.observed < 1 or self.epochs < 0 or self.ablation_epochs < 0:
             raise InvalidValueError("observed must be >= 1, epochs and ablation_epochs >= 0")
         if self.adapt_steps < 0 or self.inverse_starts < 1 or self.inverse_steps < 0 \
-                or self.game_epochs < 0 or self.game_restarts < 1:
+                or self.game_epochs < 0 or self.game_restarts < 1 \
+                or (self.game_restart_epochs is not None and self.game_restart_epochs < 1):
             raise InvalidValueError("adapt_steps, inverse_steps and game_epochs must be >= 0, "
-                                    "inverse_starts and game_restarts >= 1")
+                                    "inverse_starts, game_restarts and game_restart_epochs "
+                                    ">= 1")
         if self.device != "cpu" and not self.device.startswith(("cuda", "mps")):
             raise InvalidValueError(f"unknown device {self.device!r}; choose cpu, cuda[:i] or mps")
         if self.workers < 0:
