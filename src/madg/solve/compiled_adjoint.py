@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from madg.game.game import Game
-from madg.solve.compiled_lq import record_lq
+from madg.solve.compiled_lq import Recording, record_lq
 from madg.solve.differentiable import (
     _dynamics_jacobians,
     differentiable_expansion,
@@ -90,17 +90,18 @@ class _CompiledAdjoint:
         base = LQGame.trusted(control_dims=lq.control_dims, **plain)
         s = self.settings
         mu = torch.full((b,), s.state_regularization, dtype=torch.float64)
-        recs = []
+        last: dict[str, Recording] = {}  # only the last pass is kept (each holds every
+        # step's values)
 
         def probe(m: Tensor) -> Tensor:  # the solver's shift rule, on recorded passes
             rec = record_lq(base, m)
             if rec is None:
                 raise RuntimeError("the compiled LQ pass did not serve the adjoint's LQ game")
-            recs.append(rec)
+            last["rec"] = rec
             return rec.ok
 
         grow_shift(mu, probe(mu), probe, s.max_regularization_increases)
-        rec = recs[-1]
+        rec = last["rec"]
         X, ok = rec.sol, rec.ok
         self.C_np, self.X, self.V_all = rec.C, X, rec.V_all
         self.A_np, self.B_np = plain["A"].contiguous().numpy(), plain["B"].contiguous().numpy()
