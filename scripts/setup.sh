@@ -8,16 +8,19 @@ fi
 pip_install() { .venv/bin/python -m pip install -q --disable-pip-version-check "$@"; }
 # uv installs the same pins as pip in ~13 s instead of ~60 s on a fresh machine (it
 # fetches and unpacks in parallel). It does not read pip's configuration, so pip's
-# find-links (where this machine keeps its CPU build of torch) are passed on. pip is
+# find-links (where this machine keeps its CPU build of torch) and index are passed on. pip is
 # the fallback wherever uv cannot be had or fails; MADG_SETUP_PIP=1 forces it.
 UV=uv==0.13.15
 if [ "${MADG_SETUP_PIP:-0}" != 1 ] && pip_install "$UV" 2>/dev/null; then
-  links=()  # pip's find-links: a list separated by white space
+  sources=()  # pip's find-links: a list separated by white space
   for l in ${PIP_FIND_LINKS:-$(.venv/bin/python -m pip config get global.find-links 2>/dev/null || true)}; do
     # (pip skips a location that is not there; uv would fail on it)
-    if [ -e "$l" ] || [[ "$l" == *://* ]]; then links+=(--find-links "$l"); fi
+    if [ -e "$l" ] || [[ "$l" == *://* ]]; then sources+=(--find-links "$l"); fi
   done
-  if ! .venv/bin/uv pip install -q --python .venv/bin/python ${links[@]+"${links[@]}"} \
+  # and pip's index, where one is set (a mirror or proxy instead of PyPI)
+  index=${PIP_INDEX_URL:-$(.venv/bin/python -m pip config get global.index-url 2>/dev/null || true)}
+  if [ -n "$index" ]; then sources+=(--index-url "$index"); fi
+  if ! .venv/bin/uv pip install -q --python .venv/bin/python ${sources[@]+"${sources[@]}"} \
       -r requirements.txt -e ".[dev]"; then
     echo "setup: uv failed; installing with pip" >&2
     pip_install -r requirements.txt
