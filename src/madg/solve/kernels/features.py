@@ -244,15 +244,19 @@ def _expand_features_py(
     N = Q_T.shape[1]
     # Steps in parallel, games innermost: consecutive games write consecutive entries of
     # C (its games-innermost layout), and no two steps write the same entry.
-    for t in numba.prange(T1):
+    for step in numba.prange(T1):
+        # One call with the argument types the fused kernel passes (a signed step, a
+        # runtime flag and lane): literal True / False / 0 and the parallel build's
+        # unsigned index each made numba compile add_features once more.
+        t = np.int64(step)
         work = feature_work()
         last = t == T
         end = np.zeros((N, n + 1, n + 1, 1))
         for b in range(Bsz):
-            if not last:
-                add_game_features(X[b], U[b], t, False, costs, b, convexify, C[t], b, work)
-            else:
-                add_game_features(X[b], U[b], t, True, costs, b, convexify, end, 0, work)
+            tgt = end if last else C[t]
+            lane = 0 if last else b
+            add_game_features(X[b], U[b], t, last, costs, b, convexify, tgt, lane, work)
+            if last:
                 for i in range(N):
                     for r in range(n):
                         l_T[b, i, r] += end[i, r, n, 0]

@@ -170,7 +170,9 @@ def _evaluate_py(
                         broke = True
             bad[q] = broke
         # Terminal values V~ = [[Q_T + mu I, l_T], [l_T', 0]].
-        _block_features(Qf, xs, us, index, b0, T, True, costs, convexify, work, L)
+        # (the flags as runtime values, t == T: literal True / False would each compile
+        # the features once more, ~1.5-3 s a build)
+        _block_features(Qf, xs, us, index, b0, T, T == T, costs, convexify, work, L)
         for i in range(N):
             for r in range(n1):
                 for c in range(n1):
@@ -206,7 +208,7 @@ def _evaluate_py(
                     Bb[o + 3, c + 1, l] = dt
                 fin[l] += s
             # The step's stage costs, straight into the pass's work array.
-            _block_features(Qf, xs, us, index, b0, t, False, costs, convexify, work, L)
+            _block_features(Qf, xs, us, index, b0, t, t == T, costs, convexify, work, L)
             for i in range(N):
                 for e in range(c_ptr[i], c_ptr[i + 1]):
                     r = c_idx[e] // D
