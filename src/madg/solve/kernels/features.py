@@ -248,7 +248,7 @@ def _expand_features_py(
         # One call with the argument types the fused kernel passes (a signed step, a
         # runtime flag and lane): literal True / False / 0 and the parallel build's
         # unsigned index each made numba compile add_features once more.
-        t = np.int64(step)
+        t = int(np.int64(step))
         work = feature_work()
         last = t == T
         end = np.zeros((N, n + 1, n + 1, 1))
