@@ -92,11 +92,15 @@ def bench_solver(s: BenchSolverSettings) -> int:
 class WarmupSettings:
     """Compile the solver's CPU kernels now (numba caches them; later commands load them)."""
 
-    parallel: bool = True
-    """Also compile the parallel build (used by solves on two or more torch threads)."""
-    side_by_side: bool | None = None
-    """Compile the serial and the parallel build at once, in two processes.
-    None: where two cores or more are usable (numba compiles on one)."""
+    parallel: bool | None = None
+    """Also compile the parallel build (used by solves on two or more torch threads).
+    None: where three cores or more are usable, so that it compiles beside the serial
+    build's two halves; otherwise its first use compiles it (about 60 s on the 2-core
+    host; `madg run`, the tests and the CLI's one-thread commands use the serial build
+    only)."""
+    processes: int | None = None
+    """Child processes compiling at once (None: the usable cores; 1: one build after the
+    other in this process)."""
 
 
 def warmup(s: WarmupSettings) -> int:
@@ -104,11 +108,10 @@ def warmup(s: WarmupSettings) -> int:
     model and feature, with the serial build and optionally the parallel one."""
     from madg.solve.warmup import warm_builds
 
-    print("madg warmup: the solver's CPU kernels (numba compiles them on first use: "
-          "about 70 s for both builds side by side on two cores, about 120 s one after "
-          "the other; later runs load them from numba's cache)",
-          flush=True)
-    warm_builds(s.parallel, s.side_by_side,
+    print("madg warmup: the solver's CPU kernels (numba compiles them on first use: the "
+          "serial build takes about 55 s in two processes on two cores, about 75 s in "
+          "one; later runs load them from numba's cache)", flush=True)
+    warm_builds(s.parallel, s.processes,
                 report=lambda line: print(f"madg warmup: {line}", flush=True))
     return 0
 

@@ -6,12 +6,14 @@ candidate evaluation that solves use, and the separate kernels of the expansion,
 pass and the rollout that other callers use), so the user's first real command loads
 them instead of compiling them. Each game is solved alone and in a batch of four, so both
 builds of the fused evaluation (one game a block, several) are reached; with one thread,
-the implicit gradient of a tiny solve reaches the adjoint kernels.
+the implicit gradient of a tiny solve of each size reaches the adjoint kernels.
 
-The serial and parallel builds are separate functions with cache entries of their own,
-and numba compiles on one core, so :func:`warm_builds` compiles the two side by side in
-two processes where the machine has two cores or more (on the 2-core host, caches cold:
-70 s against 121 s one after the other, medians of 3 pairs, BENCHMARKS.md).
+numba compiles on one core, and each kernel's serial and parallel builds are separate
+functions with cache entries of their own, so :func:`warm_builds` compiles in child
+processes side by side: the serial build in two halves (games alone; blocks of games),
+which share little (the LQ pass's kernel), and the parallel build where there are cores
+to spare for it. On the 2-core host, caches cold: the serial halves in 53 s, where
+both builds took 60-75 s side by side (BENCHMARKS.md, twenty-first session).
 """
 
 from __future__ import annotations
@@ -25,30 +27,41 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from madg.errors import SolverError
+from madg.errors import InvalidValueError, SolverError
 from madg.game.game import Game
 from madg.game.library import maxent_madg_game, navigation_game
 from madg.solve.expand import expand_and_solve
 from madg.solve.ilq import SolverSettings, rollout, solve_game
 
+PARTS = ("alone", "blocks")
+"""The serial build's two halves, compiled in processes of their own by
+:func:`warm_builds`: games alone (the one-lane builds of the fused evaluation and of the
+adjoint) and blocks of games (the block builds, and the separate kernels of the
+expansion, the LQ pass and the rollout)."""
 
-def warm_kernels(threads: int = 1) -> None:
+
+def warm_kernels(threads: int = 1, part: str | None = None) -> None:
     """Solve two tiny games (unicycles with the MaxEnt-MADG costs; double integrators
     with the paper's costs and a control effort) with ``threads`` kernel threads (1:
-    the serial build; more: the parallel one). With one thread, also the implicit
-    gradient of a tiny solve (the LQ adjoint and the rollout's adjoint, which `madg
-    infer`'s path loss runs serially); their parallel builds, which only a library
-    caller's gradient on several threads uses, compile on first use (about 27 s more
-    here)."""
+    the serial build; more: the parallel one), alone and in blocks of four, and take the
+    implicit gradient of a tiny solve of each size (the LQ adjoint and the rollout's
+    adjoint, which `madg infer`'s path loss runs serially). ``part`` (one of
+    :data:`PARTS`; None: both) limits the serial build to one half. The parallel build
+    takes blocks only (a block of one game takes the serial build whatever the thread
+    count), without gradients: their parallel builds, which only a library caller's
+    gradient on several threads uses, compile on first use (about 27 s more here)."""
+    if part is not None and part not in PARTS:
+        raise InvalidValueError(f"unknown warm-up part {part!r}; choose from {', '.join(PARTS)}")
     settings = SolverSettings(max_iterations=3)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)  # a solve runs its kernels on torch's thread count
     try:
-        # Blocks of one game take the serial build whatever the thread count: alone
-        # they are the serial warm-up's (which may be compiling them beside this one).
-        _solve_tiny(settings, (1, 4) if threads == 1 else (4,))
-        if threads == 1:
-            _gradient_tiny(settings)
+        for copies, name in ((1, "alone"), (4, "blocks")):
+            if (threads > 1 and copies == 1) or part not in (None, name):
+                continue
+            _solve_tiny(settings, copies, separate=(copies == 1) == (threads == 1))
+            if threads == 1:
+                _gradient_tiny(settings, copies)
     finally:
         torch.set_num_threads(before)
 
@@ -61,65 +74,109 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def warm_builds(parallel: bool = True, side_by_side: bool | None = None,
+Task = tuple[int, str | None]
+"""A warm-up task: the kernel threads (1: the serial build) and the part (PARTS)."""
+
+
+def warm_tasks(parallel: bool) -> list[Task]:
+    """The serial build's two halves, and the parallel build (first: the longest) when
+    ``parallel``."""
+    return ([(2, None)] if parallel else []) + [(1, part) for part in PARTS]
+
+
+def _label(task: Task) -> str:
+    threads, part = task
+    return "parallel build" if threads > 1 else f"serial build, {part}"
+
+
+def _child_argv(task: Task) -> list[str]:
+    threads, part = task
+    return [sys.executable, "-c",
+            f"from madg.solve.warmup import warm_kernels; warm_kernels({threads}, {part!r})"]
+
+
+def warm_builds(parallel: bool | None = None, processes: int | None = None,
                 report: Callable[[str], None] = print) -> None:
-    """Warm the serial build, and the parallel one when ``parallel``. ``side_by_side``
-    (None: where there are two cores or more) compiles the serial build in a child
-    process while this one compiles the parallel build. ``report`` gets one line as
-    each build starts and is ready. Raises SolverError when the child's warm-up fails."""
-    if side_by_side is None:
-        side_by_side = usable_cores() >= 2
-    if not (parallel and side_by_side):
-        for threads in (1, 2) if parallel else (1,):
-            kind = "parallel" if threads > 1 else "serial"
-            report(f"{kind} build ...")
-            t0 = time.perf_counter()
-            warm_kernels(threads)
-            report(f"{kind} build ready in {time.perf_counter() - t0:.1f} s")
-        return
-    report("serial and parallel builds side by side, in two processes ...")
+    """Warm the serial build (its two halves, :data:`PARTS`) and, where ``parallel``,
+    the parallel one. ``parallel=None``: where three cores or more are usable, so that
+    it compiles beside the serial halves (`madg run`, the tests and the CLI's solves on
+    one thread use the serial build only; the parallel one otherwise compiles on its
+    first use by a solve on two threads or more). The tasks run in child processes,
+    ``processes`` at a time (None: the usable cores; numba compiles on one core), or in
+    this one, one after the other, where that is 1. ``report`` gets one line as the
+    warm-up starts and as each task is ready. Raises SolverError naming a child's task
+    when it fails."""
+    cores = usable_cores()
+    tasks = warm_tasks(cores >= 3 if parallel is None else parallel)
+    if processes is not None and processes < 1:
+        raise InvalidValueError(f"the warm-up needs processes >= 1, got {processes}")
+    at_once = min(len(tasks), cores if processes is None else processes)
     t0 = time.perf_counter()
-    child = subprocess.Popen(
-        [sys.executable, "-c", "from madg.solve.warmup import warm_kernels; warm_kernels(1)"])
+    if at_once == 1:
+        for task in tasks:
+            report(f"{_label(task)} ...")
+            t = time.perf_counter()
+            warm_kernels(*task)
+            report(f"{_label(task)} ready in {time.perf_counter() - t:.1f} s")
+        return
+    report(f"{'; '.join(_label(t) for t in tasks)}: {at_once} processes at a time ...")
+    pending = list(tasks)
+    running: dict[subprocess.Popen[bytes], Task] = {}
     try:
-        warm_kernels(2)
+        while pending or running:
+            while pending and len(running) < at_once:
+                task = pending.pop(0)
+                running[subprocess.Popen(_child_argv(task))] = task
+            done = [child for child in running if child.poll() is not None]
+            if not done:
+                time.sleep(0.05)
+            for child in done:
+                task = running.pop(child)
+                if child.returncode != 0:
+                    raise SolverError(f"the warm-up of the {_label(task)} (a child process) "
+                                      f"exited with {child.returncode}")
+                report(f"{_label(task)} ready at {time.perf_counter() - t0:.1f} s")
     finally:
-        code = child.wait()
-    if code != 0:
-        raise SolverError(f"the serial build's warm-up (a child process) exited with {code}")
-    report(f"serial and parallel builds ready in {time.perf_counter() - t0:.1f} s")
+        for child in running:  # a failed task or an interrupt: stop the others
+            child.kill()
+            child.wait()
+    report(f"ready in {time.perf_counter() - t0:.1f} s")
 
 
-def _gradient_tiny(settings: SolverSettings) -> None:
-    """The implicit gradient of one crossing game and of four (the adjoint's one-lane
-    build and its blocks of games)."""
+def _gradient_tiny(settings: SolverSettings, copies: int) -> None:
+    """The implicit gradient of ``copies`` crossing games (1: the adjoint's one-lane
+    build; more: its blocks of games)."""
     from madg.solve.benchmark import crossing_benchmark_game
     from madg.solve.implicit import solve_game_differentiable
 
-    for copies in (1, 4):
-        game, x0 = crossing_benchmark_game(batch=copies, horizon=5)
-        x = x0.clone().requires_grad_(True)
-        solve_game_differentiable(game, x, settings).states.sum().backward()
+    game, x0 = crossing_benchmark_game(batch=copies, horizon=5)
+    x = x0.clone().requires_grad_(True)
+    solve_game_differentiable(game, x, settings).states.sum().backward()
 
 
-def _solve_tiny(settings: SolverSettings, batches: tuple[int, ...]) -> None:
-    """Each game alone (its candidates take the one-lane build of the fused kernel, the
-    serial one), as four copies (blocks of games side by side), or both."""
-    for copies in batches:
-        x0 = torch.tensor([[-4.0, 0.0, 1.33, 0.0, 0.0, -4.0, 1.33, 1.57]],
-                          dtype=torch.float64).repeat(copies, 1)
-        with torch.no_grad():
-            uni = maxent_madg_game(x0, horizon=5)
-            solve_game(uni, x0, settings)
-            _separate_kernels(uni, x0, settings)
-            goals = torch.tensor([[[4.0, 0.0], [0.0, 4.0]]], dtype=torch.float64)
-            weights = torch.tensor([[[1.0, 0.5, 0.2], [1.0, 0.5, 0.2]]], dtype=torch.float64)
-            nav = navigation_game(goals.repeat(copies, 1, 1), weights.repeat(copies, 1, 1),
-                                  horizon=5, control_effort=0.1)
-            xd = torch.tensor([[-4.0, 0.0, 0.0, 0.0, 0.0, -4.0, 0.0, 0.0]],
-                              dtype=torch.float64).repeat(copies, 1)
-            solve_game(nav, xd, settings)
-            _separate_kernels(nav, xd, settings)
+def _tiny_games(copies: int) -> list[tuple[Game, Tensor]]:
+    """The two tiny games (unicycles, double integrators), ``copies`` of each."""
+    x0 = torch.tensor([[-4.0, 0.0, 1.33, 0.0, 0.0, -4.0, 1.33, 1.57]],
+                      dtype=torch.float64).repeat(copies, 1)
+    goals = torch.tensor([[[4.0, 0.0], [0.0, 4.0]]], dtype=torch.float64)
+    weights = torch.tensor([[[1.0, 0.5, 0.2], [1.0, 0.5, 0.2]]], dtype=torch.float64)
+    nav = navigation_game(goals.repeat(copies, 1, 1), weights.repeat(copies, 1, 1),
+                          horizon=5, control_effort=0.1)
+    xd = torch.tensor([[-4.0, 0.0, 0.0, 0.0, 0.0, -4.0, 0.0, 0.0]],
+                      dtype=torch.float64).repeat(copies, 1)
+    return [(maxent_madg_game(x0, horizon=5), x0), (nav, xd)]
+
+
+def _solve_tiny(settings: SolverSettings, copies: int, separate: bool) -> None:
+    """Each game as ``copies`` copies (one: the one-lane build of the fused kernel, the
+    serial one; more: blocks of games side by side); ``separate``: also blocks of four
+    through the separate kernels (their builds do not depend on the block size)."""
+    with torch.no_grad():
+        for game, x0 in _tiny_games(copies):
+            solve_game(game, x0, settings)
+        if separate:
+            for game, x0 in _tiny_games(4):
+                _separate_kernels(game, x0, settings)
 
 
 def _separate_kernels(game: Game, x0: Tensor, settings: SolverSettings) -> None:
