@@ -31,7 +31,9 @@ else
   pip_install -e ".[dev]"
 fi
 # Which torch build was installed (a CUDA wheel of several GB, where the machine's CPU
-# build was not found, shows here).
-.venv/bin/python -c "import torch, madg; print(f'setup: torch {torch.__version__}, madg installed')"
+# build was not found, shows here). The modules madg's commands import are imported once
+# with Python's bytecode cache on (scripts/bytecode.py: uv writes none at install, and
+# where PYTHONDONTWRITEBYTECODE is set every process would compile them from source).
+env -u PYTHONDONTWRITEBYTECODE .venv/bin/python scripts/bytecode.py
 # Compile the solver's CPU kernels now (numba caches them), not inside the first command.
-.venv/bin/madg warmup
+env -u PYTHONDONTWRITEBYTECODE .venv/bin/madg warmup
