@@ -33,7 +33,11 @@ fi
 # Which torch build was installed (a CUDA wheel of several GB, where the machine's CPU
 # build was not found, shows here). The modules madg's commands import are imported once
 # with Python's bytecode cache on (scripts/bytecode.py: uv writes none at install, and
-# where PYTHONDONTWRITEBYTECODE is set every process would compile them from source).
-env -u PYTHONDONTWRITEBYTECODE .venv/bin/python scripts/bytecode.py
+# where PYTHONDONTWRITEBYTECODE is set every process would compile them from source),
+# beside the kernels' warm-up (80.9 -> 74.8 s for the whole set-up, caches cold, medians
+# of 3 pairs, against one after the other).
+env -u PYTHONDONTWRITEBYTECODE .venv/bin/python scripts/bytecode.py &
+bytecode=$!
 # Compile the solver's CPU kernels now (numba caches them), not inside the first command.
 env -u PYTHONDONTWRITEBYTECODE .venv/bin/madg warmup
+wait "$bytecode"
