@@ -36,8 +36,10 @@ from madg.solve.ilq import SolverSettings, rollout, solve_game
 PARTS = ("alone", "blocks")
 """The serial build's two halves, compiled in processes of their own by
 :func:`warm_builds`: games alone (the one-lane builds of the fused evaluation and of the
-adjoint) and blocks of games (the block builds, and the separate kernels of the
-expansion, the LQ pass and the rollout)."""
+adjoint, and the separate kernels of the expansion, the LQ pass and the rollout, whose
+builds do not depend on the block size) and blocks of games (the block builds). Cold
+caches on the 2-core host: about 46 and 49 s; they share only the LQ pass's kernel,
+which the adjoint's recording uses."""
 
 
 def warm_kernels(threads: int = 1, part: str | None = None) -> None:
@@ -59,7 +61,10 @@ def warm_kernels(threads: int = 1, part: str | None = None) -> None:
         for copies, name in ((1, "alone"), (4, "blocks")):
             if (threads > 1 and copies == 1) or part not in (None, name):
                 continue
-            _solve_tiny(settings, copies, separate=(copies == 1) == (threads == 1))
+            # The separate kernels: in the serial build with the games alone (which
+            # balances the halves), in the parallel build with its blocks.
+            separate = name == "alone" if threads == 1 else True
+            _solve_tiny(settings, copies, separate)
             if threads == 1:
                 _gradient_tiny(settings, copies)
     finally:
