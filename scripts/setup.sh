@@ -36,7 +36,7 @@ fi
 # where PYTHONDONTWRITEBYTECODE is set every process would compile them from source),
 # beside the kernels' warm-up (80.9 -> 74.8 s for the whole set-up, caches cold, medians
 # of 3 pairs, against one after the other).
-env -u PYTHONDONTWRITEBYTECODE .venv/bin/python scripts/bytecode.py &
+.venv/bin/python scripts/bytecode.py &  # (it turns the cache on itself)
 bytecode=$!
 # Compile the solver's CPU kernels now (numba caches them), not inside the first command.
 env -u PYTHONDONTWRITEBYTECODE .venv/bin/madg warmup

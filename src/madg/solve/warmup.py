@@ -58,15 +58,16 @@ def warm_kernels(threads: int = 1, part: str | None = None) -> None:
     before = torch.get_num_threads()
     torch.set_num_threads(threads)  # a solve runs its kernels on torch's thread count
     try:
-        for copies, name in ((1, "alone"), (4, "blocks")):
-            if (threads > 1 and copies == 1) or part not in (None, name):
-                continue
-            # The separate kernels: in the serial build with the games alone (which
-            # balances the halves), in the parallel build with its blocks.
-            separate = name == "alone" if threads == 1 else True
-            _solve_tiny(settings, copies, separate)
-            if threads == 1:
-                _gradient_tiny(settings, copies)
+        if threads > 1:
+            _solve_tiny(settings, 4, separate=True)
+            return
+        # The separate kernels go with the games alone: that balances the halves.
+        if part in (None, "alone"):
+            _solve_tiny(settings, 1, separate=True)
+            _gradient_tiny(settings, 1)
+        if part in (None, "blocks"):
+            _solve_tiny(settings, 4, separate=False)
+            _gradient_tiny(settings, 4)
     finally:
         torch.set_num_threads(before)
 
@@ -176,11 +177,12 @@ def _solve_tiny(settings: SolverSettings, copies: int, separate: bool) -> None:
     """Each game as ``copies`` copies (one: the one-lane build of the fused kernel, the
     serial one; more: blocks of games side by side); ``separate``: also blocks of four
     through the separate kernels (their builds do not depend on the block size)."""
+    games = _tiny_games(copies)
     with torch.no_grad():
-        for game, x0 in _tiny_games(copies):
+        for game, x0 in games:
             solve_game(game, x0, settings)
         if separate:
-            for game, x0 in _tiny_games(4):
+            for game, x0 in games if copies == 4 else _tiny_games(4):
                 _separate_kernels(game, x0, settings)
 
 
