@@ -102,7 +102,8 @@ def test_the_cluster_runs_the_longest_kind_of_job_first():
     def p(*key: str) -> int:
         return Job(RunKey(*key), _finish_time).priority
 
-    assert p("learned_game") > p("madg") > p("madg", "no_ece") > p("forecaster") > p("mairl")
+    assert (p("learned_game") > p("madg") > p("recurrent_bc") > p("forecaster")
+            > p("madg", "no_ece") > p("mairl"))
     runner = DaskRunner(workers=1)
     try:
         runner.submit(Job(RunKey("mairl"), _finish_time, (1.0,)))  # occupies the worker
@@ -113,6 +114,26 @@ def test_the_cluster_runs_the_longest_kind_of_job_first():
     finally:
         runner.close()
     assert done["mairl"] < done["learned_game"] < done["forecaster"]
+
+
+@pytest.mark.slow
+def test_the_cluster_holds_no_more_jobs_than_it_has_threads():
+    """The jobs wait in the runner, not in a worker's queue, so the first thread to free
+    takes the highest-priority job left (greedy list scheduling): a learned-game job
+    submitted last starts when the first job ends."""
+    runner = DaskRunner(workers=2)
+    try:
+        for i in range(6):
+            runner.submit(Job(RunKey("forecaster", seed=i), _finish_time, (1.5,)))
+        time.sleep(0.5)
+        on_cluster = runner.client.processing()
+        runner.submit(Job(RunKey("learned_game"), _finish_time, (0.0,)))
+        done = {(job.key.method, job.key.seed): value for job, value, _ in runner.completed()}
+    finally:
+        runner.close()
+    assert sum(len(tasks) for tasks in on_cluster.values()) == 2
+    forecasters = sorted(v for (method, _), v in done.items() if method == "forecaster")
+    assert forecasters[0] < done[("learned_game", 0)] < forecasters[2]
 
 
 @pytest.mark.slow

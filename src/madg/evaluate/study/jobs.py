@@ -13,6 +13,8 @@ are cancelled and its error is raised as a one-line :class:`JobError`.
 from __future__ import annotations
 
 import contextlib
+import heapq
+import itertools
 import logging
 import os
 import sys
@@ -59,13 +61,14 @@ class Job:
         return k.job_name
 
 
-#: Rough seconds of each kind of job (the default study on a 2-core CPU, this
-#: session's run): the jobs' priorities on a cluster, longest first. The order changes
-#: when jobs run, never their results (merged in the study's fixed order).
-JOB_SECONDS = {"learned_game": 200, "learned_game_goals": 200, "madg": 55, "prototype": 40,
-               "ablation": 30, "data": 30, "recurrent_bc": 25, "recurrent_bc_tf": 25,
-               "forecaster": 13, "forecaster_k5": 13, "inverse_game": 6,
-               "behaviour_cloning": 3, "mairl": 2}
+#: Seconds of each kind of job (the default study on the 2-core CPU, the twenty-first
+#: session's last run; the ablations took 20 to 41 s): the jobs' priorities, longest
+#: first. A data set comes first, as its trainings wait for it. The order changes when
+#: jobs run, never their results (merged in the study's fixed order).
+JOB_SECONDS = {"data": 1000, "learned_game": 183, "learned_game_goals": 183, "madg": 89,
+               "prototype": 40, "recurrent_bc": 54, "recurrent_bc_tf": 54, "forecaster": 35,
+               "forecaster_k5": 35, "ablation": 30, "inverse_game": 9,
+               "behaviour_cloning": 5, "mairl": 4}
 
 
 #: glibc's malloc thresholds of the embedded cluster's workers: freed memory up to 1 GiB
@@ -151,7 +154,16 @@ class InProcess:
 
 class DaskRunner:
     """Jobs on a Dask cluster: an embedded ``LocalCluster`` of ``workers`` processes with
-    one thread each (no dashboard, quiet logs), or the cluster at ``address``."""
+    one thread each (no dashboard, quiet logs), or the cluster at ``address``.
+
+    The jobs are dispatched from here: no more are on the cluster than it has worker
+    threads, and a freed thread gets the waiting job of the highest
+    :attr:`Job.priority` (the earliest submitted among equals). That is greedy
+    longest-processing-time list scheduling. Handing every job to the scheduler at once
+    was 4 to 10 % slower on the default study: the scheduler places a job on a worker
+    when it arrives, from duration estimates it has not got for jobs that all run
+    ``run_job``, and a worker that took one early kept it (BENCHMARKS.md, twenty-second
+    session)."""
 
     def __init__(self, workers: int = 1, address: str | None = None) -> None:
         import dask
@@ -165,9 +177,8 @@ class DaskRunner:
             if address is None:
                 # No dashboard; the scheduler's small HTTP server (health checks) on a
                 # free local port rather than 8787, which another cluster may hold.
-                # Jobs go to the workers as they come (no scheduler-side queue, whose
-                # order was not the priorities' when measured), and each worker runs its
-                # queued jobs in priority order, longest first; idle workers steal.
+                # No scheduler-side queue (its order was not the priorities' when
+                # measured): this runner holds the jobs back itself (see the class).
                 # Dask's workers set MALLOC_TRIM_THRESHOLD_=65536 before they start, so
                 # glibc hands freed memory back to the OS at once; every job then
                 # page-faults its large tensors in again (a learned-game training: 3.1M
@@ -197,6 +208,8 @@ class DaskRunner:
             self._shutdown()
             raise MadgError(f"cannot start or reach the Dask cluster: {e}") from None
         self._futures: dict[Any, Job] = {}
+        self._waiting: list[tuple[int, int, Job]] = []  # a heap of (-priority, order, job)
+        self._submitted = itertools.count()
         self._scattered: dict[int, tuple[Any, Any]] = {}
         self._queue = as_completed()
 
@@ -211,14 +224,29 @@ class DaskRunner:
         return self._scattered[id(arg)][1]
 
     def submit(self, job: Job) -> None:
-        args = tuple(self._remote(a) for a in job.args)
-        fut = self.client.submit(run_job, job.fn, *args, pure=False, priority=job.priority)
-        self._futures[fut] = job
-        self._queue.add(fut)
+        heapq.heappush(self._waiting, (-job.priority, next(self._submitted), job))
+        self._dispatch()
+
+    def _threads(self) -> int:
+        """The cluster's worker threads now (workers may come and go)."""
+        return max(1, sum(self.client.nthreads().values()))
+
+    def _dispatch(self) -> None:
+        """Hand waiting jobs, highest priority first, to the cluster's free threads."""
+        free = self._threads() - len(self._futures) if self._waiting else 0
+        for _ in range(min(free, len(self._waiting))):
+            job = heapq.heappop(self._waiting)[2]
+            args = tuple(self._remote(a) for a in job.args)
+            fut = self.client.submit(run_job, job.fn, *args, pure=False,
+                                     priority=job.priority)
+            self._futures[fut] = job
+            self._queue.add(fut)
 
     def completed(self) -> Iterator[tuple[Job, Any, float]]:
+        self._dispatch()
         for fut in self._queue:
             job = self._futures.pop(fut)
+            self._dispatch()  # the freed thread's next job, before this one's result
             try:
                 value, seconds = fut.result()
             except Exception as e:
@@ -226,6 +254,7 @@ class DaskRunner:
             yield job, value, seconds
 
     def close(self, abort: bool = False) -> None:
+        self._waiting.clear()
         if abort and self._futures:
             self.client.cancel(list(self._futures), force=True)
         self._futures.clear()

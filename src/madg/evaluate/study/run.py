@@ -189,6 +189,7 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
         return got is not None
 
     with JobProgress() as progress:
+        pending: list[Job] = []
 
         def submit(key: RunKey | DataKey, fn: Callable[..., Any], *args: Any) -> None:
             if isinstance(key, RunKey) and cached(key):
@@ -200,8 +201,15 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
                 else:
                     missing.append(key)
                 return
-            runner.submit(Job(key, fn, args))
+            pending.append(Job(key, fn, args))
             progress.added()
+
+        def flush() -> None:
+            """Hand the jobs submitted since the last flush to the runner, highest
+            priority first (a free worker takes the first it is given)."""
+            for job in sorted(pending, key=lambda j: -j.priority):
+                runner.submit(job)
+            pending.clear()
 
         def trainings(d: Dataset, cfg: Any, method: str, variant: str | None = None,
                       full: bool = False) -> None:
@@ -217,6 +225,7 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
             if gs is not None and not all(cached(RunKey("madg", name, i))
                                           for i in range(s.seeds)):
                 submit(DataKey(name), X.generate_job, gs)
+        flush()
         progress.stage("generating the study's data set")
         data = X.study_data(s, out)
         t_data = time.perf_counter() - t0
@@ -237,6 +246,7 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
                 continue  # submitted when its own data set is ready
             abl = data.limit_split("train", n_train, s.seed + 7919) if n_train else data
             trainings(abl, cfg, "madg", name)
+        flush()
         progress.stage(f"running {progress.total} jobs ({runner.description})")
         for job, value, seconds in runner.completed():
             progress.finished(job, seconds)
@@ -250,6 +260,7 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
             own = "agents" in ABLATIONS[name][1]
             d = value if own else data.concat(value.with_split("train"))
             trainings(d, cfg, "madg", name)
+            flush()
     return data, t_data, results, reused, missing
 
 
