@@ -50,6 +50,30 @@ def test_encoder_learns_the_embeddings_better_than_the_mean() -> None:
     torch.testing.assert_close(again.encoder(x), res.encoder(x))
 
 
+def test_prefix_embeddings_equal_the_encoders_with_and_without_the_feature_cache() -> None:
+    """PrefixEmbeddings computes each k's features once for every episode: the
+    embeddings of any episodes equal the encoder's on their prefixes, bit for bit, and
+    so do those of the uncached path (a budget too small for the features)."""
+    from madg.learn.game_encoder import PrefixEmbeddings
+
+    data = goal_seeking(E=12, T=12, N=3, seed=2)
+    states = data.states.float()
+    torch.manual_seed(0)
+    enc = EmbeddingEncoder(data.state_dim, 2, float(data.dt), hidden=8, min_observed=3,
+                           max_observed=9)
+    enc.fit_normalisation(states)
+    cached, direct = PrefixEmbeddings(enc, states), PrefixEmbeddings(enc, states, budget=0)
+    assert cached.cached and not direct.cached
+    episodes = torch.tensor([7, 0, 3, 3])
+    for k in (3, 6, 9):
+        want = enc(states[episodes, : k + 1])
+        assert torch.equal(cached(episodes, k), want)
+        assert torch.equal(direct(episodes, k), want)
+    # gradients reach the encoder's parameters through the cached features
+    cached(episodes, 5).sum().backward()
+    assert all(p.grad is not None for p in enc.parameters())
+
+
 def test_encoder_on_unrelated_embeddings_does_not_beat_the_mean() -> None:
     """Negative control: embeddings of other episodes are not in the prefixes."""
     data, model = _model_with_known_embeddings(shuffle=True)

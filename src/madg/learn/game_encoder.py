@@ -204,11 +204,42 @@ class EmbeddingEncoder(nn.Module):
 
     def forward(self, observed: Tensor) -> Tensor:
         E, _, N, _ = observed.shape
-        ego, pair, static = self.features(observed)
+        return self.embed(*self.features(observed), N).to(observed.dtype)
+
+    def embed(self, ego: Tensor, pair: Tensor, static: Tensor, agents: int) -> Tensor:
+        """Embeddings (E, N, d) of the :meth:`features` of E episodes of N = ``agents``."""
         pooled = self.pair(pair).sum(2)  # (E N, K, H); zeros for a lone agent
         _, hN = self.gru(torch.cat([ego, pooled], dim=-1))
         out = self.head(torch.cat([hN[-1], static], dim=-1))
-        return out.reshape(E, N, self.embedding_dim).to(observed.dtype)
+        return out.reshape(-1, agents, self.embedding_dim)
+
+
+class PrefixEmbeddings:
+    """The encoder's embeddings of training episodes' prefixes, their :meth:`features`
+    computed once per k for every episode (they hold no parameter) where they take at
+    most ``budget`` bytes, else for each call's episodes."""
+
+    def __init__(self, enc: EmbeddingEncoder, states: Tensor, budget: int = 1 << 28) -> None:
+        self.enc, self.states = enc, states
+        E, _, N, n = states.shape
+        steps = sum(k + 1 for k in range(enc.min_observed, enc.max_observed + 1))
+        size = E * N * (steps * (EGO_FEATURES + (N - 1) * PAIR_FEATURES)
+                        + (enc.max_observed - enc.min_observed + 1) * (2 * n + 1))
+        self.cached = size * states.element_size() <= budget
+        self._features: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
+        self._agents = torch.arange(N, device=states.device)
+
+    def __call__(self, episodes: Tensor, k: int) -> Tensor:
+        """(len(episodes), N, d): the embeddings of the episodes' steps 0..k."""
+        if not self.cached:
+            return self.enc(self.states[episodes, : k + 1])
+        if k not in self._features:
+            with torch.no_grad():
+                self._features[k] = self.enc.features(self.states[:, : k + 1])
+        N = self._agents.numel()
+        rows = (episodes.unsqueeze(1) * N + self._agents).reshape(-1)
+        ego, pair, static = (f[rows] for f in self._features[k])
+        return self.enc.embed(ego, pair, static, N).to(self.states.dtype)
 
 
 @dataclass(frozen=True)
@@ -262,86 +293,11 @@ class EncoderResult:
     :func:`finish_embedding_encoder` runs the fine-tuning."""
 
 
-def _prefix_mse(enc: EmbeddingEncoder, states: Tensor, target: Tensor, k: int) -> Tensor:
-    """(d,) mean squared error per entry at k."""
+def _prefix_mse(prefixes: PrefixEmbeddings, episodes: Tensor, target: Tensor, k: int) -> Tensor:
+    """(d,) mean squared error per entry at k over ``episodes`` (their targets)."""
     with torch.no_grad():
-        pred = enc(states[:, : k + 1])
+        pred = prefixes(episodes, k)
     return ((pred - target) ** 2).reshape(-1, target.shape[-1]).mean(0)
-
-
-def _likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset,
-                         states: Tensor, target: Tensor, fit: Tensor, hold: Tensor,
-                         ks_eval: list[int], s: EncoderSettings, gen: torch.Generator,
-                         log: Callable[[str], None] | None) -> tuple[float, float, int] | None:
-    """Fine-tune ``enc`` by the equilibrium likelihood of each fit episode's whole
-    demonstration with e = enc(prefix of k+1 steps), random k, plus ``likelihood_weight``
-    times the regression term; the game's networks frozen. Keeps the epoch of the best
-    held-out NLL (the regression's state included). Returns (NLL before, after, epochs
-    run), or None where the data has no controls to score."""
-    from madg.learn.game_cost import anchors_of
-    from madg.learn.game_likelihood import game_log_likelihood
-
-    controls = model.observed_controls(train.states.to(states.device), train.controls,
-                                       train.dynamics)
-    if controls is None:
-        if log:
-            log("encoder: no controls to score: likelihood fine-tuning skipped")
-        return None
-    u = controls.float().to(states.device)
-    goals = (train.params["goal"].float().to(states.device)
-             if model.settings.goal_conditioned else None)
-    T, N, m = u.shape[1], u.shape[2], u.shape[3]
-    jac, tau = model.jacobians(), model.settings.temperature
-    kmin, kmax = enc.min_observed, enc.max_observed
-
-    def nll(idx: Tensor, k: int) -> tuple[Tensor, Tensor]:
-        e = enc(states[idx, : k + 1])
-        lik = game_log_likelihood(model.cost, jac, states[idx], u[idx], e,
-                                  None if goals is None else goals[idx], tau,
-                                  model.control_noise_std,
-                                  anchors_of(model.cost.spec, states[idx]))
-        count = int(lik.ok.sum()) * T * N * m
-        return -lik.log_prob.sum() / max(count, 1), e
-
-    def holdout_nll() -> float:
-        with torch.no_grad():
-            return float(sum(float(nll(hold, k)[0]) for k in ks_eval) / len(ks_eval))
-
-    frozen = [p for p in (*model.cost.parameters(),
-                          *getattr(model.dynamics, "parameters", lambda: [])())]
-    flags = [p.requires_grad for p in frozen]
-    for p in frozen:
-        p.requires_grad_(False)
-    try:
-        opt = torch.optim.Adam(enc.parameters(), lr=s.likelihood_lr)
-        before = best = holdout_nll()
-        best_state = copy.deepcopy(enc.state_dict())
-        for epoch in range(s.likelihood_epochs):
-            enc.train()
-            order = fit[torch.randperm(fit.numel(), generator=gen).to(fit.device)]
-            for chunk in torch.split(order, s.likelihood_batch):
-                k = int(torch.randint(kmin, kmax + 1, (1,), generator=gen))
-                lik_loss, e = nll(chunk, k)
-                loss = lik_loss + s.likelihood_weight * ((e - target[chunk]) ** 2).mean()
-                if not torch.isfinite(loss):
-                    continue
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                gn = torch.nn.utils.clip_grad_norm_(list(enc.parameters()), 1.0)
-                if torch.isfinite(gn):
-                    opt.step()
-            enc.eval()
-            err = holdout_nll()
-            if err < best:
-                best, best_state = err, copy.deepcopy(enc.state_dict())
-            if log and epoch % 5 == 0:
-                log(f"encoder likelihood epoch {epoch}: held-out nll {err:.4f} "
-                    f"(regression {before:.4f})")
-    finally:
-        for p, f in zip(frozen, flags, strict=True):
-            p.requires_grad_(f)
-    enc.load_state_dict(best_state)
-    return before, best, s.likelihood_epochs
 
 
 def train_embedding_encoder(model: GameModel, data: Dataset,
@@ -387,8 +343,10 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
     ks_eval = sorted({kmin, (kmin + kmax) // 2, kmax, min(max(10, kmin), kmax)})
     opt = torch.optim.Adam(enc.parameters(), lr=s.lr, weight_decay=s.weight_decay)
 
+    prefixes = PrefixEmbeddings(enc, states)
+
     def holdout_mse() -> float:
-        return float(torch.stack([_prefix_mse(enc, states[hold], target[hold], k).mean()
+        return float(torch.stack([_prefix_mse(prefixes, hold, target[hold], k).mean()
                                   for k in ks_eval]).mean())
 
     best, best_epoch, best_state = math.inf, -1, copy.deepcopy(enc.state_dict())
@@ -397,7 +355,7 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
         order = fit[torch.randperm(fit.numel(), generator=gen).to(dev)]
         for chunk in torch.split(order, s.batch_size):
             k = int(torch.randint(kmin, kmax + 1, (1,), generator=gen))
-            pred = enc(states[chunk, : k + 1])
+            pred = prefixes(chunk, k)
             loss = ((pred - target[chunk]) ** 2).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -426,13 +384,14 @@ def train_embedding_encoder(model: GameModel, data: Dataset,
 def _metrics(enc: EmbeddingEncoder, p: _Pending,
              tuned: tuple[float, float, int] | None, seconds: float = 0.0) -> EncoderMetrics:
     """Set ``enc``'s residual scale from the held-out episodes and return its metrics."""
-    states, target, hold = p.states, p.target, p.hold
+    target, hold = p.target, p.hold
+    prefixes = PrefixEmbeddings(enc, p.states)
     with torch.no_grad():
         for j, k in enumerate(range(enc.min_observed, enc.max_observed + 1)):
-            enc.residual_std[j] = _prefix_mse(enc, states[hold], target[hold], k).sqrt()
+            enc.residual_std[j] = _prefix_mse(prefixes, hold, target[hold], k).sqrt()
     mean_guess = target[p.fit].reshape(-1, target.shape[-1]).mean(0)
     mean_mse = float(((target[hold] - mean_guess) ** 2).mean())
-    by_k = {k: float(_prefix_mse(enc, states[hold], target[hold], k).mean())
+    by_k = {k: float(_prefix_mse(prefixes, hold, target[hold], k).mean())
             for k in p.ks_eval}
     return EncoderMetrics(epochs=p.regression_epochs, best_epoch=p.best_epoch,
                           holdout_mse=float(torch.tensor(list(by_k.values())).mean()),
@@ -462,7 +421,9 @@ def _finish(enc: EmbeddingEncoder, model: GameModel, log: Callable[[str], None] 
     if s.likelihood_epochs > 0:
         gen = torch.Generator()
         gen.set_state(p.generator_state)
-        tuned = _likelihood_finetune(enc, model, p.train, p.states,
+        from madg.learn.game_encoder_tune import likelihood_finetune
+
+        tuned = likelihood_finetune(enc, model, p.train, p.states,
                                      p.target, p.fit, p.hold, p.ks_eval, s, gen, log)
     metrics = _metrics(enc, p, tuned, time.perf_counter() - start)
     if log:
