@@ -385,13 +385,14 @@ def _metrics(enc: EmbeddingEncoder, p: _Pending,
              tuned: tuple[float, float, int] | None, seconds: float = 0.0) -> EncoderMetrics:
     """Set ``enc``'s residual scale from the held-out episodes and return its metrics."""
     target, hold = p.target, p.hold
-    prefixes = PrefixEmbeddings(enc, p.states)
+    prefixes = PrefixEmbeddings(enc, p.states[hold])  # the held-out episodes' only
+    held = torch.arange(hold.numel(), device=hold.device)
     with torch.no_grad():
         for j, k in enumerate(range(enc.min_observed, enc.max_observed + 1)):
-            enc.residual_std[j] = _prefix_mse(prefixes, hold, target[hold], k).sqrt()
+            enc.residual_std[j] = _prefix_mse(prefixes, held, target[hold], k).sqrt()
     mean_guess = target[p.fit].reshape(-1, target.shape[-1]).mean(0)
     mean_mse = float(((target[hold] - mean_guess) ** 2).mean())
-    by_k = {k: float(_prefix_mse(prefixes, hold, target[hold], k).mean())
+    by_k = {k: float(_prefix_mse(prefixes, held, target[hold], k).mean())
             for k in p.ks_eval}
     return EncoderMetrics(epochs=p.regression_epochs, best_epoch=p.best_epoch,
                           holdout_mse=float(torch.tensor(list(by_k.values())).mean()),
@@ -424,7 +425,7 @@ def _finish(enc: EmbeddingEncoder, model: GameModel, log: Callable[[str], None] 
         from madg.learn.game_encoder_tune import likelihood_finetune
 
         tuned = likelihood_finetune(enc, model, p.train, p.states,
-                                     p.target, p.fit, p.hold, p.ks_eval, s, gen, log)
+                                    p.target, p.fit, p.hold, p.ks_eval, s, gen, log)
     metrics = _metrics(enc, p, tuned, time.perf_counter() - start)
     if log:
         log(f"encoder: held-out mse {metrics.holdout_mse:.4f} against the mean embedding's "

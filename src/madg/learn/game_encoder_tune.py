@@ -22,9 +22,9 @@ if TYPE_CHECKING:
 
 
 def likelihood_finetune(enc: EmbeddingEncoder, model: GameModel, train: Dataset,
-                         states: Tensor, target: Tensor, fit: Tensor, hold: Tensor,
-                         ks_eval: list[int], s: EncoderSettings, gen: torch.Generator,
-                         log: Callable[[str], None] | None) -> tuple[float, float, int] | None:
+                        states: Tensor, target: Tensor, fit: Tensor, hold: Tensor,
+                        ks_eval: list[int], s: EncoderSettings, gen: torch.Generator,
+                        log: Callable[[str], None] | None) -> tuple[float, float, int] | None:
     """Fine-tune ``enc`` by the equilibrium likelihood of each fit episode's whole
     demonstration with e = enc(prefix of k+1 steps), random k, plus ``likelihood_weight``
     times the regression term; the game's networks frozen. Keeps the epoch of the best
