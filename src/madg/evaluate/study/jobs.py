@@ -159,11 +159,11 @@ class DaskRunner:
     The jobs are dispatched from here: no more are on the cluster than it has worker
     threads, and a freed thread gets the waiting job of the highest
     :attr:`Job.priority` (the earliest submitted among equals). That is greedy
-    longest-processing-time list scheduling. Handing every job to the scheduler at once
-    was 4 to 10 % slower on the default study: the scheduler places a job on a worker
-    when it arrives, from duration estimates it has not got for jobs that all run
-    ``run_job``, and a worker that took one early kept it (BENCHMARKS.md, twenty-second
-    session)."""
+    longest-processing-time list scheduling. Handed to the scheduler all at once, each
+    job was placed on a worker as it arrived (the scheduler has no durations for jobs
+    that all run ``run_job``) and the worker kept it: the default study's two workers
+    idled 20-24 s at its end against 8 s now, and the study took 1.08x and 1.20x as long
+    in two pairs (BENCHMARKS.md, twenty-second session)."""
 
     def __init__(self, workers: int = 1, address: str | None = None) -> None:
         import dask
