@@ -111,9 +111,14 @@ def test_the_cluster_runs_the_longest_kind_of_job_first():
         runner.submit(Job(RunKey("forecaster"), _finish_time, (0.0,)))
         runner.submit(Job(RunKey("learned_game"), _finish_time, (0.0,)))
         done = {job.key.method: value for job, value, _ in runner.completed()}
+        # submitted together to the idle worker, the longest kind still goes first
+        runner.submit(Job(RunKey("forecaster"), _finish_time, (0.0,)),
+                      Job(RunKey("learned_game"), _finish_time, (0.0,)))
+        together = {job.key.method: value for job, value, _ in runner.completed()}
     finally:
         runner.close()
     assert done["mairl"] < done["learned_game"] < done["forecaster"]
+    assert together["learned_game"] < together["forecaster"]
 
 
 @pytest.mark.slow

@@ -118,7 +118,10 @@ class Runner(Protocol):
 
     description: str
 
-    def submit(self, job: Job) -> None: ...
+    def submit(self, *jobs: Job) -> None:
+        """Queue ``jobs`` (a runner may order waiting jobs by :attr:`Job.priority`;
+        the results never depend on the order)."""
+        ...
 
     def completed(self) -> Iterator[tuple[Job, Any, float]]:
         """(job, value, seconds) of each job as it finishes, until none is left (jobs
@@ -136,8 +139,8 @@ class InProcess:
     def __init__(self) -> None:
         self._queue: deque[Job] = deque()
 
-    def submit(self, job: Job) -> None:
-        self._queue.append(job)
+    def submit(self, *jobs: Job) -> None:
+        self._queue.extend(jobs)
 
     def completed(self) -> Iterator[tuple[Job, Any, float]]:
         while self._queue:
@@ -223,8 +226,11 @@ class DaskRunner:
             self._scattered[id(arg)] = (arg, self.client.scatter(arg, hash=False))
         return self._scattered[id(arg)][1]
 
-    def submit(self, job: Job) -> None:
-        heapq.heappush(self._waiting, (-job.priority, next(self._submitted), job))
+    def submit(self, *jobs: Job) -> None:
+        """Queue ``jobs`` together: they are handed out highest priority first, since
+        none is handed out before all are queued."""
+        for job in jobs:
+            heapq.heappush(self._waiting, (-job.priority, next(self._submitted), job))
         self._dispatch()
 
     def _threads(self) -> int:

@@ -205,10 +205,9 @@ def _run_jobs(s: StudySettings, out: Path, runner: Runner, t0: float
             progress.added()
 
         def flush() -> None:
-            """Hand the jobs submitted since the last flush to the runner, highest
-            priority first (a free worker takes the first it is given)."""
-            for job in sorted(pending, key=lambda j: -j.priority):
-                runner.submit(job)
+            """Hand the jobs submitted since the last flush to the runner together (so
+            a free worker takes the longest of them, not the first made)."""
+            runner.submit(*pending)
             pending.clear()
 
         def trainings(d: Dataset, cfg: Any, method: str, variant: str | None = None,
