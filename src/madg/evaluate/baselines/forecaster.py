@@ -200,7 +200,7 @@ def train_forecaster(data: Dataset, settings: ForecasterSettings | None = None,
         x = states[index]
         if settings.rotate:
             angle = 2 * torch.pi * torch.rand(x.shape[0], generator=gen)
-            x = rotate_states(x, angle, dyn)
+            x = rotate_states(x, angle, dyn, net.encoder.origin)
         return forecast_loss(net, x, k, settings.mode_weight, dyn, dt)
 
     def validate() -> float:

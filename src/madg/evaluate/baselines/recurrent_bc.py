@@ -186,7 +186,8 @@ def train_recurrent_bc(data: Dataset, settings: RecurrentBCSettings | None = Non
         x, u = states[index], targets[index]
         if settings.rotate:
             angle = 2 * torch.pi * torch.rand(x.shape[0], generator=gen)
-            x, u = rotate_states(x, angle, dyn), rotate_controls(u, angle, dyn)
+            x = rotate_states(x, angle, dyn, net.encoder.origin)
+            u = rotate_controls(u, angle, dyn)
         xs = x[:, :-1]
         pos, vel = xs[..., :2], planar_velocity(xs, dyn, dt)
         # Steps 0..k once, shared by the teacher-forced pass and the rollout from k.

@@ -1,20 +1,28 @@
 """The scene encoder shared by the learned baselines (recurrent behaviour cloning and
 the social forecaster), and their common training loop.
 
-Per agent and step the input is its planar position and velocity (the dynamics model's
-own velocity where the dynamics are known, else the backward difference of positions),
-each divided by one isotropic scale fitted on the training episodes, so a rotation of
-the scene rotates the inputs. A GRU shared by all agents runs over each agent's whole
+Per agent and step the input is its planar position, taken from the data set's origin
+(:class:`Scales`), and its planar velocity (the dynamics model's own where the dynamics
+are known, else the backward difference of positions), each divided by one isotropic
+scale fitted on the training episodes, so a rotation of the scene about the origin
+rotates the inputs. A GRU shared by all agents runs over each agent's whole
 history; at every step an interaction module in the style of Social GAN's pooling
 (Gupta et al. 2018, Sec. 3.2) maps, for every other agent j, its hidden state and its
 position and velocity relative to the ego agent i through an MLP and max-pools over
 j != i (invariant to the order of the other agents). The context of agent i is
 [h_i, pool_i, onehot(i)] (agents of a scenario may play different roles).
 
-Absolute positions are kept (the crossing's geometry makes the start position tell
-the goal); rotation invariance is learned from random rotations of whole training
-scenes about the origin (:func:`rotate_states`, on by default), which is sound for the
-built-in scenarios, whose geometry is rotation-symmetric about the origin.
+Positions are kept in the data set's frame, not each scene's (the crossing's geometry
+makes the start position tell the goal); rotation invariance is learned from random
+rotations of whole training scenes about the origin (:func:`rotate_states`, on by
+default), which is sound for the built-in scenarios, whose geometry is
+rotation-symmetric about (0, 0). The origin is (0, 0) for data of a built-in scenario
+(its scenes are centred there by construction) and the training positions' centroid
+otherwise: a user's data in a map frame, hundreds of metres from (0, 0), would
+otherwise reach the encoder as nearly constant inputs and be rotated about a far point
+(measured on crossing episodes rotated and moved by (250, -120) m: the forecaster's ADE
+0.347 -> 0.477 m and recurrent BC's 0.608 -> 1.192 m with the origin at (0, 0);
+BENCHMARKS.md, twenty-third session).
 
 :func:`train_early_stopped` is the loop both baselines use: epochs over shuffled
 training episodes, the validation ADE after each, the best epoch's weights kept, and
@@ -49,20 +57,26 @@ def planar_velocity(states: Tensor, dynamics: str, dt: float) -> Tensor:
     return v
 
 
-def rotate_states(states: Tensor, angle: Tensor, dynamics: str) -> Tensor:
-    """States (B, ..., n) of scenes rotated by ``angle`` (B,) about the origin: the
+def rotate_states(states: Tensor, angle: Tensor, dynamics: str,
+                  origin: tuple[float, float] = (0.0, 0.0)) -> Tensor:
+    """States (B, ..., n) of scenes rotated by ``angle`` (B,) about ``origin``: the
     positions, and the double integrator's velocities or the unicycle's heading."""
     c, s = torch.cos(angle), torch.sin(angle)
     shape = (-1,) + (1,) * (states.ndim - 2)
     c, s = c.reshape(shape), s.reshape(shape)
     out = states.clone()
 
-    def rot(i: int, j: int) -> None:
+    def rot(i: int, j: int, about: tuple[float, float] = (0.0, 0.0)) -> None:
         x, y = states[..., i], states[..., j]
-        out[..., i] = c * x - s * y
-        out[..., j] = s * x + c * y
+        if about == (0.0, 0.0):
+            out[..., i] = c * x - s * y
+            out[..., j] = s * x + c * y
+        else:
+            x, y = x - about[0], y - about[1]
+            out[..., i] = c * x - s * y + about[0]
+            out[..., j] = s * x + c * y + about[1]
 
-    rot(0, 1)
+    rot(0, 1, origin)
     if dynamics == "double_integrator":
         rot(2, 3)
     elif dynamics == "unicycle":
@@ -89,20 +103,28 @@ class Scales:
     """Isotropic input scales fitted on training states.
 
     Attributes:
-        position: RMS distance of the positions from the origin (m).
+        position: RMS distance of the positions from ``origin`` (m).
         velocity: RMS planar speed (m/s).
+        origin: the frame's origin (m): (0, 0) for a built-in scenario's data, else the
+            training positions' centroid (module docstring).
     """
 
     position: float
     velocity: float
+    origin: tuple[float, float] = (0.0, 0.0)
 
     @staticmethod
     def fit(data: Dataset) -> Scales:
+        from madg.data.scenarios import SCENARIOS
+
         p = data.states[..., :2]
         v = planar_velocity(data.states, data.dynamics, data.dt)
-        ps = float(p.pow(2).sum(-1).mean().sqrt())
+        o = (p.new_zeros(2) if data.scenario in SCENARIOS
+             else p.reshape(-1, 2).mean(0))
+        ps = float((p - o).pow(2).sum(-1).mean().sqrt())
         vs = float(v.pow(2).sum(-1).mean().sqrt())
-        return Scales(position=max(ps, 1e-6), velocity=max(vs, 1e-6))
+        return Scales(position=max(ps, 1e-6), velocity=max(vs, 1e-6),
+                      origin=(float(o[0]), float(o[1])))
 
 
 class SceneEncoder(nn.Module):
@@ -121,6 +143,7 @@ class SceneEncoder(nn.Module):
         super().__init__()
         self.num_agents = num_agents
         self.position_scale = scales.position
+        self.origin = scales.origin
         self.velocity_scale = scales.velocity
         self.embed = nn.Sequential(nn.Linear(4, hidden), nn.SiLU())
         self.gru = nn.GRU(hidden, hidden, batch_first=True)
@@ -140,7 +163,10 @@ class SceneEncoder(nn.Module):
     def forward(self, positions: Tensor, velocities: Tensor,
                 hidden: Tensor | None = None) -> tuple[Tensor, Tensor]:
         B, L, N, _ = positions.shape
-        p = positions / self.position_scale
+        p = positions
+        if self.origin != (0.0, 0.0):  # (the built-in scenarios' inputs, bit for bit)
+            p = p - p.new_tensor(self.origin)
+        p = p / self.position_scale
         v = velocities / self.velocity_scale
         x = self.embed(torch.cat([p, v], dim=-1))  # (B, L, N, H)
         seq = x.permute(0, 2, 1, 3).reshape(B * N, L, -1)
