@@ -433,6 +433,7 @@ def test_resume_with_another_thread_count(assets: dict[str, Path], tmp_path: Pat
 
 STUDY_CASES = [
     Case("evaluate-adapt-steps", ("evaluate", R, D, "--adapt-steps", "-1"), "adapt"),
+    Case("evaluate-radius", ("evaluate", R, D, "--radius", "-1"), "--radius"),
     Case("evaluate-out-exists", ("evaluate", R, D, "--out", "{w}/ev.json"), "exists",
          _file("ev.json", "{}")),
     Case("evaluate-out-unwritable", ("evaluate", R, D, "--out", "{w}/file/ev.json"), "file",

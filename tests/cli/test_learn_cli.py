@@ -80,6 +80,17 @@ def test_train_adapt_plot_commands(data_file: Path, tmp_path: Path,
     assert "window" in written["method_settings"]["cv_least_squares"]
     assert main(["evaluate", str(run), str(data_file), "--observed", "3", "--adapt-steps",
                  "3", "--out", str(ev), "--overwrite"]) == 0
+    default_radius = json.loads(ev.read_text())["collision_radius"]
+    assert default_radius == pytest.approx(0.25)  # the generating scenario's
+    # --radius: a unit the data's default does not know (a radius wider than the scene
+    # makes every episode a collision); the table and the JSON name it.
+    capsys.readouterr()
+    assert main(["evaluate", str(run), str(data_file), "--observed", "3", "--out", str(ev),
+                 "--overwrite", "--methods", "constant_velocity", "--radius", "1000"]) == 0
+    assert "r = 1000" in capsys.readouterr().out
+    wide = json.loads(ev.read_text())
+    assert wide["collision_radius"] == 1000.0
+    assert wide["results"][0]["collision_rate"] == 1.0
     from dataclasses import replace
 
     other = tmp_path / "other.h5"

@@ -71,6 +71,10 @@ class EvaluateSettings:
     """Replace an existing --out file."""
     seed: int = 0
     """Seed of the embedding fits and of the methods that train."""
+    radius: float | None = None
+    """Agent radius r of the collision rate (two agents closer than 2r collide), in the
+    data's length unit; default: the data's (its scenario's, or `madg import --radius`),
+    else 0.25. The table's caption and the JSON name the one used."""
 
     def check(self) -> None:
         """One-line errors for bad values (called by the command before any work: tyro
@@ -81,6 +85,8 @@ class EvaluateSettings:
             raise InvalidValueError(f"--adapt-steps must be >= 0, got {self.adapt_steps}")
         if self.observed < 1:
             raise InvalidValueError(f"--observed must be >= 1, got {self.observed}")
+        if self.radius is not None and not 0 <= self.radius < float("inf"):
+            raise InvalidValueError(f"--radius must be a finite number >= 0, got {self.radius}")
         bad = [m for m in self.methods if m not in EVALUATE_METHODS]
         if bad:
             raise InvalidValueError(f"unknown methods {bad}; choose from "
@@ -134,6 +140,7 @@ def evaluate(s: EvaluateSettings) -> int:
         EvaluationSettings,
         check_model_data,
         check_observed,
+        collision_radius,
         evaluate_predictor,
     )
     from madg.evaluate.study.methods import fit_method
@@ -145,7 +152,8 @@ def evaluate(s: EvaluateSettings) -> int:
     _check_out(out, s.overwrite, inputs=[s.data, *sorted(Path(s.run_dir).glob("*.pt"))])
     data = io.load(s.data)
     check_observed(s.observed, data.horizon)
-    ev_s = EvaluationSettings(observed=s.observed, split=s.split)
+    radius = collision_radius(data, s.radius)
+    ev_s = EvaluationSettings(observed=s.observed, split=s.split, radius=radius)
     k = s.observed
     evs = []
     settings: dict[str, object] = {}
@@ -188,6 +196,7 @@ def evaluate(s: EvaluateSettings) -> int:
     stats = interval_summary(evs, data, s.split)
     table = Table(title=f"madg evaluate ({s.split} split, k = {k}; 95 % intervals over "
                         f"its episodes)")
+    table.caption = f"collision: two agents closer than 2 r, r = {radius:g}"
     for col in ("method", "ADE", "FDE", "collision", "goal reach"):
         table.add_column(col)
     for ev in evs:
@@ -204,6 +213,7 @@ def evaluate(s: EvaluateSettings) -> int:
             cmp.add_row(row["against"], row["value"], row["verdict"])
         Console().print(cmp)
     write_json(out, {"settings": {k2: str(v) for k2, v in vars(s).items()},
+                     "collision_radius": radius,
                      "method_settings": settings,
                      "results": [ev.metrics() for ev in evs],
                      **({} if solves is None else {"learned_game_solves": solves}), **stats})
