@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import h5py
 import numpy as np
 import pytest
@@ -16,7 +18,7 @@ from madg.data.convert import (
     import_demo_data,
 )
 from madg.data.scenarios import maxent_reference
-from madg.errors import DataError
+from madg.errors import DataError, InvalidValueError
 from madg.game.library import MAXENT_MADG_WEIGHTS
 
 
@@ -178,3 +180,53 @@ def test_missing_dt_and_non_npz_files(tmp_path):
     with pytest.raises(DataError, match="neither"):
         (tmp_path / "z.h5").write_text("plain text")
         detect_format(tmp_path / "z.h5")
+
+
+def _padded(tmp_path, name: str = "positions", controls: bool = False):
+    """Six episodes of three agents, episodes 1 and 4 ending early (NaN-padded) and, with
+    ``controls``, episode 2's controls missing a value."""
+    g = torch.Generator().manual_seed(5)
+    E, T1, N = 6, 9, 3
+    width = 2 if name == "positions" else 4
+    x = torch.randn(E, T1, N, width, generator=g, dtype=torch.float64)
+    x[1, 6:] = math.nan
+    x[4, 7:, 2] = math.nan
+    arrays = {name: x.numpy(), "dt": 0.1, "split": np.array([0, 0, 0, 1, 1, 2]),
+              "param_goal": torch.randn(E, N, 2, generator=g, dtype=torch.float64).numpy()}
+    if controls:
+        u = torch.randn(E, T1 - 1, N, 2, generator=g, dtype=torch.float64)
+        u[2, 3, 1, 0] = math.inf
+        arrays["controls"] = u.numpy()
+    np.savez(tmp_path / "pad.npz", **arrays)
+    return tmp_path / "pad.npz", arrays
+
+
+@pytest.mark.parametrize("name", ["positions", "states"])
+def test_episodes_with_missing_values_are_named_or_dropped(tmp_path, name):
+    path, arrays = _padded(tmp_path, name)
+    with pytest.raises(DataError, match=f"2 of 6 episodes have missing .*episode 1, "
+                                        f"'{name}' of agent 0 from step 6.*--incomplete drop"
+                       ) as e:
+        import_arrays(path)
+    assert "\n" not in str(e.value) and "velocities" not in str(e.value)
+    ds = import_arrays(path, incomplete="drop")
+    keep = [0, 2, 3, 5]
+    assert ds.num_episodes == 4 and ds.settings["dropped_incomplete"] == 2
+    torch.testing.assert_close(ds.states[..., :2],
+                               torch.from_numpy(arrays[name][keep][..., :2]))
+    # The per-episode arrays follow their episodes.
+    assert ds.split.tolist() == [0, 0, 1, 2]
+    torch.testing.assert_close(ds.params["goal"], torch.from_numpy(arrays["param_goal"][keep]))
+    assert bool(torch.isfinite(ds.states).all())
+
+
+def test_missing_controls_drop_their_episode_and_nothing_left_is_an_error(tmp_path):
+    path, _ = _padded(tmp_path, "states", controls=True)
+    ds = import_arrays(path, incomplete="drop")
+    assert ds.num_episodes == 3 and ds.controls is not None  # episodes 0, 3, 5
+    assert bool(torch.isfinite(ds.controls).all())
+    np.savez(tmp_path / "all.npz", positions=np.full((2, 5, 2, 2), np.nan), dt=0.1)
+    with pytest.raises(DataError, match="every one of the 2 episodes"):
+        import_arrays(tmp_path / "all.npz", incomplete="drop")
+    with pytest.raises(InvalidValueError, match="unknown incomplete"):
+        import_arrays(tmp_path / "missing.npz", incomplete="fill")  # before any reading

@@ -130,6 +130,10 @@ class ImportSettings:
     """npz positions: append finite-difference velocities to the states."""
     radius: float = 0.25
     """Agent radius in meters (for the statistics)."""
+    incomplete: Literal["error", "drop"] = "error"
+    """npz: episodes with missing (NaN or inf) states or controls, as episodes of
+    different lengths padded with NaN: error (one line naming the first gap) or drop
+    (import the complete episodes only)."""
     overwrite: bool = False
     """Replace an existing output file."""
 
@@ -148,7 +152,8 @@ def run_import(s: ImportSettings) -> int:
                               split=s.split, prior_weights=s.prior_weights, radius=s.radius)
     elif fmt == "npz":
         ds = import_arrays(s.source, dt=s.dt, seed=s.seed, split=s.split,
-                           derive_velocity=s.derive_velocity, radius=s.radius)
+                           derive_velocity=s.derive_velocity, radius=s.radius,
+                           incomplete=s.incomplete)
     else:
         raise DataError(f"{s.source}: already a madg data set; nothing to import")
     save(ds, s.out, overwrite=s.overwrite)
@@ -158,8 +163,16 @@ def run_import(s: ImportSettings) -> int:
             f"{'none' if ds.control_dim is None else ds.control_dim} -> {s.out}",
             *([f"scenario {ds.scenario}: the file's generation settings fit its arrays "
                "(its known game is kept)"] if ds.scenario != "imported" else []),
+            *([f"dropped {dropped} episodes with missing (NaN or inf) values "
+               "(--incomplete drop)"] if (dropped := _dropped(ds)) else []),
             *format_stats(dict(ds.stats))])
     return 0
+
+
+def _dropped(ds: Any) -> int:
+    """Episodes an npz import left out for missing values (its settings' count)."""
+    where = ds.settings.get("imported_from", ds.settings)
+    return int(where.get("dropped_incomplete", 0)) if isinstance(where, dict) else 0
 
 
 @dataclass(frozen=True)

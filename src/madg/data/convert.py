@@ -10,7 +10,9 @@ Generic arrays (``.npz``): ``states`` (E, T+1, N, n) or ``positions`` (E, T+1, N
 (one of the two; a 3-d array is one episode), optional ``controls`` (E, T, N, m),
 ``dt``, ``agent_ids`` (E, N), ``split`` (E,), ``episode_index`` (E,), private
 parameters ``param_<name>`` (E, N, k) (``goal`` and ``weights`` also without the
-prefix) and ``weight_names``. State-only demonstrations of any number of agents import.
+prefix) and ``weight_names``. State-only demonstrations of any number of agents import;
+episodes with missing (NaN or inf) values are refused or left out
+(:mod:`madg.data.incomplete`).
 Imported data are scenario ``imported``, except a file that ``madg export`` wrote whose
 ``scenario`` and generation ``settings`` still fit its ``states``: that comes back as its
 scenario, with its known game.
@@ -32,6 +34,7 @@ from torch import Tensor
 
 from madg.data.dataset import MAX_MAGNITUDE, Dataset, check_magnitude
 from madg.data.generate import split_assignment, with_stats
+from madg.data.incomplete import INCOMPLETE, complete_episodes
 from madg.data.io import HDF5_SIGNATURE, atomic_path, open_hdf5
 from madg.data.stats import zero_control_rollout
 from madg.errors import DataError, InvalidValueError
@@ -200,6 +203,7 @@ def import_arrays(
     split: Sequence[float] | None = None,
     derive_velocity: bool = True,
     radius: float = 0.25,
+    incomplete: str = "error",
 ) -> Dataset:
     """Read generic arrays (``.npz``, see the module docstring) into a Dataset.
 
@@ -209,10 +213,16 @@ def import_arrays(
         derive_velocity: for ``positions``, append finite-difference velocities
             v_t = (p_{t+1} - p_t) / dt (the last repeated), giving states (x, y, vx, vy).
         radius: agent radius, for the statistics.
+        incomplete: episodes with NaN or infinite states or controls: ``"error"`` (one
+            line naming the first gap) or ``"drop"`` (left out; the settings count them;
+            :mod:`madg.data.incomplete`).
     """
     path = Path(path)
     _check_options(DEFAULT_SPLIT if split is None else split, radius)
     _check_dt(dt, path)
+    if incomplete not in INCOMPLETE:
+        raise InvalidValueError(f"unknown incomplete {incomplete!r}; choose from "
+                                f"{', '.join(INCOMPLETE)}")
     if not path.exists():
         raise DataError(f"{path}: no such file")
     if path.is_dir():
@@ -265,6 +275,17 @@ def import_arrays(
             dt = float(dt_arr.reshape(-1)[0])
         if not 0 < dt < math.inf:
             raise DataError(f"{path}: dt must be a finite number > 0, got {dt}")
+        controls = None
+        if "controls" in keys:
+            controls = get("controls", 4, {0: E, 1: T1 - 1, 2: N},
+                           f"(E={E}, T={T1 - 1}, N={N}, m)").to(torch.float64)
+            if controls.shape[-1] == 0:
+                raise DataError(f"{path}: 'controls' have no entries per agent (m = 0); "
+                                "leave 'controls' out for state-only data")
+        keep = complete_episodes(path, name, x, controls, incomplete)
+        if keep is not None:  # --incomplete drop: the complete episodes only
+            x = x[keep]
+            controls = None if controls is None else controls[keep]
         try:
             check_magnitude(x, repr(name))
         except DataError as e:
@@ -276,13 +297,6 @@ def import_arrays(
                                 f"{dt:g} s overflow or exceed {MAX_MAGNITUDE:g} in "
                                 "magnitude; check dt (seconds) and the positions' units")
             x = torch.cat([x, torch.cat([v, v[:, -1:]], dim=1)], dim=-1)
-        controls = None
-        if "controls" in keys:
-            controls = get("controls", 4, {0: E, 1: T1 - 1, 2: N},
-                           f"(E={E}, T={T1 - 1}, N={N}, m)").to(torch.float64)
-            if controls.shape[-1] == 0:
-                raise DataError(f"{path}: 'controls' have no entries per agent (m = 0); "
-                                "leave 'controls' out for state-only data")
         params: dict[str, Tensor] = {}
         for k in sorted(keys):
             pname = k[len("param_"):] if k.startswith("param_") else None
@@ -295,15 +309,21 @@ def import_arrays(
         if "episode_index" in keys:
             episode_index = _integers(get("episode_index", 1, {0: E}, f"(E={E},)"),
                                       "episode_index", path)
+        if keep is not None:  # the per-episode arrays of the episodes kept
+            params = {k: v[keep] for k, v in params.items()}
+            agent_ids = None if agent_ids is None else agent_ids[keep]
+            episode_index = None if episode_index is None else episode_index[keep]
+        kept = int(x.shape[0])
         if split is not None:  # an explicit split wins over the file's
-            sp = _split(seed, E, split)
+            sp = _split(seed, kept, split)
         elif "split" in keys:
             sp = _integers(get("split", 1, {0: E}, f"(E={E},)"), "split", path)
             if sp.numel() and (int(sp.min()) < 0 or int(sp.max()) > 2):
                 raise DataError(f"{path}: 'split' values must be 0 (train), 1 (val) or 2 "
                                 "(test)")
+            sp = sp if keep is None else sp[keep]
         else:
-            sp = _split(seed, E, DEFAULT_SPLIT)
+            sp = _split(seed, kept, DEFAULT_SPLIT)
         names = tuple(str(s) for s in _raw(z, "weight_names", path).reshape(-1)) \
             if "weight_names" in keys else ()
         meta = {k: _scalar_str(z, k, path)
@@ -311,7 +331,8 @@ def import_arrays(
     settings: dict[str, Any] = {"source": str(path), "format": "npz", "radius": radius,
                                 "seed": seed,
                                 "split": "from the file" if split is None else list(split),
-                                "derive_velocity": derive_velocity}
+                                "derive_velocity": derive_velocity,
+                                "incomplete": incomplete, "dropped_incomplete": E - kept}
     if "settings" in meta:
         try:
             settings["original_settings"] = json.loads(meta["settings"])
@@ -356,7 +377,8 @@ def _restored_scenario(ds: Dataset, name: str | None, original: Any,
 
     if name not in SCENARIOS or not isinstance(original, dict) or "weights" not in ds.params:
         return ds
-    back = {**original, "imported_from": {k: record[k] for k in ("source", "format", "split")}}
+    back = {**original, "imported_from": {k: record[k] for k in (
+        "source", "format", "split", "dropped_incomplete")}}
     cand = replace(ds, scenario=name, settings=back)
     try:
         spec = generation_spec(cand)
