@@ -95,7 +95,7 @@ def run_generate(s: GenerateCommand) -> int:
         sp = ds.stats.get("splits", {})
         _print([
             f"wrote {s.out}: {ds.num_episodes} episodes x {ds.horizon} steps (dt {ds.dt:g} s), "
-            f"{ds.num_agents} agents, {plan.mode} mode, in {seconds:.1f} s",
+            f"{_agents(ds.num_agents)}, {plan.mode} mode, in {seconds:.1f} s",
             f"split: {sp.get('train', 0)} train / {sp.get('val', 0)} val / "
             f"{sp.get('test', 0)} test",
             *format_stats(dict(ds.stats)),
@@ -159,7 +159,7 @@ def run_import(s: ImportSettings) -> int:
     save(ds, s.out, overwrite=s.overwrite)
     _write_settings(s.out, "import", s, {"format": fmt})
     _print([f"imported {s.source} ({fmt}): {ds.num_episodes} episodes x {ds.horizon} steps, "
-            f"{ds.num_agents} agents, state {ds.state_dim}, controls "
+            f"{_agents(ds.num_agents)}, state {ds.state_dim}, controls "
             f"{'none' if ds.control_dim is None else ds.control_dim} -> {s.out}",
             *([f"scenario {ds.scenario}: the file's generation settings fit its arrays "
                "(its known game is kept)"] if ds.scenario != "imported" else []),
@@ -167,6 +167,10 @@ def run_import(s: ImportSettings) -> int:
                "(--incomplete drop)"] if (dropped := _dropped(ds)) else []),
             *format_stats(dict(ds.stats))])
     return 0
+
+
+def _agents(n: int) -> str:
+    return "1 agent" if n == 1 else f"{n} agents"
 
 
 def _dropped(ds: Any) -> int:
@@ -244,7 +248,7 @@ def run_info(s: InfoSettings) -> int:
         f"{meta['madg_version']} ({meta['size_bytes'] / 1e6:.2f} MB)",
         f"scenario {ds.scenario}, dynamics {ds.dynamics}, dt {ds.dt:g} s, seed {ds.seed}",
         f"episodes {ds.num_episodes} ({sp.get('train', 0)} train / {sp.get('val', 0)} val / "
-        f"{sp.get('test', 0)} test), {ds.horizon} steps, {ds.num_agents} agents",
+        f"{sp.get('test', 0)} test), {ds.horizon} steps, {_agents(ds.num_agents)}",
         f"states {tuple(ds.states.shape)}, controls "
         f"{'none' if ds.controls is None else tuple(ds.controls.shape)}",
     ]

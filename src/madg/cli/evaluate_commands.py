@@ -196,7 +196,8 @@ def evaluate(s: EvaluateSettings) -> int:
     stats = interval_summary(evs, data, s.split)
     table = Table(title=f"madg evaluate ({s.split} split, k = {k}; 95 % intervals over "
                         f"its episodes)")
-    table.caption = f"collision: two agents closer than 2 r, r = {radius:g}"
+    if data.num_agents > 1:
+        table.caption = f"collision: two agents closer than 2 r, r = {radius:g}"
     for col in ("method", "ADE", "FDE", "collision", "goal reach"):
         table.add_column(col)
     for ev in evs:
