@@ -134,6 +134,10 @@ class ImportSettings:
     """npz: episodes with missing (NaN or inf) states or controls, as episodes of
     different lengths padded with NaN: error (one line naming the first gap) or drop
     (import the complete episodes only)."""
+    smooth: int = 0
+    """npz positions: smooth them with a Savitzky-Golay filter of this many steps (odd,
+    a local quadratic) before the velocities are derived, for tracked positions with
+    measurement noise (0: none)."""
     overwrite: bool = False
     """Replace an existing output file."""
 
@@ -153,7 +157,7 @@ def run_import(s: ImportSettings) -> int:
     elif fmt == "npz":
         ds = import_arrays(s.source, dt=s.dt, seed=s.seed, split=s.split,
                            derive_velocity=s.derive_velocity, radius=s.radius,
-                           incomplete=s.incomplete)
+                           incomplete=s.incomplete, smooth=s.smooth)
     else:
         raise DataError(f"{s.source}: already a madg data set; nothing to import")
     save(ds, s.out, overwrite=s.overwrite)

@@ -36,6 +36,7 @@ from madg.data.dataset import MAX_MAGNITUDE, Dataset, check_magnitude
 from madg.data.generate import split_assignment, with_stats
 from madg.data.incomplete import INCOMPLETE, complete_episodes
 from madg.data.io import HDF5_SIGNATURE, atomic_path, open_hdf5
+from madg.data.smoothing import savitzky_golay
 from madg.data.stats import zero_control_rollout
 from madg.errors import DataError, InvalidValueError
 from madg.game.dynamics import DYNAMICS
@@ -204,6 +205,7 @@ def import_arrays(
     derive_velocity: bool = True,
     radius: float = 0.25,
     incomplete: str = "error",
+    smooth: int = 0,
 ) -> Dataset:
     """Read generic arrays (``.npz``, see the module docstring) into a Dataset.
 
@@ -216,6 +218,9 @@ def import_arrays(
         incomplete: episodes with NaN or infinite states or controls: ``"error"`` (one
             line naming the first gap) or ``"drop"`` (left out; the settings count them;
             :mod:`madg.data.incomplete`).
+        smooth: for ``positions``, a Savitzky-Golay window (odd, steps) the positions are
+            smoothed with before the velocities are derived (0: none;
+            :mod:`madg.data.smoothing`).
     """
     path = Path(path)
     _check_options(DEFAULT_SPLIT if split is None else split, radius)
@@ -290,6 +295,14 @@ def import_arrays(
             check_magnitude(x, repr(name))
         except DataError as e:
             raise DataError(f"{path}: {e}") from None
+        if smooth:
+            if name != "positions":
+                raise DataError(f"{path}: --smooth smooths 'positions' (velocities derived "
+                                "after); this file has 'states'")
+            try:
+                x = savitzky_golay(x, smooth, dim=1)
+            except InvalidValueError as e:
+                raise InvalidValueError(f"{path}: {e}") from None
         if name == "positions" and derive_velocity:
             v = (x[:, 1:] - x[:, :-1]) / dt
             if not bool(torch.isfinite(v).all()) or float(v.abs().max()) > MAX_MAGNITUDE:
@@ -332,7 +345,8 @@ def import_arrays(
                                 "seed": seed,
                                 "split": "from the file" if split is None else list(split),
                                 "derive_velocity": derive_velocity,
-                                "incomplete": incomplete, "dropped_incomplete": E - kept}
+                                "incomplete": incomplete, "dropped_incomplete": E - kept,
+                                "smooth": smooth}
     if "settings" in meta:
         try:
             settings["original_settings"] = json.loads(meta["settings"])

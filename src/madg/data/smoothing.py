@@ -1,0 +1,45 @@
+"""Local polynomial smoothing of recorded positions (``madg import --smooth``).
+
+Tracked positions carry measurement noise, and an import of positions derives the
+velocities by finite differences, which divide that noise by dt: 2 cm of noise at
+dt = 0.1 s is 0.28 m/s of velocity noise, and the controls that explain the states (the
+learned game's latent controls) see it again divided by dt. A Savitzky-Golay filter
+(Savitzky & Golay 1964) fits a polynomial of degree ``order`` by least squares to each
+window of ``window`` steps and keeps its value at the step; the first and last half
+windows take the fit of the first and last whole window, evaluated at their own steps.
+The fit is exact for polynomial motion of degree <= ``order`` (constant velocity and
+constant acceleration for the default 2), so noiseless data of smooth motion changes
+little.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from madg.errors import InvalidValueError
+
+
+def savitzky_golay(x: Tensor, window: int, order: int = 2, dim: int = 1) -> Tensor:
+    """``x`` smoothed along ``dim`` (its steps) by a Savitzky-Golay filter of odd length
+    ``window`` and polynomial degree ``order`` (module docstring)."""
+    if window % 2 != 1 or window < order + 2:
+        raise InvalidValueError(f"the smoothing window must be an odd number of steps >= "
+                                f"{order + 2 + (order % 2 == 0)} (degree {order}), got {window}")
+    T = x.shape[dim]
+    if window > T:
+        raise InvalidValueError(f"the smoothing window of {window} steps is longer than the "
+                                f"episodes' {T} steps")
+    h = window // 2
+    steps = torch.arange(window, dtype=torch.float64)
+    V = (steps.unsqueeze(1) - h) ** torch.arange(order + 1, dtype=torch.float64)  # (w, p)
+    fit = torch.linalg.pinv(V)  # (p, w): the polynomial's coefficients from a window
+    t = torch.arange(T)
+    start = (t - h).clamp(0, T - window)  # each step's window
+    offset = (t - start - h).to(torch.float64)  # the step, from its window's centre
+    weights = (offset.unsqueeze(1) ** torch.arange(order + 1, dtype=torch.float64)) @ fit
+    index = start.unsqueeze(1) + torch.arange(window)  # (T, w)
+    xt = x.movedim(dim, 0)
+    windows = xt[index.reshape(-1)].reshape(T, window, *xt.shape[1:])
+    w = weights.to(x).reshape(T, window, *([1] * (xt.ndim - 1)))
+    return (windows * w).sum(1).movedim(0, dim)
