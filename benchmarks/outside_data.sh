@@ -17,6 +17,8 @@ read -r -a train_args <<<"${TRAIN_ARGS:-}"
 mkdir -p "$out"
 
 # name | generate flags | kept: states (controls dropped) or positions (velocities derived)
+#      [| transform: frame (rotated 0.65 rad, moved by (250, -120) m) or noise=SIGMA (m, on
+#         the positions, seeded) | madg import flags]
 sets=(
   "circle3_dt005|--scenario circle --agents 3 --dt 0.05 --horizon 80 --episodes 200|positions"
   "unicycle3|--scenario maxent-madg --agents 3 --random-initial --episodes 200|states"
@@ -25,9 +27,11 @@ sets=(
   "noisy_crossing|--scenario crossing --process-noise 0.02 --temperature 0.5 --episodes 300|positions"
   "unicycle2_pos|--scenario maxent-madg --agents 2 --random-initial --episodes 200|positions"
   "crossing4_dt015|--scenario crossing --agents 4 --dt 0.15 --horizon 40 --episodes 200|positions"
+  "crossing_map_frame|--scenario crossing --episodes 300|positions|frame|"
+  "crossing_tracked|--scenario crossing --episodes 300|positions|noise=0.02|--smooth 9"
 )
 for entry in "${sets[@]}"; do
-  IFS='|' read -r name flags keep <<<"$entry"
+  IFS='|' read -r name flags keep transform import_flags <<<"$entry"
   if [ "$only" != "  " ] && [[ "$only" != *" $name "* ]]; then continue; fi
   d="$out/$name"
   mkdir -p "$d"
@@ -35,17 +39,31 @@ for entry in "${sets[@]}"; do
   # shellcheck disable=SC2086
   $madg generate $flags --seed "$seed" --out "$d/full.h5" --overwrite > "$d/generate.log"
   $madg export "$d/full.h5" --out "$d/full.npz" --overwrite > /dev/null
-  $py - "$d/full.npz" "$d/user.npz" "$keep" <<'PY'
+  $py - "$d/full.npz" "$d/user.npz" "$keep" "${transform:-}" "$seed" <<'PY'
 import sys
 import numpy as np
-src, dst, keep = sys.argv[1:]
+src, dst, keep, transform, seed = sys.argv[1:]
 z = np.load(src)
 x = z["states"]
+if transform == "frame":  # a map frame: rotated and far from (0, 0)
+    th = 0.65
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    x = x.copy()
+    x[..., :2] = x[..., :2] @ R.T + np.array([250.0, -120.0])
+    if x.shape[-1] >= 4 and keep == "states":
+        raise SystemExit("frame: only positions are rotated here; keep positions")
+elif transform.startswith("noise="):  # tracking noise on the positions
+    rng = np.random.default_rng(int(seed))
+    x = x.copy()
+    x[..., :2] += rng.normal(0.0, float(transform[6:]), x[..., :2].shape)
+elif transform:
+    raise SystemExit(f"unknown transform {transform!r}")
 arrays = {"positions": x[..., :2]} if keep == "positions" else {"states": x}
 arrays.update({k: z[k] for k in ("dt", "split") if k in z.files})
 np.savez(dst, **arrays)
 PY
-  $madg import "$d/user.npz" --out "$d/user.h5" --overwrite > /dev/null
+  # shellcheck disable=SC2086
+  $madg import "$d/user.npz" --out "$d/user.h5" --overwrite ${import_flags:-} > /dev/null
   r="$d/$run"
   /usr/bin/time -f "%e s wall" $madg train-game "$d/user.h5" --out "$r" --seed 0 \
     --overwrite "${train_args[@]}" > "$r.train.log" 2> "$r.train.time" \
