@@ -38,8 +38,9 @@ def savitzky_golay(x: Tensor, window: int, order: int = 2, dim: int = 1) -> Tens
     start = (t - h).clamp(0, T - window)  # each step's window
     offset = (t - start - h).to(torch.float64)  # the step, from its window's centre
     weights = (offset.unsqueeze(1) ** torch.arange(order + 1, dtype=torch.float64)) @ fit
-    index = start.unsqueeze(1) + torch.arange(window)  # (T, w)
     xt = x.movedim(dim, 0)
-    windows = xt[index.reshape(-1)].reshape(T, window, *xt.shape[1:])
     w = weights.to(x).reshape(T, window, *([1] * (xt.ndim - 1)))
-    return (windows * w).sum(1).movedim(0, dim)
+    out = torch.zeros_like(xt)
+    for j in range(window):  # one window position at a time: memory of one x
+        out += w[:, j] * xt[start + j]
+    return out.movedim(0, dim)
