@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from madg.data.convert import import_arrays
-from madg.data.smoothing import savitzky_golay
+from madg.data.smoothing import savitzky_golay, second_difference_alternation
 from madg.errors import DataError, InvalidValueError
 
 F64 = torch.float64
@@ -65,3 +65,32 @@ def test_bad_windows_and_states_are_refused(tmp_path):
     np.savez(tmp_path / "s.npz", states=np.zeros((2, 8, 2, 4)), dt=0.1)
     with pytest.raises(DataError, match="has 'states'"):
         import_arrays(tmp_path / "s.npz", smooth=5)
+
+
+def test_the_alternation_of_second_differences_tells_noise_from_motion():
+    g = torch.Generator().manual_seed(3)
+    noise = torch.randn(200, 50, 2, 2, generator=g, dtype=F64)
+    assert second_difference_alternation(noise) == pytest.approx(-2 / 3, abs=0.02)
+    t = torch.arange(50, dtype=F64)[None, :, None, None] * 0.1
+    smooth = torch.sin(t * (1 + torch.rand(20, 1, 2, 2, generator=g, dtype=F64)))
+    assert second_difference_alternation(smooth) > 0.9
+    assert second_difference_alternation(quadratic_paths()) is None  # constant 2nd diff.
+    assert second_difference_alternation(noise[:, :3]) is None
+
+
+def test_a_noisy_import_suggests_smoothing(tmp_path, capsys):
+    from madg.cli.main import main
+
+    g = torch.Generator().manual_seed(4)
+    t = torch.arange(40, dtype=F64)[None, :, None, None] * 0.05
+    p = torch.sin(t * (1 + torch.rand(30, 1, 2, 2, generator=g, dtype=F64)))
+    noisy = p + 0.02 * torch.randn(p.shape, generator=g, dtype=F64)
+    for name, arr in (("clean", p), ("noisy", noisy)):
+        np.savez(tmp_path / f"{name}.npz", positions=arr.numpy(), dt=0.05)
+    assert main(["import", str(tmp_path / "clean.npz"), "--out", str(tmp_path / "c.h5")]) == 0
+    assert "look noisy" not in capsys.readouterr().out
+    assert main(["import", str(tmp_path / "noisy.npz"), "--out", str(tmp_path / "n.h5")]) == 0
+    assert "look noisy" in (out := capsys.readouterr().out) and "--smooth 17" in out
+    assert main(["import", str(tmp_path / "noisy.npz"), "--out", str(tmp_path / "s.h5"),
+                 "--smooth", "17"]) == 0
+    assert "look noisy" not in capsys.readouterr().out

@@ -169,8 +169,24 @@ def run_import(s: ImportSettings) -> int:
                "(its known game is kept)"] if ds.scenario != "imported" else []),
             *([f"dropped {dropped} episodes with missing (NaN or inf) values "
                "(--incomplete drop)"] if (dropped := _dropped(ds)) else []),
+            *_noise_hint(ds, s.smooth),
             *format_stats(dict(ds.stats))])
     return 0
+
+
+def _noise_hint(ds: Any, smooth: int) -> list[str]:
+    """A line where imported positions look noisy and were not smoothed."""
+    from madg.data.smoothing import NOISY_ALTERNATION
+
+    rho = ds.settings.get("second_difference_alternation")
+    if smooth or not isinstance(rho, float) or rho >= NOISY_ALTERNATION:
+        return []
+    window = max(5, 2 * round(0.4 / ds.dt) + 1)
+    return [f"the positions look noisy: their second differences alternate in sign (lag-1 "
+            f"autocorrelation {rho:.2f}; white noise gives -0.67, smooth motion near +1), "
+            "so noise dominates the velocities and accelerations derived from them; "
+            f"--smooth {window} (about 0.8 s) fits a local quadratic first "
+            "(docs/data-format.md)"]
 
 
 def _agents(n: int) -> str:

@@ -36,7 +36,7 @@ from madg.data.dataset import MAX_MAGNITUDE, Dataset, check_magnitude
 from madg.data.generate import split_assignment, with_stats
 from madg.data.incomplete import INCOMPLETE, complete_episodes
 from madg.data.io import HDF5_SIGNATURE, atomic_path, open_hdf5
-from madg.data.smoothing import savitzky_golay
+from madg.data.smoothing import savitzky_golay, second_difference_alternation
 from madg.data.stats import zero_control_rollout
 from madg.errors import DataError, InvalidValueError
 from madg.game.dynamics import DYNAMICS
@@ -295,6 +295,8 @@ def import_arrays(
             check_magnitude(x, repr(name))
         except DataError as e:
             raise DataError(f"{path}: {e}") from None
+        alternation = (second_difference_alternation(x[..., :2], dim=1)
+                       if name == "positions" else None)
         if smooth:
             if name != "positions":
                 raise DataError(f"{path}: --smooth smooths 'positions' (velocities derived "
@@ -346,7 +348,8 @@ def import_arrays(
                                 "split": "from the file" if split is None else list(split),
                                 "derive_velocity": derive_velocity,
                                 "incomplete": incomplete, "dropped_incomplete": E - kept,
-                                "smooth": smooth}
+                                "smooth": smooth,
+                                "second_difference_alternation": alternation}
     if "settings" in meta:
         try:
             settings["original_settings"] = json.loads(meta["settings"])

@@ -44,3 +44,27 @@ def savitzky_golay(x: Tensor, window: int, order: int = 2, dim: int = 1) -> Tens
     for j in range(window):  # one window position at a time: memory of one x
         out += w[:, j] * xt[start + j]
     return out.movedim(0, dim)
+
+
+NOISY_ALTERNATION = -0.3
+"""Below this lag-1 autocorrelation of the positions' second differences an import
+suggests ``--smooth`` (white noise on positions gives -2/3, smooth motion near +1; the
+crossing's positions 0.75, with 1 cm of noise -0.44, with 2 cm -0.60)."""
+
+
+def second_difference_alternation(p: Tensor, dim: int = 1) -> float | None:
+    """The lag-1 autocorrelation of the second differences of ``p`` along ``dim`` (each
+    series' mean removed, pooled over the rest): a unit-free sign of measurement noise.
+    For white noise e on the positions, the second differences e_{t+1} - 2 e_t + e_{t-1}
+    have variance 6 s^2 and lag-1 covariance -4 s^2, so -2/3; the accelerations of smooth
+    motion change slowly, so near +1. None for fewer than 4 steps or no variation."""
+    x = p.movedim(dim, 0).to(torch.float64)
+    if x.shape[0] < 4:
+        return None
+    a = x[2:] - 2 * x[1:-1] + x[:-2]
+    raw = float((a * a).sum())
+    a = a - a.mean(0, keepdim=True)
+    den = float((a * a).sum())
+    if not den > 1e-12 * raw:  # constant accelerations (rounding left): no variation
+        return None
+    return float((a[1:] * a[:-1]).sum()) / den
