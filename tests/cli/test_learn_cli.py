@@ -91,6 +91,7 @@ def test_train_adapt_plot_commands(data_file: Path, tmp_path: Path,
     wide = json.loads(ev.read_text())
     assert wide["collision_radius"] == 1000.0
     assert wide["results"][0]["collision_rate"] == 1.0
+    assert wide["intervals"]["constant_velocity"]["collision"][0] == 1.0  # the table's
     from dataclasses import replace
 
     other = tmp_path / "other.h5"

@@ -193,7 +193,7 @@ def evaluate(s: EvaluateSettings) -> int:
         fitted = fit_method(name, data, k, s.seed)
         settings[name] = fitted.settings
         evs.append(evaluate_predictor(fitted.predictor, data, ev_s, name))
-    stats = interval_summary(evs, data, s.split)
+    stats = interval_summary(evs, data, s.split, radius)
     table = Table(title=f"madg evaluate ({s.split} split, k = {k}; 95 % intervals over "
                         f"its episodes)")
     if data.num_agents > 1:
@@ -226,7 +226,8 @@ def _cell(iv: list[float] | None) -> str:
     return "-" if iv is None else f"{iv[0]:.3f} [{iv[1]:.3f}, {iv[2]:.3f}]"
 
 
-def interval_summary(evs: list[Any], data: Any, split: str) -> dict[str, Any]:
+def interval_summary(evs: list[Any], data: Any, split: str,
+                     radius: float | None = None) -> dict[str, Any]:
     """Per-episode values of each evaluation, the 95 % interval of each metric's mean
     ([estimate, low, high]: bootstrap over the episodes, Wilson's for proportions) and the
     first method against each other one (paired ADE difference and verdict)."""
@@ -235,7 +236,7 @@ def interval_summary(evs: list[Any], data: Any, split: str) -> dict[str, Any]:
     from madg.evaluate import statistics as S
     from madg.evaluate.study.intervals import episode_metrics, values_interval
 
-    episodes = {ev.method: episode_metrics(ev, data, split) for ev in evs}
+    episodes = {ev.method: episode_metrics(ev, data, split, radius) for ev in evs}
     intervals: dict[str, dict[str, list[float]]] = {}
     for method, metrics in episodes.items():
         for metric, vals in metrics.items():

@@ -23,10 +23,12 @@ from madg.evaluate.study.results import Results
 COLLISION_BAND = 0.05
 
 
-def episode_metrics(ev: Any, data: Dataset, split: str = "test") -> dict[str, list[float]]:
+def episode_metrics(ev: Any, data: Dataset, split: str = "test",
+                    radius: float | None = None) -> dict[str, list[float]]:
     """Per-episode values of an Evaluation on the ``split`` of ``data``: ADE, FDE,
-    collision (0/1, the prediction's minus the data's as ``collision_excess``) and the
-    fraction of agents reaching their goals."""
+    collision (0/1, the prediction's minus the data's as ``collision_excess``; agent
+    radius ``radius``, None: the data's) and the fraction of agents reaching their
+    goals."""
     from madg.evaluate.protocol import EvaluationSettings, collision_radius, select_split
 
     test = data.subset(select_split(data, split))
@@ -35,7 +37,7 @@ def episode_metrics(ev: Any, data: Dataset, split: str = "test") -> dict[str, li
     pred, target = ev.predicted.to(torch.float64), ev.target.to(torch.float64)
     out = {"ade": S.episode_ade(pred, target), "fde": S.episode_fde(pred, target)}
     if test.num_agents >= 2:
-        r = collision_radius(test)
+        r = collision_radius(test, radius)
         c, cd = M.collisions(pred, r).double(), M.collisions(target, r).double()
         out["collision"] = c
         out["collision_excess"] = c - cd
