@@ -34,7 +34,7 @@ from torch import Tensor
 
 from madg.data.dataset import MAX_MAGNITUDE, Dataset, check_magnitude
 from madg.data.generate import split_assignment, with_stats
-from madg.data.incomplete import INCOMPLETE, complete_episodes
+from madg.data.incomplete import check_incomplete, complete_episodes
 from madg.data.io import HDF5_SIGNATURE, atomic_path, open_hdf5
 from madg.data.smoothing import savitzky_golay, second_difference_alternation
 from madg.data.stats import zero_control_rollout
@@ -225,9 +225,7 @@ def import_arrays(
     path = Path(path)
     _check_options(DEFAULT_SPLIT if split is None else split, radius)
     _check_dt(dt, path)
-    if incomplete not in INCOMPLETE:
-        raise InvalidValueError(f"unknown incomplete {incomplete!r}; choose from "
-                                f"{', '.join(INCOMPLETE)}")
+    check_incomplete(incomplete)
     if not path.exists():
         raise DataError(f"{path}: no such file")
     if path.is_dir():

@@ -20,15 +20,20 @@ INCOMPLETE = ("error", "drop")
 """What an import does with episodes that have missing values."""
 
 
+def check_incomplete(incomplete: str) -> None:
+    """InvalidValueError for an ``incomplete`` not in :data:`INCOMPLETE`."""
+    if incomplete not in INCOMPLETE:
+        raise InvalidValueError(f"unknown incomplete {incomplete!r}; choose from "
+                                f"{', '.join(INCOMPLETE)}")
+
+
 def complete_episodes(path: Path, name: str, x: Tensor, controls: Tensor | None,
                       incomplete: str) -> Tensor | None:
     """The mask (E,) of the episodes whose ``x`` (E, T+1, N, n) and ``controls``
     (E, T, N, m) are all finite, or None where every episode is. ``incomplete="error"``
     raises DataError naming the first gap; ``"drop"`` raises only where no episode is
     complete."""
-    if incomplete not in INCOMPLETE:
-        raise InvalidValueError(f"unknown incomplete {incomplete!r}; choose from "
-                                f"{', '.join(INCOMPLETE)}")
+    check_incomplete(incomplete)
     bad_x = ~torch.isfinite(x).flatten(3).all(-1)  # (E, T+1, N)
     bad_u = (torch.zeros_like(bad_x[:, 1:]) if controls is None
              else ~torch.isfinite(controls).flatten(3).all(-1))
